@@ -1,0 +1,50 @@
+//! Errors of the simulator and its helpers: every one names what was wrong.
+
+use thiserror::Error;
+
+/// Everything that can go wrong when building or stepping an environment.
+#[derive(Debug, Error, Clone, PartialEq, Eq)]
+pub enum CommonError {
+    #[error("grid of {height}x{width} is outside the supported range {min}x{min} to {max}x{max}")]
+    GridSize {
+        height: usize,
+        width: usize,
+        min: usize,
+        max: usize,
+    },
+    #[error("{agents} agents requested; supported are 1 to {max}")]
+    AgentCount { agents: usize, max: usize },
+    #[error(
+        "map has only {free} free cells in the start region, too few for {agents} distinct agent starts"
+    )]
+    TooFewFreeCells { free: usize, agents: usize },
+    #[error("scan range {0} is not supported (1 to 8)")]
+    ScanRange(usize),
+    #[error("max_steps must be at least 1")]
+    MaxSteps,
+    #[error("curriculum stage {0} does not exist (stages are 1 to 4)")]
+    Stage(u8),
+    #[error("unknown map kind {0:?} (expected maze or office)")]
+    MapKind(String),
+    #[error("unknown policy {0:?} (expected coordinated, nearest or random)")]
+    PolicyName(String),
+    #[error("action id {0} is not one of 0 up, 1 down, 2 left, 3 right")]
+    Action(u8),
+    #[error("expected {expected} actions (one per agent), got {got}")]
+    ActionCount { expected: usize, got: usize },
+    #[error("the episode is over; call reset before stepping again")]
+    EpisodeOver,
+    #[error("ASCII map, line {line}: {msg}")]
+    Ascii { line: usize, msg: String },
+    #[error("agent start {index} at ({row}, {col}) is {what}")]
+    BadStart {
+        index: usize,
+        row: usize,
+        col: usize,
+        what: &'static str,
+    },
+    #[error("compact observation: {0}")]
+    Compact(String),
+}
+
+pub type Result<T, E = CommonError> = std::result::Result<T, E>;

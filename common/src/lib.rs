@@ -1,0 +1,23 @@
+//! What the cmappo actor and learner share: the exploration simulator, map
+//! generators, curriculum stages, observation encoding, frontier baselines
+//! and evaluation metrics. No sockets and no files: callers do the IO.
+
+pub mod bfs;
+pub mod curriculum;
+pub mod env;
+pub mod episode;
+pub mod error;
+pub mod frontier;
+pub mod grid;
+pub mod mapgen;
+pub mod metrics;
+pub mod obs;
+
+pub use curriculum::{Region, Stage};
+pub use env::{Action, Env, EnvConfig, RewardConfig, Scenario, StepInfo};
+pub use error::{CommonError, Result};
+pub use grid::{Grid, Pos, parse_ascii};
+pub use mapgen::MapKind;
+
+#[cfg(test)]
+mod env_tests;

@@ -1,0 +1,227 @@
+//! Observation encoding.
+//!
+//! Compact form (what crosses the network): per team step the team map as one
+//! byte per cell ([`CELL_UNKNOWN`], [`CELL_FREE`], [`CELL_WALL`]) plus each
+//! agent's (row, col). A 20 x 20, 4-agent step is 400 + 8 bytes.
+//!
+//! Tensor form: per agent 5 channels over the grid, each 0/1, in the order of
+//! [`Channel`]. The `paper` preset upsamples each channel to 84 x 84 by
+//! nearest neighbour. Both are pure functions of the compact form.
+
+use crate::error::{CommonError, Result};
+use crate::grid::Pos;
+
+pub const CELL_UNKNOWN: u8 = 0;
+pub const CELL_FREE: u8 = 1;
+pub const CELL_WALL: u8 = 2;
+
+/// Channels of the per-agent tensor, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Channel {
+    SelfPosition = 0,
+    OtherAgents = 1,
+    KnownWall = 2,
+    Unknown = 3,
+    KnownFree = 4,
+}
+
+pub const CHANNELS: usize = 5;
+/// Side of the `paper` preset's upsampled input.
+pub const PAPER_SIDE: usize = 84;
+
+/// A borrowed compact team step.
+#[derive(Debug, Clone, Copy)]
+pub struct CompactObs<'a> {
+    pub height: usize,
+    pub width: usize,
+    pub cells: &'a [u8],
+    pub positions: &'a [Pos],
+}
+
+/// An owned compact team step.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CompactStep {
+    pub height: usize,
+    pub width: usize,
+    pub cells: Vec<u8>,
+    pub positions: Vec<Pos>,
+}
+
+impl CompactStep {
+    /// Checks a compact step that came from elsewhere: sizes, cell codes and
+    /// agent positions (on the grid, distinct, on known free cells).
+    pub fn validate(&self) -> Result<()> {
+        crate::grid::check_size(self.height, self.width)
+            .map_err(|e| CommonError::Compact(e.to_string()))?;
+        if self.cells.len() != self.height * self.width {
+            return Err(CommonError::Compact(format!(
+                "cells has {} bytes, expected {} for {}x{}",
+                self.cells.len(),
+                self.height * self.width,
+                self.height,
+                self.width
+            )));
+        }
+        if let Some(i) = self.cells.iter().position(|&c| c > CELL_WALL) {
+            return Err(CommonError::Compact(format!(
+                "cell {i} has code {}, expected 0 unknown, 1 free or 2 wall",
+                self.cells[i]
+            )));
+        }
+        if self.positions.is_empty() || self.positions.len() > crate::env::MAX_AGENTS {
+            return Err(CommonError::Compact(format!(
+                "{} agent positions, expected 1 to {}",
+                self.positions.len(),
+                crate::env::MAX_AGENTS
+            )));
+        }
+        for (i, p) in self.positions.iter().enumerate() {
+            if p.row() >= self.height || p.col() >= self.width {
+                return Err(CommonError::Compact(format!(
+                    "agent {i} at ({}, {}) is off the {}x{} grid",
+                    p.row(),
+                    p.col(),
+                    self.height,
+                    self.width
+                )));
+            }
+            if self.cells[p.row() * self.width + p.col()] != CELL_FREE {
+                return Err(CommonError::Compact(format!(
+                    "agent {i} at ({}, {}) is not on a known free cell",
+                    p.row(),
+                    p.col()
+                )));
+            }
+            if self.positions[..i].contains(p) {
+                return Err(CommonError::Compact(format!(
+                    "agents share the cell ({}, {})",
+                    p.row(),
+                    p.col()
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn view(&self) -> CompactObs<'_> {
+        CompactObs {
+            height: self.height,
+            width: self.width,
+            cells: &self.cells,
+            positions: &self.positions,
+        }
+    }
+}
+
+impl CompactObs<'_> {
+    pub fn to_owned_step(&self) -> CompactStep {
+        CompactStep {
+            height: self.height,
+            width: self.width,
+            cells: self.cells.to_vec(),
+            positions: self.positions.to_vec(),
+        }
+    }
+
+    pub fn agents(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// Floats in one agent's grid-native tensor.
+    pub fn agent_len(&self) -> usize {
+        CHANNELS * self.height * self.width
+    }
+
+    /// Writes the three team-wide channels (known wall, unknown, known free)
+    /// into `out[0..3*h*w]`.
+    fn write_map_channels(&self, out: &mut [f32]) {
+        let n = self.height * self.width;
+        let (wall, rest) = out.split_at_mut(n);
+        let (unknown, free) = rest.split_at_mut(n);
+        for (i, &c) in self.cells.iter().enumerate() {
+            wall[i] = (c == CELL_WALL) as u8 as f32;
+            unknown[i] = (c == CELL_UNKNOWN) as u8 as f32;
+            free[i] = (c == CELL_FREE) as u8 as f32;
+        }
+    }
+
+    /// Writes agent `agent`'s 5 x H x W tensor into `out`
+    /// (`out.len() == self.agent_len()`).
+    pub fn encode_agent(&self, agent: usize, out: &mut [f32]) {
+        let n = self.height * self.width;
+        debug_assert_eq!(out.len(), CHANNELS * n);
+        let (agent_planes, map_planes) = out.split_at_mut(2 * n);
+        self.write_map_channels(map_planes);
+        self.write_agent_channels(agent, agent_planes);
+    }
+
+    fn write_agent_channels(&self, agent: usize, planes: &mut [f32]) {
+        let n = self.height * self.width;
+        planes.fill(0.0);
+        for (j, p) in self.positions.iter().enumerate() {
+            let idx = p.row() * self.width + p.col();
+            let channel = if j == agent { 0 } else { 1 };
+            planes[channel * n + idx] = 1.0;
+        }
+    }
+
+    /// Writes every agent's tensor, agent after agent, into `out`
+    /// (`out.len() == agents * agent_len`). The team-wide channels are
+    /// computed once and copied.
+    pub fn encode_team(&self, out: &mut [f32]) {
+        let n = self.height * self.width;
+        let per = CHANNELS * n;
+        debug_assert_eq!(out.len(), self.agents() * per);
+        let Some((first, rest)) = out.split_at_mut_checked(per) else {
+            return;
+        };
+        self.write_map_channels(&mut first[2 * n..]);
+        for (a, chunk) in rest.chunks_exact_mut(per).enumerate() {
+            chunk[2 * n..].copy_from_slice(&first[2 * n..]);
+            self.write_agent_channels(a + 1, &mut chunk[..2 * n]);
+        }
+        self.write_agent_channels(0, &mut first[..2 * n]);
+    }
+
+    /// Writes agent `agent`'s tensor upsampled by nearest neighbour to
+    /// 5 x side x side (`out.len() == 5 * side * side`).
+    pub fn encode_agent_upsampled(&self, agent: usize, side: usize, out: &mut [f32]) {
+        let mut native = vec![0.0; self.agent_len()];
+        self.encode_agent(agent, &mut native);
+        upsample_nearest(&native, CHANNELS, self.height, self.width, side, out);
+    }
+
+    /// Every agent's upsampled tensor, agent after agent.
+    pub fn encode_team_upsampled(&self, side: usize, out: &mut [f32]) {
+        let per_native = self.agent_len();
+        let mut native = vec![0.0; self.agents() * per_native];
+        self.encode_team(&mut native);
+        let per = CHANNELS * side * side;
+        for (src, dst) in native.chunks_exact(per_native).zip(out.chunks_exact_mut(per)) {
+            upsample_nearest(src, CHANNELS, self.height, self.width, side, dst);
+        }
+    }
+}
+
+/// Nearest-neighbour upsampling of `channels` planes of h x w to side x side:
+/// output pixel (y, x) takes input (y * h / side, x * w / side).
+pub fn upsample_nearest(
+    src: &[f32],
+    channels: usize,
+    h: usize,
+    w: usize,
+    side: usize,
+    out: &mut [f32],
+) {
+    let cols: Vec<usize> = (0..side).map(|x| x * w / side).collect();
+    for ch in 0..channels {
+        let plane = &src[ch * h * w..(ch + 1) * h * w];
+        let dst = &mut out[ch * side * side..(ch + 1) * side * side];
+        for y in 0..side {
+            let row = &plane[(y * h / side) * w..(y * h / side + 1) * w];
+            for (d, &c) in dst[y * side..(y + 1) * side].iter_mut().zip(&cols) {
+                *d = row[c];
+            }
+        }
+    }
+}
