@@ -95,10 +95,16 @@ mod tests {
         assert_eq!(b.dist[2], 6);
         assert_eq!(b.dist[1], UNREACHED);
         let mut seen = 0;
-        b.run(3, 3, &[0], |_| true, |_, d| {
-            seen += 1;
-            d == 1
-        });
+        b.run(
+            3,
+            3,
+            &[0],
+            |_| true,
+            |_, d| {
+                seen += 1;
+                d == 1
+            },
+        );
         assert_eq!(seen, 2, "stops at the first cell at distance 1");
     }
 }

@@ -81,7 +81,13 @@ impl Region {
     /// quadrant `start`. Stage 2 adds a quadrant beside the start one
     /// (left/right or above/below, at random), stage 3 all but the diagonally
     /// opposite one, stage 4 everything.
-    pub fn new(stage: Stage, height: usize, width: usize, start: usize, rng: &mut impl Rng) -> Self {
+    pub fn new(
+        stage: Stage,
+        height: usize,
+        width: usize,
+        start: usize,
+        rng: &mut impl Rng,
+    ) -> Self {
         let quadrants: Vec<usize> = match stage.get() {
             1 => vec![start],
             2 => {
@@ -137,7 +143,11 @@ mod tests {
             let mut last = 0.0;
             for (s, expected) in [(1, 0.25), (2, 0.5), (3, 0.75), (4, 1.0)] {
                 let reg = Region::new(Stage::new(s).unwrap(), 20, 20, start, &mut rng);
-                assert!((reg.share() - expected).abs() < 1e-9, "stage {s}: {}", reg.share());
+                assert!(
+                    (reg.share() - expected).abs() < 1e-9,
+                    "stage {s}: {}",
+                    reg.share()
+                );
                 assert!(reg.share() > last);
                 last = reg.share();
                 // The start quadrant is always inside: check its corner cell.
@@ -158,7 +168,10 @@ mod tests {
             assert!(!reg.inside[99], "never the diagonal one");
         }
         let reg = Region::new(Stage::new(3).unwrap(), 10, 10, 1, &mut rng);
-        assert!(!reg.inside[90], "stage 3 from quadrant 1 leaves out quadrant 2");
+        assert!(
+            !reg.inside[90],
+            "stage 3 from quadrant 1 leaves out quadrant 2"
+        );
         assert_eq!(reg.to_ascii_lines(10)[9], "-----xxxxx");
     }
 }

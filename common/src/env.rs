@@ -170,7 +170,9 @@ impl Scenario {
             let in_q = |q: usize| -> Vec<usize> {
                 free.iter()
                     .copied()
-                    .filter(|&i| quadrant_of(cfg.height, cfg.width, i / cfg.width, i % cfg.width) == q)
+                    .filter(|&i| {
+                        quadrant_of(cfg.height, cfg.width, i / cfg.width, i % cfg.width) == q
+                    })
                     .collect()
             };
             let Some((q, cells)) = order
@@ -183,7 +185,10 @@ impl Scenario {
                     agents: cfg.agents,
                 });
             };
-            (Some(Region::new(cfg.stage, cfg.height, cfg.width, q, &mut rng)), cells)
+            (
+                Some(Region::new(cfg.stage, cfg.height, cfg.width, q, &mut rng)),
+                cells,
+            )
         };
         pool.shuffle(&mut rng);
         let starts = pool[..cfg.agents].iter().map(|&i| grid.pos(i)).collect();

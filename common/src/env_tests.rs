@@ -147,9 +147,7 @@ fn exploration_reward_goes_to_the_first_agent_to_reveal() {
     let r = env.rewards();
     assert!((r[0] - (0.2 - 0.001)).abs() < 1e-7, "{r:?}");
     assert!((r[1] - (0.2 - 0.001)).abs() < 1e-7, "{r:?}");
-    // Now agent 1 moves up into known cells, agent 0 stays blocked by the
-    // wall... it moves left: reveals column 0? No: column 0 is the border
-    // and already seen. Moving back up reveals nothing for either.
+    // Moving back up into cells both have seen reveals nothing for either.
     env.step(&[Up, Up]).unwrap();
     let r = env.rewards();
     assert!((r[0] + 0.001).abs() < 1e-7, "{r:?}");
@@ -180,8 +178,8 @@ fn shared_reveal_is_credited_once() {
 
 #[test]
 fn finishing_terminates_with_the_finish_reward_for_everyone() {
-    // The targets are the 8 free cells; the initial scans of agents 0 (1,1)
-    // and 1 (1,6) leave (1,3) and (1,4) unknown... agent 0 stepping right
+    // The targets are the 6 cells of row 1; the initial scans of agents 0
+    // (1,1) and 1 (1,6) leave (1,3) and (1,4) unknown. Agent 0 stepping right
     // to (1,2) reveals (1,3); agent 1 stepping left to (1,5) reveals (1,4).
     let text = "
         ########
@@ -191,13 +189,20 @@ fn finishing_terminates_with_the_finish_reward_for_everyone() {
         #......#
         ########";
     let mut env = env_from(text, EnvConfig::default());
-    assert_eq!(env.total_targets(), 6, "row 1 only: rows 3-4 are unreachable");
+    assert_eq!(
+        env.total_targets(),
+        6,
+        "row 1 only: rows 3-4 are unreachable"
+    );
     let info = env.step(&[Right, Left]).unwrap();
     assert!(info.terminated && !info.truncated);
     for r in env.rewards() {
         assert!((r - (0.2 - 0.001 + 1.0)).abs() < 1e-6, "{r}");
     }
-    assert_eq!(env.step(&[Right, Left]).unwrap_err(), CommonError::EpisodeOver);
+    assert_eq!(
+        env.step(&[Right, Left]).unwrap_err(),
+        CommonError::EpisodeOver
+    );
 }
 
 #[test]
@@ -214,7 +219,10 @@ fn step_limit_truncates_and_termination_wins_on_the_last_step() {
     let info = env.step(&[Up]).unwrap(); // back into known cells: nothing new
     assert!(info.truncated && !info.terminated);
     assert!(!env.is_terminated());
-    assert!((env.rewards()[0] + 0.001).abs() < 1e-7, "no finish reward on truncation");
+    assert!(
+        (env.rewards()[0] + 0.001).abs() < 1e-7,
+        "no finish reward on truncation"
+    );
 
     let text = "
         ########
@@ -237,7 +245,10 @@ fn wrong_action_count_and_ids_are_errors() {
     let mut env = env_from(ROOM, EnvConfig::default());
     assert_eq!(
         env.step(&[Up, Up]).unwrap_err(),
-        CommonError::ActionCount { expected: 1, got: 2 }
+        CommonError::ActionCount {
+            expected: 1,
+            got: 2
+        }
     );
     assert_eq!(Action::try_from(4).unwrap_err(), CommonError::Action(4));
     assert_eq!(Action::try_from(3).unwrap(), Right);
@@ -281,7 +292,11 @@ fn curriculum_region_starts_known_outside() {
         for seed in 0..20 {
             let cfg = EnvConfig {
                 stage: Stage::new(stage).unwrap(),
-                map_kind: if seed % 2 == 0 { MapKind::Maze } else { MapKind::Office },
+                map_kind: if seed % 2 == 0 {
+                    MapKind::Maze
+                } else {
+                    MapKind::Office
+                },
                 agents: 3,
                 ..EnvConfig::default()
             };
@@ -295,11 +310,17 @@ fn curriculum_region_starts_known_outside() {
                     assert_ne!(env.team_map()[i], CELL_UNKNOWN, "outside cells start known");
                     assert!(!env.is_target(i));
                 } else if !env.grid().is_wall_at(i) {
-                    assert!(env.is_target(i), "generated maps: every free cell reachable");
+                    assert!(
+                        env.is_target(i),
+                        "generated maps: every free cell reachable"
+                    );
                 }
             }
             for p in env.starts() {
-                assert!(inside(env.grid().index(*p)), "agents start inside the region");
+                assert!(
+                    inside(env.grid().index(*p)),
+                    "agents start inside the region"
+                );
             }
             let share = region.map_or(1.0, Region::share);
             assert!((share - stage as f64 / 4.0).abs() < 1e-9);
@@ -468,4 +489,86 @@ fn grids_from_6_to_64_and_up_to_8_agents_work() {
             assert!(env.steps() <= 1000);
         }
     }
+}
+
+const CORRIDOR: &str = "
+    #########
+    #0......#
+    #########
+    #.......#
+    #.......#
+    #########";
+
+#[test]
+fn metrics_on_a_corridor_by_hand() {
+    use crate::metrics::EpisodeMetrics;
+    // Targets: the 7 corridor cells (rows 3-4 are unreachable). The initial
+    // scan from (1,1) knows columns 1-2, so U = 5; each step right reveals one
+    // more; the 5th step reveals column 7.
+    let mut env = env_from(CORRIDOR, EnvConfig::default());
+    assert_eq!((env.total_targets(), env.known_targets()), (7, 2));
+    for step in 1..=5 {
+        let info = env.step(&[Right]).unwrap();
+        assert_eq!(env.known_targets(), 2 + step);
+        assert_eq!(info.terminated, step == 5);
+        if step == 3 {
+            assert!((env.coverage() - 5.0 / 7.0).abs() < 1e-12);
+            assert_eq!(env.steps_to_90(), None, "5/7 = 71% < 90%");
+        }
+    }
+    let m = EpisodeMetrics::of(&env);
+    assert!(m.success);
+    assert_eq!(m.amd, 5.0);
+    assert_eq!(m.team_steps, 5);
+    // 90% of 7 targets needs all 7 (6.3 rounds up).
+    assert_eq!(m.steps_to_90, 5);
+    assert_eq!(m.steps_to_100, 5);
+    // ceil(U / (2r + 1)) / k = ceil(5 / 3) / 1 = 2.
+    assert_eq!(m.lower_bound_amd, 2.0);
+    // The far end (1,7) is seen from (1,6) at the earliest, 5 moves away.
+    assert_eq!(m.lower_bound_steps, 5);
+    assert_eq!(m.overlap, 0.0);
+}
+
+#[test]
+fn overlap_and_amd_of_two_agents_by_hand() {
+    use crate::metrics::EpisodeMetrics;
+    let text = "
+        #########
+        #0.....1#
+        #########
+        #.......#
+        #.......#
+        #########";
+    let mut env = env_from(text, EnvConfig::default());
+    // Step 1: agent 0 to column 2 (reveals 3), agent 1 to column 6 (reveals 5).
+    assert!(!env.step(&[Right, Left]).unwrap().done());
+    // Step 2: agent 0 to column 3 reveals 4; agent 1 at column 5 scans 4-6
+    // as well, revealing nothing new: column 4 is the only cell both saw.
+    assert!(env.step(&[Right, Left]).unwrap().terminated);
+    assert!((env.rewards()[0] - (0.199 + 1.0)).abs() < 1e-6);
+    assert!((env.rewards()[1] - (-0.001 + 1.0)).abs() < 1e-6);
+    let m = EpisodeMetrics::of(&env);
+    assert_eq!(m.amd, 2.0);
+    assert!((m.overlap - 1.0 / 7.0).abs() < 1e-12, "{}", m.overlap);
+    // U = 3 (columns 3, 4, 5): ceil(3 / 3) / 2 = 0.5.
+    assert_eq!(m.lower_bound_amd, 0.5);
+    // Column 4 is seen from column 3 or 5 at the earliest: 2 moves from either start.
+    assert_eq!(m.lower_bound_steps, 2);
+}
+
+#[test]
+fn a_truncated_episode_counts_max_steps() {
+    use crate::metrics::EpisodeMetrics;
+    let cfg = EnvConfig {
+        max_steps: 4,
+        ..EnvConfig::default()
+    };
+    let mut env = env_from(CORRIDOR, cfg);
+    for _ in 0..4 {
+        env.step(&[Right]).unwrap();
+    }
+    let m = EpisodeMetrics::of(&env);
+    assert!(!m.success);
+    assert_eq!((m.amd, m.steps_to_100, m.steps_to_90), (4.0, 4, 4));
 }

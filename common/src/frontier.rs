@@ -43,7 +43,9 @@ impl Baseline {
     /// and the frontier methods' moves when they have no frontier to go to).
     pub fn build(self, seed: u64) -> Box<dyn TeamPolicy> {
         match self {
-            Baseline::Coordinated => Box::new(Frontier::coordinated(seed, CoordinatedConfig::default())),
+            Baseline::Coordinated => {
+                Box::new(Frontier::coordinated(seed, CoordinatedConfig::default()))
+            }
             Baseline::Nearest => Box::new(Frontier::nearest(seed)),
             Baseline::Random => Box::new(RandomPolicy::new(seed)),
         }
@@ -99,8 +101,10 @@ pub struct CoordinatedConfig {
 impl Default for CoordinatedConfig {
     fn default() -> Self {
         Self {
-            beta: 0.1,
-            discount_range: 3,
+            // Chosen by a sweep over beta in {0.02 .. 1} and ranges 1 to 6 on
+            // seeds disjoint from the tests' (README, "Frontier baselines").
+            beta: 0.05,
+            discount_range: 2,
         }
     }
 }
@@ -224,7 +228,8 @@ impl TeamPolicy for Frontier {
         let k = obs.agents();
         self.dists.resize_with(k, Vec::new);
         self.frontier.clear();
-        self.frontier.extend((0..h * w).filter(|&c| is_frontier(&obs, c)));
+        self.frontier
+            .extend((0..h * w).filter(|&c| is_frontier(&obs, c)));
         for i in 0..k {
             self.plan_from(&obs, i, false);
             if !self.reaches_frontier(i) {
@@ -298,9 +303,231 @@ impl Frontier {
             .filter(|a| {
                 let (dr, dc) = a.delta();
                 let (nr, nc) = (r + dr, c + dc);
-                nr >= 0 && nc >= 0 && nr < h && nc < w && obs.cells[(nr * w + nc) as usize] == CELL_FREE
+                nr >= 0
+                    && nc >= 0
+                    && nr < h
+                    && nc < w
+                    && obs.cells[(nr * w + nc) as usize] == CELL_FREE
             })
             .collect();
         *open.choose(&mut self.rng).unwrap_or(&Action::Up)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episode::run_episode;
+    use crate::grid::Pos;
+    use crate::mapgen::MapKind;
+    use crate::obs::CELL_WALL;
+    use crate::{EnvConfig, Stage};
+
+    /// A team map from ASCII: `#` known wall, `.` known free, `?` unknown,
+    /// digits agents on known free cells.
+    fn team_view(text: &str) -> (usize, usize, Vec<u8>, Vec<Pos>) {
+        let rows: Vec<&str> = text
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty())
+            .collect();
+        let (h, w) = (rows.len(), rows[0].len());
+        let mut cells = Vec::new();
+        let mut agents = vec![];
+        for (r, row) in rows.iter().enumerate() {
+            for (c, ch) in row.bytes().enumerate() {
+                cells.push(match ch {
+                    b'#' => CELL_WALL,
+                    b'?' => CELL_UNKNOWN,
+                    _ => CELL_FREE,
+                });
+                if ch.is_ascii_digit() {
+                    agents.push(((ch - b'0') as usize, Pos::new(r, c)));
+                }
+            }
+        }
+        agents.sort();
+        (h, w, cells, agents.into_iter().map(|(_, p)| p).collect())
+    }
+
+    fn act(policy: &mut dyn TeamPolicy, text: &str) -> Vec<Action> {
+        let (h, w, cells, positions) = team_view(text);
+        let obs = CompactObs {
+            height: h,
+            width: w,
+            cells: &cells,
+            positions: &positions,
+        };
+        let mut actions = vec![Action::Up; positions.len()];
+        policy.act(obs, &mut actions);
+        actions
+    }
+
+    const TWO_FRONTIERS: &str = "
+        ############
+        #?........?#
+        #?.0......?#
+        #?.1......?#
+        #?........?#
+        ############";
+
+    #[test]
+    fn nearest_sends_both_agents_to_the_closest_frontier() {
+        // Both agents are 1 step from the left frontier (column 2) and 6 from
+        // the right one (column 9).
+        assert_eq!(
+            act(&mut Frontier::nearest(0), TWO_FRONTIERS),
+            vec![Action::Left, Action::Left]
+        );
+    }
+
+    #[test]
+    fn coordinated_splits_the_team() {
+        // Agent 0 takes the left frontier (score 1 - 0.05 * 1); every left
+        // frontier cell lies within 2 of it and drops to utility 0, so agent 1
+        // scores 0 - 0.05 on the left and 1 - 0.05 * 6 = 0.7 on the right.
+        let mut p = Frontier::coordinated(0, CoordinatedConfig::default());
+        assert_eq!(
+            act(&mut p, TWO_FRONTIERS),
+            vec![Action::Left, Action::Right]
+        );
+    }
+
+    #[test]
+    fn paths_go_around_walls() {
+        // The only way to the unknown cell is down, along column 1, and right.
+        let text = "
+            #######
+            #0#?..#
+            #.#####
+            #.....#
+            #######";
+        assert_eq!(act(&mut Frontier::nearest(0), text), vec![Action::Down]);
+        // Unknown at the top-right: the frontier is (1, 4), reached via row 3.
+        let text = "
+            #######
+            #0#..?#
+            #.#.###
+            #.....#
+            #######";
+        assert_eq!(act(&mut Frontier::nearest(0), text), vec![Action::Down]);
+    }
+
+    #[test]
+    fn an_agent_in_the_way_is_walked_around_when_possible() {
+        // Agent 1 blocks the direct way right; the detour through row 2 is
+        // taken instead of bumping into it.
+        let text = "
+            ########
+            #01...?#
+            #.....?#
+            ########";
+        let a = act(&mut Frontier::nearest(0), text);
+        assert_eq!(a[0], Action::Down, "{a:?}");
+        assert_eq!(a[1], Action::Right);
+    }
+
+    #[test]
+    fn first_move_walks_back_along_the_distance_field() {
+        // 1 x 4 corridor as a 3 x 6 grid: distances 0 1 2 3 from column 1.
+        let mut dist = vec![UNREACHED; 18];
+        for (i, c) in (7..11).enumerate() {
+            dist[c] = i as u32;
+        }
+        assert_eq!(first_move(&dist, 3, 6, 10), Some(Action::Right));
+        assert_eq!(first_move(&dist, 3, 6, 7), None, "already there");
+        assert_eq!(first_move(&dist, 3, 6, 0), None, "unreachable");
+    }
+
+    #[test]
+    fn names_parse() {
+        assert_eq!(
+            "Coordinated".parse::<Baseline>().unwrap(),
+            Baseline::Coordinated
+        );
+        let e = "greedy".parse::<Baseline>().unwrap_err().to_string();
+        assert!(e.contains("greedy") && e.contains("coordinated"), "{e}");
+    }
+
+    /// The 100-seed sweep of the issue: every episode finishes on both map
+    /// kinds for 1 to 4 agents, and coordination never loses on average.
+    #[test]
+    fn baselines_finish_every_episode_and_coordination_pays() {
+        for kind in MapKind::ALL {
+            for agents in 1..=4 {
+                let cfg = EnvConfig {
+                    map_kind: kind,
+                    agents,
+                    ..EnvConfig::default()
+                };
+                let mut amd = [0.0f64; 2];
+                for (slot, b) in [Baseline::Coordinated, Baseline::Nearest]
+                    .into_iter()
+                    .enumerate()
+                {
+                    for seed in 0..100 {
+                        let mut p = b.build(seed);
+                        let rec = run_episode(&cfg, seed, b.name(), p.as_mut()).unwrap();
+                        assert!(
+                            rec.metrics.success,
+                            "{b} {kind} {agents} agents seed {seed} did not finish"
+                        );
+                        assert!(rec.metrics.amd >= rec.metrics.lower_bound_amd);
+                        assert!(rec.metrics.team_steps >= rec.metrics.lower_bound_steps);
+                        amd[slot] += rec.metrics.amd / 100.0;
+                    }
+                }
+                if agents >= 2 {
+                    assert!(
+                        amd[0] <= amd[1],
+                        "{kind}, {agents} agents: coordinated {:.1} > nearest {:.1}",
+                        amd[0],
+                        amd[1]
+                    );
+                } else {
+                    assert_eq!(amd[0], amd[1], "one agent: both methods coincide");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn baselines_finish_curriculum_stages_and_large_teams() {
+        for stage in 1..=3 {
+            for seed in 0..20 {
+                let cfg = EnvConfig {
+                    map_kind: if seed % 2 == 0 {
+                        MapKind::Office
+                    } else {
+                        MapKind::Maze
+                    },
+                    agents: 1 + (seed as usize % 4),
+                    stage: Stage::new(stage).unwrap(),
+                    ..EnvConfig::default()
+                };
+                let mut p = Baseline::Coordinated.build(seed);
+                assert!(
+                    run_episode(&cfg, seed, "c", p.as_mut())
+                        .unwrap()
+                        .metrics
+                        .success
+                );
+            }
+        }
+        for seed in 0..10 {
+            let cfg = EnvConfig {
+                height: 32,
+                width: 32,
+                agents: 8,
+                ..EnvConfig::default()
+            };
+            let mut p = Baseline::Coordinated.build(seed);
+            assert!(
+                run_episode(&cfg, seed, "c", p.as_mut())
+                    .unwrap()
+                    .metrics
+                    .success
+            );
+        }
     }
 }

@@ -108,7 +108,13 @@ impl Grid {
         let mut rows: Vec<Vec<u8>> = (0..self.height)
             .map(|r| {
                 (0..self.width)
-                    .map(|c| if self.walls[r * self.width + c] { b'#' } else { b'.' })
+                    .map(|c| {
+                        if self.walls[r * self.width + c] {
+                            b'#'
+                        } else {
+                            b'.'
+                        }
+                    })
                     .collect()
             })
             .collect();
@@ -267,6 +273,9 @@ mod tests {
         let err = parse_ascii("######\n#1...#\n#....#\n#....#\n#....#\n######").unwrap_err();
         assert!(err.to_string().contains("agent 0 is missing"), "{err}");
         let err = parse_ascii("####\n#..#\n####").unwrap_err();
-        assert!(err.to_string().contains("outside the supported range"), "{err}");
+        assert!(
+            err.to_string().contains("outside the supported range"),
+            "{err}"
+        );
     }
 }

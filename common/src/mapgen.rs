@@ -91,7 +91,10 @@ fn maze(height: usize, width: usize, rng: &mut impl Rng) -> Grid {
             let a = lat(i, j);
             let b = lat(ni, nj);
             g.set_wall(b, false);
-            g.set_wall(Pos::new((a.row() + b.row()) / 2, (a.col() + b.col()) / 2), false);
+            g.set_wall(
+                Pos::new((a.row() + b.row()) / 2, (a.col() + b.col()) / 2),
+                false,
+            );
             stack.push((ni, nj));
             moved = true;
             break;
@@ -251,7 +254,13 @@ mod tests {
             return false;
         };
         let mut b = Bfs::new(g.len());
-        b.run(g.height(), g.width(), &[start], |c| !g.is_wall_at(c), |_, _| false);
+        b.run(
+            g.height(),
+            g.width(),
+            &[start],
+            |c| !g.is_wall_at(c),
+            |_, _| false,
+        );
         free.iter().all(|&c| b.dist[c] != UNREACHED)
     }
 
@@ -291,9 +300,14 @@ mod tests {
     #[test]
     fn different_seeds_give_different_maps() {
         for kind in MapKind::ALL {
-            let maps: std::collections::HashSet<Vec<String>> =
-                (0..50).map(|s| make(kind, 20, 20, s).to_ascii_lines(&[])).collect();
-            assert!(maps.len() >= 45, "{kind}: only {} distinct maps", maps.len());
+            let maps: std::collections::HashSet<Vec<String>> = (0..50)
+                .map(|s| make(kind, 20, 20, s).to_ascii_lines(&[]))
+                .collect();
+            assert!(
+                maps.len() >= 45,
+                "{kind}: only {} distinct maps",
+                maps.len()
+            );
         }
     }
 
@@ -303,7 +317,10 @@ mod tests {
         for seed in 0..200 {
             let g = make(MapKind::Maze, 21, 21, seed);
             let (free, edges) = adjacency(&g);
-            assert!(edges >= free, "seed {seed}: a tree has free-1 edges, want loops");
+            assert!(
+                edges >= free,
+                "seed {seed}: a tree has free-1 edges, want loops"
+            );
             // Corridors: almost no 2x2 block of free cells.
             assert!(open_squares(&g) <= 6, "seed {seed}: too open for a maze");
         }
@@ -319,7 +336,11 @@ mod tests {
                 .flat_map(|r| (1..19).map(move |c| Pos::new(r, c)))
                 .filter(|&p| is_door(&g, p))
                 .count();
-            assert!(doors >= 2, "seed {seed}: {doors} doors\n{}", g.to_ascii(&[]));
+            assert!(
+                doors >= 2,
+                "seed {seed}: {doors} doors\n{}",
+                g.to_ascii(&[])
+            );
         }
     }
 

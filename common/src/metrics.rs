@@ -43,7 +43,11 @@ impl EpisodeMetrics {
             steps_to_90: env.steps_to_90().unwrap_or(max),
             steps_to_100: if success { env.steps() } else { max },
             overlap: env.overlap(),
-            lower_bound_amd: lower_bound_amd(env.initial_unknown_targets(), k, env.config().scan_range),
+            lower_bound_amd: lower_bound_amd(
+                env.initial_unknown_targets(),
+                k,
+                env.config().scan_range,
+            ),
             lower_bound_steps: lower_bound_steps(env),
         }
     }
@@ -100,7 +104,10 @@ impl MeanCi {
     pub fn of(xs: &[f64]) -> Self {
         let n = xs.len();
         if n == 0 {
-            return Self { mean: f64::NAN, ci95: f64::NAN };
+            return Self {
+                mean: f64::NAN,
+                ci95: f64::NAN,
+            };
         }
         let mean = xs.iter().sum::<f64>() / n as f64;
         if n == 1 {
@@ -118,9 +125,9 @@ impl MeanCi {
 /// (values from scipy.stats.t.ppf(0.975, df), rounded to 3 decimals).
 fn t_975(df: usize) -> f64 {
     const TABLE: [f64; 30] = [
-        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
-        2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
-        2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
     ];
     match df {
         0 => f64::NAN,

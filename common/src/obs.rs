@@ -197,7 +197,10 @@ impl CompactObs<'_> {
         let mut native = vec![0.0; self.agents() * per_native];
         self.encode_team(&mut native);
         let per = CHANNELS * side * side;
-        for (src, dst) in native.chunks_exact(per_native).zip(out.chunks_exact_mut(per)) {
+        for (src, dst) in native
+            .chunks_exact(per_native)
+            .zip(out.chunks_exact_mut(per))
+        {
             upsample_nearest(src, CHANNELS, self.height, self.width, side, dst);
         }
     }

@@ -1,0 +1,214 @@
+//! `learner eval`: runs a policy over (map kind x team size x episode) in
+//! parallel and aggregates the Table I metrics.
+//!
+//! Episode `j` of every cell uses seed `seed + j`, so every team size, map
+//! kind and policy is evaluated on the same maps for the same seed (paired
+//! comparisons), and the numbers do not depend on the thread count.
+
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use cmappo_common::episode::{EpisodeRecord, run_episode};
+use cmappo_common::frontier::Baseline;
+use cmappo_common::metrics::{CellSummary, EpisodeMetrics};
+use cmappo_common::{CommonError, EnvConfig, MapKind, Scenario};
+use serde::Serialize;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum EvalError {
+    #[error("--agents must list at least one team size")]
+    NoAgents,
+    #[error("--maps must list at least one map kind")]
+    NoMaps,
+    #[error("--episodes must be at least 1")]
+    NoEpisodes,
+    #[error("{kind} map with {agents} agents: {source}")]
+    Cell {
+        kind: MapKind,
+        agents: usize,
+        #[source]
+        source: CommonError,
+    },
+    #[error("episode seed {seed} ({kind}, {agents} agents): {source}")]
+    Episode {
+        seed: u64,
+        kind: MapKind,
+        agents: usize,
+        #[source]
+        source: CommonError,
+    },
+}
+
+/// What to evaluate.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalSpec {
+    pub policy: String,
+    pub maps: Vec<MapKind>,
+    pub agents: Vec<usize>,
+    pub episodes: usize,
+    pub seed: u64,
+    /// Size, stage, scan range, step limit and rewards; `agents` and
+    /// `map_kind` are set per cell.
+    pub env: EnvConfig,
+}
+
+/// One cell of Table I.
+#[derive(Debug, Clone, Serialize)]
+pub struct CellResult {
+    pub map_kind: MapKind,
+    pub agents: usize,
+    #[serde(flatten)]
+    pub summary: CellSummary,
+}
+
+/// The whole evaluation: the spec, one result per cell, and the episodes.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub spec: EvalSpec,
+    pub cells: Vec<CellResult>,
+    #[serde(skip)]
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+impl EvalSpec {
+    fn cell_config(&self, kind: MapKind, agents: usize) -> EnvConfig {
+        EnvConfig {
+            map_kind: kind,
+            agents,
+            ..self.env.clone()
+        }
+    }
+
+    /// Checks the arguments and that every cell can build its first episode.
+    pub fn validate(&self) -> Result<(), EvalError> {
+        if self.agents.is_empty() {
+            return Err(EvalError::NoAgents);
+        }
+        if self.maps.is_empty() {
+            return Err(EvalError::NoMaps);
+        }
+        if self.episodes == 0 {
+            return Err(EvalError::NoEpisodes);
+        }
+        for &kind in &self.maps {
+            for &agents in &self.agents {
+                Scenario::generate(&self.cell_config(kind, agents), self.seed).map_err(
+                    |source| EvalError::Cell {
+                        kind,
+                        agents,
+                        source,
+                    },
+                )?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Builds a fresh team policy for one episode from its seed.
+pub type PolicyFactory<'a> =
+    dyn Fn(u64) -> Box<dyn cmappo_common::frontier::TeamPolicy> + Sync + 'a;
+
+/// A factory for a built-in baseline.
+pub fn baseline_factory(
+    b: Baseline,
+) -> impl Fn(u64) -> Box<dyn cmappo_common::frontier::TeamPolicy> + Sync {
+    move |seed| b.build(seed)
+}
+
+/// Runs every episode of `spec` on `threads` threads; `progress` is called
+/// once per finished episode.
+pub fn evaluate(
+    spec: &EvalSpec,
+    factory: &PolicyFactory<'_>,
+    threads: usize,
+    progress: &(dyn Fn() + Sync),
+) -> Result<EvalReport, EvalError> {
+    spec.validate()?;
+    let jobs: Vec<(MapKind, usize, usize)> = spec
+        .maps
+        .iter()
+        .flat_map(|&k| {
+            spec.agents
+                .iter()
+                .flat_map(move |&a| (0..spec.episodes).map(move |j| (k, a, j)))
+        })
+        .collect();
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<EpisodeRecord>>> = Mutex::new(vec![None; jobs.len()]);
+    let first_error: Mutex<Option<EvalError>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..threads.max(1) {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(&(kind, agents, j)) = jobs.get(i) else {
+                        break;
+                    };
+                    let seed = spec.seed.wrapping_add(j as u64);
+                    let cfg = spec.cell_config(kind, agents);
+                    // The policy's own randomness differs per cell but is fixed by the seed.
+                    let policy_seed = seed ^ ((agents as u64) << 48) ^ ((kind as u64) << 56);
+                    let mut policy = factory(policy_seed);
+                    match run_episode(&cfg, seed, &spec.policy, policy.as_mut()) {
+                        Ok(rec) => {
+                            if let Ok(mut r) = results.lock() {
+                                r[i] = Some(rec);
+                            }
+                        }
+                        Err(source) => {
+                            if let Ok(mut e) = first_error.lock() {
+                                e.get_or_insert(EvalError::Episode {
+                                    seed,
+                                    kind,
+                                    agents,
+                                    source,
+                                });
+                            }
+                            next.store(jobs.len(), Ordering::Relaxed);
+                        }
+                    }
+                    progress();
+                }
+            });
+        }
+    });
+    if let Some(e) = first_error.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    let episodes: Vec<EpisodeRecord> = results
+        .into_inner()
+        .unwrap_or_default()
+        .into_iter()
+        .flatten()
+        .collect();
+    let mut cells = Vec::new();
+    for &agents in &spec.agents {
+        for &kind in &spec.maps {
+            let metrics: Vec<EpisodeMetrics> = episodes
+                .iter()
+                .filter(|e| e.map_kind == kind && e.agents == agents)
+                .map(|e| e.metrics)
+                .collect();
+            cells.push(CellResult {
+                map_kind: kind,
+                agents,
+                summary: CellSummary::of(&metrics),
+            });
+        }
+    }
+    Ok(EvalReport {
+        spec: spec.clone(),
+        cells,
+        episodes,
+    })
+}
+
+impl EvalReport {
+    pub fn cell(&self, kind: MapKind, agents: usize) -> Option<&CellResult> {
+        self.cells
+            .iter()
+            .find(|c| c.map_kind == kind && c.agents == agents)
+    }
+}
