@@ -1,1 +1,191 @@
-// placeholder replaced below
+//! `learner eval` end to end: Table I output, files, determinism, replays,
+//! and bad arguments.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests fail loudly
+
+mod util;
+
+use std::fs;
+
+use cmappo_common::episode::EpisodeRecord;
+use cmappo_common::{Action, Env, EnvConfig, Pos, Scenario, Stage, parse_ascii};
+use util::{run, scratch};
+
+const LEARNER: &str = env!("CARGO_BIN_EXE_learner");
+
+fn eval(args: &[&str]) -> util::Run {
+    let mut all = vec!["eval"];
+    all.extend_from_slice(args);
+    run(LEARNER, &all)
+}
+
+#[test]
+fn table_files_and_bounds() {
+    let dir = scratch("eval_table");
+    let out = dir.to_str().unwrap();
+    let r = eval(&[
+        "--policy",
+        "coordinated",
+        "--episodes",
+        "12",
+        "--seed",
+        "40",
+        "--out",
+        out,
+    ])
+    .success();
+    let stdout = r.stdout();
+    assert!(stdout.contains("| agents | maze | office |"), "{stdout}");
+    for k in 1..=4 {
+        assert!(
+            stdout.contains(&format!("\n| {k} | ")),
+            "row for {k} agents\n{stdout}"
+        );
+    }
+    let summary: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let cells = summary["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 8);
+    for c in cells {
+        let amd = c["amd"]["mean"].as_f64().unwrap();
+        let lb = c["lower_bound_amd"].as_f64().unwrap();
+        assert!(lb <= amd && amd <= 1000.0, "AMD {amd} outside [{lb}, 1000]");
+        assert!(c["steps_lower_bound"].is_null());
+        assert!(c["lower_bound_steps"].as_f64().unwrap() <= c["steps_to_100"].as_f64().unwrap());
+        assert_eq!(c["success_rate"].as_f64().unwrap(), 1.0);
+    }
+    let csv = fs::read_to_string(dir.join("summary.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 9);
+    assert!(csv.starts_with("policy,map_kind,agents,episodes,amd_mean"));
+    assert!(
+        fs::read_to_string(dir.join("summary.md"))
+            .unwrap()
+            .contains("Table I")
+    );
+    let lines = fs::read_to_string(dir.join("episodes.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 8 * 12);
+}
+
+/// Every episode record replays to the same result from the map, the starts
+/// and the actions alone.
+#[test]
+fn episode_records_replay() {
+    let dir = scratch("eval_replay");
+    eval(&[
+        "--policy",
+        "nearest",
+        "--episodes",
+        "5",
+        "--agents",
+        "1,3",
+        "--stage",
+        "2",
+        "--out",
+        dir.to_str().unwrap(),
+    ])
+    .success();
+    let text = fs::read_to_string(dir.join("episodes.jsonl")).unwrap();
+    let mut n = 0;
+    for line in text.lines() {
+        let rec: EpisodeRecord = serde_json::from_str(line).unwrap();
+        let grid = parse_ascii(&rec.map.join("\n")).unwrap().grid;
+        let region = rec.region.as_ref().map(|rows| cmappo_common::Region {
+            inside: rows
+                .iter()
+                .flat_map(|r| r.chars().map(|c| c == 'x'))
+                .collect(),
+            start_quadrant: 0,
+        });
+        let starts = rec
+            .starts
+            .iter()
+            .map(|&[r, c]| Pos::new(r as usize, c as usize))
+            .collect();
+        let cfg = EnvConfig {
+            stage: Stage::new(rec.stage).unwrap(),
+            max_steps: rec.max_steps,
+            scan_range: rec.scan_range,
+            ..EnvConfig::default()
+        };
+        let mut env =
+            Env::from_scenario(cfg, Scenario::from_parts(grid, region, starts).unwrap()).unwrap();
+        for (t, step) in rec.actions.iter().enumerate() {
+            let acts: Vec<Action> = step.iter().map(|&a| Action::try_from(a).unwrap()).collect();
+            env.step(&acts).unwrap();
+            for (i, p) in env.positions().iter().enumerate() {
+                assert_eq!([p.row, p.col], rec.paths[i][t]);
+            }
+        }
+        assert!(env.is_done());
+        assert_eq!(env.moves(), &rec.moves[..]);
+        assert_eq!(env.is_terminated(), rec.metrics.success);
+        assert_eq!(env.steps(), rec.metrics.team_steps);
+        let amd = rec.moves.iter().sum::<u32>() as f64 / rec.agents as f64;
+        assert!((amd - rec.metrics.amd).abs() < 1e-9, "{amd} vs {}", rec.metrics.amd);
+        n += 1;
+    }
+    assert_eq!(n, 2 * 2 * 5);
+}
+
+#[test]
+fn same_seed_same_numbers_whatever_the_threads() {
+    let a = scratch("eval_det_a");
+    let b = scratch("eval_det_b");
+    let args = |d: &str, t: &'static str| {
+        vec![
+            "--policy",
+            "random",
+            "--episodes",
+            "4",
+            "--max-steps",
+            "300",
+            "--seed",
+            "9",
+            "--threads",
+            t,
+            "--out",
+        ]
+        .into_iter()
+        .map(String::from)
+        .chain([d.to_string()])
+        .collect::<Vec<_>>()
+    };
+    let run_with =
+        |v: Vec<String>| eval(&v.iter().map(String::as_str).collect::<Vec<_>>()).success();
+    let ra = run_with(args(a.to_str().unwrap(), "1"));
+    let rb = run_with(args(b.to_str().unwrap(), "2"));
+    assert_eq!(ra.stdout(), rb.stdout());
+    for f in ["summary.json", "episodes.jsonl"] {
+        assert_eq!(
+            fs::read(a.join(f)).unwrap(),
+            fs::read(b.join(f)).unwrap(),
+            "{f} differs"
+        );
+    }
+    // The random policy does not finish 20x20 maps in 300 steps: AMD is max_steps.
+    assert!(ra.stdout().contains("300.0"), "{}", ra.stdout());
+}
+
+#[test]
+fn bad_arguments_fail_with_a_clear_message() {
+    eval(&["--agents", "0"]).failure_mentioning("at least one agent");
+    eval(&["--maps", "maze,cave"]).failure_mentioning("unknown map kind \"cave\"");
+    eval(&["--policy", "greedy"]).failure_mentioning("unknown policy \"greedy\"");
+    eval(&[
+        "--height",
+        "6",
+        "--width",
+        "6",
+        "--agents",
+        "5",
+        "--stage",
+        "1",
+        "--episodes",
+        "1",
+    ])
+    .failure_mentioning("too few for 5");
+    eval(&["--agents", "11"]).failure_mentioning("11 agents");
+    eval(&["--height", "100"]).failure_mentioning("outside the supported range");
+    eval(&["--episodes", "0"]).failure_mentioning("--episodes");
+    eval(&["--stage", "7"]).failure_mentioning("stage 7");
+}

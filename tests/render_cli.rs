@@ -1,1 +1,62 @@
+//! `learner render` writes a real animated GIF and a PNG of the last frame.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests fail loudly
+
+mod util;
+
+use std::fs;
+
+use util::{run, scratch};
+
+const LEARNER: &str = env!("CARGO_BIN_EXE_learner");
+
+#[test]
+fn renders_an_episode_as_gif_and_png() {
+    let dir = scratch("render");
+    let gif = dir.join("episode.gif");
+    let r = run(
+        LEARNER,
+        &[
+            "render",
+            "--policy",
+            "coordinated",
+            "--map",
+            "office",
+            "--agents",
+            "3",
+            "--seed",
+            "4",
+            "--cell",
+            "8",
+            "--out",
+            gif.to_str().unwrap(),
+        ],
+    )
+    .success();
+    let bytes = fs::read(&gif).unwrap();
+    let mut decoder = gif::DecodeOptions::new();
+    decoder.set_color_output(gif::ColorOutput::Indexed);
+    let mut d = decoder.read_info(bytes.as_slice()).unwrap();
+    assert_eq!((d.width(), d.height()), (160, 160 + 20));
+    let mut frames = 0;
+    while d.read_next_frame().unwrap().is_some() {
+        frames += 1;
+    }
+    assert!(frames > 10, "{frames} frames");
+    let png = fs::read(dir.join("episode.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let decoder = png::Decoder::new(std::io::Cursor::new(png));
+    let reader = decoder.read_info().unwrap();
+    assert_eq!((reader.info().width, reader.info().height), (160, 180));
+    assert!(r.stderr().contains("success=true"), "{}", r.stderr());
+}
+
+#[test]
+fn render_refuses_bad_input() {
+    let dir = scratch("render_bad");
+    let out = dir.join("x.gif");
+    let o = out.to_str().unwrap();
+    run(LEARNER, &["render", "--map", "cave", "--out", o]).failure_mentioning("cave");
+    run(LEARNER, &["render", "--agents", "0", "--out", o]).failure_mentioning("0 agents");
+    run(LEARNER, &["render", "--cell", "0", "--out", o]).failure_mentioning("--cell");
+}

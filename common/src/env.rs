@@ -358,6 +358,7 @@ impl Env {
     /// Reveals every cell within Chebyshev distance r of agent `i`; returns
     /// whether any of them was unknown.
     #[inline]
+    #[allow(clippy::needless_range_loop)] // three arrays share the index
     fn scan(&mut self, i: usize) -> bool {
         let r = self.cfg.scan_range;
         let cell = self.cells[i];

@@ -26,6 +26,8 @@ pub enum CommonError {
     Stage(u8),
     #[error("unknown map kind {0:?} (expected maze or office)")]
     MapKind(String),
+    #[error("no map kinds given (expected at least one of maze, office)")]
+    NoMapKinds,
     #[error("unknown policy {0:?} (expected coordinated, nearest or random)")]
     PolicyName(String),
     #[error("action id {0} is not one of 0 up, 1 down, 2 left, 3 right")]

@@ -126,7 +126,7 @@ fn maze(height: usize, width: usize, rng: &mut impl Rng) -> Grid {
         g.set_wall(p, false);
     }
     // Spare row / column on even sides: open nubs next to corridor cells.
-    if height % 2 == 0 {
+    if height.is_multiple_of(2) {
         let r = height - 2;
         for c in 1..width - 1 {
             if !g.is_wall(Pos::new(r - 1, c)) && rng.random_bool(0.5) {
@@ -134,7 +134,7 @@ fn maze(height: usize, width: usize, rng: &mut impl Rng) -> Grid {
             }
         }
     }
-    if width % 2 == 0 {
+    if width.is_multiple_of(2) {
         let c = width - 2;
         for r in 1..height - 1 {
             if !g.is_wall(Pos::new(r, c - 1)) && rng.random_bool(0.5) {

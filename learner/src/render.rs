@@ -178,7 +178,7 @@ pub fn play(
         policy.act(env.observation(), &mut actions);
         env.step(&actions)?;
         let f = painter.frame(&env);
-        if env.steps() as usize % every.max(1) == 0 || env.is_done() {
+        if (env.steps() as usize).is_multiple_of(every.max(1)) || env.is_done() {
             frames.push(f);
         }
     }
