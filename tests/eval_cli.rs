@@ -121,7 +121,11 @@ fn episode_records_replay() {
         assert_eq!(env.is_terminated(), rec.metrics.success);
         assert_eq!(env.steps(), rec.metrics.team_steps);
         let amd = rec.moves.iter().sum::<u32>() as f64 / rec.agents as f64;
-        assert!((amd - rec.metrics.amd).abs() < 1e-9, "{amd} vs {}", rec.metrics.amd);
+        assert!(
+            (amd - rec.metrics.amd).abs() < 1e-9,
+            "{amd} vs {}",
+            rec.metrics.amd
+        );
         n += 1;
     }
     assert_eq!(n, 2 * 2 * 5);
