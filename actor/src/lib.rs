@@ -3,6 +3,8 @@
 //! team policy. Batched network inference and trajectory streaming to the
 //! learner build on this pool.
 
+pub mod rollout;
+
 use cmappo_common::frontier::TeamPolicy;
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::{Action, CommonError, Env, EnvConfig, MapKind};

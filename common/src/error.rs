@@ -45,6 +45,12 @@ pub enum CommonError {
         col: usize,
         what: &'static str,
     },
+    #[error("unknown model preset {0:?} (expected paper or grid)")]
+    Preset(String),
+    #[error("weights: {0}")]
+    Weights(String),
+    #[error("segment: {0}")]
+    Segment(String),
     #[error("compact observation: {0}")]
     Compact(String),
 }

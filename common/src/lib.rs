@@ -11,7 +11,9 @@ pub mod frontier;
 pub mod grid;
 pub mod mapgen;
 pub mod metrics;
+pub mod nets;
 pub mod obs;
+pub mod trajectory;
 
 pub use curriculum::{Region, Stage};
 pub use env::{Action, Env, EnvConfig, RewardConfig, Scenario, StepInfo};

@@ -73,3 +73,106 @@ pub fn env_throughput(
         seconds: secs,
     })
 }
+
+/// One network benchmark line, in the form of shared/peers/torch_paper_net.py.
+#[derive(Debug, Clone, Serialize)]
+pub struct NetBench {
+    pub preset: String,
+    pub name: String,
+    pub samples_per_s: f64,
+}
+
+fn rate(
+    seconds: f64,
+    batch: usize,
+    mut f: impl FnMut() -> candle_core::Result<()>,
+) -> candle_core::Result<f64> {
+    for _ in 0..3 {
+        f()?;
+    }
+    let start = Instant::now();
+    let mut n = 0usize;
+    while start.elapsed().as_secs_f64() < seconds {
+        f()?;
+        n += 1;
+    }
+    Ok((batch * n) as f64 / start.elapsed().as_secs_f64())
+}
+
+/// Policy inference (batch 1 and 64, with action sampling) and one PPO-KL
+/// policy step and one value step at minibatch 256 (forward, backward,
+/// gradient clipping at 0.5, Adam), on 30%-ones random input: the same work
+/// as the PyTorch peer.
+pub fn nets_throughput(
+    preset: cmappo_common::nets::ModelPreset,
+    height: usize,
+    width: usize,
+    seconds: f64,
+) -> candle_core::Result<Vec<NetBench>> {
+    use crate::train::adam::Adam;
+    use crate::train::losses::{policy_terms, value_loss};
+    use candle_core::{Device, Module, Tensor};
+    use cmappo_common::nets::{Networks, sample_action};
+    use rand::Rng;
+
+    let dev = Device::Cpu;
+    let nets = Networks::new(preset, height, width, 0, &dev)?;
+    let (ih, iw) = preset.input_hw(height, width);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut input = |b: usize| -> candle_core::Result<Tensor> {
+        let v: Vec<f32> = (0..b * 5 * ih * iw)
+            .map(|_| (rng.random::<f32>() < 0.3) as u8 as f32)
+            .collect();
+        Tensor::from_vec(v, (b, 5, ih, iw), &dev)
+    };
+    let mut out = Vec::new();
+    let mut push = |name: &str, v: f64| {
+        out.push(NetBench {
+            preset: preset.name().to_string(),
+            name: name.to_string(),
+            samples_per_s: v,
+        })
+    };
+    let mut srng = ChaCha8Rng::seed_from_u64(1);
+    for b in [1usize, 64] {
+        let x = input(b)?;
+        let r = rate(seconds, b, || {
+            let logits = nets.policy.forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
+            for row in logits.chunks(4) {
+                std::hint::black_box(sample_action(row, srng.random::<f32>()));
+            }
+            Ok(())
+        })?;
+        push(&format!("policy_inference_b{b}"), r);
+    }
+    let mb = 256;
+    let x = input(mb)?;
+    let acts: Vec<u32> = (0..mb).map(|i| (i % 4) as u32).collect();
+    let acts = Tensor::from_vec(acts, mb, &dev)?;
+    let old = Tensor::randn(0f32, 1.0, (mb, 4), &dev)?;
+    let adv = Tensor::randn(0f32, 1.0, mb, &dev)?;
+    let ret = Tensor::randn(0f32, 1.0, mb, &dev)?;
+    let mut popt = Adam::new(nets.vars("policy."), 3e-4, 1e-8)?;
+    let r = rate(seconds, mb, || {
+        let t = policy_terms(
+            &nets.policy.forward(&x)?,
+            &old,
+            &acts,
+            &adv,
+            1.0,
+            0.001,
+            None,
+        )?;
+        popt.step(&t.loss.backward()?, 0.5)?;
+        Ok(())
+    })?;
+    push(&format!("policy_update_mb{mb}"), r);
+    let mut vopt = Adam::new(nets.vars("value."), 3e-4, 1e-8)?;
+    let r = rate(seconds, mb, || {
+        let l = value_loss(&nets.value.forward(&x)?, &ret)?;
+        vopt.step(&l.backward()?, 0.5)?;
+        Ok(())
+    })?;
+    push(&format!("value_update_mb{mb}"), r);
+    Ok(out)
+}

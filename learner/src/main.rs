@@ -1,5 +1,6 @@
-//! `learner`: evaluation (`eval`), rendering (`render`), map printing (`map`)
-//! and benchmarks (`bench`).
+//! `learner`: training (`train`), evaluation (`eval`), training curves
+//! (`plot`), rendering (`render`), map printing (`map`) and benchmarks
+//! (`bench`).
 
 use std::fs;
 use std::io::{BufWriter, Write};
@@ -8,10 +9,14 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
-use cmappo_common::frontier::Baseline;
+use cmappo_common::frontier::TeamPolicy;
+use cmappo_common::nets::ModelPreset;
 use cmappo_common::{EnvConfig, MapKind, Scenario, Stage};
-use cmappo_learner::eval::{EvalSpec, baseline_factory, evaluate};
-use cmappo_learner::{bench, render, report};
+use cmappo_learner::config::TrainConfig;
+use cmappo_learner::eval::{EvalSpec, evaluate};
+use cmappo_learner::policy::{ActionMode, PolicySource};
+use cmappo_learner::train::run::{TrainOptions, train};
+use cmappo_learner::{bench, plot, render, report};
 use indicatif::{ProgressBar, ProgressStyle};
 use tracing::info;
 
@@ -28,6 +33,16 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Train a shared policy (learner and actors in one process).
+    Train(TrainArgs),
+    /// Write PNG training curves of a run directory.
+    Plot {
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Output PNG (default: RUN_DIR/curves.png).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Evaluate a policy on maze and office maps for several team sizes (Table I).
     Eval(EvalArgs),
     /// Render one episode as an animated GIF plus a PNG of its last frame.
@@ -79,10 +94,45 @@ impl WorldArgs {
 }
 
 #[derive(Debug, Args)]
+struct TrainArgs {
+    /// default (grid network, 20x20, curriculum), paper (the paper's network
+    /// and hyperparameters) or smoke (tiny, a minute).
+    #[arg(long, default_value = "default")]
+    preset: String,
+    /// A JSON training config (every field optional; see README); replaces --preset.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long, default_value = "runs/train")]
+    run_dir: PathBuf,
+    /// Actor threads stepping environments.
+    #[arg(long, default_value_t = 2)]
+    actors: usize,
+    /// Continue from the latest checkpoint in --run-dir.
+    #[arg(long)]
+    resume: bool,
+    /// Override the config's trained-sample budget.
+    #[arg(long)]
+    max_samples: Option<u64>,
+    /// Override the config's seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Override the model preset (grid or paper).
+    #[arg(long)]
+    model: Option<String>,
+    /// Deterministic mode: actor and learner alternate on one thread (same
+    /// seed, same run); the default runs actors on their own threads.
+    #[arg(long)]
+    sync: bool,
+}
+
+#[derive(Debug, Args)]
 struct EvalArgs {
-    /// coordinated, nearest or random.
+    /// coordinated, nearest, random, or a checkpoint / run directory.
     #[arg(long, default_value = "coordinated")]
     policy: String,
+    /// Action selection of a learned policy.
+    #[arg(long, value_enum, default_value_t = ActionMode::Sample)]
+    action: ActionMode,
     /// Map kinds, comma separated.
     #[arg(long, value_delimiter = ',', default_value = "maze,office")]
     maps: Vec<String>,
@@ -107,9 +157,12 @@ struct EvalArgs {
 
 #[derive(Debug, Args)]
 struct RenderArgs {
-    /// coordinated, nearest or random.
+    /// coordinated, nearest, random, or a checkpoint / run directory.
     #[arg(long, default_value = "coordinated")]
     policy: String,
+    /// Action selection of a learned policy.
+    #[arg(long, value_enum, default_value_t = ActionMode::Sample)]
+    action: ActionMode,
     #[arg(long, default_value = "maze")]
     map: String,
     #[arg(long, default_value_t = 3)]
@@ -164,9 +217,36 @@ enum BenchCommand {
         #[command(flatten)]
         world: WorldArgs,
     },
+    /// Network samples/s: inference (batch 1, 64), policy and value updates (minibatch 256).
+    Nets {
+        /// grid, paper, or both.
+        #[arg(long, default_value = "both")]
+        preset: String,
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 20)]
+        height: usize,
+        #[arg(long, default_value_t = 20)]
+        width: usize,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// The networks are small: one thread per tensor operation is several times
+/// faster than a thread pool fighting over two cores, and the actor threads
+/// supply the parallelism. `RAYON_NUM_THREADS` (which Candle reads) still
+/// wins when set.
+#[allow(unsafe_code)]
+fn single_threaded_tensor_ops_by_default() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: the first statement of main, before any thread exists.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
 }
 
 fn main() -> Result<()> {
+    single_threaded_tensor_ops_by_default();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -175,6 +255,8 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
+        Command::Train(a) => train_cmd(a),
+        Command::Plot { run_dir, out } => plot_cmd(&run_dir, out),
         Command::Eval(a) => eval(a),
         Command::Render(a) => render_cmd(a),
         Command::Map(a) => map(a),
@@ -186,6 +268,13 @@ fn main() -> Result<()> {
                 json,
                 world,
             } => bench_env(seconds, &map, agents, json, &world),
+            BenchCommand::Nets {
+                preset,
+                seconds,
+                height,
+                width,
+                json,
+            } => bench_nets(&preset, seconds, height, width, json),
         },
     }
 }
@@ -197,13 +286,8 @@ fn parse_maps(maps: &[String]) -> Result<Vec<MapKind>> {
         .collect()
 }
 
-fn parse_policy(name: &str) -> Result<Baseline> {
-    name.parse::<Baseline>()
-        .with_context(|| format!("--policy {name}"))
-}
-
 fn eval(a: EvalArgs) -> Result<()> {
-    let baseline = parse_policy(&a.policy)?;
+    let source = PolicySource::open(&a.policy, a.action, a.world.height, a.world.width)?;
     let maps = parse_maps(&a.maps)?;
     if let Some(&bad) = a.agents.iter().find(|&&k| k == 0) {
         bail!("--agents: a team needs at least one agent (got {bad})");
@@ -212,7 +296,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         .world
         .config(MapKind::Maze, a.agents.first().copied().unwrap_or(1))?;
     let spec = EvalSpec {
-        policy: baseline.name().to_string(),
+        policy: source.name(),
         maps,
         agents: a.agents.clone(),
         episodes: a.episodes,
@@ -234,7 +318,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     );
     bar.set_message(spec.policy.clone());
     let start = Instant::now();
-    let factory = baseline_factory(baseline);
+    let factory = |seed: u64| -> Box<dyn TeamPolicy> { source.build(seed) };
     let report = evaluate(&spec, &factory, threads, &|| bar.inc(1))?;
     bar.finish_and_clear();
     info!(
@@ -278,14 +362,17 @@ fn write_eval_outputs(
 }
 
 fn render_cmd(a: RenderArgs) -> Result<()> {
-    let baseline = parse_policy(&a.policy)?;
+    let source = PolicySource::open(&a.policy, a.action, a.world.height, a.world.width)?;
     let kind: MapKind = a.map.parse()?;
     if a.cell == 0 || a.cell > 64 {
         bail!("--cell must be 1 to 64 pixels");
     }
     let cfg = a.world.config(kind, a.agents)?;
-    let mut policy = baseline.build(a.seed);
-    let label = format!("{} {}", baseline.name(), kind);
+    let mut policy = source.build(a.seed);
+    let label = match &source {
+        PolicySource::Baseline(b) => format!("{} {}", b.name(), kind),
+        PolicySource::Learned { version, .. } => format!("cmappo v{version} {kind}"),
+    };
     let r = render::play(&cfg, a.seed, policy.as_mut(), &label, a.cell, a.every)?;
     let gif = fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     render::write_gif(BufWriter::new(gif), &r, a.delay)?;
@@ -342,6 +429,104 @@ fn bench_env(seconds: f64, map: &str, agents: usize, json: bool, world: &WorldAr
                 r.episodes,
                 r.seconds
             );
+        }
+    }
+    Ok(())
+}
+
+fn train_cmd(a: TrainArgs) -> Result<()> {
+    let mut cfg = match &a.config {
+        Some(path) => {
+            let text =
+                fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            TrainConfig::from_json(&path.display().to_string(), &text)?
+        }
+        None => TrainConfig::preset(&a.preset)?,
+    };
+    if let Some(m) = a.max_samples {
+        cfg.max_samples = m;
+    }
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    if let Some(m) = &a.model {
+        cfg.model = m.parse::<ModelPreset>()?;
+    }
+    cfg.validate()?;
+    if a.actors == 0 {
+        bail!("--actors must be at least 1");
+    }
+    let bar = ProgressBar::new(cfg.max_samples);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} train [{bar:30}] {pos}/{len} samples ({per_sec}, {eta}) {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    let opts = TrainOptions {
+        run_dir: a.run_dir.clone(),
+        actors: a.actors,
+        resume: a.resume,
+        sync: a.sync,
+    };
+    let summary = train(cfg, &opts, &|p| {
+        bar.set_position(p.samples);
+        bar.set_message(format!(
+            "updates {} stage {} AMD {:.1} success {:.0}%",
+            p.updates,
+            p.stage,
+            p.amd,
+            100.0 * p.success_rate
+        ));
+    })?;
+    bar.finish_and_clear();
+    let png = a.run_dir.join("curves.png");
+    match plot::training_panels(&a.run_dir) {
+        Ok(panels) => {
+            let f =
+                fs::File::create(&png).with_context(|| format!("creating {}", png.display()))?;
+            plot::write_figure(BufWriter::new(f), &panels, 2)?;
+        }
+        Err(e) => tracing::warn!(error = %e, "no training curves written"),
+    }
+    info!(
+        run_dir = %summary.run_dir.display(),
+        seconds = format!("{:.0}", summary.seconds),
+        samples = summary.samples_trained,
+        updates = summary.updates,
+        stage = summary.stage,
+        amd = format!("{:.1}", summary.last_amd),
+        success = format!("{:.2}", summary.last_success_rate),
+        samples_per_s = format!("{:.0}", summary.samples_per_s),
+        checkpoint = %summary.checkpoint.display(),
+        "training done"
+    );
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}
+
+fn plot_cmd(run_dir: &Path, out: Option<PathBuf>) -> Result<()> {
+    let panels = plot::training_panels(run_dir)?;
+    let out = out.unwrap_or_else(|| run_dir.join("curves.png"));
+    let f = fs::File::create(&out).with_context(|| format!("creating {}", out.display()))?;
+    plot::write_figure(BufWriter::new(f), &panels, 2)?;
+    info!(png = %out.display(), "wrote training curves");
+    Ok(())
+}
+
+fn bench_nets(preset: &str, seconds: f64, height: usize, width: usize, json: bool) -> Result<()> {
+    let presets = match preset {
+        "both" => vec![ModelPreset::Grid, ModelPreset::Paper],
+        p => vec![p.parse::<ModelPreset>()?],
+    };
+    for p in presets {
+        for r in bench::nets_throughput(p, height, width, seconds)? {
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("{} {}: {:.0} samples/s", r.preset, r.name, r.samples_per_s);
+            }
         }
     }
     Ok(())

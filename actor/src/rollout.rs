@@ -1,0 +1,333 @@
+//! The actor core: steps a set of environments, batches every agent of every
+//! environment into one forward pass of the policy, samples actions and cuts
+//! the experience into compact trajectory segments.
+
+use std::sync::Arc;
+
+use candle_core::Device;
+use cmappo_common::metrics::EpisodeMetrics;
+use cmappo_common::nets::{ModelPreset, PolicyModel, encode_input, sample_action};
+use cmappo_common::trajectory::Segment;
+use cmappo_common::{Action, CommonError, Env, EnvConfig, MapKind, Stage};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum RolloutError {
+    #[error(transparent)]
+    Env(#[from] CommonError),
+    #[error("policy forward pass: {0}")]
+    Model(#[from] candle_core::Error),
+}
+
+/// What the actor plays, from the run configuration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RolloutConfig {
+    pub preset: ModelPreset,
+    /// Size, scan range, step limit and rewards.
+    pub env: EnvConfig,
+    pub agents_min: usize,
+    pub agents_max: usize,
+    pub maps: Vec<MapKind>,
+    pub envs: usize,
+    /// Team steps per segment at most.
+    pub segment_steps: usize,
+    pub seed: u64,
+}
+
+struct Slot {
+    env: Env,
+    stage: Stage,
+    segment: Segment,
+}
+
+/// A finished episode, as the actor saw it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeEnd {
+    pub map_kind: MapKind,
+    pub agents: usize,
+    pub stage: Stage,
+    pub metrics: EpisodeMetrics,
+}
+
+/// N environments and the policy that drives them.
+pub struct RolloutWorker {
+    cfg: RolloutConfig,
+    rng: ChaCha8Rng,
+    slots: Vec<Slot>,
+    model: Arc<PolicyModel>,
+    version: u64,
+    stage: Stage,
+    input: Vec<f32>,
+    actions: Vec<Action>,
+    action_ids: Vec<u8>,
+    agent_steps: u64,
+}
+
+impl std::fmt::Debug for RolloutWorker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RolloutWorker")
+            .field("envs", &self.slots.len())
+            .field("version", &self.version)
+            .field("stage", &self.stage)
+            .finish_non_exhaustive()
+    }
+}
+
+impl RolloutWorker {
+    /// A worker with the given initial weights (safetensors bytes of
+    /// `policy.*`), version and curriculum stage.
+    pub fn new(
+        cfg: RolloutConfig,
+        weights: &[u8],
+        version: u64,
+        stage: Stage,
+    ) -> Result<Self, RolloutError> {
+        let model = PolicyModel::new(cfg.preset, cfg.env.height, cfg.env.width, &Device::Cpu)?;
+        model.load_bytes(weights)?;
+        let mut w = Self {
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            slots: Vec::with_capacity(cfg.envs),
+            model: Arc::new(model),
+            version,
+            stage,
+            input: Vec::new(),
+            actions: Vec::new(),
+            action_ids: Vec::new(),
+            agent_steps: 0,
+            cfg,
+        };
+        for _ in 0..w.cfg.envs {
+            let s = w.fresh_slot()?;
+            w.slots.push(s);
+        }
+        Ok(w)
+    }
+
+    fn fresh_slot(&mut self) -> Result<Slot, RolloutError> {
+        let cfg = EnvConfig {
+            agents: self
+                .rng
+                .random_range(self.cfg.agents_min..=self.cfg.agents_max),
+            map_kind: self.cfg.maps[self.rng.random_range(0..self.cfg.maps.len())],
+            stage: self.stage,
+            ..self.cfg.env.clone()
+        };
+        let env = Env::new(cfg, self.rng.random())?;
+        let segment = self.new_segment(&env);
+        Ok(Slot {
+            env,
+            stage: self.stage,
+            segment,
+        })
+    }
+
+    fn new_segment(&self, env: &Env) -> Segment {
+        Segment::new(
+            env.height(),
+            env.width(),
+            env.agents(),
+            env.config().map_kind,
+            env.config().stage.get(),
+            self.version,
+        )
+    }
+
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+    pub fn agent_steps(&self) -> u64 {
+        self.agent_steps
+    }
+
+    /// Switches to new weights between steps. Segments in progress are cut
+    /// so that every segment carries exactly one policy version. New
+    /// episodes use `stage`.
+    pub fn set_policy(
+        &mut self,
+        weights: &[u8],
+        version: u64,
+        stage: Stage,
+        out: &mut Vec<Segment>,
+    ) -> Result<(), RolloutError> {
+        self.model.load_bytes(weights)?;
+        self.version = version;
+        self.stage = stage;
+        for i in 0..self.slots.len() {
+            if self.slots[i].segment.steps() > 0 {
+                let seg = self.cut(i, false, false, None);
+                out.push(seg);
+            } else {
+                self.slots[i].segment.policy_version = version;
+            }
+        }
+        Ok(())
+    }
+
+    /// Ends slot `i`'s current segment at the env's current state.
+    fn cut(
+        &mut self,
+        i: usize,
+        terminated: bool,
+        truncated: bool,
+        episode: Option<EpisodeMetrics>,
+    ) -> Segment {
+        let fresh = self.new_segment(&self.slots[i].env);
+        let slot = &mut self.slots[i];
+        let mut seg = std::mem::replace(&mut slot.segment, fresh);
+        let obs = slot.env.observation();
+        seg.final_cells = obs.cells.to_vec();
+        seg.final_positions = obs.positions.to_vec();
+        seg.terminated = terminated;
+        seg.truncated = truncated;
+        seg.episode = episode;
+        seg
+    }
+
+    /// One team step in every environment, all agents in one forward pass.
+    /// Full or finished segments go to `out`, finished episodes to `ended`.
+    pub fn step(
+        &mut self,
+        out: &mut Vec<Segment>,
+        ended: &mut Vec<EpisodeEnd>,
+    ) -> Result<(), RolloutError> {
+        let preset = self.cfg.preset;
+        let (h, w) = (self.cfg.env.height, self.cfg.env.width);
+        let per = preset.input_len(h, w);
+        let rows: usize = self.slots.iter().map(|s| s.env.agents()).sum();
+        self.input.resize(rows * per, 0.0);
+        let mut offset = 0;
+        for s in &self.slots {
+            let k = s.env.agents();
+            encode_input(
+                preset,
+                &s.env.observation(),
+                &mut self.input[offset * per..(offset + k) * per],
+            );
+            offset += k;
+        }
+        let logits = self.model.logits(&self.input, rows)?;
+        let mut row = 0;
+        for i in 0..self.slots.len() {
+            let k = self.slots[i].env.agents();
+            self.actions.clear();
+            self.action_ids.clear();
+            for j in 0..k {
+                let a = sample_action(
+                    &logits[(row + j) * 4..(row + j + 1) * 4],
+                    self.rng.random::<f32>(),
+                );
+                self.actions.push(Action::from_index(a));
+                self.action_ids.push(a as u8);
+            }
+            let slot = &mut self.slots[i];
+            let before = slot.env.observation().to_owned_step();
+            let info = slot.env.step(&self.actions)?;
+            slot.segment.push(
+                &before.view(),
+                &self.action_ids,
+                &logits[row * 4..(row + k) * 4],
+                slot.env.rewards(),
+            );
+            row += k;
+            self.agent_steps += k as u64;
+            if info.done() {
+                let metrics = EpisodeMetrics::of(&slot.env);
+                ended.push(EpisodeEnd {
+                    map_kind: slot.env.config().map_kind,
+                    agents: k,
+                    stage: slot.stage,
+                    metrics,
+                });
+                let seg = self.cut(i, info.terminated, info.truncated, Some(metrics));
+                out.push(seg);
+                self.slots[i] = self.fresh_slot()?;
+            } else if slot.segment.steps() >= self.cfg.segment_steps {
+                let seg = self.cut(i, false, false, None);
+                out.push(seg);
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cmappo_common::nets::Networks;
+
+    fn cfg() -> RolloutConfig {
+        let env = EnvConfig {
+            height: 10,
+            width: 10,
+            max_steps: 40,
+            ..EnvConfig::default()
+        };
+        RolloutConfig {
+            preset: ModelPreset::Grid,
+            env,
+            agents_min: 1,
+            agents_max: 3,
+            maps: vec![MapKind::Maze, MapKind::Office],
+            envs: 5,
+            segment_steps: 16,
+            seed: 3,
+        }
+    }
+
+    #[test]
+    fn segments_are_valid_cover_every_step_and_carry_the_version() {
+        let nets = Networks::new(ModelPreset::Grid, 10, 10, 1, &Device::Cpu).unwrap();
+        let bytes = nets.policy_bytes().unwrap();
+        let mut w = RolloutWorker::new(cfg(), &bytes, 7, Stage::FULL).unwrap();
+        let (mut segs, mut ended) = (Vec::new(), Vec::new());
+        for _ in 0..100 {
+            w.step(&mut segs, &mut ended).unwrap();
+        }
+        assert!(!ended.is_empty());
+        let mut samples = 0;
+        for s in &segs {
+            s.validate(16).unwrap();
+            assert_eq!(s.policy_version, 7);
+            assert!(s.steps() <= 16);
+            // A segment ends either mid-episode (cut), or with the episode.
+            assert_eq!(s.episode.is_some(), s.terminated || s.truncated);
+            samples += s.samples();
+        }
+        assert!(samples as u64 <= w.agent_steps());
+        // Switching weights cuts every open segment at the new version.
+        let before = segs.len();
+        w.set_policy(&bytes, 8, Stage::FIRST, &mut segs).unwrap();
+        assert!(segs.len() > before);
+        assert!(
+            segs[before..]
+                .iter()
+                .all(|s| s.policy_version == 7 && !s.terminated)
+        );
+        w.step(&mut segs, &mut ended).unwrap();
+        assert_eq!(w.version(), 8);
+    }
+
+    #[test]
+    fn truncated_episodes_are_marked_and_the_stage_is_recorded() {
+        let nets = Networks::new(ModelPreset::Grid, 10, 10, 1, &Device::Cpu).unwrap();
+        let mut c = cfg();
+        c.env.max_steps = 5;
+        let mut w = RolloutWorker::new(c, &nets.policy_bytes().unwrap(), 0, Stage::new(2).unwrap())
+            .unwrap();
+        let (mut segs, mut ended) = (Vec::new(), Vec::new());
+        for _ in 0..5 {
+            w.step(&mut segs, &mut ended).unwrap();
+        }
+        assert!(
+            segs.len() >= 5,
+            "every env hit the 5-step limit (or finished)"
+        );
+        assert!(
+            segs.iter()
+                .all(|s| s.stage == 2 && (s.terminated || (s.truncated && s.steps() == 5)))
+        );
+        assert!(ended.iter().all(|e| e.stage.get() == 2));
+    }
+}

@@ -1,0 +1,696 @@
+//! The Candle networks (DESIGN.md section 4): the policy and value networks
+//! of the `paper` and `grid` presets, and the Intrinsic Curiosity Module.
+//!
+//! One definition serves training (`VarBuilder::from_varmap`) and loading
+//! (safetensors into the same `VarMap`), so learner and actor never drift.
+//! Tensor names follow the module tree: `policy.c1.weight`, `value.f1.bias`,
+//! `icm.enc.c1.weight`, `icm.inv.f1.weight`, ...
+
+use std::fmt;
+use std::str::FromStr;
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder, VarMap, conv2d, linear};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::CommonError;
+use crate::obs::{CHANNELS, CompactObs, PAPER_SIDE};
+
+/// Which network shapes a run uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelPreset {
+    /// The paper's network on 5 x 84 x 84 upsampled input.
+    Paper,
+    /// A small network on the grid-native 5 x H x W input, sized for CPUs.
+    #[default]
+    Grid,
+}
+
+impl ModelPreset {
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelPreset::Paper => "paper",
+            ModelPreset::Grid => "grid",
+        }
+    }
+
+    /// (height, width) of the network input for a grid of `h` x `w`.
+    pub fn input_hw(self, h: usize, w: usize) -> (usize, usize) {
+        match self {
+            ModelPreset::Paper => (PAPER_SIDE, PAPER_SIDE),
+            ModelPreset::Grid => (h, w),
+        }
+    }
+
+    /// Floats of one agent's input.
+    pub fn input_len(self, h: usize, w: usize) -> usize {
+        let (ih, iw) = self.input_hw(h, w);
+        CHANNELS * ih * iw
+    }
+
+    /// Convolutions as (out channels, kernel, stride, padding).
+    fn convs(self) -> &'static [(usize, usize, usize, usize)] {
+        match self {
+            ModelPreset::Paper => &[(16, 8, 4, 0), (32, 4, 2, 0), (32, 4, 2, 0)],
+            ModelPreset::Grid => &[(16, 3, 2, 1), (32, 3, 2, 1)],
+        }
+    }
+
+    /// Hidden fully connected layers.
+    fn hidden(self) -> &'static [usize] {
+        match self {
+            ModelPreset::Paper => &[256, 256],
+            ModelPreset::Grid => &[128],
+        }
+    }
+
+    /// Output side of the conv stack for an input side.
+    fn conv_out(self, mut h: usize, mut w: usize) -> (usize, usize) {
+        for &(_, k, s, p) in self.convs() {
+            h = (h + 2 * p - k) / s + 1;
+            w = (w + 2 * p - k) / s + 1;
+        }
+        (h, w)
+    }
+
+    /// Multiply-adds x 2 of one forward pass of a policy (or value) network.
+    pub fn flops_per_sample(self, h: usize, w: usize) -> u64 {
+        let (mut ih, mut iw) = self.input_hw(h, w);
+        let mut c = CHANNELS;
+        let mut flops = 0u64;
+        for &(oc, k, s, p) in self.convs() {
+            ih = (ih + 2 * p - k) / s + 1;
+            iw = (iw + 2 * p - k) / s + 1;
+            flops += 2 * (ih * iw * oc * c * k * k) as u64;
+            c = oc;
+        }
+        let mut n = c * ih * iw;
+        for &hdn in self.hidden() {
+            flops += 2 * (n * hdn) as u64;
+            n = hdn;
+        }
+        flops + 2 * (n * 4) as u64
+    }
+}
+
+impl fmt::Display for ModelPreset {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for ModelPreset {
+    type Err = CommonError;
+    fn from_str(s: &str) -> std::result::Result<Self, CommonError> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "paper" => Ok(ModelPreset::Paper),
+            "grid" => Ok(ModelPreset::Grid),
+            _ => Err(CommonError::Preset(s.to_string())),
+        }
+    }
+}
+
+/// A conv torso plus fully connected layers: the shape of the policy, value
+/// and ICM-encoder networks.
+#[derive(Debug, Clone)]
+pub struct ConvNet {
+    convs: Vec<Conv2d>,
+    fcs: Vec<Linear>,
+    head: Option<Linear>,
+}
+
+impl ConvNet {
+    /// `out = Some(n)`: a head of n outputs after the hidden layers;
+    /// `None`: the last hidden layer's activations are the output.
+    pub fn new(
+        preset: ModelPreset,
+        h: usize,
+        w: usize,
+        out: Option<usize>,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let (ih, iw) = preset.input_hw(h, w);
+        let mut c = CHANNELS;
+        let mut convs = Vec::new();
+        for (i, &(oc, k, s, p)) in preset.convs().iter().enumerate() {
+            let cfg = Conv2dConfig {
+                padding: p,
+                stride: s,
+                ..Conv2dConfig::default()
+            };
+            convs.push(conv2d(c, oc, k, cfg, vb.pp(format!("c{}", i + 1)))?);
+            c = oc;
+        }
+        let (oh, ow) = preset.conv_out(ih, iw);
+        let mut n = c * oh * ow;
+        let mut fcs = Vec::new();
+        for (i, &hdn) in preset.hidden().iter().enumerate() {
+            fcs.push(linear(n, hdn, vb.pp(format!("f{}", i + 1)))?);
+            n = hdn;
+        }
+        let head = match out {
+            Some(o) => Some(linear(n, o, vb.pp("head"))?),
+            None => None,
+        };
+        Ok(Self { convs, fcs, head })
+    }
+
+    /// Width of the output without a head.
+    pub fn feature_dim(preset: ModelPreset) -> usize {
+        preset.hidden().last().copied().unwrap_or(0)
+    }
+}
+
+impl Module for ConvNet {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut x = x.clone();
+        for c in &self.convs {
+            x = c.forward(&x)?.relu()?;
+        }
+        let mut x = x.flatten_from(1)?;
+        for f in &self.fcs {
+            x = f.forward(&x)?.relu()?;
+        }
+        match &self.head {
+            Some(h) => h.forward(&x),
+            None => Ok(x),
+        }
+    }
+}
+
+/// The Intrinsic Curiosity Module (Pathak et al. 2017): encoder phi, inverse
+/// model (phi(s), phi(s')) -> action logits, forward model
+/// (phi(s), one-hot a) -> phi_hat(s').
+#[derive(Debug, Clone)]
+pub struct Icm {
+    pub encoder: ConvNet,
+    inv1: Linear,
+    inv2: Linear,
+    fwd1: Linear,
+    fwd2: Linear,
+}
+
+/// Hidden width of the inverse and forward models.
+const ICM_HIDDEN: usize = 128;
+
+impl Icm {
+    pub fn new(preset: ModelPreset, h: usize, w: usize, vb: VarBuilder) -> Result<Self> {
+        let f = ConvNet::feature_dim(preset);
+        Ok(Self {
+            encoder: ConvNet::new(preset, h, w, None, vb.pp("enc"))?,
+            inv1: linear(2 * f, ICM_HIDDEN, vb.pp("inv").pp("f1"))?,
+            inv2: linear(ICM_HIDDEN, 4, vb.pp("inv").pp("head"))?,
+            fwd1: linear(f + 4, ICM_HIDDEN, vb.pp("fwd").pp("f1"))?,
+            fwd2: linear(ICM_HIDDEN, f, vb.pp("fwd").pp("head"))?,
+        })
+    }
+
+    /// Inverse-model logits from the two encodings.
+    pub fn inverse(&self, phi: &Tensor, phi_next: &Tensor) -> Result<Tensor> {
+        let x = Tensor::cat(&[phi, phi_next], 1)?;
+        self.inv2.forward(&self.inv1.forward(&x)?.relu()?)
+    }
+
+    /// Forward-model prediction of phi(s') from phi(s) and the one-hot action.
+    pub fn forward_model(&self, phi: &Tensor, action_one_hot: &Tensor) -> Result<Tensor> {
+        let x = Tensor::cat(&[phi, action_one_hot], 1)?;
+        self.fwd2.forward(&self.fwd1.forward(&x)?.relu()?)
+    }
+}
+
+/// All networks of a run, in one `VarMap` with the prefixes `policy.`,
+/// `value.` and `icm.`.
+pub struct Networks {
+    pub preset: ModelPreset,
+    pub height: usize,
+    pub width: usize,
+    pub varmap: VarMap,
+    pub policy: ConvNet,
+    pub value: ConvNet,
+    pub icm: Icm,
+}
+
+impl fmt::Debug for Networks {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Networks")
+            .field("preset", &self.preset)
+            .field("height", &self.height)
+            .field("width", &self.width)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Networks {
+    /// Fresh networks, initialized from `seed` like PyTorch's defaults
+    /// (uniform in +-1/sqrt(fan_in) for weights and biases).
+    pub fn new(
+        preset: ModelPreset,
+        height: usize,
+        width: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let policy = ConvNet::new(preset, height, width, Some(4), vb.pp("policy"))?;
+        let value = ConvNet::new(preset, height, width, Some(1), vb.pp("value"))?;
+        let icm = Icm::new(preset, height, width, vb.pp("icm"))?;
+        let nets = Self {
+            preset,
+            height,
+            width,
+            varmap,
+            policy,
+            value,
+            icm,
+        };
+        nets.init(seed)?;
+        Ok(nets)
+    }
+
+    fn init(&self, seed: u64) -> Result<()> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("varmap lock poisoned".into()))?;
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        for name in names {
+            let var = &data[name];
+            let dims = var.dims().to_vec();
+            // fan_in: in_features for linear (out, in); in * k * k for conv.
+            // A bias takes the fan_in of its layer's weight.
+            let fan_in = if name.ends_with(".bias") {
+                let wname = format!("{}.weight", name.trim_end_matches(".bias"));
+                data.get(&wname)
+                    .map_or(1, |w| w.dims()[1..].iter().product())
+            } else {
+                dims[1..].iter().product()
+            };
+            let bound = 1.0 / (fan_in.max(1) as f32).sqrt();
+            let n: usize = dims.iter().product();
+            let values: Vec<f32> = (0..n).map(|_| rng.random_range(-bound..bound)).collect();
+            var.set(&Tensor::from_vec(values, dims.as_slice(), var.device())?)?;
+        }
+        Ok(())
+    }
+
+    /// Variables whose names start with `prefix` (`policy.`, `value.`, `icm.`),
+    /// sorted by name.
+    pub fn vars(&self, prefix: &str) -> Vec<(String, candle_core::Var)> {
+        let Ok(data) = self.varmap.data().lock() else {
+            return Vec::new();
+        };
+        let mut v: Vec<(String, candle_core::Var)> = data
+            .iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+            .map(|(n, v)| (n.clone(), v.clone()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    /// Every tensor of the networks with a name starting with `prefix`.
+    pub fn tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        self.vars(prefix)
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect()
+    }
+
+    /// Sets every variable from `tensors`, checking that each exists with
+    /// the same shape; names absent from `tensors` are an error only when
+    /// they start with one of `required` prefixes.
+    pub fn load(
+        &self,
+        tensors: &std::collections::HashMap<String, Tensor>,
+        required: &[&str],
+    ) -> std::result::Result<(), CommonError> {
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| CommonError::Weights("varmap lock poisoned".into()))?;
+        for (name, t) in tensors {
+            let Some(var) = data.get(name) else {
+                return Err(CommonError::Weights(format!(
+                    "unexpected tensor {name:?} for the {} preset",
+                    self.preset
+                )));
+            };
+            if var.dims() != t.dims() {
+                return Err(CommonError::Weights(format!(
+                    "tensor {name:?} has shape {:?}, the {} preset on {}x{} expects {:?}",
+                    t.dims(),
+                    self.preset,
+                    self.height,
+                    self.width,
+                    var.dims()
+                )));
+            }
+        }
+        for name in data.keys() {
+            if required.iter().any(|p| name.starts_with(p)) && !tensors.contains_key(name) {
+                return Err(CommonError::Weights(format!("tensor {name:?} is missing")));
+            }
+        }
+        for (name, t) in tensors {
+            let finite = t
+                .flatten_all()
+                .and_then(|x| x.to_dtype(DType::F32))
+                .and_then(|x| x.to_vec1::<f32>())
+                .map_err(|e| CommonError::Weights(format!("{name}: {e}")))?;
+            if finite.iter().any(|x| !x.is_finite()) {
+                return Err(CommonError::Weights(format!(
+                    "tensor {name:?} has non-finite values"
+                )));
+            }
+            data[name]
+                .set(
+                    &t.to_dtype(DType::F32)
+                        .map_err(|e| CommonError::Weights(e.to_string()))?,
+                )
+                .map_err(|e| CommonError::Weights(format!("{name}: {e}")))?;
+        }
+        Ok(())
+    }
+}
+
+/// Encodes every agent of a team step as network input, agent after agent,
+/// into `out` (grid-native or upsampled to 84 x 84 by the preset).
+pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) {
+    match preset {
+        ModelPreset::Grid => obs.encode_team(out),
+        ModelPreset::Paper => obs.encode_team_upsampled(PAPER_SIDE, out),
+    }
+}
+
+/// Serializes named tensors as safetensors bytes.
+pub fn to_safetensors(tensors: &[(String, Tensor)]) -> std::result::Result<Vec<u8>, CommonError> {
+    safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), None)
+        .map_err(|e| CommonError::Weights(format!("serializing: {e}")))
+}
+
+/// Parses safetensors bytes (a clear error for truncated or corrupt data).
+pub fn from_safetensors(
+    bytes: &[u8],
+    device: &Device,
+) -> std::result::Result<std::collections::HashMap<String, Tensor>, CommonError> {
+    candle_core::safetensors::load_buffer(bytes, device)
+        .map_err(|e| CommonError::Weights(format!("not a valid safetensors file: {e}")))
+}
+
+impl Networks {
+    /// The policy network's weights as safetensors bytes (`policy.*`): what
+    /// the learner broadcasts and `learner eval` loads.
+    pub fn policy_bytes(&self) -> std::result::Result<Vec<u8>, CommonError> {
+        to_safetensors(&self.tensors("policy."))
+    }
+}
+
+/// The policy network alone, as an actor or an evaluation holds it.
+pub struct PolicyModel {
+    pub preset: ModelPreset,
+    pub height: usize,
+    pub width: usize,
+    varmap: VarMap,
+    net: ConvNet,
+    device: Device,
+}
+
+impl fmt::Debug for PolicyModel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("PolicyModel")
+            .field("preset", &self.preset)
+            .field("height", &self.height)
+            .field("width", &self.width)
+            .finish_non_exhaustive()
+    }
+}
+
+impl PolicyModel {
+    pub fn new(preset: ModelPreset, height: usize, width: usize, device: &Device) -> Result<Self> {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let net = ConvNet::new(preset, height, width, Some(4), vb.pp("policy"))?;
+        Ok(Self {
+            preset,
+            height,
+            width,
+            varmap,
+            net,
+            device: device.clone(),
+        })
+    }
+
+    /// Loads `policy.*` weights from safetensors bytes (other tensors, such
+    /// as a checkpoint's value and ICM networks, are ignored). Shapes and
+    /// finiteness are checked before anything is changed.
+    pub fn load_bytes(&self, bytes: &[u8]) -> std::result::Result<(), CommonError> {
+        let all = from_safetensors(bytes, &self.device)?;
+        let policy: std::collections::HashMap<String, Tensor> = all
+            .into_iter()
+            .filter(|(n, _)| n.starts_with("policy."))
+            .collect();
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| CommonError::Weights("varmap lock poisoned".into()))?;
+        for (name, var) in data.iter() {
+            let t = policy
+                .get(name)
+                .ok_or_else(|| CommonError::Weights(format!("tensor {name:?} is missing")))?;
+            if t.dims() != var.dims() {
+                return Err(CommonError::Weights(format!(
+                    "tensor {name:?} has shape {:?}, the {} preset on {}x{} expects {:?}",
+                    t.dims(),
+                    self.preset,
+                    self.height,
+                    self.width,
+                    var.dims()
+                )));
+            }
+            let v = t
+                .to_dtype(DType::F32)
+                .and_then(|x| x.flatten_all())
+                .and_then(|x| x.to_vec1::<f32>())
+                .map_err(|e| CommonError::Weights(format!("{name}: {e}")))?;
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(CommonError::Weights(format!(
+                    "tensor {name:?} has non-finite values"
+                )));
+            }
+        }
+        for (name, var) in data.iter() {
+            var.set(
+                &policy[name]
+                    .to_dtype(DType::F32)
+                    .map_err(|e| CommonError::Weights(e.to_string()))?,
+            )
+            .map_err(|e| CommonError::Weights(format!("{name}: {e}")))?;
+        }
+        Ok(())
+    }
+
+    /// Logits (rows x 4) for `rows` inputs laid out one after the other.
+    pub fn logits(&self, input: &[f32], rows: usize) -> Result<Vec<f32>> {
+        let (ih, iw) = self.preset.input_hw(self.height, self.width);
+        let x = Tensor::from_slice(input, (rows, CHANNELS, ih, iw), &self.device)?;
+        self.net.forward(&x)?.flatten_all()?.to_vec1::<f32>()
+    }
+}
+
+/// Samples an action from 4 logits with a uniform number `u` in [0, 1).
+pub fn sample_action(logits: &[f32], u: f32) -> usize {
+    let m = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e: Vec<f32> = logits.iter().map(|l| (l - m).exp()).collect();
+    let total: f32 = e.iter().sum();
+    let mut acc = 0.0;
+    for (i, x) in e.iter().enumerate() {
+        acc += x / total;
+        if u < acc {
+            return i;
+        }
+    }
+    e.len() - 1
+}
+
+/// The action with the largest logit (the first on ties).
+pub fn greedy_action(logits: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &l) in logits.iter().enumerate() {
+        if l > logits[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+/// A learned policy as a [`crate::frontier::TeamPolicy`]: every agent of
+/// the team in one forward pass, greedy or sampled actions.
+pub struct NetPolicy {
+    model: std::sync::Arc<PolicyModel>,
+    greedy: bool,
+    rng: ChaCha8Rng,
+    input: Vec<f32>,
+}
+
+impl fmt::Debug for NetPolicy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("NetPolicy")
+            .field("greedy", &self.greedy)
+            .finish_non_exhaustive()
+    }
+}
+
+impl NetPolicy {
+    pub fn new(model: std::sync::Arc<PolicyModel>, greedy: bool, seed: u64) -> Self {
+        Self {
+            model,
+            greedy,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            input: Vec::new(),
+        }
+    }
+}
+
+impl crate::frontier::TeamPolicy for NetPolicy {
+    fn act(&mut self, obs: CompactObs<'_>, actions: &mut [crate::env::Action]) {
+        let k = obs.agents();
+        let per = self.model.preset.input_len(obs.height, obs.width);
+        self.input.resize(k * per, 0.0);
+        encode_input(self.model.preset, &obs, &mut self.input);
+        // A forward pass cannot fail for inputs of the model's own shape; if
+        // it ever does, the team falls back to random moves rather than
+        // aborting an evaluation.
+        let logits = self.model.logits(&self.input, k).unwrap_or_default();
+        for (i, a) in actions.iter_mut().enumerate() {
+            let l = logits.get(i * 4..i * 4 + 4);
+            let idx = match l {
+                Some(l) if self.greedy => greedy_action(l),
+                Some(l) => sample_action(l, self.rng.random::<f32>()),
+                None => self.rng.random_range(0..4),
+            };
+            *a = crate::env::Action::from_index(idx);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shapes_flops_and_team_size_independence() {
+        let dev = Device::Cpu;
+        for preset in [ModelPreset::Grid, ModelPreset::Paper] {
+            let nets = Networks::new(preset, 20, 20, 1, &dev).unwrap();
+            let len = preset.input_len(20, 20);
+            let (ih, iw) = preset.input_hw(20, 20);
+            for k in [1usize, 3, 8] {
+                let x = Tensor::zeros((k, CHANNELS, ih, iw), DType::F32, &dev).unwrap();
+                assert_eq!(nets.policy.forward(&x).unwrap().dims(), &[k, 4]);
+                assert_eq!(nets.value.forward(&x).unwrap().dims(), &[k, 1]);
+                let phi = nets.icm.encoder.forward(&x).unwrap();
+                assert_eq!(phi.dims(), &[k, ConvNet::feature_dim(preset)]);
+            }
+            assert_eq!(len, CHANNELS * ih * iw);
+        }
+        // The paper network: 84 -> 20 -> 9 -> 3, FC 288 -> 256 -> 256 -> 4.
+        let paper = Networks::new(ModelPreset::Paper, 20, 20, 1, &dev).unwrap();
+        let dims: Vec<(String, Vec<usize>)> = paper
+            .tensors("policy.")
+            .into_iter()
+            .map(|(n, t)| (n, t.dims().to_vec()))
+            .collect();
+        let get = |n: &str| {
+            dims.iter()
+                .find(|(m, _)| m == n)
+                .map(|(_, d)| d.clone())
+                .unwrap()
+        };
+        assert_eq!(get("policy.c1.weight"), vec![16, 5, 8, 8]);
+        assert_eq!(get("policy.c2.weight"), vec![32, 16, 4, 4]);
+        assert_eq!(get("policy.c3.weight"), vec![32, 32, 4, 4]);
+        assert_eq!(get("policy.f1.weight"), vec![256, 288]);
+        assert_eq!(get("policy.f2.weight"), vec![256, 256]);
+        assert_eq!(get("policy.head.weight"), vec![4, 256]);
+        // Hand count for the paper preset: conv1 20*20*16*5*64*2 = 4,096,000,
+        // conv2 9*9*32*16*16*2 = 1,327,104, conv3 3*3*32*32*16*2 = 294,912,
+        // fc 288*256*2 + 256*256*2 + 256*4*2 = 280,576.
+        assert_eq!(
+            ModelPreset::Paper.flops_per_sample(20, 20),
+            4_096_000 + 1_327_104 + 294_912 + 280_576
+        );
+    }
+
+    #[test]
+    fn init_is_seeded_and_weights_round_trip_through_bytes() {
+        let dev = Device::Cpu;
+        let a = Networks::new(ModelPreset::Grid, 12, 12, 7, &dev).unwrap();
+        let b = Networks::new(ModelPreset::Grid, 12, 12, 7, &dev).unwrap();
+        let c = Networks::new(ModelPreset::Grid, 12, 12, 8, &dev).unwrap();
+        assert_eq!(a.policy_bytes().unwrap(), b.policy_bytes().unwrap());
+        assert_ne!(a.policy_bytes().unwrap(), c.policy_bytes().unwrap());
+        let m = PolicyModel::new(ModelPreset::Grid, 12, 12, &dev).unwrap();
+        m.load_bytes(&a.policy_bytes().unwrap()).unwrap();
+        let x = vec![0.5f32; 2 * ModelPreset::Grid.input_len(12, 12)];
+        let t = Tensor::from_slice(&x, (2, CHANNELS, 12, 12), &dev).unwrap();
+        let want = a
+            .policy
+            .forward(&t)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(m.logits(&x, 2).unwrap(), want);
+    }
+
+    #[test]
+    fn bad_weights_are_refused_with_a_reason() {
+        let dev = Device::Cpu;
+        let m = PolicyModel::new(ModelPreset::Grid, 12, 12, &dev).unwrap();
+        let other = Networks::new(ModelPreset::Grid, 16, 16, 1, &dev).unwrap();
+        let e = m
+            .load_bytes(&other.policy_bytes().unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("shape"), "{e}");
+        let paper = Networks::new(ModelPreset::Paper, 12, 12, 1, &dev).unwrap();
+        let e = m
+            .load_bytes(&paper.policy_bytes().unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing") || e.contains("shape"), "{e}");
+        let good = Networks::new(ModelPreset::Grid, 12, 12, 1, &dev)
+            .unwrap()
+            .policy_bytes()
+            .unwrap();
+        let e = m
+            .load_bytes(&good[..good.len() / 2])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("safetensors"), "{e}");
+        let e = m.load_bytes(b"garbage").unwrap_err().to_string();
+        assert!(e.contains("safetensors"), "{e}");
+    }
+
+    #[test]
+    fn sampling_follows_the_softmax() {
+        // logits [0, ln 3, 0, 0]: probabilities [1/6, 1/2, 1/6, 1/6].
+        let l = [0.0, 3f32.ln(), 0.0, 0.0];
+        assert_eq!(sample_action(&l, 0.1), 0);
+        assert_eq!(sample_action(&l, 0.2), 1);
+        assert_eq!(sample_action(&l, 0.66), 1);
+        assert_eq!(sample_action(&l, 0.67), 2);
+        assert_eq!(sample_action(&l, 0.999_999), 3);
+        assert_eq!(greedy_action(&l), 1);
+    }
+}

@@ -1,0 +1,184 @@
+//! Trajectory segments: what an actor sends to the learner (DESIGN.md
+//! sections 2 and 6). One segment is up to T consecutive team steps of one
+//! episode, in the compact form, with the behaviour policy's logits.
+
+use crate::error::{CommonError, Result};
+use crate::grid::Pos;
+use crate::mapgen::MapKind;
+use crate::metrics::EpisodeMetrics;
+use crate::obs::{CELL_WALL, CompactObs, CompactStep};
+
+/// Consecutive team steps of one episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    pub height: usize,
+    pub width: usize,
+    pub agents: usize,
+    pub map_kind: MapKind,
+    pub stage: u8,
+    /// The policy version whose weights chose these actions.
+    pub policy_version: u64,
+    /// Team map before each step, `steps * height * width` cell codes.
+    pub cells: Vec<u8>,
+    /// Agent positions before each step, `steps * agents`.
+    pub positions: Vec<Pos>,
+    /// Action ids, `steps * agents`.
+    pub actions: Vec<u8>,
+    /// Behaviour logits, `steps * agents * 4`.
+    pub logits: Vec<f32>,
+    /// Extrinsic rewards, `steps * agents`.
+    pub rewards: Vec<f32>,
+    /// The state after the last step (for bootstrapping and for the ICM's
+    /// last transition).
+    pub final_cells: Vec<u8>,
+    pub final_positions: Vec<Pos>,
+    /// The last step finished the exploration (no bootstrap).
+    pub terminated: bool,
+    /// The last step hit the step limit (bootstrap from the final state).
+    pub truncated: bool,
+    /// Set when the episode ended in this segment.
+    pub episode: Option<EpisodeMetrics>,
+}
+
+impl Segment {
+    pub fn new(
+        height: usize,
+        width: usize,
+        agents: usize,
+        map_kind: MapKind,
+        stage: u8,
+        policy_version: u64,
+    ) -> Self {
+        Self {
+            height,
+            width,
+            agents,
+            map_kind,
+            stage,
+            policy_version,
+            cells: Vec::new(),
+            positions: Vec::new(),
+            actions: Vec::new(),
+            logits: Vec::new(),
+            rewards: Vec::new(),
+            final_cells: Vec::new(),
+            final_positions: Vec::new(),
+            terminated: false,
+            truncated: false,
+            episode: None,
+        }
+    }
+
+    pub fn steps(&self) -> usize {
+        self.actions.len() / self.agents.max(1)
+    }
+
+    /// Agent-steps (training samples) in the segment.
+    pub fn samples(&self) -> usize {
+        self.actions.len()
+    }
+
+    /// Appends one step taken from `obs` (the state before the step).
+    pub fn push(&mut self, obs: &CompactObs<'_>, actions: &[u8], logits: &[f32], rewards: &[f32]) {
+        self.cells.extend_from_slice(obs.cells);
+        self.positions.extend_from_slice(obs.positions);
+        self.actions.extend_from_slice(actions);
+        self.logits.extend_from_slice(logits);
+        self.rewards.extend_from_slice(rewards);
+    }
+
+    /// The compact state before step `t`, or the final state for `t == steps()`.
+    pub fn obs(&self, t: usize) -> CompactObs<'_> {
+        let n = self.height * self.width;
+        let (cells, positions) = if t == self.steps() {
+            (&self.final_cells[..], &self.final_positions[..])
+        } else {
+            (
+                &self.cells[t * n..(t + 1) * n],
+                &self.positions[t * self.agents..(t + 1) * self.agents],
+            )
+        };
+        CompactObs {
+            height: self.height,
+            width: self.width,
+            cells,
+            positions,
+        }
+    }
+
+    /// Checks every invariant a segment from elsewhere must satisfy: sizes,
+    /// cell codes, positions, action ids, finite rewards and logits, and at
+    /// most one of terminated / truncated.
+    pub fn validate(&self, max_steps: usize) -> Result<()> {
+        let bad = |m: String| Err(CommonError::Segment(m));
+        let t = self.steps();
+        let k = self.agents;
+        if k == 0 || k > crate::env::MAX_AGENTS {
+            return bad(format!(
+                "agents = {k}, expected 1 to {}",
+                crate::env::MAX_AGENTS
+            ));
+        }
+        if t == 0 || t > max_steps {
+            return bad(format!("{t} steps, expected 1 to {max_steps}"));
+        }
+        let n = self.height * self.width;
+        let expect = |name: &str, got: usize, want: usize| -> Result<()> {
+            if got != want {
+                return Err(CommonError::Segment(format!(
+                    "{name} has {got} entries, expected {want}"
+                )));
+            }
+            Ok(())
+        };
+        expect("actions", self.actions.len(), t * k)?;
+        expect("cells", self.cells.len(), t * n)?;
+        expect("positions", self.positions.len(), t * k)?;
+        expect("logits", self.logits.len(), t * k * 4)?;
+        expect("rewards", self.rewards.len(), t * k)?;
+        if let Some(i) = self.actions.iter().position(|&a| a > 3) {
+            return bad(format!(
+                "actions[{i}] = {}, expected 0 to 3",
+                self.actions[i]
+            ));
+        }
+        if let Some(i) = self.rewards.iter().position(|r| !r.is_finite()) {
+            return bad(format!("rewards[{i}] is not finite"));
+        }
+        if let Some(i) = self
+            .logits
+            .iter()
+            .position(|r| !r.is_finite() || r.abs() > 1e4)
+        {
+            return bad(format!(
+                "logits[{i}] = {} is not a finite logit",
+                self.logits[i]
+            ));
+        }
+        if self.terminated && self.truncated {
+            return bad("terminated and truncated are both set".into());
+        }
+        if let Some(i) = self.cells.iter().position(|&c| c > CELL_WALL) {
+            return bad(format!("cells[{i}] = {}, expected 0 to 2", self.cells[i]));
+        }
+        for step in 0..=t {
+            let o = self.obs(step);
+            if step == t && (o.cells.len() != n || o.positions.len() != k) {
+                return bad(format!(
+                    "final state has {} cells and {} positions, expected {n} and {k}",
+                    o.cells.len(),
+                    o.positions.len()
+                ));
+            }
+            CompactStep {
+                height: self.height,
+                width: self.width,
+                cells: o.cells.to_vec(),
+                positions: o.positions.to_vec(),
+            }
+            .validate()
+            .map_err(|e| CommonError::Segment(format!("step {step}: {e}")))?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,418 @@
+//! Checkpoints in the run directory: `checkpoints/ckpt-<version>/` holding
+//! `model.safetensors` (policy, value and ICM networks), `optimizer.safetensors`
+//! (the three Adam states) and `state.json` (version, stage, beta, counters,
+//! preset, grid size, the run config, and the size and CRC-32C of both files).
+//!
+//! A checkpoint is written into a temporary directory, synced, and renamed
+//! into place, so a crash leaves either the old set or the new one; the last
+//! K are kept. Loading verifies sizes, checksums, preset and shapes, and
+//! refuses anything that does not match with an error naming the problem.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use candle_core::Device;
+use cmappo_common::Stage;
+use cmappo_common::nets::{ModelPreset, from_safetensors, to_safetensors};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::config::TrainConfig;
+use crate::crc32c::crc32c;
+use crate::train::learner::{Counters, Learner};
+use crate::train::teacher::Teacher;
+
+pub const FORMAT: u32 = 1;
+
+#[derive(Debug, Error)]
+pub enum CheckpointError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{0}: no checkpoint found (expected checkpoints/ckpt-*/state.json)")]
+    NotFound(PathBuf),
+    #[error("checkpoint {path}: {msg}")]
+    Invalid { path: PathBuf, msg: String },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileSum {
+    pub bytes: u64,
+    pub crc32c: u32,
+}
+
+/// `state.json` of a checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointState {
+    pub format: u32,
+    pub version: u64,
+    pub stage: u8,
+    pub beta: f32,
+    pub counters: Counters,
+    pub model: ModelPreset,
+    pub height: usize,
+    pub width: usize,
+    pub config: TrainConfig,
+    pub files: BTreeMap<String, FileSum>,
+}
+
+pub fn checkpoints_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join("checkpoints")
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let mut f = fs::File::create(path).map_err(io(path))?;
+    f.write_all(bytes).map_err(io(path))?;
+    f.sync_all().map_err(io(path))
+}
+
+/// Writes a checkpoint of `learner` and prunes all but the newest `keep`.
+pub fn save(run_dir: &Path, learner: &Learner) -> Result<PathBuf, CheckpointError> {
+    let dir = checkpoints_dir(run_dir);
+    fs::create_dir_all(&dir).map_err(io(&dir))?;
+    let name = format!("ckpt-{:010}", learner.version);
+    let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
+    let _ = fs::remove_dir_all(&tmp);
+    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let invalid = |msg: String| CheckpointError::Invalid {
+        path: tmp.clone(),
+        msg,
+    };
+    let model = to_safetensors(&learner.nets.tensors("")).map_err(|e| invalid(e.to_string()))?;
+    let mut opt = Vec::new();
+    for (prefix, o) in [
+        ("policy_opt.", &learner.policy_opt),
+        ("value_opt.", &learner.value_opt),
+        ("icm_opt.", &learner.icm_opt),
+    ] {
+        opt.extend(o.state(prefix).map_err(|e| invalid(e.to_string()))?);
+    }
+    let opt = to_safetensors(&opt).map_err(|e| invalid(e.to_string()))?;
+    let mut files = BTreeMap::new();
+    for (file, bytes) in [
+        ("model.safetensors", &model),
+        ("optimizer.safetensors", &opt),
+    ] {
+        write_synced(&tmp.join(file), bytes)?;
+        files.insert(
+            file.to_string(),
+            FileSum {
+                bytes: bytes.len() as u64,
+                crc32c: crc32c(bytes),
+            },
+        );
+    }
+    let state = CheckpointState {
+        format: FORMAT,
+        version: learner.version,
+        stage: learner.stage().get(),
+        beta: learner.beta,
+        counters: learner.counters.clone(),
+        model: learner.cfg.model,
+        height: learner.cfg.env.height,
+        width: learner.cfg.env.width,
+        config: learner.cfg.clone(),
+        files,
+    };
+    let json = serde_json::to_vec_pretty(&state).map_err(|e| invalid(e.to_string()))?;
+    write_synced(&tmp.join("state.json"), &json)?;
+    let dest = dir.join(&name);
+    if dest.exists() {
+        fs::remove_dir_all(&dest).map_err(io(&dest))?;
+    }
+    fs::rename(&tmp, &dest).map_err(io(&dest))?;
+    if let Ok(d) = fs::File::open(&dir) {
+        let _ = d.sync_all();
+    }
+    prune(&dir, learner.cfg.keep_checkpoints)?;
+    Ok(dest)
+}
+
+/// Complete checkpoints (with a state.json), oldest first.
+pub fn list(run_dir: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
+    let dir = checkpoints_dir(run_dir);
+    if !dir.exists() {
+        return Ok(Vec::new());
+    }
+    let mut v: Vec<PathBuf> = fs::read_dir(&dir)
+        .map_err(io(&dir))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("ckpt-"))
+                && p.join("state.json").is_file()
+        })
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
+fn prune(dir: &Path, keep: usize) -> Result<(), CheckpointError> {
+    let run_dir = dir.parent().unwrap_or(dir);
+    let all = list(run_dir)?;
+    for old in all.iter().take(all.len().saturating_sub(keep)) {
+        fs::remove_dir_all(old).map_err(io(old))?;
+    }
+    Ok(())
+}
+
+/// The newest complete checkpoint of a run directory.
+pub fn latest(run_dir: &Path) -> Result<PathBuf, CheckpointError> {
+    list(run_dir)?
+        .pop()
+        .ok_or_else(|| CheckpointError::NotFound(run_dir.to_path_buf()))
+}
+
+/// A checkpoint directory, or a run directory (its latest checkpoint).
+pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
+    if path.join("state.json").is_file() {
+        Ok(path.to_path_buf())
+    } else {
+        latest(path)
+    }
+}
+
+/// The verified contents of a checkpoint.
+#[derive(Debug)]
+pub struct Loaded {
+    pub path: PathBuf,
+    pub state: CheckpointState,
+    pub model: Vec<u8>,
+    pub optimizer: Vec<u8>,
+}
+
+/// Reads a checkpoint and checks its format and both files' sizes and CRCs.
+pub fn read(path: &Path) -> Result<Loaded, CheckpointError> {
+    let path = resolve(path)?;
+    let invalid = |msg: String| CheckpointError::Invalid {
+        path: path.clone(),
+        msg,
+    };
+    let sp = path.join("state.json");
+    let text = fs::read(&sp).map_err(io(&sp))?;
+    let state: CheckpointState = serde_json::from_slice(&text)
+        .map_err(|e| invalid(format!("state.json is not a valid checkpoint state: {e}")))?;
+    if state.format != FORMAT {
+        return Err(invalid(format!(
+            "format {} is not the supported {FORMAT}",
+            state.format
+        )));
+    }
+    let read_checked = |file: &str| -> Result<Vec<u8>, CheckpointError> {
+        let p = path.join(file);
+        let bytes = fs::read(&p).map_err(io(&p))?;
+        let sum = state
+            .files
+            .get(file)
+            .ok_or_else(|| invalid(format!("state.json lists no {file}")))?;
+        if bytes.len() as u64 != sum.bytes {
+            return Err(invalid(format!(
+                "{file} has {} bytes, state.json says {} (truncated?)",
+                bytes.len(),
+                sum.bytes
+            )));
+        }
+        if crc32c(&bytes) != sum.crc32c {
+            return Err(invalid(format!("{file} fails its CRC-32C check (corrupt)")));
+        }
+        Ok(bytes)
+    };
+    let model = read_checked("model.safetensors")?;
+    let optimizer = read_checked("optimizer.safetensors")?;
+    Ok(Loaded {
+        path,
+        state,
+        model,
+        optimizer,
+    })
+}
+
+/// A learner restored from a checkpoint, for a run whose config is `cfg`.
+/// The checkpoint must have the same preset and grid size.
+pub fn restore(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointError> {
+    let loaded = read(path)?;
+    let invalid = |msg: String| CheckpointError::Invalid {
+        path: loaded.path.clone(),
+        msg,
+    };
+    let s = &loaded.state;
+    if s.model != cfg.model || s.height != cfg.env.height || s.width != cfg.env.width {
+        return Err(invalid(format!(
+            "trained with the {} preset on {}x{}, this run uses {} on {}x{}",
+            s.model, s.height, s.width, cfg.model, cfg.env.height, cfg.env.width
+        )));
+    }
+    let mut learner = Learner::new(cfg).map_err(|e| invalid(e.to_string()))?;
+    let dev = Device::Cpu;
+    let model = from_safetensors(&loaded.model, &dev)
+        .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
+    learner
+        .nets
+        .load(&model, &["policy.", "value.", "icm."])
+        .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
+    let opt = from_safetensors(&loaded.optimizer, &dev)
+        .map_err(|e| invalid(format!("optimizer.safetensors: {e}")))?;
+    for (prefix, o) in [
+        ("policy_opt.", &mut learner.policy_opt),
+        ("value_opt.", &mut learner.value_opt),
+        ("icm_opt.", &mut learner.icm_opt),
+    ] {
+        o.load_state(prefix, &opt)
+            .map_err(|e| invalid(format!("optimizer.safetensors: {e}")))?;
+    }
+    let stage = Stage::new(s.stage).map_err(|e| invalid(e.to_string()))?;
+    learner.version = s.version;
+    learner.beta = s.beta;
+    learner.counters = s.counters.clone();
+    learner.teacher = Teacher::new(learner.cfg.curriculum.clone(), stage);
+    Ok(learner)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cmappo_actor::rollout::{RolloutConfig, RolloutWorker};
+
+    /// A smoke-config learner after one real update.
+    pub(crate) fn trained_learner(cfg: &TrainConfig) -> Learner {
+        let mut l = Learner::new(cfg.clone()).unwrap();
+        let rc = RolloutConfig {
+            preset: cfg.model,
+            env: cfg.env.clone(),
+            agents_min: cfg.agents_min,
+            agents_max: cfg.agents_max,
+            maps: cfg.maps.clone(),
+            envs: 4,
+            segment_steps: cfg.segment_steps,
+            seed: 1,
+        };
+        let mut w = RolloutWorker::new(rc, &l.nets.policy_bytes().unwrap(), 0, l.stage()).unwrap();
+        let (mut segs, mut ended) = (Vec::new(), Vec::new());
+        while !l.ready() {
+            w.step(&mut segs, &mut ended).unwrap();
+            for s in segs.drain(..) {
+                assert!(matches!(
+                    l.ingest(s),
+                    crate::train::learner::Ingest::Accepted
+                ));
+            }
+        }
+        l.update().unwrap().unwrap();
+        l
+    }
+
+    fn small() -> TrainConfig {
+        let mut c = TrainConfig::smoke();
+        c.ppo.batch = 256;
+        c.ppo.minibatch = 128;
+        c.keep_checkpoints = 2;
+        c
+    }
+
+    fn scratch(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("cmappo-ckpt-{name}-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn save_restore_is_identical_and_old_ones_are_pruned() {
+        let cfg = small();
+        let mut l = trained_learner(&cfg);
+        l.beta = 0.125;
+        l.counters.episodes = 42;
+        let dir = scratch("identical");
+        for _ in 0..3 {
+            save(&dir, &l).unwrap();
+            l.version += 1;
+        }
+        l.version -= 1;
+        let kept = list(&dir).unwrap();
+        assert_eq!(kept.len(), 2, "{kept:?}");
+        assert!(
+            kept.last()
+                .unwrap()
+                .ends_with(format!("ckpt-{:010}", l.version))
+        );
+        let r = restore(&dir.join(kept.last().unwrap()), cfg.clone()).unwrap();
+        assert_eq!(
+            (r.version, r.beta, r.stage()),
+            (l.version, l.beta, l.stage())
+        );
+        assert_eq!(r.counters, l.counters);
+        for ((na, a), (nb, b)) in l.nets.tensors("").iter().zip(r.nets.tensors("")) {
+            assert_eq!(na, &nb);
+            assert_eq!(
+                a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                "{na}"
+            );
+        }
+        let (sa, sb) = (
+            l.policy_opt.state("p.").unwrap(),
+            r.policy_opt.state("p.").unwrap(),
+        );
+        for ((na, a), (_, b)) in sa.iter().zip(&sb) {
+            assert_eq!(
+                a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                "{na}"
+            );
+        }
+        assert_eq!(r.policy_opt.steps(), l.policy_opt.steps());
+        // A run directory resolves to its newest checkpoint.
+        assert_eq!(resolve(&dir).unwrap(), *kept.last().unwrap());
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn corrupt_truncated_and_mismatched_checkpoints_are_refused() {
+        let cfg = small();
+        let l = trained_learner(&cfg);
+        let dir = scratch("corrupt");
+        let ck = save(&dir, &l).unwrap();
+        let model = ck.join("model.safetensors");
+        let good = fs::read(&model).unwrap();
+        // Truncated.
+        fs::write(&model, &good[..good.len() / 2]).unwrap();
+        let e = read(&ck).unwrap_err().to_string();
+        assert!(e.contains("truncated"), "{e}");
+        // One flipped byte.
+        let mut bad = good.clone();
+        let i = bad.len() - 10;
+        bad[i] ^= 0xff;
+        fs::write(&model, &bad).unwrap();
+        let e = read(&ck).unwrap_err().to_string();
+        assert!(e.contains("CRC-32C"), "{e}");
+        fs::write(&model, &good).unwrap();
+        // Another preset or grid size.
+        let mut other = cfg.clone();
+        other.model = ModelPreset::Paper;
+        let e = restore(&ck, other).unwrap_err().to_string();
+        assert!(e.contains("paper") && e.contains("grid"), "{e}");
+        let mut other = cfg.clone();
+        other.env.height = 12;
+        assert!(restore(&ck, other).unwrap_err().to_string().contains("8x8"));
+        // A garbage state.json.
+        fs::write(ck.join("state.json"), b"{not json").unwrap();
+        assert!(read(&ck).unwrap_err().to_string().contains("state.json"));
+        // Nothing there at all.
+        let e = latest(&scratch("empty")).unwrap_err().to_string();
+        assert!(e.contains("no checkpoint"), "{e}");
+        let _ = fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,369 @@
+//! Training configuration: every hyperparameter, with documented defaults,
+//! as serde (JSON) so a run directory records exactly what it ran.
+
+use cmappo_common::nets::ModelPreset;
+use cmappo_common::{EnvConfig, MapKind, Stage};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("config: {0}")]
+    Invalid(String),
+    #[error("config file {path}: {source}")]
+    Parse {
+        path: String,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("unknown preset {0:?} (expected default, paper or smoke)")]
+    Preset(String),
+}
+
+/// PPO-KL hyperparameters (paper Algorithm 1, DESIGN.md section 5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Discount gamma.
+    pub gamma: f32,
+    /// GAE lambda.
+    pub lambda: f32,
+    /// Policy Adam learning rate.
+    pub policy_lr: f64,
+    /// Value Adam learning rate.
+    pub value_lr: f64,
+    /// Adam epsilon (both optimizers).
+    pub adam_eps: f64,
+    /// E_pi: policy epochs per update.
+    pub policy_epochs: usize,
+    /// E_V: value epochs per update.
+    pub value_epochs: usize,
+    /// Minibatch size in agent-steps.
+    pub minibatch: usize,
+    /// Agent-steps per update.
+    pub batch: usize,
+    /// Entropy bonus coefficient.
+    pub entropy: f32,
+    /// Target KL(pi_old || pi).
+    pub kl_target: f32,
+    /// Stop the policy epochs when the mean KL exceeds kl_stop * kl_target.
+    pub kl_stop: f32,
+    /// Initial KL penalty beta.
+    pub beta: f32,
+    /// Beta multiplier alpha.
+    pub beta_alpha: f32,
+    /// Beta is kept within these bounds.
+    pub beta_min: f32,
+    pub beta_max: f32,
+    /// Use the clipped surrogate (epsilon) in addition to the KL penalty.
+    pub clip: Option<f32>,
+    /// Global gradient-norm clipping of each optimizer step.
+    pub max_grad_norm: f32,
+    /// Normalize advantages per batch.
+    pub normalize_advantages: bool,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            gamma: 0.95,
+            lambda: 0.95,
+            policy_lr: 1e-3,
+            value_lr: 2e-3,
+            adam_eps: 1e-5,
+            policy_epochs: 4,
+            value_epochs: 2,
+            minibatch: 128,
+            batch: 1024,
+            entropy: 0.003,
+            kl_target: 0.05,
+            kl_stop: 4.0,
+            beta: 1.0,
+            beta_alpha: 2.0,
+            beta_min: 1e-4,
+            beta_max: 1e3,
+            clip: None,
+            max_grad_norm: 0.5,
+            normalize_advantages: true,
+        }
+    }
+}
+
+/// Intrinsic Curiosity Module settings (paper IV.B).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IcmConfig {
+    pub enabled: bool,
+    /// Intrinsic reward = eta * L_F per sample.
+    pub eta: f32,
+    /// Weight of the intrinsic reward in the total reward.
+    pub zeta: f32,
+    /// ICM loss = (1 - beta_icm) L_I + beta_icm L_F.
+    pub beta_icm: f32,
+    pub lr: f64,
+    pub epochs: usize,
+}
+
+impl Default for IcmConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            eta: 1.0 / 128.0,
+            zeta: 0.01,
+            beta_icm: 0.2,
+            lr: 1e-3,
+            epochs: 1,
+        }
+    }
+}
+
+/// The curriculum teacher (paper IV.A, DESIGN.md section 3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CurriculumConfig {
+    pub enabled: bool,
+    /// Stage of a fresh run (4 when disabled).
+    pub start_stage: u8,
+    /// Finished episodes in the rolling window.
+    pub window: usize,
+    /// Promote when the window's success rate is at least this...
+    pub promote_success: f64,
+    /// ...and its mean AMD at most `promote_amd[stage - 1]`.
+    pub promote_amd: [f64; 3],
+}
+
+impl Default for CurriculumConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            start_stage: 1,
+            window: 200,
+            promote_success: 0.9,
+            promote_amd: [120.0, 220.0, 320.0],
+        }
+    }
+}
+
+/// Everything a training run needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub model: ModelPreset,
+    /// Size, scan range, step limit and rewards (team size, map kind and
+    /// stage are set per episode).
+    pub env: EnvConfig,
+    /// Team sizes drawn uniformly per episode, inclusive.
+    pub agents_min: usize,
+    pub agents_max: usize,
+    /// Map kinds drawn uniformly per episode.
+    pub maps: Vec<MapKind>,
+    /// Environments per actor.
+    pub envs_per_actor: usize,
+    /// Team steps per segment at most (T).
+    pub segment_steps: usize,
+    /// Segments whose policy version is older than this many versions are dropped.
+    pub max_policy_lag: u64,
+    pub ppo: PpoConfig,
+    pub icm: IcmConfig,
+    pub curriculum: CurriculumConfig,
+    /// Stop after this many trained agent-steps (0: no limit).
+    pub max_samples: u64,
+    /// Checkpoint every N updates (and at the end).
+    pub checkpoint_every: u64,
+    /// Checkpoints kept in the run directory.
+    pub keep_checkpoints: usize,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            model: ModelPreset::Grid,
+            env: EnvConfig::default(),
+            agents_min: 1,
+            agents_max: 4,
+            maps: vec![MapKind::Maze, MapKind::Office],
+            envs_per_actor: 16,
+            segment_steps: 64,
+            max_policy_lag: 4,
+            ppo: PpoConfig::default(),
+            icm: IcmConfig::default(),
+            curriculum: CurriculumConfig::default(),
+            max_samples: 3_000_000,
+            checkpoint_every: 20,
+            keep_checkpoints: 3,
+            seed: 0,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// A named preset: `default`, `paper` (the paper's network and
+    /// hyperparameters), `smoke` (tiny, for tests).
+    pub fn preset(name: &str) -> Result<Self, ConfigError> {
+        match name {
+            "default" => Ok(Self::default()),
+            "paper" => Ok(Self::paper()),
+            "smoke" => Ok(Self::smoke()),
+            other => Err(ConfigError::Preset(other.to_string())),
+        }
+    }
+
+    /// The paper's values: the 84 x 84 network, gamma 0.7, lambda 0.95,
+    /// entropy 0.001, rewards 0.2 / -0.001 / 1.0, eta 1/128, zeta 0.01,
+    /// 1000 steps, clipping epsilon 0.2 available as `ppo.clip`.
+    pub fn paper() -> Self {
+        let mut c = Self {
+            model: ModelPreset::Paper,
+            ..Self::default()
+        };
+        c.ppo.gamma = 0.7;
+        c.ppo.lambda = 0.95;
+        c.ppo.entropy = 0.001;
+        c.env.max_steps = 1000;
+        c
+    }
+
+    /// A tiny run for tests and smoke checks (about half a minute): 8 x 8
+    /// offices at stage 1, one or two agents, 100-step episodes, gamma 0.9,
+    /// updates of 512 samples.
+    pub fn smoke() -> Self {
+        let mut c = Self::default();
+        c.env.height = 8;
+        c.env.width = 8;
+        c.env.max_steps = 100;
+        c.env.stage = Stage::FIRST;
+        c.agents_min = 1;
+        c.agents_max = 2;
+        c.maps = vec![MapKind::Office];
+        c.envs_per_actor = 8;
+        c.segment_steps = 32;
+        c.ppo.batch = 512;
+        c.ppo.gamma = 0.9;
+        c.ppo.policy_lr = 2e-3;
+        c.ppo.entropy = 0.001;
+        c.curriculum.enabled = false;
+        c.max_samples = 40_000;
+        c.checkpoint_every = 20;
+        c
+    }
+
+    pub fn from_json(path: &str, text: &str) -> Result<Self, ConfigError> {
+        let c: Self = serde_json::from_str(text).map_err(|source| ConfigError::Parse {
+            path: path.to_string(),
+            source,
+        })?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The stage a fresh run starts at.
+    pub fn start_stage(&self) -> Result<Stage, ConfigError> {
+        if self.curriculum.enabled {
+            Stage::new(self.curriculum.start_stage).map_err(|e| ConfigError::Invalid(e.to_string()))
+        } else {
+            Ok(self.env.stage)
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |m: &str| Err(ConfigError::Invalid(m.to_string()));
+        let env = EnvConfig {
+            agents: self.agents_max,
+            ..self.env.clone()
+        };
+        env.validate()
+            .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        if self.agents_min == 0 || self.agents_min > self.agents_max {
+            return bad("agents_min must be at least 1 and at most agents_max");
+        }
+        if self.maps.is_empty() {
+            return bad("maps must list at least one map kind");
+        }
+        if self.envs_per_actor == 0 || self.segment_steps == 0 {
+            return bad("envs_per_actor and segment_steps must be at least 1");
+        }
+        let p = &self.ppo;
+        if !(0.0..=1.0).contains(&p.gamma) || !(0.0..=1.0).contains(&p.lambda) {
+            return bad("ppo.gamma and ppo.lambda must lie in [0, 1]");
+        }
+        if p.minibatch == 0 || p.batch < p.minibatch {
+            return bad("ppo.minibatch must be at least 1 and at most ppo.batch");
+        }
+        if !(p.kl_target > 0.0
+            && p.beta > 0.0
+            && p.beta_alpha > 1.0
+            && p.beta_min > 0.0
+            && p.beta_max >= p.beta_min)
+        {
+            return bad(
+                "ppo.kl_target and ppo.beta must be positive, ppo.beta_alpha above 1, 0 < beta_min <= beta_max",
+            );
+        }
+        if !(p.policy_lr > 0.0 && p.value_lr > 0.0 && self.icm.lr > 0.0 && p.max_grad_norm > 0.0) {
+            return bad("learning rates and ppo.max_grad_norm must be positive");
+        }
+        if !(0.0..=1.0).contains(&self.icm.beta_icm) {
+            return bad("icm.beta_icm must lie in [0, 1]");
+        }
+        let c = &self.curriculum;
+        if c.enabled && (c.window == 0 || !(1..=4).contains(&c.start_stage)) {
+            return bad("curriculum.window must be at least 1 and curriculum.start_stage 1 to 4");
+        }
+        if self.keep_checkpoints == 0 || self.checkpoint_every == 0 {
+            return bad("keep_checkpoints and checkpoint_every must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_paper_carries_the_paper_values() {
+        for name in ["default", "paper", "smoke"] {
+            TrainConfig::preset(name).unwrap().validate().unwrap();
+        }
+        let p = TrainConfig::paper();
+        assert_eq!(p.model, ModelPreset::Paper);
+        assert_eq!(
+            (p.ppo.gamma, p.ppo.lambda, p.ppo.entropy),
+            (0.7, 0.95, 0.001)
+        );
+        assert_eq!(
+            (
+                p.env.rewards.explore,
+                p.env.rewards.step,
+                p.env.rewards.finish
+            ),
+            (0.2, -0.001, 1.0)
+        );
+        assert_eq!(
+            (p.icm.eta, p.icm.zeta, p.icm.beta_icm),
+            (1.0 / 128.0, 0.01, 0.2)
+        );
+        assert_eq!(p.env.max_steps, 1000);
+        assert!(TrainConfig::preset("huge").is_err());
+    }
+
+    #[test]
+    fn json_round_trip_and_errors_name_the_field() {
+        let c = TrainConfig::smoke();
+        let text = serde_json::to_string(&c).unwrap();
+        assert_eq!(TrainConfig::from_json("x.json", &text).unwrap(), c);
+        let e = TrainConfig::from_json("x.json", r#"{"ppo": {"gama": 0.9}}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("gama") && e.contains("x.json"), "{e}");
+        let e = TrainConfig::from_json("x.json", r#"{"ppo": {"minibatch": 0}}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("minibatch"), "{e}");
+        let e = TrainConfig::from_json("x.json", r#"{"agents_max": 20}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("20 agents"), "{e}");
+    }
+}

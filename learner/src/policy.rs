@@ -1,0 +1,130 @@
+//! Policies by name for `learner eval` and `render`: a built-in baseline, or
+//! a trained checkpoint (a checkpoint directory, or a run directory for its
+//! latest checkpoint).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use candle_core::Device;
+use cmappo_common::frontier::{Baseline, TeamPolicy};
+use cmappo_common::nets::{NetPolicy, PolicyModel};
+use thiserror::Error;
+
+use crate::checkpoint::{self, CheckpointError};
+
+#[derive(Debug, Error)]
+pub enum PolicyError {
+    #[error(
+        "--policy {0}: neither a built-in policy (coordinated, nearest, random) nor a checkpoint or run directory"
+    )]
+    Unknown(String),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("checkpoint {path}: {msg}")]
+    Load { path: PathBuf, msg: String },
+}
+
+/// How a learned policy picks actions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ActionMode {
+    /// Sample from the policy's distribution.
+    Sample,
+    /// Take the most likely action.
+    Greedy,
+}
+
+/// A ready-to-use policy source.
+pub enum PolicySource {
+    Baseline(Baseline),
+    Learned {
+        model: Arc<PolicyModel>,
+        path: PathBuf,
+        mode: ActionMode,
+        version: u64,
+    },
+}
+
+impl std::fmt::Debug for PolicySource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.name())
+    }
+}
+
+impl PolicySource {
+    /// `name` is a baseline or a path; a learned policy is loaded for a
+    /// `height` x `width` grid (the `grid` preset needs the size it was
+    /// trained on; the `paper` preset takes any size).
+    pub fn open(
+        name: &str,
+        mode: ActionMode,
+        height: usize,
+        width: usize,
+    ) -> Result<Self, PolicyError> {
+        if let Ok(b) = name.parse::<Baseline>() {
+            return Ok(Self::Baseline(b));
+        }
+        let p = Path::new(name);
+        if !p.exists() {
+            return Err(PolicyError::Unknown(name.to_string()));
+        }
+        let loaded = checkpoint::read(p)?;
+        let s = &loaded.state;
+        let load = |msg: String| PolicyError::Load {
+            path: loaded.path.clone(),
+            msg,
+        };
+        if s.model == cmappo_common::nets::ModelPreset::Grid
+            && (s.height, s.width) != (height, width)
+        {
+            return Err(load(format!(
+                "the grid preset was trained on {}x{} maps; evaluate with --height {} --width {} (or train the paper preset for any size)",
+                s.height, s.width, s.height, s.width
+            )));
+        }
+        let model = PolicyModel::new(s.model, height, width, &Device::Cpu)
+            .map_err(|e| load(e.to_string()))?;
+        model
+            .load_bytes(&loaded.model)
+            .map_err(|e| load(e.to_string()))?;
+        Ok(Self::Learned {
+            model: Arc::new(model),
+            path: loaded.path.clone(),
+            mode,
+            version: s.version,
+        })
+    }
+
+    pub fn name(&self) -> String {
+        match self {
+            Self::Baseline(b) => b.name().to_string(),
+            Self::Learned {
+                path,
+                version,
+                mode,
+                ..
+            } => {
+                format!(
+                    "{} (v{version}, {})",
+                    path.display(),
+                    if *mode == ActionMode::Greedy {
+                        "greedy"
+                    } else {
+                        "sampled"
+                    }
+                )
+            }
+        }
+    }
+
+    /// A fresh team policy for one episode.
+    pub fn build(&self, seed: u64) -> Box<dyn TeamPolicy> {
+        match self {
+            Self::Baseline(b) => b.build(seed),
+            Self::Learned { model, mode, .. } => Box::new(NetPolicy::new(
+                model.clone(),
+                *mode == ActionMode::Greedy,
+                seed,
+            )),
+        }
+    }
+}

@@ -1,0 +1,140 @@
+//! A TensorBoard event-file writer for scalars: TFRecord framing (length,
+//! masked CRC-32C of the length, the serialized `Event` protobuf, masked
+//! CRC-32C of the data) with `Event { wall_time, step, summary { value {
+//! tag, simple_value } } }` encoded by hand. TensorBoard's own reader
+//! accepts these files (scripts/check_tensorboard.py, run by .ci/run).
+
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use crate::crc32c::masked;
+
+#[derive(Debug)]
+pub struct EventWriter {
+    path: PathBuf,
+    out: BufWriter<fs::File>,
+}
+
+fn now() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+fn varint(mut v: u64, out: &mut Vec<u8>) {
+    while v >= 0x80 {
+        out.push((v as u8) | 0x80);
+        v >>= 7;
+    }
+    out.push(v as u8);
+}
+
+fn bytes_field(tag: u8, data: &[u8], out: &mut Vec<u8>) {
+    out.push(tag);
+    varint(data.len() as u64, out);
+    out.extend_from_slice(data);
+}
+
+/// The protobuf of an `Event` carrying `scalars` at `step`.
+pub fn scalar_event(wall_time: f64, step: i64, scalars: &[(&str, f32)]) -> Vec<u8> {
+    let mut summary = Vec::new();
+    for (tag, value) in scalars {
+        let mut v = Vec::new();
+        bytes_field(0x0a, tag.as_bytes(), &mut v); // Value.tag = 1
+        v.push(0x15); // Value.simple_value = 2 (fixed32)
+        v.extend_from_slice(&value.to_le_bytes());
+        bytes_field(0x0a, &v, &mut summary); // Summary.value = 1
+    }
+    let mut e = Vec::new();
+    e.push(0x09); // Event.wall_time = 1 (double)
+    e.extend_from_slice(&wall_time.to_le_bytes());
+    e.push(0x10); // Event.step = 2 (varint)
+    varint(step as u64, &mut e);
+    bytes_field(0x2a, &summary, &mut e); // Event.summary = 5
+    e
+}
+
+/// The first event of every file: `file_version = "brain.Event:2"`.
+fn version_event(wall_time: f64) -> Vec<u8> {
+    let mut e = Vec::new();
+    e.push(0x09);
+    e.extend_from_slice(&wall_time.to_le_bytes());
+    bytes_field(0x1a, b"brain.Event:2", &mut e); // Event.file_version = 3
+    e
+}
+
+/// One TFRecord.
+pub fn record(data: &[u8]) -> Vec<u8> {
+    let len = (data.len() as u64).to_le_bytes();
+    let mut r = Vec::with_capacity(data.len() + 16);
+    r.extend_from_slice(&len);
+    r.extend_from_slice(&masked(&len).to_le_bytes());
+    r.extend_from_slice(data);
+    r.extend_from_slice(&masked(data).to_le_bytes());
+    r
+}
+
+impl EventWriter {
+    /// A new `events.out.tfevents.<time>.<host>` file in `dir`.
+    pub fn create(dir: &Path) -> std::io::Result<Self> {
+        fs::create_dir_all(dir)?;
+        let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "cmappo".into());
+        let t = now();
+        let path = dir.join(format!("events.out.tfevents.{}.{}", t as u64, host));
+        let mut out = BufWriter::new(
+            fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)?,
+        );
+        out.write_all(&record(&version_event(t)))?;
+        out.flush()?;
+        Ok(Self { path, out })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Appends scalars at `step` (non-finite values are skipped).
+    pub fn scalars(&mut self, step: i64, scalars: &[(&str, f32)]) -> std::io::Result<()> {
+        let finite: Vec<(&str, f32)> = scalars
+            .iter()
+            .copied()
+            .filter(|(_, v)| v.is_finite())
+            .collect();
+        self.out
+            .write_all(&record(&scalar_event(now(), step, &finite)))?;
+        self.out.flush()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The protobuf bytes of one scalar, checked by hand against the proto
+    /// definitions (tensorflow/core/util/event.proto, summary.proto).
+    #[test]
+    fn event_encoding() {
+        let e = scalar_event(1.5, 3, &[("kl", 0.25)]);
+        let mut want = vec![0x09];
+        want.extend_from_slice(&1.5f64.to_le_bytes());
+        want.extend_from_slice(&[0x10, 3, 0x2a, 11, 0x0a, 9, 0x0a, 2, b'k', b'l', 0x15]);
+        want.extend_from_slice(&0.25f32.to_le_bytes());
+        assert_eq!(e, want);
+        let mut v = Vec::new();
+        varint(300, &mut v);
+        assert_eq!(v, [0xac, 0x02]);
+    }
+
+    #[test]
+    fn records_frame_the_data() {
+        let r = record(b"abc");
+        assert_eq!(&r[..8], &3u64.to_le_bytes());
+        assert_eq!(&r[12..15], b"abc");
+        assert_eq!(r.len(), 8 + 4 + 3 + 4);
+    }
+}

@@ -1,0 +1,230 @@
+//! Adam (Kingma and Ba 2015, with PyTorch's bias correction) whose moments
+//! are plain tensors, so they can be checkpointed, plus global gradient-norm
+//! clipping and the non-finite guard.
+
+use candle_core::backprop::GradStore;
+use candle_core::{Result, Tensor, Var};
+
+/// What one optimizer step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutcome {
+    /// Global L2 norm of the gradients before clipping.
+    pub grad_norm: f32,
+    /// The gradients were not finite: nothing was changed.
+    pub skipped: bool,
+}
+
+#[derive(Debug)]
+pub struct Adam {
+    names: Vec<String>,
+    vars: Vec<Var>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    step: u64,
+    pub lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+}
+
+impl Adam {
+    pub fn new(vars: Vec<(String, Var)>, lr: f64, eps: f64) -> Result<Self> {
+        let mut names = Vec::new();
+        let mut vs = Vec::new();
+        let mut m = Vec::new();
+        let mut v = Vec::new();
+        for (n, var) in vars {
+            m.push(var.as_tensor().zeros_like()?);
+            v.push(var.as_tensor().zeros_like()?);
+            names.push(n);
+            vs.push(var);
+        }
+        Ok(Self {
+            names,
+            vars: vs,
+            m,
+            v,
+            step: 0,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps,
+        })
+    }
+
+    pub fn steps(&self) -> u64 {
+        self.step
+    }
+
+    /// One step on `grads`, clipping the global gradient norm to `max_norm`.
+    pub fn step(&mut self, grads: &GradStore, max_norm: f32) -> Result<StepOutcome> {
+        let mut gs = Vec::with_capacity(self.vars.len());
+        let mut sq = 0f64;
+        for var in &self.vars {
+            let g = match grads.get(var.as_tensor()) {
+                Some(g) => g.clone(),
+                None => var.as_tensor().zeros_like()?,
+            };
+            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            gs.push(g);
+        }
+        let norm = sq.sqrt() as f32;
+        if !norm.is_finite() {
+            return Ok(StepOutcome {
+                grad_norm: norm,
+                skipped: true,
+            });
+        }
+        let scale = if norm > max_norm {
+            (max_norm / (norm + 1e-6)) as f64
+        } else {
+            1.0
+        };
+        self.step += 1;
+        let t = self.step as i32;
+        let bc1 = 1.0 - self.beta1.powi(t);
+        let bc2 = 1.0 - self.beta2.powi(t);
+        let step_size = self.lr / bc1;
+        for (i, var) in self.vars.iter().enumerate() {
+            let g = if scale != 1.0 {
+                gs[i].affine(scale, 0.0)?
+            } else {
+                gs[i].clone()
+            };
+            let m = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
+            let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
+            let denom = v.sqrt()?.affine(1.0 / bc2.sqrt(), self.eps)?;
+            let update = (m.div(&denom)? * step_size)?;
+            var.set(&(var.as_tensor() - update)?)?;
+            self.m[i] = m;
+            self.v[i] = v;
+        }
+        Ok(StepOutcome {
+            grad_norm: norm,
+            skipped: false,
+        })
+    }
+
+    /// The moments as named tensors (`<prefix>m.<var>`, `<prefix>v.<var>`)
+    /// plus the step count.
+    pub fn state(&self, prefix: &str) -> Result<Vec<(String, Tensor)>> {
+        let mut out = Vec::new();
+        for (i, n) in self.names.iter().enumerate() {
+            out.push((format!("{prefix}m.{n}"), self.m[i].clone()));
+            out.push((format!("{prefix}v.{n}"), self.v[i].clone()));
+        }
+        out.push((
+            format!("{prefix}step"),
+            Tensor::new(
+                &[self.step as f32],
+                self.m
+                    .first()
+                    .map_or(&candle_core::Device::Cpu, |t| t.device()),
+            )?,
+        ));
+        Ok(out)
+    }
+
+    /// Restores moments and step count saved by [`Adam::state`].
+    pub fn load_state(
+        &mut self,
+        prefix: &str,
+        tensors: &std::collections::HashMap<String, Tensor>,
+    ) -> std::result::Result<(), String> {
+        for (i, n) in self.names.iter().enumerate() {
+            for (slot, kind) in [(&mut self.m[i], "m"), (&mut self.v[i], "v")] {
+                let key = format!("{prefix}{kind}.{n}");
+                let t = tensors
+                    .get(&key)
+                    .ok_or_else(|| format!("optimizer state {key:?} is missing"))?;
+                if t.dims() != slot.dims() {
+                    return Err(format!(
+                        "optimizer state {key:?} has shape {:?}, expected {:?}",
+                        t.dims(),
+                        slot.dims()
+                    ));
+                }
+                *slot = t.clone();
+            }
+        }
+        let key = format!("{prefix}step");
+        let step = tensors
+            .get(&key)
+            .and_then(|t| t.flatten_all().ok())
+            .and_then(|t| t.to_vec1::<f32>().ok())
+            .and_then(|v| v.first().copied())
+            .ok_or_else(|| format!("optimizer state {key:?} is missing"))?;
+        self.step = step as u64;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    /// Two Adam steps on f(x) = sum(x^2) from x = [1, -2], lr 0.1, eps 1e-8.
+    /// Golden values from a plain-Python loop of torch.optim.Adam's update
+    /// (m, v, bias corrections 1 - b^t, denom sqrt(v)/sqrt(bc2) + eps):
+    /// step 1 x = [0.9, -1.9], step 2 x = [0.800412, -1.800166].
+    #[test]
+    fn two_steps_match_torch() {
+        let x = Var::from_tensor(&Tensor::new(&[1.0f32, -2.0], &Device::Cpu).unwrap()).unwrap();
+        let mut opt = Adam::new(vec![("x".into(), x.clone())], 0.1, 1e-8).unwrap();
+        for expected in [[0.9f32, -1.9], [0.800412, -1.800166]] {
+            let loss = x.as_tensor().sqr().unwrap().sum_all().unwrap();
+            let grads = loss.backward().unwrap();
+            let out = opt.step(&grads, 1e9).unwrap();
+            assert!(!out.skipped);
+            let got = x.as_tensor().to_vec1::<f32>().unwrap();
+            for (g, e) in got.iter().zip(expected) {
+                assert!((g - e).abs() < 2e-6, "{got:?} vs {expected:?}");
+            }
+        }
+        assert_eq!(opt.steps(), 2);
+    }
+
+    #[test]
+    fn clipping_and_non_finite_gradients() {
+        let x = Var::from_tensor(&Tensor::new(&[3.0f32, 4.0], &Device::Cpu).unwrap()).unwrap();
+        let mut opt = Adam::new(vec![("x".into(), x.clone())], 0.1, 1e-8).unwrap();
+        // Gradient of sum(x^2) is 2x = [6, 8], norm 10.
+        let grads = x
+            .as_tensor()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let out = opt.step(&grads, 1.0).unwrap();
+        assert!((out.grad_norm - 10.0).abs() < 1e-4);
+        // A NaN loss: the step is skipped and x is untouched.
+        let before = x.as_tensor().to_vec1::<f32>().unwrap();
+        let nan = Tensor::new(&[f32::NAN, 1.0], &Device::Cpu).unwrap();
+        let grads = (x.as_tensor() * nan)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let out = opt.step(&grads, 1.0).unwrap();
+        assert!(out.skipped);
+        assert_eq!(x.as_tensor().to_vec1::<f32>().unwrap(), before);
+        assert_eq!(opt.steps(), 1);
+        // State round trip.
+        let state: std::collections::HashMap<String, Tensor> =
+            opt.state("p.").unwrap().into_iter().collect();
+        let y = Var::zeros(2, DType::F32, &Device::Cpu).unwrap();
+        let mut other = Adam::new(vec![("x".into(), y)], 0.1, 1e-8).unwrap();
+        other.load_state("p.", &state).unwrap();
+        assert_eq!(other.steps(), 1);
+        assert!(
+            other
+                .load_state("q.", &state)
+                .unwrap_err()
+                .contains("missing")
+        );
+    }
+}

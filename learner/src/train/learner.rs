@@ -1,0 +1,842 @@
+//! The learner core: consumes segments, rebuilds observations from the
+//! compact form, computes values, ICM intrinsic rewards and truncated GAE,
+//! then runs one CMAPPO update (paper Algorithm 1): E_pi policy epochs on the
+//! KL-penalty objective with early stop on KL, E_V value epochs, the ICM
+//! update, and the adaptive beta rule.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Module, Tensor};
+use cmappo_common::metrics::EpisodeMetrics;
+use cmappo_common::nets::{ModelPreset, Networks};
+use cmappo_common::obs::{CHANNELS, PAPER_SIDE};
+use cmappo_common::trajectory::Segment;
+use cmappo_common::{CommonError, MapKind, Stage};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use super::adam::Adam;
+use super::gae::gae;
+use super::losses::{adapt_beta, forward_error, inverse_loss, policy_terms, value_loss};
+use super::teacher::{Promotion, Teacher};
+use crate::config::TrainConfig;
+
+#[derive(Debug, Error)]
+pub enum LearnerError {
+    #[error("tensor operation: {0}")]
+    Tensor(#[from] candle_core::Error),
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    #[error(transparent)]
+    Common(#[from] CommonError),
+}
+
+/// Running totals, saved in checkpoints.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Agent-steps accepted for training.
+    pub samples_received: u64,
+    /// Agent-steps that went through an update.
+    pub samples_trained: u64,
+    pub segments: u64,
+    /// Segments dropped for being older than max_policy_lag versions.
+    pub dropped_stale: u64,
+    /// Segments refused by validation.
+    pub rejected: u64,
+    pub updates: u64,
+    /// Optimizer steps skipped for a non-finite loss or gradient.
+    pub skipped_steps: u64,
+    pub episodes: u64,
+}
+
+/// What happened to an incoming segment.
+#[derive(Debug)]
+pub enum Ingest {
+    Accepted,
+    DroppedStale { lag: u64 },
+    Rejected(CommonError),
+}
+
+/// A finished episode the learner heard about.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeNote {
+    pub map_kind: MapKind,
+    pub agents: usize,
+    pub stage: u8,
+    pub metrics: EpisodeMetrics,
+}
+
+/// The numbers of one update (logged as `losses/*`, `charts/*`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct UpdateStats {
+    pub samples: usize,
+    pub policy_loss: f32,
+    pub value_loss: f32,
+    /// Mean KL(pi_behaviour || pi_new) over the batch after the policy epochs.
+    pub kl: f32,
+    /// Beta after the adaptive rule.
+    pub beta: f32,
+    pub entropy: f32,
+    pub explained_variance: f32,
+    pub icm_inverse_loss: f32,
+    pub icm_forward_loss: f32,
+    pub intrinsic_reward: f32,
+    pub extrinsic_reward: f32,
+    pub policy_steps: usize,
+    pub early_stopped: bool,
+    pub skipped_steps: u64,
+    pub lag_min: u64,
+    pub lag_mean: f32,
+    pub lag_max: u64,
+    pub seconds: f32,
+}
+
+/// One observation row: segment, step (== steps for the final state), agent.
+#[derive(Debug, Clone, Copy)]
+struct Row {
+    seg: u32,
+    t: u32,
+    agent: u8,
+}
+
+pub struct Learner {
+    pub cfg: TrainConfig,
+    device: Device,
+    pub nets: Networks,
+    pub policy_opt: Adam,
+    pub value_opt: Adam,
+    pub icm_opt: Adam,
+    pub beta: f32,
+    pub version: u64,
+    pub teacher: Teacher,
+    pub counters: Counters,
+    pending: Vec<Segment>,
+    pending_samples: usize,
+    /// Episodes and promotions since the last drain (for logging).
+    pub episodes: Vec<EpisodeNote>,
+    pub promotions: Vec<(u64, Promotion)>,
+    buf: Vec<f32>,
+}
+
+impl std::fmt::Debug for Learner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Learner")
+            .field("version", &self.version)
+            .field("beta", &self.beta)
+            .field("stage", &self.teacher.stage())
+            .field("counters", &self.counters)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Learner {
+    pub fn new(cfg: TrainConfig) -> Result<Self, LearnerError> {
+        cfg.validate()?;
+        let device = Device::Cpu;
+        let nets = Networks::new(cfg.model, cfg.env.height, cfg.env.width, cfg.seed, &device)?;
+        let policy_opt = Adam::new(nets.vars("policy."), cfg.ppo.policy_lr, cfg.ppo.adam_eps)?;
+        let value_opt = Adam::new(nets.vars("value."), cfg.ppo.value_lr, cfg.ppo.adam_eps)?;
+        let icm_opt = Adam::new(nets.vars("icm."), cfg.icm.lr, cfg.ppo.adam_eps)?;
+        let stage = cfg.start_stage()?;
+        Ok(Self {
+            teacher: Teacher::new(cfg.curriculum.clone(), stage),
+            beta: cfg.ppo.beta,
+            cfg,
+            device,
+            nets,
+            policy_opt,
+            value_opt,
+            icm_opt,
+            version: 0,
+            counters: Counters::default(),
+            pending: Vec::new(),
+            pending_samples: 0,
+            episodes: Vec::new(),
+            promotions: Vec::new(),
+            buf: Vec::new(),
+        })
+    }
+
+    pub fn stage(&self) -> Stage {
+        self.teacher.stage()
+    }
+
+    /// Agent-steps waiting for the next update.
+    pub fn pending_samples(&self) -> usize {
+        self.pending_samples
+    }
+
+    /// Whether enough samples are waiting for an update.
+    pub fn ready(&self) -> bool {
+        self.pending_samples >= self.cfg.ppo.batch
+    }
+
+    /// Checks a segment against the run configuration and queues it.
+    pub fn ingest(&mut self, seg: Segment) -> Ingest {
+        if let Err(e) = self.check(&seg) {
+            self.counters.rejected += 1;
+            return Ingest::Rejected(e);
+        }
+        if let Some(m) = seg.episode {
+            self.counters.episodes += 1;
+            self.episodes.push(EpisodeNote {
+                map_kind: seg.map_kind,
+                agents: seg.agents,
+                stage: seg.stage,
+                metrics: m,
+            });
+            if let Ok(stage) = Stage::new(seg.stage)
+                && let Some(p) = self.teacher.record(stage, &m)
+            {
+                tracing::info!(
+                    from = p.from.get(),
+                    to = p.to.get(),
+                    success_rate = p.success_rate,
+                    amd = p.amd,
+                    samples = self.counters.samples_trained,
+                    "curriculum promotion"
+                );
+                self.promotions.push((self.counters.samples_trained, p));
+            }
+        }
+        let lag = self.version.saturating_sub(seg.policy_version);
+        if lag > self.cfg.max_policy_lag {
+            self.counters.dropped_stale += 1;
+            return Ingest::DroppedStale { lag };
+        }
+        self.counters.segments += 1;
+        self.counters.samples_received += seg.samples() as u64;
+        self.pending_samples += seg.samples();
+        self.pending.push(seg);
+        Ingest::Accepted
+    }
+
+    fn check(&self, seg: &Segment) -> Result<(), CommonError> {
+        let e = &self.cfg.env;
+        if seg.height != e.height || seg.width != e.width {
+            return Err(CommonError::Segment(format!(
+                "grid {}x{}, the run uses {}x{}",
+                seg.height, seg.width, e.height, e.width
+            )));
+        }
+        if seg.agents < self.cfg.agents_min || seg.agents > self.cfg.agents_max {
+            return Err(CommonError::Segment(format!(
+                "{} agents, the run uses {} to {}",
+                seg.agents, self.cfg.agents_min, self.cfg.agents_max
+            )));
+        }
+        if seg.policy_version > self.version {
+            return Err(CommonError::Segment(format!(
+                "policy version {} is newer than the learner's {}",
+                seg.policy_version, self.version
+            )));
+        }
+        seg.validate(self.cfg.segment_steps)
+    }
+
+    fn input_hw(&self) -> (usize, usize) {
+        self.cfg
+            .model
+            .input_hw(self.cfg.env.height, self.cfg.env.width)
+    }
+
+    /// The network input of `rows` as a (rows, 5, H, W) tensor, built
+    /// straight from the compact segments.
+    fn encode(&mut self, segs: &[Segment], rows: &[Row]) -> Result<Tensor, LearnerError> {
+        let (ih, iw) = self.input_hw();
+        let per = CHANNELS * ih * iw;
+        self.buf.resize(rows.len() * per, 0.0);
+        for (r, out) in rows.iter().zip(self.buf.chunks_exact_mut(per)) {
+            let obs = segs[r.seg as usize].obs(r.t as usize);
+            match self.cfg.model {
+                ModelPreset::Grid => obs.encode_agent(r.agent as usize, out),
+                ModelPreset::Paper => obs.encode_agent_upsampled(r.agent as usize, PAPER_SIDE, out),
+            }
+        }
+        Ok(Tensor::from_slice(
+            &self.buf,
+            (rows.len(), CHANNELS, ih, iw),
+            &self.device,
+        )?)
+    }
+
+    /// Runs `f` over `rows` in chunks and concatenates the (n, d) outputs.
+    fn map_rows(
+        &mut self,
+        segs: &[Segment],
+        rows: &[Row],
+        f: impl Fn(&Networks, &Tensor) -> candle_core::Result<Tensor>,
+    ) -> Result<Tensor, LearnerError> {
+        let chunk = 512;
+        let mut parts = Vec::new();
+        for c in rows.chunks(chunk) {
+            let x = self.encode(segs, c)?;
+            parts.push(f(&self.nets, &x)?.detach());
+        }
+        Ok(Tensor::cat(&parts, 0)?)
+    }
+
+    /// One CMAPPO update on everything queued. Returns `None` when nothing
+    /// is queued.
+    pub fn update(&mut self) -> Result<Option<UpdateStats>, LearnerError> {
+        if self.pending.is_empty() {
+            return Ok(None);
+        }
+        let start = Instant::now();
+        let segs = std::mem::take(&mut self.pending);
+        self.pending_samples = 0;
+        let cfg = self.cfg.clone();
+        let mut stats = UpdateStats {
+            lag_min: u64::MAX,
+            ..UpdateStats::default()
+        };
+
+        // Rows: every state of every segment, the final one included.
+        let mut rows = Vec::new();
+        let mut first_row = Vec::with_capacity(segs.len());
+        for (si, s) in segs.iter().enumerate() {
+            first_row.push(rows.len());
+            for t in 0..=s.steps() {
+                for a in 0..s.agents {
+                    rows.push(Row {
+                        seg: si as u32,
+                        t: t as u32,
+                        agent: a as u8,
+                    });
+                }
+            }
+            let lag = self.version.saturating_sub(s.policy_version);
+            stats.lag_min = stats.lag_min.min(lag);
+            stats.lag_max = stats.lag_max.max(lag);
+            stats.lag_mean += lag as f32 / segs.len() as f32;
+        }
+        let values: Vec<f32> = self
+            .map_rows(&segs, &rows, |n, x| n.value.forward(x))?
+            .flatten_all()?
+            .to_vec1()?;
+        let phi = if cfg.icm.enabled {
+            Some(self.map_rows(&segs, &rows, |n, x| n.icm.encoder.forward(x))?)
+        } else {
+            None
+        };
+
+        // Samples: one per agent per step, with the row of s_t and s_t+1.
+        let n: usize = segs.iter().map(Segment::samples).sum();
+        let mut cur = Vec::with_capacity(n);
+        let mut next = Vec::with_capacity(n);
+        let mut actions = Vec::with_capacity(n);
+        let mut old_logits = Vec::with_capacity(n * 4);
+        for (si, s) in segs.iter().enumerate() {
+            let k = s.agents;
+            for t in 0..s.steps() {
+                for a in 0..k {
+                    cur.push(first_row[si] + t * k + a);
+                    next.push(first_row[si] + (t + 1) * k + a);
+                    actions.push(s.actions[t * k + a] as u32);
+                }
+            }
+            old_logits.extend_from_slice(&s.logits);
+        }
+        let actions_t = Tensor::from_slice(&actions, n, &self.device)?;
+        let old_logits_t = Tensor::from_slice(&old_logits, (n, 4), &self.device)?;
+
+        // Intrinsic reward eta * L_F per sample.
+        let intrinsic: Vec<f32> = match &phi {
+            Some(phi) => {
+                let idx =
+                    |v: &[usize]| Tensor::from_iter(v.iter().map(|&i| i as u32), &self.device);
+                let p = phi.index_select(&idx(&cur)?, 0)?;
+                let pn = phi.index_select(&idx(&next)?, 0)?;
+                let one_hot = one_hot(&actions, &self.device)?;
+                let pred = self.nets.icm.forward_model(&p, &one_hot)?;
+                let err = forward_error(&pred, &pn)?;
+                (err * cfg.icm.eta as f64)?.to_vec1()?
+            }
+            None => vec![0.0; n],
+        };
+
+        // Truncated GAE per segment and agent.
+        let mut advantages = vec![0.0f32; n];
+        let mut returns = vec![0.0f32; n];
+        let mut v_old = vec![0.0f32; n];
+        let mut offset = 0;
+        let mut ext_sum = 0.0f64;
+        for (si, s) in segs.iter().enumerate() {
+            let (k, t_len) = (s.agents, s.steps());
+            let m = t_len * k;
+            let rewards: Vec<f32> = (0..m)
+                .map(|j| s.rewards[j] + cfg.icm.zeta * intrinsic[offset + j])
+                .collect();
+            ext_sum += s.rewards.iter().map(|&r| r as f64).sum::<f64>();
+            let base = first_row[si];
+            let vals = &values[base..base + m];
+            let boot = &values[base + m..base + m + k];
+            v_old[offset..offset + m].copy_from_slice(vals);
+            gae(
+                &rewards,
+                vals,
+                (!s.terminated).then_some(boot),
+                k,
+                cfg.ppo.gamma,
+                cfg.ppo.lambda,
+                &mut advantages[offset..offset + m],
+                &mut returns[offset..offset + m],
+            );
+            offset += m;
+        }
+        stats.samples = n;
+        stats.extrinsic_reward = (ext_sum / n as f64) as f32;
+        stats.intrinsic_reward = intrinsic.iter().sum::<f32>() / n as f32;
+        stats.explained_variance = explained_variance(&v_old, &returns);
+        if cfg.ppo.normalize_advantages && n > 1 {
+            let mean = advantages.iter().sum::<f32>() / n as f32;
+            let var = advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32;
+            let sd = var.sqrt() + 1e-8;
+            for a in &mut advantages {
+                *a = (*a - mean) / sd;
+            }
+        }
+        let adv_t = Tensor::from_slice(&advantages, n, &self.device)?;
+        let ret_t = Tensor::from_slice(&returns, n, &self.device)?;
+        let cur_rows: Vec<Row> = cur.iter().map(|&i| rows[i]).collect();
+        let next_rows: Vec<Row> = next.iter().map(|&i| rows[i]).collect();
+        let batch = Batch {
+            preset: cfg.model,
+            height: cfg.env.height,
+            width: cfg.env.width,
+            device: &self.device,
+            segs: &segs,
+            cur: &cur_rows,
+            next: &next_rows,
+            actions: &actions,
+            actions_t: &actions_t,
+            old_logits: &old_logits_t,
+            advantages: &adv_t,
+            returns: &ret_t,
+            minibatch: cfg.ppo.minibatch.min(n),
+        };
+        let seed = cfg.seed ^ self.version.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+
+        // The policy phase runs here while the value and ICM phases run on a
+        // second thread: the three networks and optimizers are disjoint.
+        let nets = &self.nets;
+        let (popt, vopt, iopt) = (&mut self.policy_opt, &mut self.value_opt, &mut self.icm_opt);
+        let beta = self.beta;
+        let (p, v, icm) = std::thread::scope(|scope| {
+            let other = scope.spawn(|| -> Result<_, LearnerError> {
+                let v = value_phase(&batch, &nets.value, vopt, &cfg, seed ^ 1)?;
+                let icm = if cfg.icm.enabled {
+                    Some(icm_phase(&batch, &nets.icm, iopt, &cfg, seed ^ 2)?)
+                } else {
+                    None
+                };
+                Ok((v, icm))
+            });
+            let p = policy_phase(&batch, &nets.policy, popt, beta, &cfg, seed);
+            let joined = other.join().unwrap_or_else(|_| {
+                Err(LearnerError::Common(CommonError::Weights(
+                    "value/ICM thread panicked".into(),
+                )))
+            });
+            joined.and_then(|(v, icm)| Ok((p?, v, icm)))
+        })?;
+        stats.policy_steps = p.steps;
+        stats.early_stopped = p.early_stopped;
+        stats.policy_loss = p.loss;
+        stats.entropy = p.entropy;
+        stats.kl = p.kl;
+        if p.kl.is_finite() {
+            self.beta = adapt_beta(
+                self.beta,
+                p.kl,
+                cfg.ppo.kl_target,
+                cfg.ppo.beta_alpha,
+                cfg.ppo.beta_min,
+                cfg.ppo.beta_max,
+            );
+        }
+        stats.beta = self.beta;
+        stats.value_loss = v.loss;
+        let mut skipped = p.skipped + v.skipped;
+        if let Some(i) = icm {
+            stats.icm_inverse_loss = i.inverse;
+            stats.icm_forward_loss = i.forward;
+            skipped += i.skipped;
+        }
+        self.counters.skipped_steps += skipped;
+
+        self.version += 1;
+        self.counters.updates += 1;
+        self.counters.samples_trained += n as u64;
+        stats.skipped_steps = skipped;
+        stats.seconds = start.elapsed().as_secs_f32();
+        Ok(Some(stats))
+    }
+
+    /// Checks that no weight of any network is NaN or infinite.
+    pub fn weights_finite(&self) -> Result<bool, LearnerError> {
+        for (_, t) in self.nets.tensors("") {
+            let s = t
+                .abs()?
+                .sum_all()?
+                .to_dtype(DType::F32)?
+                .to_scalar::<f32>()?;
+            if !s.is_finite() {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+}
+
+/// Everything the three training phases read, shared between threads.
+struct Batch<'a> {
+    preset: ModelPreset,
+    height: usize,
+    width: usize,
+    device: &'a Device,
+    segs: &'a [Segment],
+    cur: &'a [Row],
+    next: &'a [Row],
+    actions: &'a [u32],
+    actions_t: &'a Tensor,
+    old_logits: &'a Tensor,
+    advantages: &'a Tensor,
+    returns: &'a Tensor,
+    minibatch: usize,
+}
+
+impl Batch<'_> {
+    fn len(&self) -> usize {
+        self.cur.len()
+    }
+
+    /// The network input of `rows`, built straight from the compact form.
+    fn encode(&self, rows: &[Row], buf: &mut Vec<f32>) -> Result<Tensor, LearnerError> {
+        let (ih, iw) = self.preset.input_hw(self.height, self.width);
+        let per = CHANNELS * ih * iw;
+        buf.resize(rows.len() * per, 0.0);
+        for (r, out) in rows.iter().zip(buf.chunks_exact_mut(per)) {
+            let obs = self.segs[r.seg as usize].obs(r.t as usize);
+            match self.preset {
+                ModelPreset::Grid => obs.encode_agent(r.agent as usize, out),
+                ModelPreset::Paper => obs.encode_agent_upsampled(r.agent as usize, PAPER_SIDE, out),
+            }
+        }
+        Ok(Tensor::from_slice(
+            buf,
+            (rows.len(), CHANNELS, ih, iw),
+            self.device,
+        )?)
+    }
+
+    /// Shuffled minibatches of sample indices, one list per epoch.
+    fn epochs(&self, epochs: usize, seed: u64) -> Vec<Vec<Vec<usize>>> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut order: Vec<usize> = (0..self.len()).collect();
+        (0..epochs)
+            .map(|_| {
+                order.shuffle(&mut rng);
+                order
+                    .chunks(self.minibatch.max(1))
+                    .map(<[usize]>::to_vec)
+                    .collect()
+            })
+            .collect()
+    }
+
+    fn index(&self, chunk: &[usize]) -> candle_core::Result<Tensor> {
+        Tensor::from_iter(chunk.iter().map(|&i| i as u32), self.device)
+    }
+
+    fn rows(rows: &[Row], chunk: &[usize]) -> Vec<Row> {
+        chunk.iter().map(|&i| rows[i]).collect()
+    }
+}
+
+struct PolicyOut {
+    loss: f32,
+    entropy: f32,
+    kl: f32,
+    steps: usize,
+    early_stopped: bool,
+    skipped: u64,
+}
+
+/// E_pi epochs of minibatch Adam on the KL-penalty objective, stopping when a
+/// minibatch's KL exceeds kl_stop x kl_target; then the batch's mean
+/// KL(pi_old || pi_new) for the beta rule.
+fn policy_phase(
+    b: &Batch<'_>,
+    net: &cmappo_common::nets::ConvNet,
+    opt: &mut Adam,
+    beta: f32,
+    cfg: &TrainConfig,
+    seed: u64,
+) -> Result<PolicyOut, LearnerError> {
+    let mut buf = Vec::new();
+    let (mut loss_sum, mut ent_sum, mut steps, mut skipped) = (0.0f32, 0.0f32, 0usize, 0u64);
+    let mut early_stopped = false;
+    'epochs: for epoch in b.epochs(cfg.ppo.policy_epochs, seed) {
+        for chunk in epoch {
+            let idx = b.index(&chunk)?;
+            let x = b.encode(&Batch::rows(b.cur, &chunk), &mut buf)?;
+            let terms = policy_terms(
+                &net.forward(&x)?,
+                &b.old_logits.index_select(&idx, 0)?,
+                &b.actions_t.index_select(&idx, 0)?,
+                &b.advantages.index_select(&idx, 0)?,
+                beta,
+                cfg.ppo.entropy,
+                cfg.ppo.clip,
+            )?;
+            if terms.kl.to_scalar::<f32>()? > cfg.ppo.kl_stop * cfg.ppo.kl_target {
+                early_stopped = true;
+                break 'epochs;
+            }
+            let loss = terms.loss.to_scalar::<f32>()?;
+            if !loss.is_finite()
+                || opt
+                    .step(&terms.loss.backward()?, cfg.ppo.max_grad_norm)?
+                    .skipped
+            {
+                skipped += 1;
+                continue;
+            }
+            loss_sum += loss;
+            ent_sum += terms.entropy.to_scalar::<f32>()?;
+            steps += 1;
+        }
+    }
+    let mut kl_sum = 0.0f64;
+    for chunk in b.cur.chunks(512).enumerate() {
+        let (ci, rows) = chunk;
+        let x = b.encode(rows, &mut buf)?;
+        let start = ci * 512;
+        let old = b.old_logits.narrow(0, start, rows.len())?;
+        let kl = super::losses::categorical_kl(&old, &net.forward(&x)?)?;
+        kl_sum += kl.sum_all()?.to_scalar::<f32>()? as f64;
+    }
+    let avg = |s: f32| {
+        if steps > 0 {
+            s / steps as f32
+        } else {
+            f32::NAN
+        }
+    };
+    Ok(PolicyOut {
+        loss: avg(loss_sum),
+        entropy: avg(ent_sum),
+        kl: (kl_sum / b.len().max(1) as f64) as f32,
+        steps,
+        early_stopped,
+        skipped,
+    })
+}
+
+struct ValueOut {
+    loss: f32,
+    skipped: u64,
+}
+
+/// E_V epochs of minibatch Adam on the squared error to the returns.
+fn value_phase(
+    b: &Batch<'_>,
+    net: &cmappo_common::nets::ConvNet,
+    opt: &mut Adam,
+    cfg: &TrainConfig,
+    seed: u64,
+) -> Result<ValueOut, LearnerError> {
+    let mut buf = Vec::new();
+    let (mut sum, mut steps, mut skipped) = (0.0f32, 0usize, 0u64);
+    for epoch in b.epochs(cfg.ppo.value_epochs, seed) {
+        for chunk in epoch {
+            let idx = b.index(&chunk)?;
+            let x = b.encode(&Batch::rows(b.cur, &chunk), &mut buf)?;
+            let loss = value_loss(&net.forward(&x)?, &b.returns.index_select(&idx, 0)?)?;
+            let l = loss.to_scalar::<f32>()?;
+            if !l.is_finite() || opt.step(&loss.backward()?, cfg.ppo.max_grad_norm)?.skipped {
+                skipped += 1;
+                continue;
+            }
+            sum += l;
+            steps += 1;
+        }
+    }
+    Ok(ValueOut {
+        loss: if steps > 0 {
+            sum / steps as f32
+        } else {
+            f32::NAN
+        },
+        skipped,
+    })
+}
+
+struct IcmOut {
+    inverse: f32,
+    forward: f32,
+    skipped: u64,
+}
+
+/// The ICM update: (1 - beta_icm) L_I + beta_icm L_F over minibatches.
+fn icm_phase(
+    b: &Batch<'_>,
+    icm: &cmappo_common::nets::Icm,
+    opt: &mut Adam,
+    cfg: &TrainConfig,
+    seed: u64,
+) -> Result<IcmOut, LearnerError> {
+    let (mut buf_a, mut buf_b) = (Vec::new(), Vec::new());
+    let (mut li, mut lf, mut steps, mut skipped) = (0.0f32, 0.0f32, 0usize, 0u64);
+    let w = cfg.icm.beta_icm as f64;
+    for epoch in b.epochs(cfg.icm.epochs, seed) {
+        for chunk in epoch {
+            let a: Vec<u32> = chunk.iter().map(|&i| b.actions[i]).collect();
+            let pa = icm
+                .encoder
+                .forward(&b.encode(&Batch::rows(b.cur, &chunk), &mut buf_a)?)?;
+            let pb = icm
+                .encoder
+                .forward(&b.encode(&Batch::rows(b.next, &chunk), &mut buf_b)?)?;
+            let at = Tensor::from_slice(&a, a.len(), b.device)?;
+            let inv = inverse_loss(&icm.inverse(&pa, &pb)?, &at)?;
+            let fwd = forward_error(&icm.forward_model(&pa, &one_hot(&a, b.device)?)?, &pb)?
+                .mean_all()?;
+            let loss = ((&inv * (1.0 - w))? + (&fwd * w)?)?;
+            let l = loss.to_scalar::<f32>()?;
+            if !l.is_finite() || opt.step(&loss.backward()?, cfg.ppo.max_grad_norm)?.skipped {
+                skipped += 1;
+                continue;
+            }
+            li += inv.to_scalar::<f32>()?;
+            lf += fwd.to_scalar::<f32>()?;
+            steps += 1;
+        }
+    }
+    let avg = |s: f32| {
+        if steps > 0 {
+            s / steps as f32
+        } else {
+            f32::NAN
+        }
+    };
+    Ok(IcmOut {
+        inverse: avg(li),
+        forward: avg(lf),
+        skipped,
+    })
+}
+
+fn one_hot(actions: &[u32], device: &Device) -> candle_core::Result<Tensor> {
+    let mut v = vec![0f32; actions.len() * 4];
+    for (i, &a) in actions.iter().enumerate() {
+        v[i * 4 + (a as usize & 3)] = 1.0;
+    }
+    Tensor::from_vec(v, (actions.len(), 4), device)
+}
+
+/// 1 - Var(returns - values) / Var(returns) (CleanRL's explained variance).
+pub fn explained_variance(values: &[f32], returns: &[f32]) -> f32 {
+    let n = returns.len() as f32;
+    if n < 2.0 {
+        return f32::NAN;
+    }
+    let mean = |x: &mut dyn Iterator<Item = f32>| x.sum::<f32>() / n;
+    let mr = mean(&mut returns.iter().copied());
+    let var_r = mean(&mut returns.iter().map(|r| (r - mr).powi(2)));
+    let diff: Vec<f32> = returns.iter().zip(values).map(|(r, v)| r - v).collect();
+    let md = mean(&mut diff.iter().copied());
+    let var_d = mean(&mut diff.iter().map(|d| (d - md).powi(2)));
+    if var_r == 0.0 {
+        f32::NAN
+    } else {
+        1.0 - var_d / var_r
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cmappo_common::Pos;
+
+    fn cfg() -> TrainConfig {
+        let mut c = TrainConfig::smoke();
+        c.env.height = 10;
+        c.env.width = 10;
+        c.ppo.batch = 64;
+        c.ppo.minibatch = 32;
+        c
+    }
+
+    /// A valid 2-step, 1-agent segment on the 10x10 smoke grid.
+    fn segment() -> Segment {
+        let mut s = Segment::new(10, 10, 1, MapKind::Office, 1, 0);
+        let mut cells = vec![0u8; 100];
+        cells[11] = 1;
+        cells[12] = 1;
+        let p = [Pos::new(1, 1)];
+        let obs = cmappo_common::obs::CompactObs {
+            height: 10,
+            width: 10,
+            cells: &cells,
+            positions: &p,
+        };
+        s.push(&obs, &[3], &[0.1, 0.2, 0.3, 0.4], &[0.199]);
+        s.push(&obs, &[3], &[0.1, 0.2, 0.3, 0.4], &[-0.001]);
+        s.final_cells = cells.clone();
+        s.final_positions = vec![Pos::new(1, 2)];
+        s
+    }
+
+    #[test]
+    fn ingest_validates_and_drops_stale_segments() {
+        let mut l = Learner::new(cfg()).unwrap();
+        assert!(matches!(l.ingest(segment()), Ingest::Accepted));
+        let mut s = segment();
+        s.rewards[1] = f32::NAN;
+        assert!(matches!(l.ingest(s), Ingest::Rejected(e) if e.to_string().contains("rewards[1]")));
+        let mut s = segment();
+        s.actions[0] = 7;
+        assert!(
+            matches!(l.ingest(s), Ingest::Rejected(e) if e.to_string().contains("actions[0] = 7"))
+        );
+        let mut s = segment();
+        s.height = 12;
+        assert!(matches!(l.ingest(s), Ingest::Rejected(e) if e.to_string().contains("12x10")));
+        let mut s = segment();
+        s.cells.pop();
+        assert!(matches!(l.ingest(s), Ingest::Rejected(_)));
+        let mut s = segment();
+        s.policy_version = 3;
+        assert!(matches!(l.ingest(s), Ingest::Rejected(e) if e.to_string().contains("newer")));
+        assert_eq!(l.counters.rejected, 5);
+        l.version = 10;
+        assert!(matches!(
+            l.ingest(segment()),
+            Ingest::DroppedStale { lag: 10 }
+        ));
+        assert_eq!(l.counters.dropped_stale, 1);
+        assert_eq!(l.pending_samples(), 2);
+    }
+
+    #[test]
+    fn an_update_trains_finite_weights_and_moves_the_version() {
+        let mut l = Learner::new(cfg()).unwrap();
+        for _ in 0..40 {
+            l.ingest(segment());
+        }
+        assert!(l.ready());
+        let before = l.nets.policy_bytes().unwrap();
+        let s = l.update().unwrap().unwrap();
+        assert_eq!(l.version, 1);
+        assert_eq!(s.samples, 80);
+        assert!(s.policy_steps > 0 && s.value_loss.is_finite() && s.kl.is_finite());
+        assert!(l.weights_finite().unwrap());
+        assert_ne!(before, l.nets.policy_bytes().unwrap());
+        assert!(l.update().unwrap().is_none(), "nothing queued");
+    }
+}

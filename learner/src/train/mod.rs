@@ -1,0 +1,9 @@
+//! Training: the learner core and its parts, and the in-process loop of
+//! `learner train`.
+
+pub mod adam;
+pub mod gae;
+pub mod learner;
+pub mod losses;
+pub mod run;
+pub mod teacher;
