@@ -1,7 +1,6 @@
-//! The cmappo actor as a library: a pool of environments whose team size and
-//! map kind are drawn per episode from the run configuration, stepped by a
-//! team policy. Batched network inference and trajectory streaming to the
-//! learner build on this pool.
+//! The cmappo actor as a library: the actor core ([`rollout`]: environments
+//! stepped with one batched forward pass of the policy, cut into trajectory
+//! segments) and [`EnvPool`], environments stepped by a baseline team policy.
 
 pub mod rollout;
 

@@ -55,7 +55,9 @@ pub struct PpoConfig {
     /// Beta is kept within these bounds.
     pub beta_min: f32,
     pub beta_max: f32,
-    /// Use the clipped surrogate (epsilon) in addition to the KL penalty.
+    /// The clipped surrogate's epsilon, used in addition to the KL penalty
+    /// (the paper's "constraint parameter" 0.2); `null` for the pure
+    /// KL-penalty objective.
     pub clip: Option<f32>,
     /// Global gradient-norm clipping of each optimizer step.
     pub max_grad_norm: f32,
@@ -82,7 +84,7 @@ impl Default for PpoConfig {
             beta_alpha: 2.0,
             beta_min: 1e-4,
             beta_max: 1e3,
-            clip: None,
+            clip: Some(0.2),
             max_grad_norm: 0.5,
             normalize_advantages: true,
         }
@@ -185,7 +187,7 @@ impl Default for TrainConfig {
             maps: vec![MapKind::Maze, MapKind::Office],
             envs_per_actor: 16,
             segment_steps: 64,
-            max_policy_lag: 4,
+            max_policy_lag: 2,
             ppo: PpoConfig::default(),
             icm: IcmConfig::default(),
             curriculum: CurriculumConfig::default(),
