@@ -9,7 +9,6 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use cmappo_common::episode::{EpisodeRecord, run_episode};
-use cmappo_common::frontier::Baseline;
 use cmappo_common::metrics::{CellSummary, EpisodeMetrics};
 use cmappo_common::{CommonError, EnvConfig, MapKind, Scenario};
 use serde::Serialize;
@@ -109,13 +108,6 @@ impl EvalSpec {
 /// Builds a fresh team policy for one episode from its seed.
 pub type PolicyFactory<'a> =
     dyn Fn(u64) -> Box<dyn cmappo_common::frontier::TeamPolicy> + Sync + 'a;
-
-/// A factory for a built-in baseline.
-pub fn baseline_factory(
-    b: Baseline,
-) -> impl Fn(u64) -> Box<dyn cmappo_common::frontier::TeamPolicy> + Sync {
-    move |seed| b.build(seed)
-}
 
 /// Runs every episode of `spec` on `threads` threads; `progress` is called
 /// once per finished episode.

@@ -237,32 +237,6 @@ impl Learner {
         seg.validate(self.cfg.segment_steps)
     }
 
-    fn input_hw(&self) -> (usize, usize) {
-        self.cfg
-            .model
-            .input_hw(self.cfg.env.height, self.cfg.env.width)
-    }
-
-    /// The network input of `rows` as a (rows, 5, H, W) tensor, built
-    /// straight from the compact segments.
-    fn encode(&mut self, segs: &[Segment], rows: &[Row]) -> Result<Tensor, LearnerError> {
-        let (ih, iw) = self.input_hw();
-        let per = CHANNELS * ih * iw;
-        self.buf.resize(rows.len() * per, 0.0);
-        for (r, out) in rows.iter().zip(self.buf.chunks_exact_mut(per)) {
-            let obs = segs[r.seg as usize].obs(r.t as usize);
-            match self.cfg.model {
-                ModelPreset::Grid => obs.encode_agent(r.agent as usize, out),
-                ModelPreset::Paper => obs.encode_agent_upsampled(r.agent as usize, PAPER_SIDE, out),
-            }
-        }
-        Ok(Tensor::from_slice(
-            &self.buf,
-            (rows.len(), CHANNELS, ih, iw),
-            &self.device,
-        )?)
-    }
-
     /// Runs `f` over `rows` in chunks and concatenates the (n, d) outputs.
     fn map_rows(
         &mut self,
@@ -273,7 +247,14 @@ impl Learner {
         let chunk = 512;
         let mut parts = Vec::new();
         for c in rows.chunks(chunk) {
-            let x = self.encode(segs, c)?;
+            let x = encode_rows(
+                self.cfg.model,
+                (self.cfg.env.height, self.cfg.env.width),
+                segs,
+                c,
+                &mut self.buf,
+                &self.device,
+            )?;
             parts.push(f(&self.nets, &x)?.detach());
         }
         Ok(Tensor::cat(&parts, 0)?)
@@ -490,6 +471,33 @@ impl Learner {
         }
         Ok(true)
     }
+}
+
+/// The network input of `rows` as a (rows, 5, H, W) tensor, built straight
+/// from the compact segments into one reused buffer.
+fn encode_rows(
+    preset: ModelPreset,
+    (h, w): (usize, usize),
+    segs: &[Segment],
+    rows: &[Row],
+    buf: &mut Vec<f32>,
+    device: &Device,
+) -> Result<Tensor, LearnerError> {
+    let (ih, iw) = preset.input_hw(h, w);
+    let per = CHANNELS * ih * iw;
+    buf.resize(rows.len() * per, 0.0);
+    for (r, out) in rows.iter().zip(buf.chunks_exact_mut(per)) {
+        let obs = segs[r.seg as usize].obs(r.t as usize);
+        match preset {
+            ModelPreset::Grid => obs.encode_agent(r.agent as usize, out),
+            ModelPreset::Paper => obs.encode_agent_upsampled(r.agent as usize, PAPER_SIDE, out),
+        }
+    }
+    Ok(Tensor::from_slice(
+        buf,
+        (rows.len(), CHANNELS, ih, iw),
+        device,
+    )?)
 }
 
 /// Everything the three training phases read, shared between threads.
