@@ -333,8 +333,7 @@ impl Learner {
                 let pn = phi.index_select(&idx(&next)?, 0)?;
                 let one_hot = one_hot(&actions, &self.device)?;
                 let pred = self.nets.icm.forward_model(&p, &one_hot)?;
-                let err = forward_error(&pred, &pn)?;
-                (err * cfg.icm.eta as f64)?.to_vec1()?
+                super::losses::intrinsic_reward(&pred, &pn, cfg.icm.eta)?.to_vec1()?
             }
             None => vec![0.0; n],
         };

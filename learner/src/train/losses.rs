@@ -71,6 +71,11 @@ pub fn forward_error(phi_hat: &Tensor, phi_next: &Tensor) -> Result<Tensor> {
     (phi_hat - phi_next)?.sqr()?.sum(D::Minus1)? * 0.5
 }
 
+/// The ICM intrinsic reward per sample: eta * 0.5 * ||phi_hat - phi_next||^2.
+pub fn intrinsic_reward(phi_hat: &Tensor, phi_next: &Tensor, eta: f32) -> Result<Tensor> {
+    forward_error(phi_hat, phi_next)? * eta as f64
+}
+
 /// Cross-entropy of the inverse model's logits (B, 4) for the actions (B,).
 pub fn inverse_loss(logits: &Tensor, actions: &Tensor) -> Result<Tensor> {
     let logp = log_softmax(logits, D::Minus1)?;
