@@ -61,8 +61,12 @@ impl Adam {
         let mut gs = Vec::with_capacity(self.vars.len());
         let mut sq = 0f64;
         for var in &self.vars {
+            // Gradients come out of backward() still attached to the graph
+            // that made them (they are functions of the variables); keeping
+            // them, or moments computed from them, attached would keep every
+            // earlier step's graph alive. The optimizer state is plain data.
             let g = match grads.get(var.as_tensor()) {
-                Some(g) => g.clone(),
+                Some(g) => g.detach(),
                 None => var.as_tensor().zeros_like()?,
             };
             sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
@@ -95,9 +99,9 @@ impl Adam {
             let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
             let denom = v.sqrt()?.affine(1.0 / bc2.sqrt(), self.eps)?;
             let update = (m.div(&denom)? * step_size)?;
-            var.set(&(var.as_tensor() - update)?)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            var.set(&(var.as_tensor().detach() - update)?)?;
+            self.m[i] = m.detach();
+            self.v[i] = v.detach();
         }
         Ok(StepOutcome {
             grad_norm: norm,
@@ -144,7 +148,7 @@ impl Adam {
                         slot.dims()
                     ));
                 }
-                *slot = t.clone();
+                *slot = t.detach();
             }
         }
         let key = format!("{prefix}step");
@@ -183,6 +187,31 @@ mod tests {
             }
         }
         assert_eq!(opt.steps(), 2);
+    }
+
+    /// Regression: moments computed from attached gradients kept every earlier
+    /// step's autograd graph alive (a 20x20 run grew to 24 GB and was killed).
+    #[test]
+    fn moments_do_not_keep_the_autograd_graph_alive() {
+        let x = Var::from_tensor(&Tensor::new(&[1.0f32, -2.0], &Device::Cpu).unwrap()).unwrap();
+        let w = Var::from_tensor(&Tensor::new(&[0.5f32, 0.5], &Device::Cpu).unwrap()).unwrap();
+        let mut opt = Adam::new(vec![("x".into(), x.clone())], 0.1, 1e-8).unwrap();
+        for _ in 0..3 {
+            // The gradient of sum(x * w * x) depends on the variable w.
+            let loss = (x.as_tensor() * w.as_tensor())
+                .unwrap()
+                .mul(x.as_tensor())
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            let grads = loss.backward().unwrap();
+            assert!(
+                grads.get(x.as_tensor()).unwrap().track_op(),
+                "the premise: gradients are attached"
+            );
+            opt.step(&grads, 1e9).unwrap();
+        }
+        assert!(opt.m.iter().chain(&opt.v).all(|t| !t.track_op()));
     }
 
     #[test]
