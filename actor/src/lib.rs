@@ -4,6 +4,29 @@
 
 pub mod rollout;
 
+/// Process set-up shared by the `actor` and `learner` binaries: logs to
+/// stderr (`RUST_LOG`, default `info`), and tensor operations on one thread
+/// unless `RAYON_NUM_THREADS` says otherwise. The networks are small: one
+/// thread per operation is several times faster than a thread pool fighting
+/// over two cores, and the actor threads supply the parallelism.
+///
+/// Call it first thing in `main`, before any thread exists.
+#[allow(unsafe_code)]
+pub fn init_process() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: documented to run first in main, while the process has a
+        // single thread, so nothing reads the environment concurrently.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 use cmappo_common::frontier::TeamPolicy;
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::{Action, CommonError, Env, EnvConfig, MapKind};

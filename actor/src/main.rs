@@ -58,27 +58,9 @@ fn parse_range(s: &str) -> Result<(usize, usize)> {
     Ok((lo, hi))
 }
 
-/// The networks are small: one thread per tensor operation is several times
-/// faster than a thread pool fighting over two cores, and the actor threads
-/// supply the parallelism. `RAYON_NUM_THREADS` (which Candle reads) still
-/// wins when set.
-#[allow(unsafe_code)]
-fn single_threaded_tensor_ops_by_default() {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        // SAFETY: the first statement of main, before any thread exists.
-        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
-    }
-}
-
 fn main() -> Result<()> {
-    single_threaded_tensor_ops_by_default();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    // Before anything else: no thread may exist yet.
+    cmappo_actor::init_process();
     let cli = Cli::parse();
     let baseline: Baseline = cli.policy.parse().context("--policy")?;
     let agents = parse_range(&cli.agents).with_context(|| format!("--agents {}", cli.agents))?;

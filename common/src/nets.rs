@@ -331,54 +331,67 @@ impl Networks {
         tensors: &std::collections::HashMap<String, Tensor>,
         required: &[&str],
     ) -> std::result::Result<(), CommonError> {
-        let data = self
-            .varmap
-            .data()
-            .lock()
-            .map_err(|_| CommonError::Weights("varmap lock poisoned".into()))?;
-        for (name, t) in tensors {
-            let Some(var) = data.get(name) else {
-                return Err(CommonError::Weights(format!(
-                    "unexpected tensor {name:?} for the {} preset",
-                    self.preset
-                )));
-            };
-            if var.dims() != t.dims() {
-                return Err(CommonError::Weights(format!(
-                    "tensor {name:?} has shape {:?}, the {} preset on {}x{} expects {:?}",
-                    t.dims(),
-                    self.preset,
-                    self.height,
-                    self.width,
-                    var.dims()
-                )));
-            }
-        }
-        for name in data.keys() {
-            if required.iter().any(|p| name.starts_with(p)) && !tensors.contains_key(name) {
-                return Err(CommonError::Weights(format!("tensor {name:?} is missing")));
-            }
-        }
-        for (name, t) in tensors {
-            let finite = t
-                .flatten_all()
-                .and_then(|x| x.to_dtype(DType::F32))
-                .and_then(|x| x.to_vec1::<f32>())
-                .map_err(|e| CommonError::Weights(format!("{name}: {e}")))?;
-            if finite.iter().any(|x| !x.is_finite()) {
-                return Err(CommonError::Weights(format!(
-                    "tensor {name:?} has non-finite values"
-                )));
-            }
-            data[name]
-                .set(
-                    &t.to_dtype(DType::F32)
-                        .map_err(|e| CommonError::Weights(e.to_string()))?,
-                )
-                .map_err(|e| CommonError::Weights(format!("{name}: {e}")))?;
-        }
-        Ok(())
+        load_checked(
+            &self.varmap,
+            tensors,
+            required,
+            (self.preset, self.height, self.width),
+        )
     }
+}
+
+/// Sets the variables of `varmap` from `tensors` after checking all of them
+/// first: every tensor must name a variable of the same shape and hold only
+/// finite values, and every variable under one of the `required` prefixes
+/// must be present. Nothing changes unless everything passes.
+fn load_checked(
+    varmap: &VarMap,
+    tensors: &std::collections::HashMap<String, Tensor>,
+    required: &[&str],
+    (preset, height, width): (ModelPreset, usize, usize),
+) -> std::result::Result<(), CommonError> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| CommonError::Weights("varmap lock poisoned".into()))?;
+    let mut converted = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let Some(var) = data.get(name) else {
+            return Err(CommonError::Weights(format!(
+                "unexpected tensor {name:?} for the {preset} preset"
+            )));
+        };
+        if var.dims() != t.dims() {
+            return Err(CommonError::Weights(format!(
+                "tensor {name:?} has shape {:?}, the {preset} preset on {height}x{width} expects {:?}",
+                t.dims(),
+                var.dims()
+            )));
+        }
+        let t = t
+            .to_dtype(DType::F32)
+            .map_err(|e| CommonError::Weights(format!("{name}: {e}")))?;
+        let values = t
+            .flatten_all()
+            .and_then(|x| x.to_vec1::<f32>())
+            .map_err(|e| CommonError::Weights(format!("{name}: {e}")))?;
+        if values.iter().any(|x| !x.is_finite()) {
+            return Err(CommonError::Weights(format!(
+                "tensor {name:?} has non-finite values"
+            )));
+        }
+        converted.push((var, t));
+    }
+    for name in data.keys() {
+        if required.iter().any(|p| name.starts_with(p)) && !tensors.contains_key(name) {
+            return Err(CommonError::Weights(format!("tensor {name:?} is missing")));
+        }
+    }
+    for (var, t) in converted {
+        var.set(&t)
+            .map_err(|e| CommonError::Weights(e.to_string()))?;
+    }
+    Ok(())
 }
 
 /// Encodes every agent of a team step as network input, agent after agent,
@@ -452,50 +465,17 @@ impl PolicyModel {
     /// as a checkpoint's value and ICM networks, are ignored). Shapes and
     /// finiteness are checked before anything is changed.
     pub fn load_bytes(&self, bytes: &[u8]) -> std::result::Result<(), CommonError> {
-        let all = from_safetensors(bytes, &self.device)?;
-        let policy: std::collections::HashMap<String, Tensor> = all
-            .into_iter()
-            .filter(|(n, _)| n.starts_with("policy."))
-            .collect();
-        let data = self
-            .varmap
-            .data()
-            .lock()
-            .map_err(|_| CommonError::Weights("varmap lock poisoned".into()))?;
-        for (name, var) in data.iter() {
-            let t = policy
-                .get(name)
-                .ok_or_else(|| CommonError::Weights(format!("tensor {name:?} is missing")))?;
-            if t.dims() != var.dims() {
-                return Err(CommonError::Weights(format!(
-                    "tensor {name:?} has shape {:?}, the {} preset on {}x{} expects {:?}",
-                    t.dims(),
-                    self.preset,
-                    self.height,
-                    self.width,
-                    var.dims()
-                )));
-            }
-            let v = t
-                .to_dtype(DType::F32)
-                .and_then(|x| x.flatten_all())
-                .and_then(|x| x.to_vec1::<f32>())
-                .map_err(|e| CommonError::Weights(format!("{name}: {e}")))?;
-            if v.iter().any(|x| !x.is_finite()) {
-                return Err(CommonError::Weights(format!(
-                    "tensor {name:?} has non-finite values"
-                )));
-            }
-        }
-        for (name, var) in data.iter() {
-            var.set(
-                &policy[name]
-                    .to_dtype(DType::F32)
-                    .map_err(|e| CommonError::Weights(e.to_string()))?,
-            )
-            .map_err(|e| CommonError::Weights(format!("{name}: {e}")))?;
-        }
-        Ok(())
+        let policy: std::collections::HashMap<String, Tensor> =
+            from_safetensors(bytes, &self.device)?
+                .into_iter()
+                .filter(|(n, _)| n.starts_with("policy."))
+                .collect();
+        load_checked(
+            &self.varmap,
+            &policy,
+            &["policy."],
+            (self.preset, self.height, self.width),
+        )
     }
 
     /// Logits (rows x 4) for `rows` inputs laid out one after the other.

@@ -233,27 +233,9 @@ enum BenchCommand {
     },
 }
 
-/// The networks are small: one thread per tensor operation is several times
-/// faster than a thread pool fighting over two cores, and the actor threads
-/// supply the parallelism. `RAYON_NUM_THREADS` (which Candle reads) still
-/// wins when set.
-#[allow(unsafe_code)]
-fn single_threaded_tensor_ops_by_default() {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        // SAFETY: the first statement of main, before any thread exists.
-        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
-    }
-}
-
 fn main() -> Result<()> {
-    single_threaded_tensor_ops_by_default();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    // Before anything else: no thread may exist yet.
+    cmappo_actor::init_process();
     match Cli::parse().command {
         Command::Train(a) => train_cmd(a),
         Command::Plot { run_dir, out } => plot_cmd(&run_dir, out),
