@@ -6,7 +6,7 @@ pub mod rollout;
 
 /// Process set-up shared by the `actor` and `learner` binaries: logs to
 /// stderr (`RUST_LOG`, default `info`), and tensor operations on one thread
-/// unless `RAYON_NUM_THREADS` says otherwise. The networks are small: one
+/// unless `RAYON_NUM_THREADS` says otherwise: for the small `grid` network one
 /// thread per operation is several times faster than a thread pool fighting
 /// over two cores, and the actor threads supply the parallelism.
 ///
