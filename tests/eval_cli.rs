@@ -174,7 +174,7 @@ fn same_seed_same_numbers_whatever_the_threads() {
 fn bad_arguments_fail_with_a_clear_message() {
     eval(&["--agents", "0"]).failure_mentioning("at least one agent");
     eval(&["--maps", "maze,cave"]).failure_mentioning("unknown map kind \"cave\"");
-    eval(&["--policy", "greedy"]).failure_mentioning("unknown policy \"greedy\"");
+    eval(&["--policy", "greedy"]).failure_mentioning("--policy greedy: neither a built-in policy");
     eval(&[
         "--height",
         "6",
