@@ -355,7 +355,11 @@ fn load_checked(
         .lock()
         .map_err(|_| CommonError::Weights("varmap lock poisoned".into()))?;
     let mut converted = Vec::with_capacity(tensors.len());
-    for (name, t) in tensors {
+    // Sorted, so that the first problem reported is the same every time.
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    for name in names {
+        let t = &tensors[name];
         let Some(var) = data.get(name) else {
             return Err(CommonError::Weights(format!(
                 "unexpected tensor {name:?} for the {preset} preset"
@@ -382,7 +386,9 @@ fn load_checked(
         }
         converted.push((var, t));
     }
-    for name in data.keys() {
+    let mut vars: Vec<&String> = data.keys().collect();
+    vars.sort();
+    for name in vars {
         if required.iter().any(|p| name.starts_with(p)) && !tensors.contains_key(name) {
             return Err(CommonError::Weights(format!("tensor {name:?} is missing")));
         }
