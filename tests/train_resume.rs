@@ -195,3 +195,59 @@ fn stop_resume_evaluate_plot_and_refuse_damage() {
     )
     .failure_mentioning("giant");
 }
+
+/// SIGINT (Ctrl-C) ends a run cleanly: exit 0, and a final checkpoint that
+/// holds every update the run logged.
+#[test]
+fn interrupt_writes_a_final_checkpoint() {
+    use std::process::{Command, Stdio};
+    use std::time::{Duration, Instant};
+    let dir = scratch("train_interrupt");
+    let rd = dir.join("run");
+    let mut child = Command::new(LEARNER)
+        .args([
+            "train",
+            "--preset",
+            "smoke",
+            "--sync",
+            "--max-samples",
+            "100000000",
+            "--run-dir",
+            rd.to_str().unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let rows = |p: &Path| {
+        fs::read_to_string(p.join("metrics.csv")).map_or(0, |t| t.lines().count().saturating_sub(1))
+    };
+    let start = Instant::now();
+    while rows(&rd) < 3 {
+        assert!(start.elapsed() < Duration::from_secs(120), "no progress");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let start = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if start.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            panic!("learner did not stop after SIGINT");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "{status}");
+    let (_, state) = latest_state(&rd);
+    assert_eq!(
+        state["counters"]["updates"].as_u64().unwrap() as usize,
+        rows(&rd)
+    );
+    assert!(rd.join("summary.json").is_file());
+}

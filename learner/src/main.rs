@@ -446,11 +446,20 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> "),
     );
+    // Ctrl-C or SIGTERM: finish the current update, checkpoint, exit 0.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    if let Err(e) =
+        ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::Relaxed))
+    {
+        tracing::warn!(error = %e, "no signal handler: an interrupt will lose the updates since the last checkpoint");
+    }
     let opts = TrainOptions {
         run_dir: a.run_dir.clone(),
         actors: a.actors,
         resume: a.resume,
         sync: a.sync,
+        stop: Some(stop),
     };
     let summary = train(cfg, &opts, &|p| {
         bar.set_position(p.samples);

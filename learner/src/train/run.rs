@@ -50,6 +50,9 @@ pub struct TrainOptions {
     /// alternating with updates (same seed, same run). Otherwise actors run
     /// on their own threads, which is faster and not bit-reproducible.
     pub sync: bool,
+    /// Set from outside (SIGINT / SIGTERM) to stop after the current update
+    /// with a final checkpoint.
+    pub stop: Option<Arc<AtomicBool>>,
 }
 
 /// What `learner train` reports at the end (also `summary.json`).
@@ -403,6 +406,17 @@ pub fn train(
     let mut last_ckpt = checkpoint::list(run_dir)?.pop().unwrap_or_default();
     let (mut last_amd, mut last_success) = (f64::NAN, f64::NAN);
     while cfg.max_samples == 0 || learner.counters.samples_trained < cfg.max_samples {
+        if opts
+            .stop
+            .as_ref()
+            .is_some_and(|s| s.load(Ordering::Relaxed))
+        {
+            info!(
+                version = learner.version,
+                "stop requested: writing a final checkpoint"
+            );
+            break;
+        }
         if !source.fill(&mut learner)? {
             break;
         }
