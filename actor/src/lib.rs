@@ -1,7 +1,9 @@
 //! The cmappo actor as a library: the actor core ([`rollout`]: environments
 //! stepped with one batched forward pass of the policy, cut into trajectory
-//! segments) and [`EnvPool`], environments stepped by a baseline team policy.
+//! segments), the gRPC client that feeds a learner with it ([`client`]), and
+//! [`EnvPool`], environments stepped by a baseline team policy.
 
+pub mod client;
 pub mod rollout;
 
 /// Process set-up shared by the `actor` and `learner` binaries: logs to

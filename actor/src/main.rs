@@ -1,12 +1,15 @@
-//! `actor`: steps many simulated teams. Today it runs them locally with a
-//! built-in policy and reports throughput and episode statistics (a smoke
-//! test of a deployment's actor machines); `--connect` to a learner comes
-//! with the gRPC service.
+//! `actor`: steps many simulated teams. With `--connect URL` it joins a
+//! learner, plays the learner's policy and streams the experience back
+//! (the training deployment). Without it, it runs a built-in baseline
+//! locally and reports throughput and episode statistics (a smoke test of
+//! an actor machine).
 
-use std::time::Instant;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
+use cmappo_actor::client::{self, ClientOptions};
 use cmappo_actor::{EnvPool, PoolConfig};
 use cmappo_common::frontier::{Baseline, TeamPolicy};
 use cmappo_common::{EnvConfig, MapKind, Stage};
@@ -19,6 +22,27 @@ use tracing::info;
     about = "cmappo actor: steps simulated exploration teams"
 )]
 struct Cli {
+    /// The learner to feed: http://HOST:PORT or https://HOST:PORT. Its run
+    /// configuration and policy replace --policy, --agents, --maps, --steps,
+    /// --height, --width and --stage.
+    #[arg(long)]
+    connect: Option<String>,
+    /// Bearer token the learner expects.
+    #[arg(long, env = "CMAPPO_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// PEM file of the CA that signed the learner's certificate (https).
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
+    /// Name the learner's certificate must carry (default: the URL's host).
+    #[arg(long)]
+    tls_domain: Option<String>,
+    /// Identity at the learner (default: HOSTNAME-PID-RANDOM, new per process).
+    #[arg(long)]
+    actor_id: Option<String>,
+    /// Exit with an error after this many seconds without a connection
+    /// (default: keep retrying).
+    #[arg(long)]
+    give_up_after: Option<f64>,
     /// Environments stepped by this actor.
     #[arg(long, default_value_t = 8)]
     envs: usize,
@@ -62,6 +86,12 @@ fn main() -> Result<()> {
     // Before anything else: no thread may exist yet.
     cmappo_actor::init_process();
     let cli = Cli::parse();
+    if cli.envs == 0 {
+        bail!("--envs must be at least 1");
+    }
+    if let Some(url) = &cli.connect {
+        return connect(&cli, url);
+    }
     let baseline: Baseline = cli.policy.parse().context("--policy")?;
     let agents = parse_range(&cli.agents).with_context(|| format!("--agents {}", cli.agents))?;
     let maps = cli
@@ -69,9 +99,6 @@ fn main() -> Result<()> {
         .iter()
         .map(|m| m.parse::<MapKind>())
         .collect::<Result<Vec<_>, _>>()?;
-    if cli.envs == 0 {
-        bail!("--envs must be at least 1");
-    }
     let cfg = PoolConfig {
         env: EnvConfig {
             height: cli.height,
@@ -105,6 +132,52 @@ fn main() -> Result<()> {
         episodes,
         success_rate = format!("{:.3}", successes as f64 / episodes.max(1) as f64),
         mean_amd = format!("{:.1}", amd_sum / episodes.max(1) as f64),
+        "actor finished"
+    );
+    Ok(())
+}
+
+/// `--connect`: feed a learner until SIGINT / SIGTERM.
+fn connect(cli: &Cli, url: &str) -> Result<()> {
+    let mut opts = ClientOptions::new(url, cli.envs);
+    opts.token = cli.token.clone().filter(|t| !t.is_empty());
+    if let Some(p) = &cli.tls_ca {
+        opts.tls_ca = Some(std::fs::read(p).with_context(|| format!("--tls-ca {}", p.display()))?);
+    }
+    opts.tls_domain = cli.tls_domain.clone();
+    if let Some(id) = &cli.actor_id {
+        opts.actor_id = id.clone();
+    }
+    if let Some(s) = cli.give_up_after {
+        if !(s.is_finite() && s > 0.0) {
+            bail!("--give-up-after {s}: expected a positive number of seconds");
+        }
+        opts.give_up_after = Some(Duration::from_secs_f64(s));
+    }
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    ctrlc::set_handler(move || {
+        let _ = stop_tx.send(true);
+    })
+    .context("installing the SIGINT / SIGTERM handler")?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    info!(learner = url, actor = %opts.actor_id, envs = cli.envs, "actor starting");
+    let report = rt.block_on(client::run(opts, stop_rx))?;
+    info!(
+        segments_sent = report.segments_sent,
+        segments_acked = report.segments_acked,
+        resent = report.resent,
+        rejected = report.rejected,
+        connections = report.connections,
+        versions = report.versions,
+        last_version = report.last_version,
+        agent_steps = report.agent_steps,
+        bytes_per_agent_step = format!(
+            "{:.1}",
+            report.bytes_sent as f64 / report.agent_steps.max(1) as f64
+        ),
         "actor finished"
     );
     Ok(())

@@ -6,7 +6,8 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use cmappo_common::metrics::EpisodeMetrics;
-use cmappo_common::nets::{ModelPreset, PolicyModel, encode_input, sample_action};
+use cmappo_common::nets::{PolicyModel, encode_input, sample_action};
+pub use cmappo_common::trajectory::RolloutConfig;
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{Action, CommonError, Env, EnvConfig, MapKind, Stage};
 use rand::{Rng, SeedableRng};
@@ -19,21 +20,6 @@ pub enum RolloutError {
     Env(#[from] CommonError),
     #[error("policy forward pass: {0}")]
     Model(#[from] candle_core::Error),
-}
-
-/// What the actor plays, from the run configuration.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RolloutConfig {
-    pub preset: ModelPreset,
-    /// Size, scan range, step limit and rewards.
-    pub env: EnvConfig,
-    pub agents_min: usize,
-    pub agents_max: usize,
-    pub maps: Vec<MapKind>,
-    pub envs: usize,
-    /// Team steps per segment at most.
-    pub segment_steps: usize,
-    pub seed: u64,
 }
 
 struct Slot {
@@ -255,7 +241,7 @@ impl RolloutWorker {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cmappo_common::nets::Networks;
+    use cmappo_common::nets::{ModelPreset, Networks};
 
     fn cfg() -> RolloutConfig {
         let env = EnvConfig {

@@ -51,6 +51,8 @@ pub enum CommonError {
     Weights(String),
     #[error("segment: {0}")]
     Segment(String),
+    #[error("rollout config: {0}")]
+    Config(String),
     #[error("compact observation: {0}")]
     Compact(String),
 }

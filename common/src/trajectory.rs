@@ -2,10 +2,12 @@
 //! sections 2 and 6). One segment is up to T consecutive team steps of one
 //! episode, in the compact form, with the behaviour policy's logits.
 
+use crate::env::EnvConfig;
 use crate::error::{CommonError, Result};
 use crate::grid::Pos;
 use crate::mapgen::MapKind;
 use crate::metrics::EpisodeMetrics;
+use crate::nets::ModelPreset;
 use crate::obs::{CELL_WALL, CompactObs, CompactStep};
 
 /// Consecutive team steps of one episode.
@@ -180,5 +182,86 @@ impl Segment {
             .map_err(|e| CommonError::Segment(format!("step {step}: {e}")))?;
         }
         Ok(())
+    }
+}
+
+/// Longest segment any run may ask for (team steps); bounds the size of one
+/// trajectory message.
+pub const MAX_SEGMENT_STEPS: usize = 1024;
+
+/// What an actor plays, from the run configuration: the learner hands it to
+/// every actor that joins.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RolloutConfig {
+    pub preset: ModelPreset,
+    /// Size, scan range, step limit and rewards (`agents`, `map_kind` and
+    /// `stage` are drawn per episode).
+    pub env: EnvConfig,
+    pub agents_min: usize,
+    pub agents_max: usize,
+    pub maps: Vec<MapKind>,
+    pub envs: usize,
+    /// Team steps per segment at most.
+    pub segment_steps: usize,
+    pub seed: u64,
+}
+
+impl RolloutConfig {
+    /// Checks a configuration that came from elsewhere.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(CommonError::Config(m));
+        EnvConfig {
+            agents: self.agents_max.max(1),
+            ..self.env.clone()
+        }
+        .validate()?;
+        if self.agents_min == 0 || self.agents_min > self.agents_max {
+            return bad(format!(
+                "agents {}-{}: expected 1 <= min <= max",
+                self.agents_min, self.agents_max
+            ));
+        }
+        if self.maps.is_empty() {
+            return bad("maps is empty".into());
+        }
+        if self.envs == 0 {
+            return bad("envs must be at least 1".into());
+        }
+        if self.segment_steps == 0 || self.segment_steps > MAX_SEGMENT_STEPS {
+            return bad(format!(
+                "segment_steps = {}, expected 1 to {MAX_SEGMENT_STEPS}",
+                self.segment_steps
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks that `seg` could have been played under this configuration:
+    /// its own invariants ([`Segment::validate`]) plus grid size, team size,
+    /// map kind and segment length.
+    pub fn check_segment(&self, seg: &Segment) -> Result<()> {
+        let bad = |m: String| Err(CommonError::Segment(m));
+        if (seg.height, seg.width) != (self.env.height, self.env.width) {
+            return bad(format!(
+                "grid is {}x{}, the run plays {}x{}",
+                seg.height, seg.width, self.env.height, self.env.width
+            ));
+        }
+        if seg.agents < self.agents_min || seg.agents > self.agents_max {
+            return bad(format!(
+                "agents = {}, the run plays {} to {}",
+                seg.agents, self.agents_min, self.agents_max
+            ));
+        }
+        if !self.maps.contains(&seg.map_kind) {
+            return bad(format!(
+                "map_kind {} is not played by this run",
+                seg.map_kind
+            ));
+        }
+        if seg.stage == 0 || seg.stage > 4 {
+            return bad(format!("stage = {}, expected 1 to 4", seg.stage));
+        }
+        seg.validate(self.segment_steps)
     }
 }

@@ -20,9 +20,9 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::config::TrainConfig;
-use crate::crc32c::crc32c;
 use crate::train::learner::{Counters, Learner};
 use crate::train::teacher::Teacher;
+use cmappo_common::crc32c::crc32c;
 
 pub const FORMAT: u32 = 1;
 

@@ -1,6 +1,7 @@
-//! `learner`: training (`train`), evaluation (`eval`), training curves
-//! (`plot`), rendering (`render`), map printing (`map`) and benchmarks
-//! (`bench`).
+//! `learner`: training (`train`: learner and actors in one command, over
+//! loopback gRPC), the service alone (`serve`, for remote actors),
+//! evaluation (`eval`), training curves (`plot`), rendering (`render`), map
+//! printing (`map`) and benchmarks (`bench`).
 
 use std::fs;
 use std::io::{BufWriter, Write};
@@ -15,7 +16,8 @@ use cmappo_common::{EnvConfig, MapKind, Scenario, Stage};
 use cmappo_learner::config::TrainConfig;
 use cmappo_learner::eval::{EvalSpec, evaluate};
 use cmappo_learner::policy::{ActionMode, PolicySource};
-use cmappo_learner::train::run::{TrainOptions, train};
+use cmappo_learner::service::server::ServeOptions;
+use cmappo_learner::train::run::{ServiceOptions, TrainOptions, train};
 use cmappo_learner::{bench, plot, render, report};
 use indicatif::{ProgressBar, ProgressStyle};
 use tracing::info;
@@ -33,8 +35,12 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Train a shared policy (learner and actors in one process).
+    /// Train a shared policy: the learner and N actors in one command,
+    /// connected over loopback gRPC.
     Train(TrainArgs),
+    /// Run the learner as a service: train on whatever actors
+    /// (`actor --connect`) send, until SIGINT / SIGTERM.
+    Serve(ServeArgs),
     /// Write PNG training curves of a run directory.
     Plot {
         #[arg(long)]
@@ -93,8 +99,9 @@ impl WorldArgs {
     }
 }
 
+/// What to train, shared by `train` and `serve`.
 #[derive(Debug, Args)]
-struct TrainArgs {
+struct RunArgs {
     /// default (grid network, 20x20, curriculum), paper (the paper's network
     /// and hyperparameters) or smoke (tiny, a minute).
     #[arg(long, default_value = "default")]
@@ -104,13 +111,10 @@ struct TrainArgs {
     config: Option<PathBuf>,
     #[arg(long, default_value = "runs/train")]
     run_dir: PathBuf,
-    /// Actor threads stepping environments.
-    #[arg(long, default_value_t = 2)]
-    actors: usize,
     /// Continue from the latest checkpoint in --run-dir.
     #[arg(long)]
     resume: bool,
-    /// Override the config's trained-sample budget.
+    /// Override the config's trained-sample budget (0: no limit).
     #[arg(long)]
     max_samples: Option<u64>,
     /// Override the config's seed.
@@ -119,10 +123,64 @@ struct TrainArgs {
     /// Override the model preset (grid or paper).
     #[arg(long)]
     model: Option<String>,
-    /// Deterministic mode: actor and learner alternate on one thread (same
-    /// seed, same run); the default runs actors on their own threads.
+}
+
+/// The gRPC service, shared by `train` and `serve`.
+#[derive(Debug, Args)]
+struct NetArgs {
+    /// Shared bearer token every actor must send (or CMAPPO_TOKEN).
+    #[arg(long, env = "CMAPPO_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// PEM certificate chain: serve TLS (with --tls-key).
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Serve Prometheus text metrics on http://ADDR/metrics.
+    #[arg(long)]
+    metrics: Option<std::net::SocketAddr>,
+    /// Segments waiting for the training thread at most (backpressure
+    /// reaches the actors beyond it).
+    #[arg(long, default_value_t = 8)]
+    queue: usize,
+    /// Largest trajectory message accepted, bytes.
+    #[arg(long, default_value_t = cmappo_proto::DEFAULT_MAX_CHUNK_BYTES)]
+    max_message_bytes: usize,
+}
+
+#[derive(Debug, Args)]
+struct TrainArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// Actor clients started in this command (each steps the config's
+    /// envs_per_actor environments on its own thread).
+    #[arg(long, default_value_t = 2)]
+    actors: usize,
+    /// Where the learner listens; remote actors may join too
+    /// (default: a free port on 127.0.0.1).
+    #[arg(long, default_value = "127.0.0.1:0")]
+    listen: std::net::SocketAddr,
+    /// Deterministic mode: one actor core and the learner alternate on one
+    /// thread (same seed, same run), without the service.
     #[arg(long)]
     sync: bool,
+    #[command(flatten)]
+    net: NetArgs,
+}
+
+#[derive(Debug, Args)]
+struct ServeArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// Address to listen on; anything but loopback should have a --token.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    listen: std::net::SocketAddr,
+    /// Actor clients started in this process as well (default none).
+    #[arg(long, default_value_t = 0)]
+    actors: usize,
+    #[command(flatten)]
+    net: NetArgs,
 }
 
 #[derive(Debug, Args)]
@@ -238,6 +296,7 @@ fn main() -> Result<()> {
     cmappo_actor::init_process();
     match Cli::parse().command {
         Command::Train(a) => train_cmd(a),
+        Command::Serve(a) => serve_cmd(a),
         Command::Plot { run_dir, out } => plot_cmd(&run_dir, out),
         Command::Eval(a) => eval(a),
         Command::Render(a) => render_cmd(a),
@@ -416,7 +475,7 @@ fn bench_env(seconds: f64, map: &str, agents: usize, json: bool, world: &WorldAr
     Ok(())
 }
 
-fn train_cmd(a: TrainArgs) -> Result<()> {
+fn load_config(a: &RunArgs, unlimited: bool) -> Result<TrainConfig> {
     let mut cfg = match &a.config {
         Some(path) => {
             let text =
@@ -425,6 +484,9 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
         }
         None => TrainConfig::preset(&a.preset)?,
     };
+    if unlimited {
+        cfg.max_samples = 0;
+    }
     if let Some(m) = a.max_samples {
         cfg.max_samples = m;
     }
@@ -435,8 +497,80 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
         cfg.model = m.parse::<ModelPreset>()?;
     }
     cfg.validate()?;
-    if a.actors == 0 {
-        bail!("--actors must be at least 1");
+    Ok(cfg)
+}
+
+fn service_options(net: &NetArgs, listen: std::net::SocketAddr) -> Result<ServiceOptions> {
+    let read = |p: &Path| fs::read(p).with_context(|| format!("reading {}", p.display()));
+    let tls = match (&net.tls_cert, &net.tls_key) {
+        (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+        _ => None,
+    };
+    if net.queue == 0 {
+        bail!("--queue must be at least 1");
+    }
+    if net.max_message_bytes < 1024 {
+        bail!("--max-message-bytes must be at least 1024");
+    }
+    let token = net.token.clone().filter(|t| !t.is_empty());
+    if let Some(t) = &token
+        && !t.bytes().all(|b| b.is_ascii_graphic())
+    {
+        bail!("--token: only printable ASCII without spaces can travel in a gRPC header");
+    }
+    Ok(ServiceOptions {
+        serve: ServeOptions {
+            listen,
+            tls,
+            metrics: net.metrics,
+        },
+        token,
+        queue: net.queue,
+        max_chunk_bytes: net.max_message_bytes,
+    })
+}
+
+/// Ctrl-C or SIGTERM: finish the current update, checkpoint, exit 0.
+fn stop_flag() -> std::sync::Arc<std::sync::atomic::AtomicBool> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    if let Err(e) =
+        ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::Relaxed))
+    {
+        tracing::warn!(error = %e, "no signal handler: an interrupt will lose the updates since the last checkpoint");
+    }
+    stop
+}
+
+fn serve_cmd(a: ServeArgs) -> Result<()> {
+    let cfg = load_config(&a.run, true)?;
+    let service = service_options(&a.net, a.listen)?;
+    if !a.listen.ip().is_loopback() && service.token.is_none() {
+        tracing::warn!(listen = %a.listen, "listening beyond loopback without --token: anyone who can reach this port can feed the learner");
+    }
+    let opts = TrainOptions {
+        run_dir: a.run.run_dir.clone(),
+        actors: a.actors,
+        resume: a.run.resume,
+        sync: false,
+        stop: Some(stop_flag()),
+        service,
+    };
+    let summary = train(cfg, &opts, &|p| {
+        tracing::debug!(
+            samples = p.samples,
+            updates = p.updates,
+            stage = p.stage,
+            "update"
+        );
+    })?;
+    finish_run(&a.run.run_dir, &summary)
+}
+
+fn train_cmd(a: TrainArgs) -> Result<()> {
+    let cfg = load_config(&a.run, false)?;
+    if a.actors == 0 && a.listen.port() == 0 {
+        bail!("--actors must be at least 1 (or give --listen HOST:PORT for remote actors)");
     }
     let bar = ProgressBar::new(cfg.max_samples);
     bar.set_style(
@@ -446,20 +580,13 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> "),
     );
-    // Ctrl-C or SIGTERM: finish the current update, checkpoint, exit 0.
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let flag = stop.clone();
-    if let Err(e) =
-        ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::Relaxed))
-    {
-        tracing::warn!(error = %e, "no signal handler: an interrupt will lose the updates since the last checkpoint");
-    }
     let opts = TrainOptions {
-        run_dir: a.run_dir.clone(),
+        run_dir: a.run.run_dir.clone(),
         actors: a.actors,
-        resume: a.resume,
+        resume: a.run.resume,
         sync: a.sync,
-        stop: Some(stop),
+        stop: Some(stop_flag()),
+        service: service_options(&a.net, a.listen)?,
     };
     let summary = train(cfg, &opts, &|p| {
         bar.set_position(p.samples);
@@ -472,8 +599,12 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
         ));
     })?;
     bar.finish_and_clear();
-    let png = a.run_dir.join("curves.png");
-    match plot::training_panels(&a.run_dir) {
+    finish_run(&a.run.run_dir, &summary)
+}
+
+fn finish_run(run_dir: &Path, summary: &cmappo_learner::train::run::TrainSummary) -> Result<()> {
+    let png = run_dir.join("curves.png");
+    match plot::training_panels(run_dir) {
         Ok(panels) => {
             let f =
                 fs::File::create(&png).with_context(|| format!("creating {}", png.display()))?;
@@ -493,7 +624,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
         checkpoint = %summary.checkpoint.display(),
         "training done"
     );
-    println!("{}", serde_json::to_string_pretty(&summary)?);
+    println!("{}", serde_json::to_string_pretty(summary)?);
     Ok(())
 }
 

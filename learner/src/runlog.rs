@@ -38,6 +38,15 @@ pub fn columns(agents_max: usize) -> Vec<String> {
         "charts/amd",
         "charts/success_rate",
         "charts/episode_length",
+        "charts/policy_lag_min",
+        "service/actors",
+        "service/queue_depth",
+        "service/segments_accepted",
+        "service/segments_stale",
+        "service/segments_rejected",
+        "service/segments_duplicate",
+        "service/agent_steps_received",
+        "service/bytes_per_agent_step",
     ]
     .iter()
     .map(|s| s.to_string())

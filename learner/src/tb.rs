@@ -9,7 +9,7 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use crate::crc32c::masked;
+use cmappo_common::crc32c::masked;
 
 #[derive(Debug)]
 pub struct EventWriter {

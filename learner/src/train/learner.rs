@@ -203,7 +203,10 @@ impl Learner {
             }
         }
         let lag = self.version.saturating_sub(seg.policy_version);
-        if lag > self.cfg.max_policy_lag {
+        // A version newer than ours was played on weights of a timeline this
+        // learner lost (it restarted from an older checkpoint): as unusable
+        // as a stale one.
+        if lag > self.cfg.max_policy_lag || seg.policy_version > self.version {
             self.counters.dropped_stale += 1;
             return Ingest::DroppedStale { lag };
         }
@@ -226,12 +229,6 @@ impl Learner {
             return Err(CommonError::Segment(format!(
                 "{} agents, the run uses {} to {}",
                 seg.agents, self.cfg.agents_min, self.cfg.agents_max
-            )));
-        }
-        if seg.policy_version > self.version {
-            return Err(CommonError::Segment(format!(
-                "policy version {} is newer than the learner's {}",
-                seg.policy_version, self.version
             )));
         }
         seg.validate(self.cfg.segment_steps)

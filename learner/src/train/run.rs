@@ -1,24 +1,30 @@
-//! `learner train` in one process: the learner core on this thread, N actor
-//! cores on their own threads, segments through a bounded channel, weights
-//! published as safetensors bytes that actors pick up between steps.
+//! The training loop behind `learner train` and `learner serve`: the learner
+//! core on the calling thread, fed either by the gRPC service (remote
+//! actors, and for `learner train` N actor clients in this process that
+//! connect to it over loopback, the same code as the `actor` binary), or,
+//! in the deterministic `--sync` mode, by one actor core stepped on the same
+//! thread between updates.
 
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{self, RecvTimeoutError};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use cmappo_actor::client::{ClientError, ClientOptions, ClientReport};
 use cmappo_actor::rollout::{RolloutConfig, RolloutWorker};
-use cmappo_common::Stage;
 use cmappo_common::trajectory::Segment;
 use serde::Serialize;
 use thiserror::Error;
+use tokio::sync::{mpsc, watch};
 use tracing::{info, warn};
 
 use super::learner::{EpisodeNote, Ingest, Learner, LearnerError, UpdateStats};
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::TrainConfig;
 use crate::runlog::RunLog;
+use crate::service::hub::{Hub, HubConfig, Incoming};
+use crate::service::server::{self, Running, ServeOptions, ServiceError};
 
 #[derive(Debug, Error)]
 pub enum TrainError {
@@ -38,21 +44,62 @@ pub enum TrainError {
     RunDirInUse(PathBuf),
     #[error("actor {index} failed: {msg}")]
     Actor { index: usize, msg: String },
+    #[error(transparent)]
+    Service(#[from] ServiceError),
 }
 
 /// How to run.
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
     pub run_dir: PathBuf,
+    /// Actor clients started in this process (0 for `learner serve`). In
+    /// `sync` mode: the one actor core steps this many actors' envs.
     pub actors: usize,
     pub resume: bool,
     /// Deterministic mode: one actor core stepped on the learner's thread,
-    /// alternating with updates (same seed, same run). Otherwise actors run
-    /// on their own threads, which is faster and not bit-reproducible.
+    /// alternating with updates (same seed, same run), no sockets. Otherwise
+    /// the gRPC service runs, which is faster and not bit-reproducible.
     pub sync: bool,
     /// Set from outside (SIGINT / SIGTERM) to stop after the current update
     /// with a final checkpoint.
     pub stop: Option<Arc<AtomicBool>>,
+    pub service: ServiceOptions,
+}
+
+/// The gRPC side of a run.
+#[derive(Debug, Clone)]
+pub struct ServiceOptions {
+    pub serve: ServeOptions,
+    /// Bearer token every call must carry.
+    pub token: Option<String>,
+    /// Segments waiting for the training thread at most.
+    pub queue: usize,
+    /// Largest trajectory chunk accepted, bytes.
+    pub max_chunk_bytes: usize,
+}
+
+impl Default for ServiceOptions {
+    fn default() -> Self {
+        Self {
+            serve: ServeOptions {
+                listen: SocketAddr::from(([127, 0, 0, 1], 0)),
+                tls: None,
+                metrics: None,
+            },
+            token: None,
+            queue: 8,
+            max_chunk_bytes: cmappo_proto::DEFAULT_MAX_CHUNK_BYTES,
+        }
+    }
+}
+
+/// Where a running learner listens (`RUN_DIR/serve.json`).
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+pub struct ServeInfo {
+    /// The URL actors connect to.
+    pub url: String,
+    pub metrics: Option<String>,
+    pub pid: u32,
 }
 
 /// What `learner train` reports at the end (also `summary.json`).
@@ -75,13 +122,35 @@ pub struct TrainSummary {
     pub last_success_rate: f64,
     pub samples_per_s: f64,
     pub checkpoint: PathBuf,
+    /// Service runs: what came over the wire in this process's lifetime.
+    pub wire: Option<WireSummary>,
 }
 
-#[derive(Debug)]
-struct Published {
-    version: u64,
-    stage: Stage,
-    weights: Arc<Vec<u8>>,
+/// Service counters at the end of a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct WireSummary {
+    pub actors_joined: usize,
+    pub segments_received: u64,
+    pub segments_accepted: u64,
+    pub segments_stale: u64,
+    pub segments_rejected: u64,
+    pub segments_duplicate: u64,
+    pub agent_steps_received: u64,
+    pub bytes_received: u64,
+    pub bytes_per_agent_step: f64,
+    /// Fresh agent-steps received per second.
+    pub agent_steps_received_per_s: f64,
+    /// What the in-process actors reported.
+    pub local_actors: Vec<LocalActorReport>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LocalActorReport {
+    pub segments_sent: u64,
+    pub segments_acked: u64,
+    pub agent_steps: u64,
+    pub versions: u64,
+    pub bytes_sent: u64,
 }
 
 /// Per-update progress for a progress bar.
@@ -102,57 +171,24 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     }
 }
 
-fn actor_loop(
-    index: usize,
-    cfg: RolloutConfig,
-    published: Arc<Mutex<Published>>,
-    tx: mpsc::SyncSender<Segment>,
-    stop: Arc<AtomicBool>,
-) -> Result<(), String> {
-    let (weights, version, stage) = {
-        let p = published.lock().map_err(|_| "lock poisoned".to_string())?;
-        (p.weights.clone(), p.version, p.stage)
-    };
-    let mut worker =
-        RolloutWorker::new(cfg, &weights, version, stage).map_err(|e| e.to_string())?;
-    let (mut out, mut ended) = (Vec::new(), Vec::new());
-    while !stop.load(Ordering::Relaxed) {
-        let newer = {
-            let p = published.lock().map_err(|_| "lock poisoned".to_string())?;
-            (p.version != worker.version()).then(|| (p.weights.clone(), p.version, p.stage))
-        };
-        if let Some((w, v, s)) = newer {
-            worker
-                .set_policy(&w, v, s, &mut out)
-                .map_err(|e| e.to_string())?;
-        }
-        worker
-            .step(&mut out, &mut ended)
-            .map_err(|e| e.to_string())?;
-        ended.clear();
-        for seg in out.drain(..) {
-            if tx.send(seg).is_err() {
-                return Ok(()); // the learner is done
-            }
-        }
-    }
-    tracing::debug!(index, "actor stopped");
-    Ok(())
-}
-
 /// Where segments come from.
 enum Source {
-    Threads {
-        rx: mpsc::Receiver<Segment>,
-        handles: Vec<std::thread::JoinHandle<Result<(), String>>>,
-        stop: Arc<AtomicBool>,
-        published: Arc<Mutex<Published>>,
-    },
+    Service(Box<ServiceSource>),
     Sync {
         worker: Box<RolloutWorker>,
         out: Vec<Segment>,
         ended: Vec<cmappo_actor::rollout::EpisodeEnd>,
     },
+}
+
+struct ServiceSource {
+    rt: tokio::runtime::Runtime,
+    hub: Arc<Hub>,
+    rx: mpsc::Receiver<Incoming>,
+    server: Option<Running>,
+    actors: Vec<std::thread::JoinHandle<Result<ClientReport, ClientError>>>,
+    actor_stop: watch::Sender<bool>,
+    last_log: (Instant, u64),
 }
 
 fn ingest_all(learner: &mut Learner, segs: &mut Vec<Segment>) {
@@ -163,18 +199,99 @@ fn ingest_all(learner: &mut Learner, segs: &mut Vec<Segment>) {
     }
 }
 
+impl ServiceSource {
+    fn ingest(&self, learner: &mut Learner, inc: Incoming) {
+        let st = &self.hub.stats;
+        match learner.ingest(inc.segment) {
+            Ingest::Accepted => {
+                st.accepted.fetch_add(1, Ordering::Relaxed);
+                self.hub.with_actor(&inc.actor, |i| i.accepted += 1);
+            }
+            Ingest::DroppedStale { lag } => {
+                st.stale.fetch_add(1, Ordering::Relaxed);
+                self.hub.with_actor(&inc.actor, |i| i.stale += 1);
+                tracing::debug!(actor = %inc.actor, seq = inc.seq, lag, "stale segment dropped");
+            }
+            Ingest::Rejected(e) => {
+                st.ingest_rejected.fetch_add(1, Ordering::Relaxed);
+                self.hub.with_actor(&inc.actor, |i| i.rejected += 1);
+                warn!(actor = %inc.actor, seq = inc.seq, error = %e, "segment rejected at ingest");
+            }
+        }
+    }
+
+    /// Throughput per actor and in total, every 10 s.
+    fn log(&mut self) {
+        let now = Instant::now();
+        let dt = now.duration_since(self.last_log.0).as_secs_f64();
+        if dt < 10.0 {
+            return;
+        }
+        let st = &self.hub.stats;
+        let received = st.agent_steps_received.load(Ordering::Relaxed);
+        let rate = (received - self.last_log.1) as f64 / dt;
+        self.last_log = (now, received);
+        let actors = self.hub.actors();
+        for (id, a) in &actors {
+            tracing::debug!(actor = %id, hostname = %a.hostname, samples = a.samples, accepted = a.accepted,
+                            stale = a.stale, rejected = a.rejected, "actor");
+        }
+        info!(
+            actors = self.hub.active_actors(30.0),
+            agent_steps_per_s = format!("{rate:.0}"),
+            queue = self.hub.queue_depth(),
+            accepted = st.accepted.load(Ordering::Relaxed),
+            stale = st.stale.load(Ordering::Relaxed),
+            rejected =
+                st.rejected.load(Ordering::Relaxed) + st.ingest_rejected.load(Ordering::Relaxed),
+            duplicates = st.duplicates.load(Ordering::Relaxed),
+            version = st.version.load(Ordering::Relaxed),
+            "service"
+        );
+    }
+
+    fn summary(&self, reports: Vec<LocalActorReport>, seconds: f64) -> WireSummary {
+        let st = &self.hub.stats;
+        let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+        let steps = g(&st.agent_steps_received);
+        WireSummary {
+            actors_joined: self.hub.actors().len(),
+            segments_received: g(&st.received),
+            segments_accepted: g(&st.accepted),
+            segments_stale: g(&st.stale),
+            segments_rejected: g(&st.rejected) + g(&st.ingest_rejected),
+            segments_duplicate: g(&st.duplicates),
+            agent_steps_received: steps,
+            bytes_received: g(&st.bytes),
+            bytes_per_agent_step: g(&st.bytes) as f64 / steps.max(1) as f64,
+            agent_steps_received_per_s: steps as f64 / seconds.max(1e-9),
+            local_actors: reports,
+        }
+    }
+}
+
 impl Source {
     /// Feeds the learner; `false` when no more segments will come.
     fn fill(&mut self, learner: &mut Learner) -> Result<bool, TrainError> {
         match self {
-            Source::Threads { rx, .. } => match rx.recv_timeout(Duration::from_millis(200)) {
-                Ok(seg) => {
-                    ingest_all(learner, &mut vec![seg]);
-                    Ok(true)
+            Source::Service(s) => {
+                let first = s.rt.block_on(async {
+                    tokio::time::timeout(Duration::from_millis(200), s.rx.recv()).await
+                });
+                match first {
+                    Ok(Some(inc)) => {
+                        s.ingest(learner, inc);
+                        while !learner.ready() {
+                            let Ok(inc) = s.rx.try_recv() else { break };
+                            s.ingest(learner, inc);
+                        }
+                    }
+                    Ok(None) => return Ok(false),
+                    Err(_) => {}
                 }
-                Err(RecvTimeoutError::Timeout) => Ok(true),
-                Err(RecvTimeoutError::Disconnected) => Ok(false),
-            },
+                s.log();
+                Ok(true)
+            }
             Source::Sync { worker, out, ended } => {
                 worker.step(out, ended).map_err(|e| TrainError::Actor {
                     index: 0,
@@ -191,15 +308,7 @@ impl Source {
     fn publish(&mut self, learner: &Learner) -> Result<(), TrainError> {
         let weights = learner.nets.policy_bytes().map_err(LearnerError::from)?;
         match self {
-            Source::Threads { published, .. } => {
-                if let Ok(mut p) = published.lock() {
-                    *p = Published {
-                        version: learner.version,
-                        stage: learner.stage(),
-                        weights: Arc::new(weights),
-                    };
-                }
-            }
+            Source::Service(s) => s.hub.publish(learner.version, learner.stage(), weights),
             Source::Sync { worker, out, .. } => {
                 worker
                     .set_policy(&weights, learner.version, learner.stage(), out)
@@ -212,37 +321,198 @@ impl Source {
         Ok(())
     }
 
+    /// Mirrors the learner's state into the service counters.
+    fn after_update(&self, learner: &Learner, stats: &UpdateStats) {
+        if let Source::Service(s) = self {
+            let st = &s.hub.stats;
+            st.samples_trained
+                .store(learner.counters.samples_trained, Ordering::Relaxed);
+            st.updates
+                .store(learner.counters.updates, Ordering::Relaxed);
+            st.lag_min.store(stats.lag_min, Ordering::Relaxed);
+            st.lag_max.store(stats.lag_max, Ordering::Relaxed);
+            st.lag_mean
+                .store((stats.lag_mean as f64).to_bits(), Ordering::Relaxed);
+        }
+    }
+
+    /// TensorBoard / CSV values of the service.
+    fn values(&self) -> Vec<(String, f64)> {
+        let Source::Service(s) = self else {
+            return Vec::new();
+        };
+        let st = &s.hub.stats;
+        let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed) as f64;
+        vec![
+            ("service/actors".into(), s.hub.active_actors(30.0) as f64),
+            ("service/queue_depth".into(), s.hub.queue_depth() as f64),
+            ("service/segments_accepted".into(), g(&st.accepted)),
+            ("service/segments_stale".into(), g(&st.stale)),
+            (
+                "service/segments_rejected".into(),
+                g(&st.rejected) + g(&st.ingest_rejected),
+            ),
+            ("service/segments_duplicate".into(), g(&st.duplicates)),
+            (
+                "service/agent_steps_received".into(),
+                g(&st.agent_steps_received),
+            ),
+            (
+                "service/bytes_per_agent_step".into(),
+                g(&st.bytes) / g(&st.agent_steps_received).max(1.0),
+            ),
+        ]
+    }
+
     fn failed(&self) -> bool {
         match self {
-            Source::Threads { handles, .. } => handles.iter().any(|h| h.is_finished()),
+            Source::Service(s) => s.actors.iter().any(|h| h.is_finished()),
             Source::Sync { .. } => false,
         }
     }
 
-    /// Stops the actors and reports the first one that failed.
-    fn finish(self) -> Result<(), TrainError> {
-        let Source::Threads {
-            rx, handles, stop, ..
-        } = self
-        else {
-            return Ok(());
+    /// Stops the service and the local actors; reports the first actor that failed.
+    fn finish(self, seconds: f64) -> Result<Option<WireSummary>, TrainError> {
+        let Source::Service(mut s) = self else {
+            return Ok(None);
         };
-        stop.store(true, Ordering::Relaxed);
-        drop(rx);
-        for (index, h) in handles.into_iter().enumerate() {
+        s.actor_stop.send_replace(true);
+        if let Some(server) = s.server.take() {
+            let hub = s.hub.clone();
+            s.rt.block_on(server.stop(&hub, Duration::from_secs(5)));
+        }
+        let mut reports = Vec::new();
+        let mut failure = None;
+        for (index, h) in std::mem::take(&mut s.actors).into_iter().enumerate() {
             match h.join() {
-                Ok(Ok(())) => {}
-                Ok(Err(msg)) => return Err(TrainError::Actor { index, msg }),
+                Ok(Ok(r)) => reports.push(LocalActorReport {
+                    segments_sent: r.segments_sent,
+                    segments_acked: r.segments_acked,
+                    agent_steps: r.agent_steps,
+                    versions: r.versions,
+                    bytes_sent: r.bytes_sent,
+                }),
+                Ok(Err(e)) => {
+                    failure.get_or_insert(TrainError::Actor {
+                        index,
+                        msg: e.to_string(),
+                    });
+                }
                 Err(_) => {
-                    return Err(TrainError::Actor {
+                    failure.get_or_insert(TrainError::Actor {
                         index,
                         msg: "panicked".into(),
                     });
                 }
             }
         }
-        Ok(())
+        if let Some(f) = failure {
+            return Err(f);
+        }
+        Ok(Some(s.summary(reports, seconds)))
     }
+}
+
+fn random_token() -> String {
+    use rand::Rng;
+    let mut r = rand::rng();
+    (0..32)
+        .map(|_| char::from(b"abcdefghijklmnopqrstuvwxyz0123456789"[r.random_range(0..36)]))
+        .collect()
+}
+
+/// Starts the gRPC service (and `opts.actors` local actor clients).
+fn start_service(
+    cfg: &TrainConfig,
+    opts: &TrainOptions,
+    rollout: RolloutConfig,
+    learner: &Learner,
+) -> Result<Source, TrainError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("grpc")
+        .enable_all()
+        .build()
+        .map_err(io(&opts.run_dir))?;
+    let so = &opts.service;
+    // Local actors need a token too when nothing else sets one: the port is
+    // reachable by every user of this machine.
+    let token = so
+        .token
+        .clone()
+        .or_else(|| (opts.actors > 0).then(random_token));
+    let (hub, rx) = Hub::new(HubConfig {
+        rollout,
+        token: token.clone(),
+        max_chunk_bytes: so.max_chunk_bytes,
+        queue: so.queue,
+        // Each actor runs at most half a batch ahead of the learner.
+        max_unacked_samples: (cfg.ppo.batch as u64 / 2).max(1),
+    });
+    hub.publish(
+        learner.version,
+        learner.stage(),
+        learner.nets.policy_bytes().map_err(LearnerError::from)?,
+    );
+    let running = rt.block_on(server::start(hub.clone(), &so.serve))?;
+    let scheme = if so.serve.tls.is_some() {
+        "https"
+    } else {
+        "http"
+    };
+    let info = ServeInfo {
+        url: format!("{scheme}://{}", running.addr),
+        metrics: running.metrics_addr.map(|a| format!("http://{a}/metrics")),
+        pid: std::process::id(),
+    };
+    let path = opts.run_dir.join("serve.json");
+    let tmp = opts.run_dir.join("serve.json.tmp");
+    std::fs::write(
+        &tmp,
+        serde_json::to_string_pretty(&info).unwrap_or_default(),
+    )
+    .map_err(io(&tmp))?;
+    std::fs::rename(&tmp, &path).map_err(io(&path))?;
+    info!(url = %info.url, file = %path.display(), "actors connect with: actor --connect {}", info.url);
+    let (actor_stop, stop_rx) = watch::channel(false);
+    let mut actors = Vec::new();
+    for index in 0..opts.actors {
+        let mut co = ClientOptions::new(format!("http://{}", running.addr), cfg.envs_per_actor);
+        if so.serve.tls.is_some() {
+            // Local actors reach the loopback port directly, in the clear
+            // would be refused: use the same TLS, trusting the served cert.
+            co.url = format!("https://{}", running.addr);
+            co.tls_ca = so.serve.tls.as_ref().map(|(c, _)| c.clone());
+            co.tls_domain = Some("localhost".into());
+        }
+        co.token = token.clone();
+        co.actor_id = format!(
+            "local-{index}-{}",
+            &cmappo_actor::client::default_actor_id()
+        );
+        let rx = stop_rx.clone();
+        actors.push(
+            std::thread::Builder::new()
+                .name(format!("actor-{index}"))
+                .spawn(move || {
+                    let rt = tokio::runtime::Builder::new_current_thread()
+                        .enable_all()
+                        .build()
+                        .map_err(|e| ClientError::Thread(e.to_string()))?;
+                    rt.block_on(cmappo_actor::client::run(co, rx))
+                })
+                .map_err(io(&opts.run_dir))?,
+        );
+    }
+    Ok(Source::Service(Box::new(ServiceSource {
+        rt,
+        hub,
+        rx,
+        server: Some(running),
+        actors,
+        actor_stop,
+        last_log: (Instant::now(), 0),
+    })))
 }
 
 /// Episode means over `notes` (all, and per team size).
@@ -305,6 +575,7 @@ fn update_values(s: &UpdateStats, l: &Learner, wall: f64, sps: f64) -> Vec<(Stri
         ("charts/intrinsic_reward".into(), s.intrinsic_reward as f64),
         ("charts/extrinsic_reward".into(), s.extrinsic_reward as f64),
         ("charts/samples_per_s".into(), sps),
+        ("charts/policy_lag_min".into(), s.lag_min as f64),
         ("charts/policy_lag_mean".into(), s.lag_mean as f64),
         ("charts/policy_lag_max".into(), s.lag_max as f64),
         ("charts/skipped_steps".into(), s.skipped_steps as f64),
@@ -354,8 +625,8 @@ pub fn train(
             ^ ((index as u64 + 1) << 32)
             ^ learner.version.wrapping_mul(0x2545_f491_4f6c_dd1d),
     };
-    let weights = learner.nets.policy_bytes().map_err(LearnerError::from)?;
     let mut source = if opts.sync {
+        let weights = learner.nets.policy_bytes().map_err(LearnerError::from)?;
         let worker = RolloutWorker::new(
             rollout(0, cfg.envs_per_actor * opts.actors.max(1)),
             &weights,
@@ -372,32 +643,7 @@ pub fn train(
             ended: Vec::new(),
         }
     } else {
-        let published = Arc::new(Mutex::new(Published {
-            version: learner.version,
-            stage: learner.stage(),
-            weights: Arc::new(weights),
-        }));
-        let stop = Arc::new(AtomicBool::new(false));
-        // A short queue keeps the data fresh (policy lag low): actors wait for
-        // the learner rather than run ahead on old weights.
-        let (tx, rx) = mpsc::sync_channel::<Segment>(8);
-        let mut handles = Vec::new();
-        for index in 0..opts.actors.max(1) {
-            let rc = rollout(index, cfg.envs_per_actor);
-            let (p, t, st) = (published.clone(), tx.clone(), stop.clone());
-            handles.push(
-                std::thread::Builder::new()
-                    .name(format!("actor-{index}"))
-                    .spawn(move || actor_loop(index, rc, p, t, st))
-                    .map_err(io(run_dir))?,
-            );
-        }
-        Source::Threads {
-            rx,
-            handles,
-            stop,
-            published,
-        }
+        start_service(&cfg, opts, rollout(0, cfg.envs_per_actor), &learner)?
     };
 
     let start = Instant::now();
@@ -433,6 +679,7 @@ pub fn train(
             continue;
         }
         source.publish(&learner)?;
+        source.after_update(&learner, &stats);
         let now = Instant::now();
         let sps = (learner.counters.samples_trained - last.1) as f64
             / now.duration_since(last.0).as_secs_f64().max(1e-9);
@@ -449,6 +696,7 @@ pub fn train(
             }
         }
         values.extend(ep);
+        values.extend(source.values());
         let refs: Vec<(&str, f64)> = values.iter().map(|(n, v)| (n.as_str(), *v)).collect();
         log.row(&refs).map_err(io(run_dir))?;
         if learner
@@ -470,9 +718,9 @@ pub fn train(
             break;
         }
     }
-    source.finish()?;
-    let ckpt = checkpoint::save(run_dir, &learner)?;
     let seconds = start.elapsed().as_secs_f64();
+    let wire = source.finish(seconds)?;
+    let ckpt = checkpoint::save(run_dir, &learner)?;
     let c = &learner.counters;
     let summary = TrainSummary {
         run_dir: run_dir.clone(),
@@ -495,6 +743,7 @@ pub fn train(
         last_success_rate: last_success,
         samples_per_s: (c.samples_trained - start_samples) as f64 / seconds.max(1e-9),
         checkpoint: ckpt,
+        wire,
     };
     let sp = run_dir.join("summary.json");
     std::fs::write(

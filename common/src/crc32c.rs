@@ -1,4 +1,5 @@
-//! CRC-32C (Castagnoli), as TFRecord files and our checkpoints use it.
+//! CRC-32C (Castagnoli), as TFRecord files, our checkpoints and the weight
+//! updates on the wire use it.
 
 const fn table() -> [u32; 256] {
     let mut t = [0u32; 256];
