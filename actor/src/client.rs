@@ -461,6 +461,8 @@ async fn session(
         reply.max_unacked_samples
     };
     st.ack(reply.last_seq);
+    // A restarted actor with the same id continues past what the learner saw.
+    st.next_seq = st.next_seq.max(reply.last_seq + 1);
     info!(actor = %st.opts.actor_id, learner = %st.opts.url, preset = %cfg.preset, last_seq = reply.last_seq,
           resend = st.unacked.len(), "joined");
 

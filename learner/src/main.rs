@@ -123,6 +123,9 @@ struct RunArgs {
     /// Override the model preset (grid or paper).
     #[arg(long)]
     model: Option<String>,
+    /// Override the config's checkpoint period (updates).
+    #[arg(long)]
+    checkpoint_every: Option<u64>,
 }
 
 /// The gRPC service, shared by `train` and `serve`.
@@ -495,6 +498,9 @@ fn load_config(a: &RunArgs, unlimited: bool) -> Result<TrainConfig> {
     }
     if let Some(m) = &a.model {
         cfg.model = m.parse::<ModelPreset>()?;
+    }
+    if let Some(c) = a.checkpoint_every {
+        cfg.checkpoint_every = c;
     }
     cfg.validate()?;
     Ok(cfg)

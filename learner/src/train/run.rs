@@ -142,6 +142,20 @@ pub struct WireSummary {
     pub agent_steps_received_per_s: f64,
     /// What the in-process actors reported.
     pub local_actors: Vec<LocalActorReport>,
+    /// Every actor that joined, as the learner saw it.
+    pub actors: Vec<ActorSummary>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ActorSummary {
+    pub actor_id: String,
+    pub hostname: String,
+    pub joins: u64,
+    pub segments: u64,
+    pub samples: u64,
+    pub accepted: u64,
+    pub stale: u64,
+    pub rejected: u64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -266,6 +280,21 @@ impl ServiceSource {
             bytes_per_agent_step: g(&st.bytes) as f64 / steps.max(1) as f64,
             agent_steps_received_per_s: steps as f64 / seconds.max(1e-9),
             local_actors: reports,
+            actors: self
+                .hub
+                .actors()
+                .into_iter()
+                .map(|(actor_id, a)| ActorSummary {
+                    actor_id,
+                    hostname: a.hostname,
+                    joins: a.joins,
+                    segments: a.segments,
+                    samples: a.samples,
+                    accepted: a.accepted,
+                    stale: a.stale,
+                    rejected: a.rejected,
+                })
+                .collect(),
         }
     }
 }
