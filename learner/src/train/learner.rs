@@ -814,16 +814,18 @@ mod tests {
         let mut s = segment();
         s.cells.pop();
         assert!(matches!(l.ingest(s), Ingest::Rejected(_)));
+        assert_eq!(l.counters.rejected, 4);
+        // A version from a timeline the learner lost (it restarted from an
+        // older checkpoint) is dropped like a stale one.
         let mut s = segment();
         s.policy_version = 3;
-        assert!(matches!(l.ingest(s), Ingest::Rejected(e) if e.to_string().contains("newer")));
-        assert_eq!(l.counters.rejected, 5);
+        assert!(matches!(l.ingest(s), Ingest::DroppedStale { lag: 0 }));
         l.version = 10;
         assert!(matches!(
             l.ingest(segment()),
             Ingest::DroppedStale { lag: 10 }
         ));
-        assert_eq!(l.counters.dropped_stale, 1);
+        assert_eq!(l.counters.dropped_stale, 2);
         assert_eq!(l.pending_samples(), 2);
     }
 
