@@ -176,12 +176,24 @@ struct Stepper {
     handle: Option<JoinHandle<Result<(), RolloutError>>>,
 }
 
+/// How far the stepping may run ahead of the learner: agent-steps sent and
+/// not acknowledged (kept current by the connection side) plus those in
+/// open segments must stay under the learner's limit. Without it the open
+/// segments of many envs hold several batches of old-version experience,
+/// which arrives stale.
+#[derive(Debug, Default)]
+struct Budget {
+    unacked: AtomicU64,
+    limit: AtomicU64,
+}
+
 impl Stepper {
     fn start(
         cfg: RolloutConfig,
         cfg_hash: u64,
         first: Policy,
         tx: mpsc::Sender<Segment>,
+        budget: Arc<Budget>,
     ) -> Result<Self, ClientError> {
         let latest = Arc::new(Mutex::new(Arc::new(first)));
         let stop = Arc::new(AtomicBool::new(false));
@@ -195,7 +207,7 @@ impl Stepper {
         );
         let handle = std::thread::Builder::new()
             .name("stepping".into())
-            .spawn(move || stepping(cfg, l, s, a, ap, tx))
+            .spawn(move || stepping(cfg, l, s, a, ap, tx, budget))
             .map_err(|e| ClientError::Thread(e.to_string()))?;
         Ok(Self {
             cfg_hash,
@@ -238,6 +250,7 @@ fn stepping(
     agent_steps: Arc<AtomicU64>,
     applied: Arc<AtomicU64>,
     tx: mpsc::Sender<Segment>,
+    budget: Arc<Budget>,
 ) -> Result<(), RolloutError> {
     let current = |l: &Mutex<Arc<Policy>>| l.lock().map(|p| p.clone()).ok();
     let Some(first) = current(&latest) else {
@@ -259,9 +272,20 @@ fn stepping(
             applied.fetch_add(1, Ordering::Relaxed);
             held = p;
         }
-        worker.step(&mut out, &mut ended)?;
-        ended.clear();
-        agent_steps.store(worker.agent_steps(), Ordering::Relaxed);
+        let limit = budget.limit.load(Ordering::Relaxed);
+        let ahead = budget.unacked.load(Ordering::Relaxed) + worker.open_samples() as u64;
+        if ahead >= limit {
+            if worker.open_samples() > 0 {
+                // Send what was played so it can be acknowledged.
+                worker.flush(&mut out);
+            } else {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        } else {
+            worker.step(&mut out, &mut ended)?;
+            ended.clear();
+            agent_steps.store(worker.agent_steps(), Ordering::Relaxed);
+        }
         for seg in out.drain(..) {
             // Blocks while the connection side is behind: backpressure.
             if tx.blocking_send(seg).is_err() {
@@ -280,8 +304,8 @@ struct State {
     /// agent-steps.
     unacked: VecDeque<(u64, TrajectoryChunk, u64)>,
     unacked_samples: u64,
-    /// The learner's limit on `unacked_samples`.
-    max_unacked_samples: u64,
+    /// The learner's limit on agent-steps ahead, shared with the stepping.
+    budget: Arc<Budget>,
     stepper: Option<Stepper>,
     seg_tx: mpsc::Sender<Segment>,
     seg_rx: mpsc::Receiver<Segment>,
@@ -300,12 +324,15 @@ pub async fn run(
     mut stop: watch::Receiver<bool>,
 ) -> Result<ClientReport, ClientError> {
     let endpoint = endpoint(&opts)?;
-    let (seg_tx, seg_rx) = mpsc::channel(4);
+    let (seg_tx, seg_rx) = mpsc::channel(2);
     let mut st = State {
         next_seq: 1,
         unacked: VecDeque::new(),
         unacked_samples: 0,
-        max_unacked_samples: u64::MAX,
+        budget: Arc::new(Budget {
+            unacked: AtomicU64::new(0),
+            limit: AtomicU64::new(u64::MAX),
+        }),
         stepper: None,
         seg_tx,
         seg_rx,
@@ -455,11 +482,12 @@ async fn session(
     st.report.connections += 1;
     st.max_chunk_bytes = (reply.max_message_bytes as usize).max(1024);
     client = client.max_encoding_message_size(st.max_chunk_bytes);
-    st.max_unacked_samples = if reply.max_unacked_samples == 0 {
+    let limit = if reply.max_unacked_samples == 0 {
         u64::MAX
     } else {
         reply.max_unacked_samples
     };
+    st.budget.limit.store(limit, Ordering::Relaxed);
     st.ack(reply.last_seq);
     // A restarted actor with the same id continues past what the learner saw.
     st.next_seq = st.next_seq.max(reply.last_seq + 1);
@@ -483,8 +511,14 @@ async fn session(
         let p = policy_of(&u, &cfg)?;
         st.report.last_version = p.version;
         st.stepper = Some(
-            Stepper::start(cfg.clone(), reply.config_hash, p, st.seg_tx.clone())
-                .map_err(Fail::Fatal)?,
+            Stepper::start(
+                cfg.clone(),
+                reply.config_hash,
+                p,
+                st.seg_tx.clone(),
+                st.budget.clone(),
+            )
+            .map_err(Fail::Fatal)?,
         );
     }
 
@@ -505,9 +539,8 @@ async fn session(
         {
             return Ok(End::Stopped);
         }
-        let room = st.unacked.len() < st.opts.max_unacked
-            && st.unacked_samples < st.max_unacked_samples
-            && stopping.is_none();
+        // The stepping keeps to the sample budget; this caps the count.
+        let room = st.unacked.len() < st.opts.max_unacked && stopping.is_none();
         tokio::select! {
             biased;
             _ = stop.changed(), if stopping.is_none() => {
@@ -521,7 +554,12 @@ async fn session(
                 stopping = Some(Instant::now());
             }
             ack = acks.message() => match ack {
-                Ok(Some(a)) => st.ack(a.acked_seq),
+                Ok(Some(a)) => {
+                    st.ack(a.acked_seq);
+                    if a.max_unacked_samples > 0 {
+                        st.budget.limit.store(a.max_unacked_samples, Ordering::Relaxed);
+                    }
+                }
                 Ok(None) => return Err(Fail::Retry(Status::unavailable("the learner closed the trajectory stream"))),
                 Err(s) if s.code() == Code::InvalidArgument => {
                     // The learner counted that chunk as rejected; the next Join's
@@ -577,6 +615,9 @@ impl State {
             self.unacked.pop_front();
             self.report.segments_acked += 1;
         }
+        self.budget
+            .unacked
+            .store(self.unacked_samples, Ordering::Relaxed);
     }
 
     /// Numbers a new segment and keeps it until acknowledged.

@@ -127,6 +127,22 @@ impl RolloutWorker {
         self.agent_steps
     }
 
+    /// Agent-steps in the segments still open (not yet handed out).
+    pub fn open_samples(&self) -> usize {
+        self.slots.iter().map(|s| s.segment.samples()).sum()
+    }
+
+    /// Cuts every open segment now (mid-episode, bootstrapped from its final
+    /// state), so that what was played can be sent.
+    pub fn flush(&mut self, out: &mut Vec<Segment>) {
+        for i in 0..self.slots.len() {
+            if self.slots[i].segment.steps() > 0 {
+                let seg = self.cut(i, false, false, None);
+                out.push(seg);
+            }
+        }
+    }
+
     /// Switches to new weights between steps. Segments in progress are cut
     /// so that every segment carries exactly one policy version. New
     /// episodes use `stage`.
@@ -138,15 +154,11 @@ impl RolloutWorker {
         out: &mut Vec<Segment>,
     ) -> Result<(), RolloutError> {
         self.model.load_bytes(weights)?;
+        self.flush(out);
         self.version = version;
         self.stage = stage;
-        for i in 0..self.slots.len() {
-            if self.slots[i].segment.steps() > 0 {
-                let seg = self.cut(i, false, false, None);
-                out.push(seg);
-            } else {
-                self.slots[i].segment.policy_version = version;
-            }
+        for slot in &mut self.slots {
+            slot.segment.policy_version = version;
         }
         Ok(())
     }

@@ -41,6 +41,9 @@ enum Command {
     /// Run the learner as a service: train on whatever actors
     /// (`actor --connect`) send, until SIGINT / SIGTERM.
     Serve(ServeArgs),
+    /// Ask a learner's gRPC health service; exit 0 when it is SERVING
+    /// (a container health check).
+    Health(HealthArgs),
     /// Write PNG training curves of a run directory.
     Plot {
         #[arg(long)]
@@ -187,6 +190,25 @@ struct ServeArgs {
 }
 
 #[derive(Debug, Args)]
+struct HealthArgs {
+    /// The learner: http://HOST:PORT or https://HOST:PORT.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    connect: String,
+    /// Service name to check ("" for the whole server).
+    #[arg(long, default_value = cmappo_proto::SERVICE_NAME)]
+    service: String,
+    /// PEM of the CA that signed the learner's certificate (https).
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
+    /// Name the certificate must carry (default: the URL's host).
+    #[arg(long)]
+    tls_domain: Option<String>,
+    /// Seconds before giving up.
+    #[arg(long, default_value_t = 3.0)]
+    timeout: f64,
+}
+
+#[derive(Debug, Args)]
 struct EvalArgs {
     /// coordinated, nearest, random, or a checkpoint / run directory.
     #[arg(long, default_value = "coordinated")]
@@ -300,6 +322,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Train(a) => train_cmd(a),
         Command::Serve(a) => serve_cmd(a),
+        Command::Health(a) => health_cmd(a),
         Command::Plot { run_dir, out } => plot_cmd(&run_dir, out),
         Command::Eval(a) => eval(a),
         Command::Render(a) => render_cmd(a),
@@ -546,6 +569,59 @@ fn stop_flag() -> std::sync::Arc<std::sync::atomic::AtomicBool> {
         tracing::warn!(error = %e, "no signal handler: an interrupt will lose the updates since the last checkpoint");
     }
     stop
+}
+
+fn health_cmd(a: HealthArgs) -> Result<()> {
+    use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+    use tonic_health::pb::HealthCheckRequest;
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::health_client::HealthClient;
+    if !(a.timeout.is_finite() && a.timeout > 0.0) {
+        bail!(
+            "--timeout {}: expected a positive number of seconds",
+            a.timeout
+        );
+    }
+    let limit = std::time::Duration::from_secs_f64(a.timeout);
+    let mut ep = Endpoint::from_shared(a.connect.clone())
+        .with_context(|| format!("--connect {}", a.connect))?
+        .connect_timeout(limit)
+        .timeout(limit);
+    if a.connect.starts_with("https://") {
+        let mut tls = ClientTlsConfig::new();
+        if let Some(p) = &a.tls_ca {
+            let pem = fs::read(p).with_context(|| format!("--tls-ca {}", p.display()))?;
+            tls = tls.ca_certificate(Certificate::from_pem(pem));
+        }
+        if let Some(d) = &a.tls_domain {
+            tls = tls.domain_name(d.clone());
+        }
+        ep = ep.tls_config(tls)?;
+    }
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let status = rt.block_on(async {
+        let channel = ep.connect().await?;
+        let reply = HealthClient::new(channel)
+            .check(HealthCheckRequest {
+                service: a.service.clone(),
+            })
+            .await?;
+        anyhow::Ok(reply.into_inner().status())
+    });
+    let status = status.with_context(|| format!("health check of {}", a.connect))?;
+    println!("{}", status.as_str_name());
+    if status != ServingStatus::Serving {
+        bail!(
+            "{} reports {} for {:?}",
+            a.connect,
+            status.as_str_name(),
+            a.service
+        );
+    }
+    Ok(())
 }
 
 fn serve_cmd(a: ServeArgs) -> Result<()> {

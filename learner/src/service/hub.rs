@@ -31,8 +31,9 @@ pub struct HubConfig {
     pub max_chunk_bytes: usize,
     /// Segments waiting for the training thread at most.
     pub queue: usize,
-    /// Agent-steps an actor may have in flight (sent, not acknowledged).
-    pub max_unacked_samples: u64,
+    /// Agent-steps all actors together may have ahead of the learner (sent
+    /// and not acknowledged, or being played); split among the open streams.
+    pub ahead_samples: u64,
 }
 
 /// Totals since the learner process started, plus mirrors of the training
@@ -180,6 +181,12 @@ impl Hub {
             .collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
+    }
+
+    /// One actor's share of `ahead_samples` (at least 16 agent-steps).
+    pub fn actor_budget(&self) -> u64 {
+        let streams = self.stats.streams_open.load(Ordering::Relaxed).max(1);
+        (self.cfg.ahead_samples / streams).max(16)
     }
 
     /// Segments waiting in the ingest queue.

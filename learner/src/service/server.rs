@@ -160,7 +160,7 @@ impl Learner for Service {
             &rc,
             last_seq,
             self.hub.cfg.max_chunk_bytes,
-            self.hub.cfg.max_unacked_samples,
+            self.hub.actor_budget(),
             env!("CARGO_PKG_VERSION"),
         )))
     }
@@ -243,6 +243,7 @@ async fn pump(
         let ack = |seq| PushAck {
             acked_seq: seq,
             version: stats.version.load(Ordering::Relaxed),
+            max_unacked_samples: hub.actor_budget(),
         };
         let msg = tokio::select! {
             biased;

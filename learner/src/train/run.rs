@@ -475,8 +475,9 @@ fn start_service(
         token: token.clone(),
         max_chunk_bytes: so.max_chunk_bytes,
         queue: so.queue,
-        // Each actor runs at most half a batch ahead of the learner.
-        max_unacked_samples: (cfg.ppo.batch as u64 / 2).max(1),
+        // All actors together run at most half a batch ahead of the
+        // learner: more in flight only turns into stale (dropped) segments.
+        ahead_samples: (cfg.ppo.batch as u64 / 2).max(16),
     });
     hub.publish(
         learner.version,
