@@ -120,6 +120,10 @@ say "saw: version $v1, $(active_actors) actors contributing"
 health=$("${DC[@]}" exec -T learner learner health 2>/dev/null | tr -d '\r')
 say "saw: learner health: $health"
 [[ $health == SERVING ]]
+learner_id=$("${DC[@]}" ps -q learner)
+healthy() { [[ $(docker inspect -f '{{.State.Health.Status}}' "$learner_id") == healthy ]]; }
+wait_until "Docker's HEALTHCHECK to report the learner healthy" 90 healthy
+say "saw: docker reports the learner container healthy"
 
 # 4. Stop one actor: training goes on with the other.
 victim=$("${DC[@]}" ps -q actor | tail -1)

@@ -7,7 +7,7 @@ pub mod client;
 pub mod rollout;
 
 /// Process set-up shared by the `actor` and `learner` binaries: logs to
-/// stderr (`RUST_LOG`, default `info`), and tensor operations on one thread
+/// stderr (`RUST_LOG`, default `info`; colours only on a terminal), and tensor operations on one thread
 /// unless `RAYON_NUM_THREADS` says otherwise: for the small `grid` network one
 /// thread per operation is several times faster than a thread pool fighting
 /// over two cores, and the actor threads supply the parallelism.
@@ -26,6 +26,11 @@ pub fn init_process() {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        // Colours only on a terminal: container and CI logs stay greppable.
+        .with_ansi(
+            std::io::IsTerminal::is_terminal(&std::io::stderr())
+                && std::env::var_os("NO_COLOR").is_none(),
+        )
         .init();
 }
 
