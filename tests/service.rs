@@ -463,7 +463,8 @@ fn bad_input_is_refused_while_a_good_actor_trains() {
             seq += 1;
             seq
         };
-        let cases: Vec<(&str, Box<dyn Fn(&mut pb::Segment)>, &str)> = vec![
+        type Damage = Box<dyn Fn(&mut pb::Segment)>;
+        let cases: Vec<(&str, Damage, &str)> = vec![
             (
                 "wrong shape",
                 Box::new(|w| w.height = 20),
