@@ -3,6 +3,7 @@
 //! and evaluation metrics. No sockets and no files: callers do the IO.
 
 pub mod bfs;
+pub mod conv;
 pub mod crc32c;
 pub mod curriculum;
 pub mod env;

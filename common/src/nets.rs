@@ -9,6 +9,7 @@
 use std::fmt;
 use std::str::FromStr;
 
+use crate::conv::Act;
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder, VarMap, conv2d, linear};
 use rand::{Rng, SeedableRng};
@@ -166,9 +167,19 @@ impl ConvNet {
 
 impl Module for ConvNet {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // im2col + GEMM convolutions (crate::conv), channels-last between
+        // layers; the last feature map goes back to (batch, C, h, w) so the
+        // flattening order (and thus the weights) are PyTorch's.
         let mut x = x.clone();
+        let mut act = Act::Nchw;
         for c in &self.convs {
-            x = c.forward(&x)?.relu()?;
+            let cfg = c.config();
+            x = crate::conv::conv2d(&x, act, c.weight(), c.bias(), cfg.stride, cfg.padding)?
+                .relu()?;
+            act = Act::Nhwc;
+        }
+        if act == Act::Nhwc {
+            x = x.permute((0, 3, 1, 2))?;
         }
         let mut x = x.flatten_from(1)?;
         for f in &self.fcs {

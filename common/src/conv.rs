@@ -1,0 +1,367 @@
+//! 2-D convolution on the CPU as im2col plus one matrix product, with its
+//! backward pass, plugged into Candle's autograd.
+//!
+//! Candle 0.11's CPU `conv2d` backward goes through `conv_transpose2d` and a
+//! direct convolution for the kernel gradient, both slow loops. Here the
+//! input is unfolded into a (rows = batch x out_h x out_w, patch = C x k x k)
+//! matrix by a custom op ([`Im2Col`], whose backward is the scatter-add
+//! [`Col2Im`]), and everything else is ops Candle already differentiates: the
+//! product with the (O, patch) kernel matrix (a GEMM forward, two GEMMs
+//! backward), the bias and the ReLU. The output is channels-last
+//! (batch, out_h, out_w, O), the layout the next convolution reads fastest
+//! (a patch row is then `k` runs of `k x C` contiguous floats).
+//!
+//! Checked against Candle's own `conv2d` (values and all three gradients)
+//! in the tests below.
+
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor, bail};
+
+/// Memory layout of a 4-D activation tensor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Act {
+    /// (batch, channels, height, width): what the observation encoder writes.
+    Nchw,
+    /// (batch, height, width, channels): what [`conv2d`] returns.
+    Nhwc,
+}
+
+/// The shape arithmetic of one convolution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Geom {
+    pub batch: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub oh: usize,
+    pub ow: usize,
+    pub act: Act,
+}
+
+impl Geom {
+    pub fn new(act: Act, dims: &[usize], k: usize, stride: usize, pad: usize) -> Result<Self> {
+        let &[batch, a, b, d] = dims else {
+            bail!("conv2d: expected a 4-D input, got {dims:?}")
+        };
+        let (c, h, w) = match act {
+            Act::Nchw => (a, b, d),
+            Act::Nhwc => (d, a, b),
+        };
+        if k == 0 || stride == 0 || h + 2 * pad < k || w + 2 * pad < k {
+            bail!("conv2d: kernel {k}, stride {stride}, padding {pad} do not fit a {h}x{w} input")
+        }
+        Ok(Self {
+            batch,
+            c,
+            h,
+            w,
+            k,
+            stride,
+            pad,
+            oh: (h + 2 * pad - k) / stride + 1,
+            ow: (w + 2 * pad - k) / stride + 1,
+            act,
+        })
+    }
+
+    /// Floats per patch row.
+    pub fn patch(&self) -> usize {
+        self.c * self.k * self.k
+    }
+
+    /// Patch rows (one per output position).
+    pub fn rows(&self) -> usize {
+        self.batch * self.oh * self.ow
+    }
+
+    fn input_len(&self) -> usize {
+        self.batch * self.c * self.h * self.w
+    }
+
+    fn input_shape(&self) -> Shape {
+        match self.act {
+            Act::Nchw => (self.batch, self.c, self.h, self.w).into(),
+            Act::Nhwc => (self.batch, self.h, self.w, self.c).into(),
+        }
+    }
+
+    /// Visits every (patch row, offset in row, input index) triple of
+    /// in-bounds taps, in runs: `f(row_offset, input_offset, len)` copies
+    /// `len` consecutive floats between the patch matrix and the input.
+    fn for_each_run(&self, mut f: impl FnMut(usize, usize, usize)) {
+        let (k, s, p) = (self.k, self.stride, self.pad as isize);
+        let patch = self.patch();
+        for b in 0..self.batch {
+            for oy in 0..self.oh {
+                for ox in 0..self.ow {
+                    let row = ((b * self.oh + oy) * self.ow + ox) * patch;
+                    let y0 = (oy * s) as isize - p;
+                    let x0 = (ox * s) as isize - p;
+                    // Columns of the patch that fall inside the input.
+                    let kx_lo = (-x0).max(0) as usize;
+                    let kx_hi = ((self.w as isize - x0).min(k as isize)).max(0) as usize;
+                    if kx_lo >= kx_hi {
+                        continue;
+                    }
+                    for ky in 0..k {
+                        let iy = y0 + ky as isize;
+                        if iy < 0 || iy >= self.h as isize {
+                            continue;
+                        }
+                        let iy = iy as usize;
+                        let ix = (x0 + kx_lo as isize) as usize;
+                        match self.act {
+                            // Patch order (c, ky, kx): runs along kx.
+                            Act::Nchw => {
+                                for c in 0..self.c {
+                                    let at = row + (c * k + ky) * k + kx_lo;
+                                    let src = ((b * self.c + c) * self.h + iy) * self.w + ix;
+                                    f(at, src, kx_hi - kx_lo);
+                                }
+                            }
+                            // Patch order (ky, kx, c): one run of (kx, c).
+                            Act::Nhwc => {
+                                let at = row + (ky * k + kx_lo) * self.c;
+                                let src = ((b * self.h + iy) * self.w + ix) * self.c;
+                                f(at, src, (kx_hi - kx_lo) * self.c);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn f32_slice<'a>(op: &str, s: &'a CpuStorage, l: &Layout, want: usize) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        bail!("{op}: expected f32 storage")
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        bail!("{op}: expected a contiguous tensor")
+    };
+    if b - a != want {
+        bail!("{op}: expected {want} elements, got {}", b - a)
+    }
+    Ok(&v[a..b])
+}
+
+/// Input -> patch matrix (rows, patch); backward: [`Col2Im`].
+#[derive(Debug, Clone, Copy)]
+pub struct Im2Col(pub Geom);
+
+impl CustomOp1 for Im2Col {
+    fn name(&self) -> &'static str {
+        "cmappo-im2col"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        let x = f32_slice(self.name(), s, l, g.input_len())?;
+        let mut out = vec![0f32; g.rows() * g.patch()];
+        g.for_each_run(|at, src, n| out[at..at + n].copy_from_slice(&x[src..src + n]));
+        Ok((CpuStorage::F32(out), (g.rows(), g.patch()).into()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Col2Im(self.0))?))
+    }
+}
+
+/// Patch matrix -> input, summing overlapping taps (the adjoint of
+/// [`Im2Col`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Col2Im(pub Geom);
+
+impl CustomOp1 for Col2Im {
+    fn name(&self) -> &'static str {
+        "cmappo-col2im"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        let cols = f32_slice(self.name(), s, l, g.rows() * g.patch())?;
+        let mut x = vec![0f32; g.input_len()];
+        g.for_each_run(|at, dst, n| {
+            for (d, c) in x[dst..dst + n].iter_mut().zip(&cols[at..at + n]) {
+                *d += c;
+            }
+        });
+        Ok((CpuStorage::F32(x), g.input_shape()))
+    }
+}
+
+/// `x` (layout `act`) convolved with `weight` (O, C, k, k) (PyTorch's and
+/// Candle's layout) plus `bias` (O): channels-last (batch, out_h, out_w, O).
+pub fn conv2d(
+    x: &Tensor,
+    act: Act,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+) -> Result<Tensor> {
+    let (o, wc, k, k2) = weight.dims4()?;
+    if k != k2 {
+        bail!("conv2d: square kernels only, got {k}x{k2}")
+    }
+    if x.dtype() != DType::F32 {
+        bail!("conv2d: f32 only, got {:?}", x.dtype())
+    }
+    let g = Geom::new(act, x.dims(), k, stride, pad)?;
+    if g.c != wc {
+        bail!("conv2d: input has {} channels, the kernel {wc}", g.c)
+    }
+    let cols = x.contiguous()?.apply_op1(Im2Col(g))?;
+    let wm = match act {
+        Act::Nchw => weight.reshape((o, g.patch()))?,
+        Act::Nhwc => weight.permute((0, 2, 3, 1))?.reshape((o, g.patch()))?,
+    };
+    let mut y = cols.matmul(&wm.t()?)?;
+    if let Some(b) = bias {
+        y = y.broadcast_add(b)?;
+    }
+    y.reshape((g.batch, g.oh, g.ow, o))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn rand_tensor(rng: &mut ChaCha8Rng, shape: &[usize]) -> Tensor {
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
+        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+        a.iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs() / scale)
+            .fold(0f32, f32::max)
+    }
+
+    /// Our conv against Candle's conv2d (the independent reference): the
+    /// output, and the gradients of sum(out * r) for a random r with
+    /// respect to input, kernel and bias.
+    fn check(batch: usize, c: usize, h: usize, w: usize, o: usize, k: usize, s: usize, p: usize) {
+        let mut rng = ChaCha8Rng::seed_from_u64((batch * 131 + c * 17 + h * 7 + k * 3 + s) as u64);
+        let x = Var::from_tensor(&rand_tensor(&mut rng, &[batch, c, h, w])).unwrap();
+        let wt = Var::from_tensor(&rand_tensor(&mut rng, &[o, c, k, k])).unwrap();
+        let bias = Var::from_tensor(&rand_tensor(&mut rng, &[o])).unwrap();
+        let reference = x
+            .as_tensor()
+            .conv2d(wt.as_tensor(), p, s, 1, 1)
+            .unwrap()
+            .broadcast_add(&bias.as_tensor().reshape((1, o, 1, 1)).unwrap())
+            .unwrap();
+        let (oh, ow) = (reference.dim(2).unwrap(), reference.dim(3).unwrap());
+        let r = rand_tensor(&mut rng, &[batch, o, oh, ow]);
+        let ours_nchw = conv2d(
+            x.as_tensor(),
+            Act::Nchw,
+            wt.as_tensor(),
+            Some(bias.as_tensor()),
+            s,
+            p,
+        )
+        .unwrap()
+        .permute((0, 3, 1, 2))
+        .unwrap();
+        let what = format!("b{batch} c{c} {h}x{w} o{o} k{k} s{s} p{p}");
+        assert!(max_rel(&ours_nchw, &reference) < 1e-5, "{what}: values");
+        let grads = |t: &Tensor| {
+            let g = (t * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            [x.as_tensor(), wt.as_tensor(), bias.as_tensor()].map(|v| g.get(v).unwrap().clone())
+        };
+        let want = grads(&reference);
+        let got = grads(&ours_nchw);
+        for (name, (a, b)) in ["input", "kernel", "bias"]
+            .iter()
+            .zip(got.iter().zip(&want))
+        {
+            let e = max_rel(a, b);
+            assert!(e < 1e-4, "{what}: {name} gradient, relative error {e}");
+        }
+        // The channels-last path gives the same numbers.
+        let x_nhwc = Var::from_tensor(
+            &x.as_tensor()
+                .permute((0, 2, 3, 1))
+                .unwrap()
+                .contiguous()
+                .unwrap(),
+        )
+        .unwrap();
+        let ours = conv2d(
+            x_nhwc.as_tensor(),
+            Act::Nhwc,
+            wt.as_tensor(),
+            Some(bias.as_tensor()),
+            s,
+            p,
+        )
+        .unwrap()
+        .permute((0, 3, 1, 2))
+        .unwrap();
+        assert!(max_rel(&ours, &reference) < 1e-5, "{what}: NHWC values");
+        let g = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let gx = g
+            .get(x_nhwc.as_tensor())
+            .unwrap()
+            .permute((0, 3, 1, 2))
+            .unwrap();
+        assert!(max_rel(&gx, &want[0]) < 1e-4, "{what}: NHWC input gradient");
+        assert!(
+            max_rel(g.get(wt.as_tensor()).unwrap(), &want[1]) < 1e-4,
+            "{what}: NHWC kernel gradient"
+        );
+    }
+
+    #[test]
+    fn paper_preset_shapes_match_candle() {
+        // 5x84x84 -> 16@8/4 -> 32@4/2 -> 32@4/2 (DESIGN.md section 4).
+        check(2, 5, 84, 84, 16, 8, 4, 0);
+        check(3, 16, 20, 20, 32, 4, 2, 0);
+        check(3, 32, 9, 9, 32, 4, 2, 0);
+    }
+
+    #[test]
+    fn grid_preset_shapes_match_candle() {
+        // 5x20x20 -> 16@3/2 -> 32@3/2.
+        check(4, 5, 20, 20, 16, 3, 2, 0);
+        check(4, 16, 9, 9, 32, 3, 2, 0);
+    }
+
+    #[test]
+    fn odd_shapes_match_candle() {
+        check(1, 1, 6, 7, 1, 3, 1, 0); // batch 1, one channel
+        check(2, 3, 8, 8, 4, 3, 1, 1); // stride 1, padding 1
+        check(1, 2, 9, 11, 3, 2, 2, 1); // even kernel with padding
+        check(2, 4, 12, 12, 2, 5, 4, 2); // stride 4, padding 2
+        check(1, 3, 5, 5, 2, 1, 1, 0); // 1x1 kernel
+    }
+
+    #[test]
+    fn bad_shapes_are_errors() {
+        let x = Tensor::zeros((1, 3, 4, 4), DType::F32, &Device::Cpu).unwrap();
+        let w = Tensor::zeros((2, 2, 3, 3), DType::F32, &Device::Cpu).unwrap();
+        assert!(
+            conv2d(&x, Act::Nchw, &w, None, 1, 0).is_err(),
+            "channel mismatch"
+        );
+        let w = Tensor::zeros((2, 3, 5, 5), DType::F32, &Device::Cpu).unwrap();
+        assert!(
+            conv2d(&x, Act::Nchw, &w, None, 1, 0).is_err(),
+            "kernel larger than input"
+        );
+    }
+}
