@@ -253,7 +253,10 @@ mod tests {
     /// Our conv against Candle's conv2d (the independent reference): the
     /// output, and the gradients of sum(out * r) for a random r with
     /// respect to input, kernel and bias.
-    fn check(batch: usize, c: usize, h: usize, w: usize, o: usize, k: usize, s: usize, p: usize) {
+    /// `input` = (batch, C, H, W), `conv` = (out channels, kernel, stride, padding).
+    fn check(input: [usize; 4], conv: [usize; 4]) {
+        let [batch, c, h, w] = input;
+        let [o, k, s, p] = conv;
         let mut rng = ChaCha8Rng::seed_from_u64((batch * 131 + c * 17 + h * 7 + k * 3 + s) as u64);
         let x = Var::from_tensor(&rand_tensor(&mut rng, &[batch, c, h, w])).unwrap();
         let wt = Var::from_tensor(&rand_tensor(&mut rng, &[o, c, k, k])).unwrap();
@@ -329,25 +332,25 @@ mod tests {
     #[test]
     fn paper_preset_shapes_match_candle() {
         // 5x84x84 -> 16@8/4 -> 32@4/2 -> 32@4/2 (DESIGN.md section 4).
-        check(2, 5, 84, 84, 16, 8, 4, 0);
-        check(3, 16, 20, 20, 32, 4, 2, 0);
-        check(3, 32, 9, 9, 32, 4, 2, 0);
+        check([2, 5, 84, 84], [16, 8, 4, 0]);
+        check([3, 16, 20, 20], [32, 4, 2, 0]);
+        check([3, 32, 9, 9], [32, 4, 2, 0]);
     }
 
     #[test]
     fn grid_preset_shapes_match_candle() {
         // 5x20x20 -> 16@3/2 -> 32@3/2.
-        check(4, 5, 20, 20, 16, 3, 2, 0);
-        check(4, 16, 9, 9, 32, 3, 2, 0);
+        check([4, 5, 20, 20], [16, 3, 2, 0]);
+        check([4, 16, 9, 9], [32, 3, 2, 0]);
     }
 
     #[test]
     fn odd_shapes_match_candle() {
-        check(1, 1, 6, 7, 1, 3, 1, 0); // batch 1, one channel
-        check(2, 3, 8, 8, 4, 3, 1, 1); // stride 1, padding 1
-        check(1, 2, 9, 11, 3, 2, 2, 1); // even kernel with padding
-        check(2, 4, 12, 12, 2, 5, 4, 2); // stride 4, padding 2
-        check(1, 3, 5, 5, 2, 1, 1, 0); // 1x1 kernel
+        check([1, 1, 6, 7], [1, 3, 1, 0]); // batch 1, one channel
+        check([2, 3, 8, 8], [4, 3, 1, 1]); // stride 1, padding 1
+        check([1, 2, 9, 11], [3, 2, 2, 1]); // even kernel with padding
+        check([2, 4, 12, 12], [2, 5, 4, 2]); // stride 4, padding 2
+        check([1, 3, 5, 5], [2, 1, 1, 0]); // 1x1 kernel
     }
 
     #[test]

@@ -313,6 +313,19 @@ enum BenchCommand {
         width: usize,
         #[arg(long)]
         json: bool,
+        /// A Python with torch: also run the PyTorch peers on this machine
+        /// and print ours, theirs and the ratio.
+        #[arg(long)]
+        torch: Option<PathBuf>,
+        /// Threads for the PyTorch peers.
+        #[arg(long, default_value_t = 2)]
+        torch_threads: usize,
+        /// The `grid` preset's peer.
+        #[arg(long, default_value = "bench/torch_grid_net.py")]
+        grid_peer: PathBuf,
+        /// The `paper` preset's peer (shared/peers/torch_paper_net.py).
+        #[arg(long, default_value = "../shared/peers/torch_paper_net.py")]
+        paper_peer: PathBuf,
     },
 }
 
@@ -341,7 +354,19 @@ fn main() -> Result<()> {
                 height,
                 width,
                 json,
-            } => bench_nets(&preset, seconds, height, width, json),
+                torch,
+                torch_threads,
+                grid_peer,
+                paper_peer,
+            } => {
+                let peer = torch.map(|python| Peer {
+                    python,
+                    threads: torch_threads,
+                    grid: grid_peer,
+                    paper: paper_peer,
+                });
+                bench_nets(&preset, seconds, height, width, json, peer.as_ref())
+            }
         },
     }
 }
@@ -719,17 +744,107 @@ fn plot_cmd(run_dir: &Path, out: Option<PathBuf>) -> Result<()> {
     Ok(())
 }
 
-fn bench_nets(preset: &str, seconds: f64, height: usize, width: usize, json: bool) -> Result<()> {
+/// The PyTorch peers to run beside `bench nets`.
+struct Peer {
+    python: PathBuf,
+    threads: usize,
+    grid: PathBuf,
+    paper: PathBuf,
+}
+
+impl Peer {
+    /// Runs the peer of `preset`; its JSON numbers by operation name.
+    fn run(
+        &self,
+        preset: ModelPreset,
+        height: usize,
+        width: usize,
+        seconds: f64,
+    ) -> Result<serde_json::Value> {
+        let mut cmd = std::process::Command::new(&self.python);
+        match preset {
+            ModelPreset::Grid => cmd.arg(&self.grid).args([
+                "--height",
+                &height.to_string(),
+                "--width",
+                &width.to_string(),
+                "--seconds",
+                &seconds.to_string(),
+            ]),
+            // The paper network's input is 84x84 whatever the grid.
+            ModelPreset::Paper => cmd.arg(&self.paper),
+        };
+        cmd.args(["--threads", &self.threads.to_string(), "--json"]);
+        let out = cmd
+            .output()
+            .with_context(|| format!("running {}", self.python.display()))?;
+        if !out.status.success() {
+            bail!(
+                "the PyTorch peer of {preset} failed: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        let text = String::from_utf8_lossy(&out.stdout);
+        let line = text.lines().last().unwrap_or("");
+        serde_json::from_str(line).with_context(|| format!("peer output {line:?}"))
+    }
+}
+
+fn bench_nets(
+    preset: &str,
+    seconds: f64,
+    height: usize,
+    width: usize,
+    json: bool,
+    peer: Option<&Peer>,
+) -> Result<()> {
     let presets = match preset {
         "both" => vec![ModelPreset::Grid, ModelPreset::Paper],
         p => vec![p.parse::<ModelPreset>()?],
     };
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "1".into());
     for p in presets {
-        for r in bench::nets_throughput(p, height, width, seconds)? {
-            if json {
-                println!("{}", serde_json::to_string(&r)?);
-            } else {
-                println!("{} {}: {:.0} samples/s", r.preset, r.name, r.samples_per_s);
+        let ours = bench::nets_throughput(p, height, width, seconds)?;
+        let theirs = match peer {
+            Some(peer) => Some(peer.run(p, height, width, seconds)?),
+            None => None,
+        };
+        if json {
+            for r in &ours {
+                let torch = theirs.as_ref().and_then(|t| t[r.name.as_str()].as_f64());
+                println!(
+                    "{}",
+                    serde_json::json!({"preset": r.preset, "name": r.name, "samples_per_s": r.samples_per_s,
+                                       "torch_samples_per_s": torch, "ratio": torch.map(|t| r.samples_per_s / t)})
+                );
+            }
+            continue;
+        }
+        match &theirs {
+            None => {
+                for r in &ours {
+                    println!("{} {}: {:.0} samples/s", r.preset, r.name, r.samples_per_s);
+                }
+            }
+            Some(t) => {
+                println!(
+                    "{p} (ours: {threads} thread(s) per op; PyTorch {}: {} threads)",
+                    t["torch"].as_str().unwrap_or("?"),
+                    t["threads"]
+                );
+                println!("| operation | cmappo | PyTorch | ratio |\n|---|---:|---:|---:|");
+                for r in &ours {
+                    match t[r.name.as_str()].as_f64() {
+                        Some(v) => println!(
+                            "| {} | {:.0} | {:.0} | {:.2} |",
+                            r.name,
+                            r.samples_per_s,
+                            v,
+                            r.samples_per_s / v
+                        ),
+                        None => println!("| {} | {:.0} | - | - |", r.name, r.samples_per_s),
+                    }
+                }
             }
         }
     }
