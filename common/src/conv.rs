@@ -38,7 +38,13 @@ pub struct Geom {
     pub oh: usize,
     pub ow: usize,
     pub act: Act,
+    /// The patch matrix has a last column of ones (the bias rides in the
+    /// GEMM: no broadcast add forward, no row sum backward).
+    pub ones: bool,
 }
+
+/// `for_each_run`'s source index for the constant 1 of the ones column.
+const ONES: usize = usize::MAX;
 
 impl Geom {
     pub fn new(act: Act, dims: &[usize], k: usize, stride: usize, pad: usize) -> Result<Self> {
@@ -63,12 +69,18 @@ impl Geom {
             oh: (h + 2 * pad - k) / stride + 1,
             ow: (w + 2 * pad - k) / stride + 1,
             act,
+            ones: false,
         })
     }
 
     /// Floats per patch row.
     pub fn patch(&self) -> usize {
         self.c * self.k * self.k
+    }
+
+    /// Columns of the patch matrix: the patch, plus the ones column.
+    pub fn width(&self) -> usize {
+        self.patch() + self.ones as usize
     }
 
     /// Patch rows (one per output position).
@@ -87,47 +99,61 @@ impl Geom {
         }
     }
 
-    /// Visits every (patch row, offset in row, input index) triple of
-    /// in-bounds taps, in runs: `f(row_offset, input_offset, len)` copies
-    /// `len` consecutive floats between the patch matrix and the input.
+    /// Visits every in-bounds tap of the patch matrix in runs, in matrix
+    /// order: `f(matrix_offset, input_offset, len)` pairs `len` consecutive
+    /// floats of the matrix with `len` consecutive floats of the input; the
+    /// ones column comes as `f(offset, ONES, 1)` at the end of each row.
     fn for_each_run(&self, mut f: impl FnMut(usize, usize, usize)) {
         let (k, s, p) = (self.k, self.stride, self.pad as isize);
-        let patch = self.patch();
+        let (patch, width) = (self.patch(), self.width());
         for b in 0..self.batch {
             for oy in 0..self.oh {
                 for ox in 0..self.ow {
-                    let row = ((b * self.oh + oy) * self.ow + ox) * patch;
+                    let row = ((b * self.oh + oy) * self.ow + ox) * width;
                     let y0 = (oy * s) as isize - p;
                     let x0 = (ox * s) as isize - p;
                     // Columns of the patch that fall inside the input.
                     let kx_lo = (-x0).max(0) as usize;
                     let kx_hi = ((self.w as isize - x0).min(k as isize)).max(0) as usize;
                     if kx_lo >= kx_hi {
+                        if self.ones {
+                            f(row + patch, ONES, 1);
+                        }
                         continue;
                     }
-                    for ky in 0..k {
-                        let iy = y0 + ky as isize;
-                        if iy < 0 || iy >= self.h as isize {
-                            continue;
-                        }
-                        let iy = iy as usize;
-                        let ix = (x0 + kx_lo as isize) as usize;
-                        match self.act {
-                            // Patch order (c, ky, kx): runs along kx.
-                            Act::Nchw => {
-                                for c in 0..self.c {
+                    let ix = (x0 + kx_lo as isize) as usize;
+                    // Runs come in increasing patch offset.
+                    match self.act {
+                        // Patch order (c, ky, kx): runs along kx.
+                        Act::Nchw => {
+                            for c in 0..self.c {
+                                for ky in 0..k {
+                                    let iy = y0 + ky as isize;
+                                    if iy < 0 || iy >= self.h as isize {
+                                        continue;
+                                    }
                                     let at = row + (c * k + ky) * k + kx_lo;
-                                    let src = ((b * self.c + c) * self.h + iy) * self.w + ix;
+                                    let src =
+                                        ((b * self.c + c) * self.h + iy as usize) * self.w + ix;
                                     f(at, src, kx_hi - kx_lo);
                                 }
                             }
-                            // Patch order (ky, kx, c): one run of (kx, c).
-                            Act::Nhwc => {
+                        }
+                        // Patch order (ky, kx, c): one run of (kx, c) per ky.
+                        Act::Nhwc => {
+                            for ky in 0..k {
+                                let iy = y0 + ky as isize;
+                                if iy < 0 || iy >= self.h as isize {
+                                    continue;
+                                }
                                 let at = row + (ky * k + kx_lo) * self.c;
-                                let src = ((b * self.h + iy) * self.w + ix) * self.c;
+                                let src = ((b * self.h + iy as usize) * self.w + ix) * self.c;
                                 f(at, src, (kx_hi - kx_lo) * self.c);
                             }
                         }
+                    }
+                    if self.ones {
+                        f(row + patch, ONES, 1);
                     }
                 }
             }
@@ -160,9 +186,34 @@ impl CustomOp1 for Im2Col {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = &self.0;
         let x = f32_slice(self.name(), s, l, g.input_len())?;
-        let mut out = vec![0f32; g.rows() * g.patch()];
-        g.for_each_run(|at, src, n| out[at..at + n].copy_from_slice(&x[src..src + n]));
-        Ok((CpuStorage::F32(out), (g.rows(), g.patch()).into()))
+        let len = g.rows() * g.width();
+        let out = if g.pad == 0 {
+            // Without padding the runs tile the matrix in order: append,
+            // no zeroing pass.
+            let mut out = Vec::with_capacity(len);
+            g.for_each_run(|_, src, n| {
+                if src == ONES {
+                    out.push(1.0);
+                } else {
+                    out.extend_from_slice(&x[src..src + n]);
+                }
+            });
+            out
+        } else {
+            let mut out = vec![0f32; len];
+            g.for_each_run(|at, src, n| {
+                if src == ONES {
+                    out[at] = 1.0;
+                } else {
+                    out[at..at + n].copy_from_slice(&x[src..src + n]);
+                }
+            });
+            out
+        };
+        if out.len() != len {
+            bail!("{}: wrote {} of {len} values", self.name(), out.len())
+        }
+        Ok((CpuStorage::F32(out), (g.rows(), g.width()).into()))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -182,9 +233,12 @@ impl CustomOp1 for Col2Im {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = &self.0;
-        let cols = f32_slice(self.name(), s, l, g.rows() * g.patch())?;
+        let cols = f32_slice(self.name(), s, l, g.rows() * g.width())?;
         let mut x = vec![0f32; g.input_len()];
         g.for_each_run(|at, dst, n| {
+            if dst == ONES {
+                return;
+            }
             for (d, c) in x[dst..dst + n].iter_mut().zip(&cols[at..at + n]) {
                 *d += c;
             }
@@ -210,20 +264,21 @@ pub fn conv2d(
     if x.dtype() != DType::F32 {
         bail!("conv2d: f32 only, got {:?}", x.dtype())
     }
-    let g = Geom::new(act, x.dims(), k, stride, pad)?;
+    let mut g = Geom::new(act, x.dims(), k, stride, pad)?;
     if g.c != wc {
         bail!("conv2d: input has {} channels, the kernel {wc}", g.c)
     }
+    g.ones = bias.is_some();
     let cols = x.contiguous()?.apply_op1(Im2Col(g))?;
-    let wm = match act {
+    let mut wm = match act {
         Act::Nchw => weight.reshape((o, g.patch()))?,
         Act::Nhwc => weight.permute((0, 2, 3, 1))?.reshape((o, g.patch()))?,
     };
-    let mut y = cols.matmul(&wm.t()?)?;
     if let Some(b) = bias {
-        y = y.broadcast_add(b)?;
+        // The bias is the kernel matrix's last column, against the ones.
+        wm = Tensor::cat(&[&wm, &b.reshape((o, 1))?], 1)?;
     }
-    y.reshape((g.batch, g.oh, g.ow, o))
+    cols.matmul(&wm.t()?)?.reshape((g.batch, g.oh, g.ow, o))
 }
 
 #[cfg(test)]
