@@ -77,18 +77,32 @@ pub fn record(data: &[u8]) -> Vec<u8> {
 }
 
 impl EventWriter {
-    /// A new `events.out.tfevents.<time>.<host>` file in `dir`.
+    /// A new `events.out.tfevents.<time>.<host>.<pid>.<n>` file in `dir`
+    /// (TensorFlow's naming; `n` makes two sessions in the same second
+    /// distinct files).
     pub fn create(dir: &Path) -> std::io::Result<Self> {
         fs::create_dir_all(dir)?;
         let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "cmappo".into());
         let t = now();
-        let path = dir.join(format!("events.out.tfevents.{}.{}", t as u64, host));
-        let mut out = BufWriter::new(
-            fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&path)?,
-        );
+        let mut n = 0u32;
+        let (path, file) = loop {
+            let path = dir.join(format!(
+                "events.out.tfevents.{}.{}.{}.{n}",
+                t as u64,
+                host,
+                std::process::id()
+            ));
+            match fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(f) => break (path, f),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && n < 1000 => n += 1,
+                Err(e) => return Err(e),
+            }
+        };
+        let mut out = BufWriter::new(file);
         out.write_all(&record(&version_event(t)))?;
         out.flush()?;
         Ok(Self { path, out })
