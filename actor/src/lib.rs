@@ -15,6 +15,7 @@ pub mod rollout;
 /// Call it first thing in `main`, before any thread exists.
 #[allow(unsafe_code)]
 pub fn init_process() {
+    keep_freed_memory();
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // SAFETY: documented to run first in main, while the process has a
         // single thread, so nothing reads the environment concurrently.
@@ -32,6 +33,23 @@ pub fn init_process() {
                 && std::env::var_os("NO_COLOR").is_none(),
         )
         .init();
+}
+
+/// Tensor ops allocate and free buffers of megabytes at every step. glibc's
+/// defaults hand such blocks back to the kernel and map them afresh each
+/// time (page faults were an eighth of a `grid` update); these settings keep
+/// freed memory in the process for reuse: blocks up to 32 MiB come from the
+/// heap, and the heap is trimmed only above 1 GiB of free space.
+#[allow(unsafe_code)]
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; it is called once,
+    // at start-up, before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
 }
 
 use cmappo_common::frontier::TeamPolicy;
