@@ -247,9 +247,58 @@ impl CustomOp1 for Col2Im {
     }
 }
 
+/// Largest patch matrix built at once, in floats (16 MiB): a bigger batch is
+/// convolved in slices, so the matrix stays below glibc's mmap threshold
+/// (reused, not mapped and faulted in afresh) and in cache.
+pub const MAX_PATCH_FLOATS: usize = 4 << 20;
+
 /// `x` (layout `act`) convolved with `weight` (O, C, k, k) (PyTorch's and
 /// Candle's layout) plus `bias` (O): channels-last (batch, out_h, out_w, O).
 pub fn conv2d(
+    x: &Tensor,
+    act: Act,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+) -> Result<Tensor> {
+    conv2d_sliced(x, act, weight, bias, stride, pad, MAX_PATCH_FLOATS)
+}
+
+/// [`conv2d`] with an explicit patch-matrix limit.
+pub fn conv2d_sliced(
+    x: &Tensor,
+    act: Act,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+    max_patch_floats: usize,
+) -> Result<Tensor> {
+    let g = Geom::new(act, x.dims(), weight.dim(2)?, stride, pad)?;
+    let per_sample = g.oh * g.ow * (g.patch() + 1);
+    let slice = (max_patch_floats / per_sample.max(1)).max(1);
+    if g.batch <= slice {
+        return conv2d_whole(x, act, weight, bias, stride, pad);
+    }
+    let mut parts = Vec::with_capacity(g.batch.div_ceil(slice));
+    let mut start = 0;
+    while start < g.batch {
+        let n = slice.min(g.batch - start);
+        parts.push(conv2d_whole(
+            &x.narrow(0, start, n)?,
+            act,
+            weight,
+            bias,
+            stride,
+            pad,
+        )?);
+        start += n;
+    }
+    Tensor::cat(&parts, 0)
+}
+
+fn conv2d_whole(
     x: &Tensor,
     act: Act,
     weight: &Tensor,
@@ -406,6 +455,37 @@ mod tests {
         check([1, 2, 9, 11], [3, 2, 2, 1]); // even kernel with padding
         check([2, 4, 12, 12], [2, 5, 4, 2]); // stride 4, padding 2
         check([1, 3, 5, 5], [2, 1, 1, 0]); // 1x1 kernel
+    }
+
+    #[test]
+    fn slicing_the_batch_changes_nothing() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let x = Var::from_tensor(&rand_tensor(&mut rng, &[7, 3, 10, 10])).unwrap();
+        let w = Var::from_tensor(&rand_tensor(&mut rng, &[4, 3, 3, 3])).unwrap();
+        let b = Var::from_tensor(&rand_tensor(&mut rng, &[4])).unwrap();
+        let run = |limit: usize| {
+            let y = conv2d_sliced(
+                x.as_tensor(),
+                Act::Nchw,
+                w.as_tensor(),
+                Some(b.as_tensor()),
+                2,
+                1,
+                limit,
+            )
+            .unwrap();
+            let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let grads =
+                [x.as_tensor(), w.as_tensor(), b.as_tensor()].map(|v| g.get(v).unwrap().clone());
+            (y, grads)
+        };
+        let (whole, gw) = run(usize::MAX);
+        // 25 output positions x 28 columns per sample: 3 samples per slice.
+        let (sliced, gs) = run(25 * 28 * 3);
+        assert!(max_rel(&sliced, &whole) < 1e-6);
+        for (a, b) in gs.iter().zip(&gw) {
+            assert!(max_rel(a, b) < 1e-5);
+        }
     }
 
     #[test]
