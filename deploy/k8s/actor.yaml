@@ -30,7 +30,7 @@ spec:
             - name: CMAPPO_TOKEN
               valueFrom:
                 secretKeyRef: {name: cmappo-token, key: token}
-            # A distinct actor id per pod (restarts continue its numbering).
+            # The pod name starts the actor id in the learner's logs and metrics.
             - name: HOSTNAME
               valueFrom:
                 fieldRef: {fieldPath: metadata.name}
