@@ -23,7 +23,10 @@ use cmappo_proto::{rollout_from_join, segment_to_wire, verify_policy_update};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::{Code, Request};
-use util::{Proc, metrics, peak_rss_kib, run, scratch, serve_info, tail, wait_for};
+use util::{
+    Proc, latest_state, metrics, peak_rss_kib, run, scratch, serve_info, tail, try_latest_state,
+    wait_for,
+};
 
 const LEARNER: &str = env!("CARGO_BIN_EXE_learner");
 
@@ -219,13 +222,7 @@ fn actors_and_the_learner_die_and_come_back() {
     });
 
     // kill -9 the learner after a checkpoint: actors keep retrying.
-    wait_for("a checkpoint", 120.0, || {
-        fs::read_dir(rd.join("checkpoints"))
-            .ok()?
-            .flatten()
-            .any(|e| e.file_name().to_string_lossy().starts_with("ckpt-"))
-            .then_some(())
-    });
+    wait_for("a checkpoint", 120.0, || try_latest_state(&rd));
     learner.kill9();
     let ckpt_version = latest_version(&rd);
     std::thread::sleep(Duration::from_secs(2));
@@ -272,22 +269,7 @@ fn actors_and_the_learner_die_and_come_back() {
 }
 
 fn latest_version(rd: &Path) -> u64 {
-    let mut dirs: Vec<_> = fs::read_dir(rd.join("checkpoints"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| {
-            p.file_name()
-                .unwrap()
-                .to_string_lossy()
-                .starts_with("ckpt-")
-        })
-        .collect();
-    dirs.sort();
-    let state: serde_json::Value =
-        serde_json::from_str(&fs::read_to_string(dirs.last().unwrap().join("state.json")).unwrap())
-            .unwrap();
-    state["version"].as_u64().unwrap()
+    latest_state(rd).1["version"].as_u64().unwrap()
 }
 
 // ---------------------------------------------------------------- clients
@@ -361,7 +343,6 @@ async fn real_segments(
 async fn push(url: &str, token: &str, chunks: Vec<TrajectoryChunk>) -> Result<u64, tonic::Status> {
     let mut c = LearnerClient::new(channel(url).await).max_encoding_message_size(64 << 20);
     let (tx, rx) = tokio::sync::mpsc::channel(4);
-    let n = chunks.len();
     let want = chunks.last().map(|c| c.seq).unwrap_or(0);
     tokio::spawn(async move {
         for c in chunks {
@@ -376,7 +357,6 @@ async fn push(url: &str, token: &str, chunks: Vec<TrajectoryChunk>) -> Result<u6
         .push_trajectories(authed(ReceiverStream::new(rx), token))
         .await?
         .into_inner();
-    let _ = n;
     loop {
         match acks.message().await? {
             Some(PushAck { acked_seq, .. }) if acked_seq >= want => return Ok(acked_seq),
@@ -547,13 +527,7 @@ fn bad_input_is_refused_while_a_good_actor_trains() {
     learner.terminate(60.0);
     good.terminate(20.0);
     // The final weights are finite.
-    let mut dirs: Vec<_> = fs::read_dir(rd.join("checkpoints"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .collect();
-    dirs.sort();
-    let bytes = fs::read(dirs.last().unwrap().join("model.safetensors")).unwrap();
+    let bytes = fs::read(latest_state(&rd).0.join("model.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     for (name, t) in st.tensors() {
         let data = t.data();

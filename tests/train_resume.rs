@@ -9,29 +9,11 @@
 mod util;
 
 use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use util::{run, scratch};
+use util::{latest_state, run, scratch};
 
 const LEARNER: &str = env!("CARGO_BIN_EXE_learner");
-
-fn latest_state(run_dir: &Path) -> (PathBuf, serde_json::Value) {
-    let mut dirs: Vec<PathBuf> = fs::read_dir(run_dir.join("checkpoints"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| {
-            p.file_name()
-                .unwrap()
-                .to_str()
-                .unwrap()
-                .starts_with("ckpt-")
-        })
-        .collect();
-    dirs.sort();
-    let d = dirs.pop().unwrap();
-    let v = serde_json::from_str(&fs::read_to_string(d.join("state.json")).unwrap()).unwrap();
-    (d, v)
-}
 
 #[test]
 fn stop_resume_evaluate_plot_and_refuse_damage() {

@@ -230,3 +230,26 @@ pub fn peak_rss_kib(pid: u32) -> Option<u64> {
         .parse()
         .ok()
 }
+
+/// The newest `RUN_DIR/checkpoints/ckpt-*` directory, and its state.json.
+/// None while there is none.
+pub fn try_latest_state(run_dir: &Path) -> Option<(PathBuf, serde_json::Value)> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(run_dir.join("checkpoints"))
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("ckpt-"))
+        })
+        .collect();
+    dirs.sort();
+    let d = dirs.pop()?;
+    let v = serde_json::from_str(&std::fs::read_to_string(d.join("state.json")).ok()?).ok()?;
+    Some((d, v))
+}
+
+/// [`try_latest_state`], which must exist.
+pub fn latest_state(run_dir: &Path) -> (PathBuf, serde_json::Value) {
+    try_latest_state(run_dir).unwrap_or_else(|| panic!("no checkpoint in {}", run_dir.display()))
+}

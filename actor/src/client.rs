@@ -181,7 +181,7 @@ struct Stepper {
 /// open segments must stay under the learner's limit. Without it the open
 /// segments of many envs hold several batches of old-version experience,
 /// which arrives stale.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct Budget {
     unacked: AtomicU64,
     limit: AtomicU64,
@@ -303,18 +303,13 @@ struct State {
     /// Sent (or to be sent) and not acknowledged, oldest first, with their
     /// agent-steps.
     unacked: VecDeque<(u64, TrajectoryChunk, u64)>,
-    unacked_samples: u64,
-    /// The learner's limit on agent-steps ahead, shared with the stepping.
+    /// Their agent-steps (`budget.unacked`) and the learner's limit on agent-steps ahead, shared with the stepping.
     budget: Arc<Budget>,
     stepper: Option<Stepper>,
     seg_tx: mpsc::Sender<Segment>,
     seg_rx: mpsc::Receiver<Segment>,
     report: ClientReport,
     max_chunk_bytes: usize,
-}
-
-enum End {
-    Stopped,
 }
 
 /// Runs the actor until `stop` turns true (then flushes what it can for a
@@ -328,7 +323,6 @@ pub async fn run(
     let mut st = State {
         next_seq: 1,
         unacked: VecDeque::new(),
-        unacked_samples: 0,
         budget: Arc::new(Budget {
             unacked: AtomicU64::new(0),
             limit: AtomicU64::new(u64::MAX),
@@ -348,7 +342,7 @@ pub async fn run(
         }
         let connected_before = st.report.connections;
         match session(&endpoint, &mut st, &mut stop).await {
-            Ok(End::Stopped) => break Ok(()),
+            Ok(()) => break Ok(()),
             Err(Fail::Fatal(e)) => break Err(e),
             Err(Fail::Retry(status)) => {
                 if st.report.connections > connected_before {
@@ -436,14 +430,16 @@ fn transport(e: tonic::transport::Error) -> Fail {
     Fail::Retry(Status::unavailable(msg))
 }
 
+/// One connection, from connect to its end: `Ok` once a stop was asked
+/// (and the flush is done), `Err` when the connection failed.
 async fn session(
     endpoint: &Endpoint,
     st: &mut State,
     stop: &mut watch::Receiver<bool>,
-) -> Result<End, Fail> {
+) -> Result<(), Fail> {
     let channel = tokio::select! {
         c = endpoint.connect() => c.map_err(transport)?,
-        _ = stop.changed() => return Ok(End::Stopped),
+        _ = stop.changed() => return Ok(()),
     };
     let auth = match &st.opts.token {
         Some(t) => Some(format!("Bearer {t}").parse().map_err(|_| {
@@ -503,7 +499,7 @@ async fn session(
     if st.stepper.is_none() {
         let first = tokio::select! {
             m = updates.message() => m?,
-            _ = stop.changed() => return Ok(End::Stopped),
+            _ = stop.changed() => return Ok(()),
         };
         let Some(u) = first else {
             return Err(Fail::Retry(Status::unavailable("policy stream ended")));
@@ -537,7 +533,7 @@ async fn session(
         if let Some(t) = stopping
             && (st.unacked.is_empty() || t.elapsed() > Duration::from_secs(3))
         {
-            return Ok(End::Stopped);
+            return Ok(());
         }
         // The stepping keeps to the sample budget; this caps the count.
         let room = st.unacked.len() < st.opts.max_unacked && stopping.is_none();
@@ -611,13 +607,10 @@ impl State {
             if *s > seq {
                 break;
             }
-            self.unacked_samples -= n;
+            self.budget.unacked.fetch_sub(*n, Ordering::Relaxed);
             self.unacked.pop_front();
             self.report.segments_acked += 1;
         }
-        self.budget
-            .unacked
-            .store(self.unacked_samples, Ordering::Relaxed);
     }
 
     /// Numbers a new segment and keeps it until acknowledged.
@@ -630,9 +623,9 @@ impl State {
         self.next_seq += 1;
         self.report.segments_sent += 1;
         self.report.bytes_sent += cmappo_proto::prost::Message::encoded_len(&c) as u64;
-        self.unacked_samples += seg.samples() as u64;
-        self.unacked
-            .push_back((c.seq, c.clone(), seg.samples() as u64));
+        let n = seg.samples() as u64;
+        self.budget.unacked.fetch_add(n, Ordering::Relaxed);
+        self.unacked.push_back((c.seq, c.clone(), n));
         c
     }
 }

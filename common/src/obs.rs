@@ -48,6 +48,23 @@ pub struct CompactStep {
 }
 
 impl CompactStep {
+    /// Checks a compact step that came from elsewhere: see
+    /// [`CompactObs::validate`].
+    pub fn validate(&self) -> Result<()> {
+        self.view().validate()
+    }
+
+    pub fn view(&self) -> CompactObs<'_> {
+        CompactObs {
+            height: self.height,
+            width: self.width,
+            cells: &self.cells,
+            positions: &self.positions,
+        }
+    }
+}
+
+impl CompactObs<'_> {
     /// Checks a compact step that came from elsewhere: sizes, cell codes and
     /// agent positions (on the grid, distinct, on known free cells).
     pub fn validate(&self) -> Result<()> {
@@ -103,17 +120,6 @@ impl CompactStep {
         Ok(())
     }
 
-    pub fn view(&self) -> CompactObs<'_> {
-        CompactObs {
-            height: self.height,
-            width: self.width,
-            cells: &self.cells,
-            positions: &self.positions,
-        }
-    }
-}
-
-impl CompactObs<'_> {
     pub fn to_owned_step(&self) -> CompactStep {
         CompactStep {
             height: self.height,

@@ -8,7 +8,7 @@ use crate::grid::Pos;
 use crate::mapgen::MapKind;
 use crate::metrics::EpisodeMetrics;
 use crate::nets::ModelPreset;
-use crate::obs::{CELL_WALL, CompactObs, CompactStep};
+use crate::obs::{CELL_WALL, CompactObs};
 
 /// Consecutive team steps of one episode.
 #[derive(Debug, Clone, PartialEq)]
@@ -172,14 +172,8 @@ impl Segment {
                     o.positions.len()
                 ));
             }
-            CompactStep {
-                height: self.height,
-                width: self.width,
-                cells: o.cells.to_vec(),
-                positions: o.positions.to_vec(),
-            }
-            .validate()
-            .map_err(|e| CommonError::Segment(format!("step {step}: {e}")))?;
+            o.validate()
+                .map_err(|e| CommonError::Segment(format!("step {step}: {e}")))?;
         }
         Ok(())
     }

@@ -195,8 +195,9 @@ fn episode_from_wire(e: &pb::EpisodeSummary, max_steps: u32) -> Result<EpisodeMe
 
 /// A segment off the wire, checked against the run's configuration: sizes
 /// first (nothing is allocated for a message that lies about them), then
-/// every domain invariant.
-pub fn segment_from_wire(w: &pb::Segment, cfg: &RolloutConfig) -> Result<Segment, WireError> {
+/// every domain invariant. Takes the message by value: the action, logit
+/// and reward vectors move into the segment.
+pub fn segment_from_wire(w: pb::Segment, cfg: &RolloutConfig) -> Result<Segment, WireError> {
     let (h, wd) = (w.height as usize, w.width as usize);
     if (h, wd) != (cfg.env.height, cfg.env.width) {
         return err(
@@ -265,9 +266,9 @@ pub fn segment_from_wire(w: &pb::Segment, cfg: &RolloutConfig) -> Result<Segment
         policy_version: w.policy_version,
         cells,
         positions,
-        actions: w.actions.clone(),
-        logits: w.logits.clone(),
-        rewards: w.rewards.clone(),
+        actions: w.actions,
+        logits: w.logits,
+        rewards: w.rewards,
         final_cells,
         final_positions,
         terminated: w.terminated,
@@ -508,7 +509,7 @@ mod tests {
         let w = segment_to_wire(&s);
         // 42 cells pack into 11 bytes per map.
         assert_eq!(w.cells.len(), 5 * 11);
-        assert_eq!(segment_from_wire(&w, &cfg()).unwrap(), s);
+        assert_eq!(segment_from_wire(w, &cfg()).unwrap(), s);
     }
 
     #[test]
@@ -518,7 +519,7 @@ mod tests {
         let field = |f: &dyn Fn(&mut pb::Segment)| {
             let mut w = good.clone();
             f(&mut w);
-            segment_from_wire(&w, &c).unwrap_err().field
+            segment_from_wire(w, &c).unwrap_err().field
         };
         assert_eq!(field(&|w| w.height = 20), "segment.height/width");
         assert_eq!(field(&|w| w.agents = 4), "segment.agents");
@@ -538,7 +539,7 @@ mod tests {
         assert_eq!(field(&|w| w.terminated = true), "segment.episode");
         // Domain invariants come back under "segment" with the index.
         let e = segment_from_wire(
-            &{
+            {
                 let mut w = good.clone();
                 w.actions[3] = 7;
                 w
@@ -548,7 +549,7 @@ mod tests {
         .unwrap_err();
         assert_eq!(e.to_string(), "segment: actions[3] = 7, expected 0 to 3");
         let e = segment_from_wire(
-            &{
+            {
                 let mut w = good.clone();
                 w.rewards[1] = f32::NAN;
                 w
@@ -559,7 +560,7 @@ mod tests {
         assert!(e.to_string().contains("rewards[1] is not finite"), "{e}");
         // Cell code 3 does not exist.
         let e = segment_from_wire(
-            &{
+            {
                 let mut w = good.clone();
                 w.cells[0] |= 3;
                 w
@@ -570,7 +571,7 @@ mod tests {
         assert!(e.to_string().contains("cells[0] = 3"), "{e}");
         // A position off the grid.
         let e = segment_from_wire(
-            &{
+            {
                 let mut w = good.clone();
                 w.positions[0] = 200;
                 w

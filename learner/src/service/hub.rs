@@ -69,8 +69,16 @@ pub struct Stats {
     pub lag_mean: AtomicU64,
 }
 
+impl Stats {
+    /// Segments refused, at the handler or (should the two checks ever
+    /// disagree) at ingest.
+    pub fn rejected_total(&self) -> u64 {
+        self.rejected.load(Ordering::Relaxed) + self.ingest_rejected.load(Ordering::Relaxed)
+    }
+}
+
 /// Per actor, since the learner process started.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct ActorInfo {
     pub hostname: String,
     pub envs: u32,
@@ -80,6 +88,7 @@ pub struct ActorInfo {
     pub accepted: u64,
     pub stale: u64,
     pub rejected: u64,
+    #[serde(skip)]
     pub last_seen: Option<Instant>,
 }
 
@@ -255,10 +264,7 @@ impl Hub {
             &[
                 ("{outcome=\"accepted\"}".into(), g(&s.accepted) as f64),
                 ("{outcome=\"stale\"}".into(), g(&s.stale) as f64),
-                (
-                    "{outcome=\"rejected\"}".into(),
-                    (g(&s.rejected) + g(&s.ingest_rejected)) as f64,
-                ),
+                ("{outcome=\"rejected\"}".into(), s.rejected_total() as f64),
                 ("{outcome=\"duplicate\"}".into(), g(&s.duplicates) as f64),
             ],
         );

@@ -257,7 +257,7 @@ async fn pump(
             }
             m = inbound.message() => m,
         };
-        let chunk = match msg {
+        let mut chunk = match msg {
             Ok(Some(c)) => c,
             Ok(None) => {
                 // The actor closed its side; the last ack still goes out.
@@ -312,7 +312,7 @@ async fn pump(
         stats
             .bytes
             .fetch_add(chunk.encoded_len() as u64, Ordering::Relaxed);
-        let seg = match chunk.segment.as_ref() {
+        let seg = match chunk.segment.take() {
             None => Err(cmappo_proto::WireError {
                 field: "segment".into(),
                 msg: "missing".into(),

@@ -23,7 +23,7 @@ use super::learner::{EpisodeNote, Ingest, Learner, LearnerError, UpdateStats};
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::TrainConfig;
 use crate::runlog::RunLog;
-use crate::service::hub::{Hub, HubConfig, Incoming};
+use crate::service::hub::{ActorInfo, Hub, HubConfig, Incoming};
 use crate::service::server::{self, Running, ServeOptions, ServiceError};
 
 #[derive(Debug, Error)]
@@ -149,13 +149,8 @@ pub struct WireSummary {
 #[derive(Debug, Clone, Serialize)]
 pub struct ActorSummary {
     pub actor_id: String,
-    pub hostname: String,
-    pub joins: u64,
-    pub segments: u64,
-    pub samples: u64,
-    pub accepted: u64,
-    pub stale: u64,
-    pub rejected: u64,
+    #[serde(flatten)]
+    pub info: ActorInfo,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -273,7 +268,7 @@ impl ServiceSource {
             segments_received: g(&st.received),
             segments_accepted: g(&st.accepted),
             segments_stale: g(&st.stale),
-            segments_rejected: g(&st.rejected) + g(&st.ingest_rejected),
+            segments_rejected: st.rejected_total(),
             segments_duplicate: g(&st.duplicates),
             agent_steps_received: steps,
             bytes_received: g(&st.bytes),
@@ -284,16 +279,7 @@ impl ServiceSource {
                 .hub
                 .actors()
                 .into_iter()
-                .map(|(actor_id, a)| ActorSummary {
-                    actor_id,
-                    hostname: a.hostname,
-                    joins: a.joins,
-                    segments: a.segments,
-                    samples: a.samples,
-                    accepted: a.accepted,
-                    stale: a.stale,
-                    rejected: a.rejected,
-                })
+                .map(|(actor_id, info)| ActorSummary { actor_id, info })
                 .collect(),
         }
     }
@@ -379,7 +365,7 @@ impl Source {
             ("service/segments_stale".into(), g(&st.stale)),
             (
                 "service/segments_rejected".into(),
-                g(&st.rejected) + g(&st.ingest_rejected),
+                st.rejected_total() as f64,
             ),
             ("service/segments_duplicate".into(), g(&st.duplicates)),
             (
