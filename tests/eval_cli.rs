@@ -193,3 +193,78 @@ fn bad_arguments_fail_with_a_clear_message() {
     eval(&["--episodes", "0"]).failure_mentioning("--episodes");
     eval(&["--stage", "7"]).failure_mentioning("stage 7");
 }
+
+/// The policy shipped under models/ loads on a fresh clone: evaluated beside
+/// the coordinated frontier on the same seeds (one table with the paper's
+/// numbers), on larger maps through its window, and refused on smaller ones.
+#[test]
+fn the_shipped_model_evaluates_beside_the_frontier() {
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/table1");
+    let dir = scratch("eval_shipped");
+    let out = dir.to_str().unwrap();
+    let r = eval(&[
+        "--policy",
+        model,
+        "--compare",
+        "coordinated,nearest",
+        "--episodes",
+        "2",
+        "--agents",
+        "1,2",
+        "--seed",
+        "1000000",
+        "--out",
+        out,
+    ])
+    .success();
+    let table = fs::read_to_string(dir.join("table1.md")).unwrap();
+    assert_eq!(r.stdout(), table);
+    assert!(
+        table.contains("| agents | maze: table1 | maze: coordinated | maze: nearest | maze: paper CMAPPO | maze: paper frontier |"),
+        "{table}"
+    );
+    assert!(table.contains("| 501 | 758 |"), "{table}");
+    for sub in ["", "coordinated", "nearest"] {
+        let lines = fs::read_to_string(dir.join(sub).join("episodes.jsonl")).unwrap();
+        assert_eq!(lines.lines().count(), 2 * 2 * 2, "{sub}");
+    }
+    // 32 x 32 and six agents: the window of the trained size.
+    eval(&[
+        "--policy",
+        model,
+        "--episodes",
+        "1",
+        "--agents",
+        "6",
+        "--maps",
+        "office",
+        "--height",
+        "32",
+        "--width",
+        "32",
+        "--max-steps",
+        "50",
+    ])
+    .success();
+    eval(&[
+        "--policy",
+        model,
+        "--episodes",
+        "1",
+        "--height",
+        "16",
+        "--width",
+        "16",
+    ])
+    .failure_mentioning("trained on 20x20");
+    // Training seeds are refused.
+    eval(&[
+        "--policy",
+        "random",
+        "--episodes",
+        "2",
+        "--seed",
+        "9223372036854775807",
+    ])
+    .failure_mentioning("training seed range");
+}

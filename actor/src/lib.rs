@@ -140,7 +140,7 @@ impl EnvPool {
             map_kind: self.cfg.maps[self.rng.random_range(0..self.cfg.maps.len())],
             ..self.cfg.env.clone()
         };
-        let seed = self.rng.random();
+        let seed = cmappo_common::training_seed(self.rng.random());
         Ok((Env::new(cfg, seed)?, seed))
     }
 

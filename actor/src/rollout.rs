@@ -100,7 +100,7 @@ impl RolloutWorker {
             stage: self.stage,
             ..self.cfg.env.clone()
         };
-        let env = Env::new(cfg, self.rng.random())?;
+        let env = Env::new(cfg, cmappo_common::training_seed(self.rng.random()))?;
         let segment = self.new_segment(&env);
         Ok(Slot {
             env,

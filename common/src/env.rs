@@ -299,17 +299,44 @@ impl Env {
         } = scenario;
         let (h, w) = (grid.height(), grid.width());
         let n = h * w;
-        // Targets: free cells inside the region, reachable from an agent.
+        // Targets: free cells of the region that the agents can reach
+        // without leaving it (paper IV.A: the first lesson is the room the
+        // agents start in, not parts of their quadrant that are only reached
+        // through the rest of the building). At stage 4 that is every
+        // reachable free cell.
         let mut bfs = Bfs::new(n);
         let sources: Vec<usize> = starts.iter().map(|&p| grid.index(p)).collect();
-        bfs.run(h, w, &sources, |c| !grid.is_wall_at(c), |_, _| false);
         let inside = |i: usize| region.as_ref().is_none_or(|r| r.inside[i]);
+        bfs.run(
+            h,
+            w,
+            &sources,
+            |c| !grid.is_wall_at(c) && inside(c),
+            |_, _| false,
+        );
         let target: Vec<bool> = (0..n)
             .map(|i| !grid.is_wall_at(i) && inside(i) && bfs.dist[i] != UNREACHED)
             .collect();
+        // Unknown at the start: the targets and the region's walls next to
+        // one (8-neighbourhood); the rest of the region starts known, as the
+        // outside does.
+        let near_target = |i: usize| {
+            let (r, c) = ((i / w) as isize, (i % w) as isize);
+            (-1..=1).any(|dr| {
+                (-1..=1).any(|dc| {
+                    let (rr, cc) = (r + dr, c + dc);
+                    rr >= 0
+                        && cc >= 0
+                        && (rr as usize) < h
+                        && (cc as usize) < w
+                        && target[rr as usize * w + cc as usize]
+                })
+            })
+        };
         let team = (0..n)
             .map(|i| {
-                if inside(i) {
+                let hidden = target[i] || (inside(i) && grid.is_wall_at(i) && near_target(i));
+                if hidden {
                     CELL_UNKNOWN
                 } else if grid.is_wall_at(i) {
                     CELL_WALL

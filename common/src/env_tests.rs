@@ -305,11 +305,49 @@ fn curriculum_region_starts_known_outside() {
             let region = env.region();
             assert_eq!(region.is_none(), stage == 4);
             let inside = |i: usize| region.is_none_or(|r: &Region| r.inside[i]);
+            // Independent reachability: flood fill through free cells of the
+            // region from the starts.
+            let (h, w) = (env.height(), env.width());
+            let mut reach = vec![false; n];
+            let mut stack: Vec<usize> = env.starts().iter().map(|p| env.grid().index(*p)).collect();
+            while let Some(i) = stack.pop() {
+                if reach[i] || env.grid().is_wall_at(i) || !inside(i) {
+                    continue;
+                }
+                reach[i] = true;
+                let (r, c) = (i / w, i % w);
+                if r > 0 {
+                    stack.push(i - w);
+                }
+                if r + 1 < h {
+                    stack.push(i + w);
+                }
+                if c > 0 {
+                    stack.push(i - 1);
+                }
+                if c + 1 < w {
+                    stack.push(i + 1);
+                }
+            }
             for i in 0..n {
                 if !inside(i) {
                     assert_ne!(env.team_map()[i], CELL_UNKNOWN, "outside cells start known");
                     assert!(!env.is_target(i));
                 } else if !env.grid().is_wall_at(i) {
+                    assert_eq!(
+                        env.is_target(i),
+                        reach[i],
+                        "targets: the free cells reachable inside the region"
+                    );
+                    if !reach[i] {
+                        assert_eq!(
+                            env.team_map()[i],
+                            CELL_FREE,
+                            "the rest of the region starts known"
+                        );
+                    }
+                }
+                if stage == 4 && !env.grid().is_wall_at(i) {
                     assert!(
                         env.is_target(i),
                         "generated maps: every free cell reachable"
@@ -420,6 +458,26 @@ proptest! {
             prop_assert_eq!(&team[a * per..(a + 1) * per], &direct[..]);
             let up = upsample_reference(&direct, h, w);
             prop_assert_eq!(&team_up[a * side..(a + 1) * side], &up[..]);
+            // The ego preset's input: the same planes rolled so that agent a
+            // sits at (h/2, w/2).
+            let p = compact.positions[a];
+            let (dr, dc) = ((h / 2 + h - p.row()) % h, (w / 2 + w - p.col()) % w);
+            let mut rolled = vec![0.0; per];
+            for ch in 0..CHANNELS {
+                for r in 0..h {
+                    for c in 0..w {
+                        rolled[ch * h * w + ((r + dr) % h) * w + (c + dc) % w] = direct[ch * h * w + r * w + c];
+                    }
+                }
+            }
+            let mut centred = vec![0.0; per];
+            obs.encode_agent_centered(a, &mut centred);
+            prop_assert_eq!(&centred, &rolled);
+            prop_assert_eq!(centred[(h / 2) * w + w / 2], 1.0);
+            prop_assert_eq!(centred[..h * w].iter().sum::<f32>(), 1.0);
+            let mut team_c = vec![0.0; agents * per];
+            obs.encode_team_centered(&mut team_c);
+            prop_assert_eq!(&team_c[a * per..(a + 1) * per], &rolled[..]);
         }
     }
 

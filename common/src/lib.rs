@@ -23,5 +23,15 @@ pub use error::{CommonError, Result};
 pub use grid::{Grid, Pos, parse_ascii};
 pub use mapgen::MapKind;
 
+/// Every map seed drawn for training has this bit set, and evaluation seeds
+/// are expected below it, so that no evaluation episode replays a training
+/// map (checked by `learner eval`).
+pub const TRAINING_SEED_BIT: u64 = 1 << 63;
+
+/// A map seed for training: `raw` with [`TRAINING_SEED_BIT`] set.
+pub fn training_seed(raw: u64) -> u64 {
+    raw | TRAINING_SEED_BIT
+}
+
 #[cfg(test)]
 mod env_tests;

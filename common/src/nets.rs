@@ -28,6 +28,11 @@ pub enum ModelPreset {
     /// A small network on the grid-native 5 x H x W input, sized for CPUs.
     #[default]
     Grid,
+    /// The `grid` network on the same 5 x H x W channels centred on the
+    /// agent (a torus, [`CompactObs::encode_agent_centered`]): the same
+    /// cost, and what the agent should do next no longer depends on where
+    /// it stands.
+    Ego,
 }
 
 impl ModelPreset {
@@ -35,6 +40,7 @@ impl ModelPreset {
         match self {
             ModelPreset::Paper => "paper",
             ModelPreset::Grid => "grid",
+            ModelPreset::Ego => "ego",
         }
     }
 
@@ -42,7 +48,7 @@ impl ModelPreset {
     pub fn input_hw(self, h: usize, w: usize) -> (usize, usize) {
         match self {
             ModelPreset::Paper => (PAPER_SIDE, PAPER_SIDE),
-            ModelPreset::Grid => (h, w),
+            ModelPreset::Grid | ModelPreset::Ego => (h, w),
         }
     }
 
@@ -56,7 +62,7 @@ impl ModelPreset {
     fn convs(self) -> &'static [(usize, usize, usize, usize)] {
         match self {
             ModelPreset::Paper => &[(16, 8, 4, 0), (32, 4, 2, 0), (32, 4, 2, 0)],
-            ModelPreset::Grid => &[(16, 3, 2, 1), (32, 3, 2, 1)],
+            ModelPreset::Grid | ModelPreset::Ego => &[(16, 3, 2, 1), (32, 3, 2, 1)],
         }
     }
 
@@ -64,7 +70,7 @@ impl ModelPreset {
     fn hidden(self) -> &'static [usize] {
         match self {
             ModelPreset::Paper => &[256, 256],
-            ModelPreset::Grid => &[128],
+            ModelPreset::Grid | ModelPreset::Ego => &[128],
         }
     }
 
@@ -109,6 +115,7 @@ impl FromStr for ModelPreset {
         match s.trim().to_ascii_lowercase().as_str() {
             "paper" => Ok(ModelPreset::Paper),
             "grid" => Ok(ModelPreset::Grid),
+            "ego" => Ok(ModelPreset::Ego),
             _ => Err(CommonError::Preset(s.to_string())),
         }
     }
@@ -416,7 +423,22 @@ fn load_checked(
 pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) {
     match preset {
         ModelPreset::Grid => obs.encode_team(out),
+        ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::Paper => obs.encode_team_upsampled(PAPER_SIDE, out),
+    }
+}
+
+/// Encodes agent `agent` of a team step as network input into `out`.
+pub fn encode_agent_input(
+    preset: ModelPreset,
+    obs: &CompactObs<'_>,
+    agent: usize,
+    out: &mut [f32],
+) {
+    match preset {
+        ModelPreset::Grid => obs.encode_agent(agent, out),
+        ModelPreset::Ego => obs.encode_agent_centered(agent, out),
+        ModelPreset::Paper => obs.encode_agent_upsampled(agent, PAPER_SIDE, out),
     }
 }
 
@@ -560,9 +582,18 @@ impl NetPolicy {
 impl crate::frontier::TeamPolicy for NetPolicy {
     fn act(&mut self, obs: CompactObs<'_>, actions: &mut [crate::env::Action]) {
         let k = obs.agents();
-        let per = self.model.preset.input_len(obs.height, obs.width);
+        let m = &self.model;
+        let per = m.preset.input_len(m.height, m.width);
         self.input.resize(k * per, 0.0);
-        encode_input(self.model.preset, &obs, &mut self.input);
+        if m.preset == ModelPreset::Ego && (obs.height, obs.width) != (m.height, m.width) {
+            // A map larger than the training size, seen through a window of
+            // the trained size around each agent.
+            for (a, chunk) in self.input.chunks_exact_mut(per).enumerate() {
+                obs.encode_agent_window(a, m.height, m.width, chunk);
+            }
+        } else {
+            encode_input(m.preset, &obs, &mut self.input);
+        }
         // A forward pass cannot fail for inputs of the model's own shape; if
         // it ever does, the team falls back to random moves rather than
         // aborting an evaluation.
@@ -586,7 +617,7 @@ mod tests {
     #[test]
     fn shapes_flops_and_team_size_independence() {
         let dev = Device::Cpu;
-        for preset in [ModelPreset::Grid, ModelPreset::Paper] {
+        for preset in [ModelPreset::Grid, ModelPreset::Ego, ModelPreset::Paper] {
             let nets = Networks::new(preset, 20, 20, 1, &dev).unwrap();
             let len = preset.input_len(20, 20);
             let (ih, iw) = preset.input_hw(20, 20);

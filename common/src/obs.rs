@@ -151,6 +151,69 @@ impl CompactObs<'_> {
         }
     }
 
+    /// Agent `agent`'s 5 x H x W tensor centred on it, on a torus: cell
+    /// (r, c) lands at ((r - r_i + H/2) mod H, (c - c_i + W/2) mod W), so
+    /// the agent is always at (H/2, W/2), every cell appears exactly once
+    /// and offsets to it are kept (modulo the size; the outer wall ring
+    /// marks the seam). The input of the `ego` network preset.
+    pub fn encode_agent_centered(&self, agent: usize, out: &mut [f32]) {
+        self.encode_agent_window(agent, self.height, self.width, out);
+    }
+
+    /// The `oh` x `ow` window of the centred torus around agent `agent`
+    /// (`oh <= H`, `ow <= W`; `out.len() == 5 * oh * ow`): window cell
+    /// (r', c') shows map cell ((r_i + r' - oh/2) mod H, (c_i + c' - ow/2)
+    /// mod W), so the agent is at (oh/2, ow/2). With the map's own size
+    /// this is [`Self::encode_agent_centered`]; a larger map is seen through
+    /// a window of the size the `ego` network was trained on.
+    pub fn encode_agent_window(&self, agent: usize, oh: usize, ow: usize, out: &mut [f32]) {
+        let (h, w) = (self.height, self.width);
+        let n = oh * ow;
+        debug_assert!(oh <= h && ow <= w);
+        debug_assert_eq!(out.len(), CHANNELS * n);
+        out.fill(0.0);
+        let Some(me) = self.positions.get(agent) else {
+            return;
+        };
+        // Window coordinate of map row r: (r - r_i + oh/2) mod H, kept when < oh.
+        let wr = |r: usize| (r + h + oh / 2 - me.row() % h) % h;
+        let wc = |c: usize| (c + w + ow / 2 - me.col() % w) % w;
+        for (j, p) in self.positions.iter().enumerate() {
+            let (r, c) = (wr(p.row()), wc(p.col()));
+            if r < oh && c < ow {
+                let channel = if j == agent { 0 } else { 1 };
+                out[channel * n + r * ow + c] = 1.0;
+            }
+        }
+        for (row_i, row) in self.cells.chunks_exact(w).enumerate() {
+            let r = wr(row_i);
+            if r >= oh {
+                continue;
+            }
+            for (col_i, &cell) in row.iter().enumerate() {
+                let c = wc(col_i);
+                if c >= ow {
+                    continue;
+                }
+                let channel = match cell {
+                    CELL_WALL => 2,
+                    CELL_UNKNOWN => 3,
+                    _ => 4,
+                };
+                out[channel * n + r * ow + c] = 1.0;
+            }
+        }
+    }
+
+    /// Every agent's centred tensor ([`Self::encode_agent_centered`]),
+    /// agent after agent.
+    pub fn encode_team_centered(&self, out: &mut [f32]) {
+        let per = self.agent_len();
+        for (a, chunk) in out.chunks_exact_mut(per).enumerate() {
+            self.encode_agent_centered(a, chunk);
+        }
+    }
+
     /// Writes agent `agent`'s 5 x H x W tensor into `out`
     /// (`out.len() == self.agent_len()`).
     pub fn encode_agent(&self, agent: usize, out: &mut [f32]) {
@@ -232,5 +295,54 @@ pub fn upsample_nearest(
                 *d = row[c];
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Hand-worked centring of a 3 x 4 step (agent 0 at (1, 1), agent 1 at
+    /// (1, 3)): rows stay (3/2 - 1 = 0), columns move by 4/2 - 1 = 1, so
+    /// row 1 "W F U F" becomes "F W F U" with agent 0 at column 2.
+    #[test]
+    fn centring_rolls_the_map_onto_the_agent() {
+        const W: u8 = CELL_WALL;
+        const F: u8 = CELL_FREE;
+        const U: u8 = CELL_UNKNOWN;
+        let cells = [W, W, W, W, W, F, U, F, W, W, W, W];
+        let positions = [Pos::new(1, 1), Pos::new(1, 3)];
+        let obs = CompactObs {
+            height: 3,
+            width: 4,
+            cells: &cells,
+            positions: &positions,
+        };
+        let mut out = vec![0.0; obs.agent_len()];
+        obs.encode_agent_centered(0, &mut out);
+        fn planes(out: &[f32], ch: usize, n: usize) -> Vec<u8> {
+            out[ch * n..(ch + 1) * n].iter().map(|&v| v as u8).collect()
+        }
+        assert_eq!(planes(&out, 0, 12), [0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0]);
+        assert_eq!(planes(&out, 1, 12), [0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0]);
+        assert_eq!(planes(&out, 2, 12), [1, 1, 1, 1, 0, 1, 0, 0, 1, 1, 1, 1]);
+        assert_eq!(planes(&out, 3, 12), [0, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0]);
+        assert_eq!(planes(&out, 4, 12), [0, 0, 0, 0, 1, 0, 1, 0, 0, 0, 0, 0]);
+        // Agent 1 at (1, 3): columns move by 2 - 3 = -1 (mod 4).
+        obs.encode_agent_centered(1, &mut out);
+        assert_eq!(planes(&out, 0, 12), [0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0]);
+        assert_eq!(planes(&out, 1, 12), [0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0]);
+        assert_eq!(planes(&out, 3, 12), [0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0]);
+        // A 3 x 2 window around agent 0 (window centre (1, 1)): map columns
+        // 0 and 1, i.e. "W F" on row 1, the agent at (1, 1); agent 1 and
+        // the unknown cell fall outside.
+        let mut win = vec![0.0; CHANNELS * 6];
+        obs.encode_agent_window(0, 3, 2, &mut win);
+
+        assert_eq!(planes(&win, 0, 6), [0, 0, 0, 1, 0, 0]);
+        assert_eq!(planes(&win, 1, 6), [0; 6]);
+        assert_eq!(planes(&win, 2, 6), [1, 1, 1, 0, 1, 1]);
+        assert_eq!(planes(&win, 3, 6), [0; 6]);
+        assert_eq!(planes(&win, 4, 6), [0, 0, 0, 1, 0, 0]);
     }
 }

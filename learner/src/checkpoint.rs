@@ -141,6 +141,61 @@ pub fn save(run_dir: &Path, learner: &Learner) -> Result<PathBuf, CheckpointErro
     Ok(dest)
 }
 
+/// Writes the policy of checkpoint (or run directory) `src` to `out` as a
+/// small, self-describing model: `model.safetensors` with the `policy.*`
+/// tensors only and `state.json` (the source's version, stage, counters and
+/// config, the file's size and CRC-32C). `learner eval --policy OUT` loads
+/// it; it cannot be resumed (no value, ICM or optimizer state). `out` is
+/// replaced atomically.
+pub fn export(src: &Path, out: &Path) -> Result<PathBuf, CheckpointError> {
+    let loaded = read(src)?;
+    let invalid = |msg: String| CheckpointError::Invalid {
+        path: loaded.path.clone(),
+        msg,
+    };
+    let tensors = from_safetensors(&loaded.model, &Device::Cpu)
+        .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
+    let mut policy: Vec<(String, candle_core::Tensor)> = tensors
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("policy."))
+        .collect();
+    if policy.is_empty() {
+        return Err(invalid(
+            "model.safetensors holds no policy.* tensors".into(),
+        ));
+    }
+    policy.sort_by(|a, b| a.0.cmp(&b.0));
+    let model = to_safetensors(&policy).map_err(|e| invalid(e.to_string()))?;
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    fs::create_dir_all(&parent).map_err(io(&parent))?;
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "model".into());
+    let tmp = parent.join(format!(".tmp-{name}-{}", std::process::id()));
+    let _ = fs::remove_dir_all(&tmp);
+    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    write_synced(&tmp.join("model.safetensors"), &model)?;
+    let mut state = loaded.state.clone();
+    state.files = BTreeMap::from([(
+        "model.safetensors".to_string(),
+        FileSum {
+            bytes: model.len() as u64,
+            crc32c: crc32c(&model),
+        },
+    )]);
+    let json = serde_json::to_vec_pretty(&state).map_err(|e| invalid(e.to_string()))?;
+    write_synced(&tmp.join("state.json"), &json)?;
+    if out.exists() {
+        fs::remove_dir_all(out).map_err(io(out))?;
+    }
+    fs::rename(&tmp, out).map_err(io(out))?;
+    Ok(out.to_path_buf())
+}
+
 /// Complete checkpoints (with a state.json), oldest first.
 pub fn list(run_dir: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
     let dir = checkpoints_dir(run_dir);
@@ -192,7 +247,9 @@ pub struct Loaded {
     pub path: PathBuf,
     pub state: CheckpointState,
     pub model: Vec<u8>,
-    pub optimizer: Vec<u8>,
+    /// `None` for an exported policy ([`export`]), which can be evaluated
+    /// but not resumed.
+    pub optimizer: Option<Vec<u8>>,
 }
 
 /// Reads a checkpoint and checks its format and both files' sizes and CRCs.
@@ -232,7 +289,11 @@ pub fn read(path: &Path) -> Result<Loaded, CheckpointError> {
         Ok(bytes)
     };
     let model = read_checked("model.safetensors")?;
-    let optimizer = read_checked("optimizer.safetensors")?;
+    let optimizer = if state.files.contains_key("optimizer.safetensors") {
+        Some(read_checked("optimizer.safetensors")?)
+    } else {
+        None
+    };
     Ok(Loaded {
         path,
         state,
@@ -256,6 +317,11 @@ pub fn restore(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointError
             s.model, s.height, s.width, cfg.model, cfg.env.height, cfg.env.width
         )));
     }
+    let Some(opt_bytes) = loaded.optimizer.as_deref() else {
+        return Err(invalid(
+            "an exported policy (no optimizer state, policy weights only): it can be evaluated, not resumed".into(),
+        ));
+    };
     let mut learner = Learner::new(cfg).map_err(|e| invalid(e.to_string()))?;
     let dev = Device::Cpu;
     let model = from_safetensors(&loaded.model, &dev)
@@ -264,7 +330,7 @@ pub fn restore(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointError
         .nets
         .load(&model, &["policy.", "value.", "icm."])
         .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
-    let opt = from_safetensors(&loaded.optimizer, &dev)
+    let opt = from_safetensors(opt_bytes, &dev)
         .map_err(|e| invalid(format!("optimizer.safetensors: {e}")))?;
     for (prefix, o) in [
         ("policy_opt.", &mut learner.policy_opt),
@@ -376,6 +442,40 @@ mod tests {
         assert_eq!(r.policy_opt.steps(), l.policy_opt.steps());
         // A run directory resolves to its newest checkpoint.
         assert_eq!(resolve(&dir).unwrap(), *kept.last().unwrap());
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn an_exported_policy_loads_for_evaluation_and_refuses_to_resume() {
+        let cfg = small();
+        let l = trained_learner(&cfg);
+        let dir = scratch("export");
+        save(&dir, &l).unwrap();
+        let out = dir.join("models").join("smoke");
+        export(&dir, &out).unwrap();
+        // Exporting again replaces it in place.
+        export(&dir, &out).unwrap();
+        let e = read(&out).unwrap();
+        assert!(e.optimizer.is_none());
+        assert_eq!(e.state.version, l.version);
+        assert_eq!(e.model, l.nets.policy_bytes().unwrap());
+        let m = cmappo_common::nets::PolicyModel::new(
+            cfg.model,
+            cfg.env.height,
+            cfg.env.width,
+            &Device::Cpu,
+        )
+        .unwrap();
+        m.load_bytes(&e.model).unwrap();
+        let err = restore(&out, cfg.clone()).unwrap_err().to_string();
+        assert!(err.contains("exported policy"), "{err}");
+        // The export is checked like a checkpoint.
+        let f = out.join("model.safetensors");
+        let mut bad = fs::read(&f).unwrap();
+        let i = bad.len() - 5;
+        bad[i] ^= 1;
+        fs::write(&f, &bad).unwrap();
+        assert!(read(&out).unwrap_err().to_string().contains("CRC-32C"));
         let _ = fs::remove_dir_all(&dir);
     }
 

@@ -16,7 +16,9 @@ pub enum ConfigError {
         #[source]
         source: serde_json::Error,
     },
-    #[error("unknown preset {0:?} (expected default, paper or smoke)")]
+    #[error(
+        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-no-curriculum, table1-no-icm or table1-no-ci)"
+    )]
     Preset(String),
 }
 
@@ -207,6 +209,26 @@ impl TrainConfig {
             "default" => Ok(Self::default()),
             "paper" => Ok(Self::paper()),
             "smoke" => Ok(Self::smoke()),
+            "table1" => Ok(Self::table1()),
+            "table1-no-curriculum" => {
+                let mut c = Self::table1();
+                c.curriculum.enabled = false;
+                c.env.stage = Stage::FULL;
+                Ok(c)
+            }
+            "table1-no-icm" => {
+                let mut c = Self::table1();
+                c.icm.enabled = false;
+                Ok(c)
+            }
+            // The paper's "No C&I" (Fig. 4): neither.
+            "table1-no-ci" => {
+                let mut c = Self::table1();
+                c.curriculum.enabled = false;
+                c.env.stage = Stage::FULL;
+                c.icm.enabled = false;
+                Ok(c)
+            }
             other => Err(ConfigError::Preset(other.to_string())),
         }
     }
@@ -223,6 +245,28 @@ impl TrainConfig {
         c.ppo.lambda = 0.95;
         c.ppo.entropy = 0.001;
         c.env.max_steps = 1000;
+        c
+    }
+
+    /// The run behind the README's Table I: one shared policy for 1 to 4
+    /// agents on 20 x 20 maze and office maps, curriculum stages 1 to 4,
+    /// ICM, the `ego` network (the grid network on agent-centred input),
+    /// 8 M trained samples (about 1.5 hours on two cores). The ablations
+    /// `table1-no-curriculum` (stage 4 from the start) and `table1-no-icm`
+    /// change one thing each; `table1-no-ci` both (the paper's "No C&I").
+    pub fn table1() -> Self {
+        let mut c = Self {
+            model: ModelPreset::Ego,
+            max_samples: 8_000_000,
+            checkpoint_every: 50,
+            seed: 1,
+            ..Self::default()
+        };
+        // An episode that fails counts 1000 in the AMD, so the default
+        // thresholds (120 / 220 / 320) with 90% success ask for nearly
+        // every episode to succeed; these ask for 90% success at an AMD a
+        // policy that succeeds 90% of the time can reach.
+        c.curriculum.promote_amd = [250.0, 350.0, 450.0];
         c
     }
 
@@ -325,7 +369,15 @@ mod tests {
 
     #[test]
     fn presets_are_valid_and_paper_carries_the_paper_values() {
-        for name in ["default", "paper", "smoke"] {
+        for name in [
+            "default",
+            "paper",
+            "smoke",
+            "table1",
+            "table1-no-curriculum",
+            "table1-no-icm",
+            "table1-no-ci",
+        ] {
             TrainConfig::preset(name).unwrap().validate().unwrap();
         }
         let p = TrainConfig::paper();
@@ -348,6 +400,18 @@ mod tests {
         );
         assert_eq!(p.env.max_steps, 1000);
         assert!(TrainConfig::preset("huge").is_err());
+        // The ablations differ from table1 in exactly one switch.
+        let t = TrainConfig::table1();
+        let nc = TrainConfig::preset("table1-no-curriculum").unwrap();
+        assert!(!nc.curriculum.enabled && nc.start_stage().unwrap() == Stage::FULL);
+        assert_eq!(
+            (nc.icm.clone(), nc.max_samples),
+            (t.icm.clone(), t.max_samples)
+        );
+        let ni = TrainConfig::preset("table1-no-icm").unwrap();
+        assert!(!ni.icm.enabled && ni.curriculum == t.curriculum);
+        let nci = TrainConfig::preset("table1-no-ci").unwrap();
+        assert!(!nci.icm.enabled && !nci.curriculum.enabled && nci.env.stage == Stage::FULL);
     }
 
     #[test]

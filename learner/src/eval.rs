@@ -22,6 +22,10 @@ pub enum EvalError {
     NoMaps,
     #[error("--episodes must be at least 1")]
     NoEpisodes,
+    #[error(
+        "--seed {seed} with {episodes} episodes reaches the training seed range (2^63 and above, see TRAINING_SEED_BIT): evaluate on seeds below 2^63"
+    )]
+    TrainingSeeds { seed: u64, episodes: usize },
     #[error("{kind} map with {agents} agents: {source}")]
     Cell {
         kind: MapKind,
@@ -89,6 +93,13 @@ impl EvalSpec {
         }
         if self.episodes == 0 {
             return Err(EvalError::NoEpisodes);
+        }
+        let last = self.seed.checked_add(self.episodes as u64 - 1);
+        if last.is_none_or(|l| l & cmappo_common::TRAINING_SEED_BIT != 0) {
+            return Err(EvalError::TrainingSeeds {
+                seed: self.seed,
+                episodes: self.episodes,
+            });
         }
         for &kind in &self.maps {
             for &agents in &self.agents {
@@ -202,5 +213,37 @@ impl EvalReport {
         self.cells
             .iter()
             .find(|c| c.map_kind == kind && c.agents == agents)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(seed: u64, episodes: usize) -> EvalSpec {
+        EvalSpec {
+            policy: "random".into(),
+            maps: vec![MapKind::Office],
+            agents: vec![1],
+            episodes,
+            seed,
+            env: EnvConfig::default(),
+        }
+    }
+
+    #[test]
+    fn evaluation_seeds_stay_below_the_training_seed_range() {
+        let top = cmappo_common::TRAINING_SEED_BIT;
+        assert!(spec(0, 100).validate().is_ok());
+        assert!(spec(top - 100, 100).validate().is_ok());
+        for (seed, n) in [(top - 99, 100), (top, 1), (u64::MAX, 2)] {
+            let e = spec(seed, n).validate().unwrap_err();
+            assert!(matches!(e, EvalError::TrainingSeeds { .. }), "{e}");
+            assert!(e.to_string().contains("training seed range"), "{e}");
+        }
+        // Every training map seed carries the bit.
+        for raw in [0, 1, top - 1, u64::MAX] {
+            assert_ne!(cmappo_common::training_seed(raw) & top, 0);
+        }
     }
 }

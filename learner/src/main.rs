@@ -44,16 +44,31 @@ enum Command {
     /// Ask a learner's gRPC health service; exit 0 when it is SERVING
     /// (a container health check).
     Health(HealthArgs),
-    /// Write PNG training curves of a run directory.
+    /// Write PNG training curves of a run directory, or of several runs on
+    /// shared axes with --compare.
     Plot {
         #[arg(long)]
         run_dir: PathBuf,
-        /// Output PNG (default: RUN_DIR/curves.png).
+        /// More run directories drawn beside --run-dir (an ablation); each
+        /// series is labelled by its directory name.
+        #[arg(long, value_delimiter = ',')]
+        compare: Vec<PathBuf>,
+        /// Output PNG (default: RUN_DIR/curves.png, or RUN_DIR/compare.png).
         #[arg(long)]
         out: Option<PathBuf>,
     },
     /// Evaluate a policy on maze and office maps for several team sizes (Table I).
     Eval(EvalArgs),
+    /// Write the policy of a checkpoint (or a run directory's newest) as a
+    /// small model directory that `eval` and `render` load (as in models/).
+    Export {
+        /// A checkpoint directory or a run directory.
+        #[arg(long)]
+        policy: PathBuf,
+        /// The model directory to write (replaced if it exists).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Render one episode as an animated GIF plus a PNG of its last frame.
     Render(RenderArgs),
     /// Print a generated map in ASCII.
@@ -106,7 +121,9 @@ impl WorldArgs {
 #[derive(Debug, Args)]
 struct RunArgs {
     /// default (grid network, 20x20, curriculum), paper (the paper's network
-    /// and hyperparameters) or smoke (tiny, a minute).
+    /// and hyperparameters), smoke (tiny, a minute), table1 (the README's
+    /// Table I run) or its ablations table1-no-curriculum, table1-no-icm,
+    /// table1-no-ci (neither).
     #[arg(long, default_value = "default")]
     preset: String,
     /// A JSON training config (every field optional; see README); replaces --preset.
@@ -228,9 +245,16 @@ struct EvalArgs {
     /// Episode j of every cell uses seed SEED + j.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Directory for summary.{md,csv,json} and episodes.jsonl.
+    /// Directory for summary.{md,csv,json} and episodes.jsonl (with
+    /// --compare also table1.md, and each compared policy's files in a
+    /// subdirectory named after it).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// More policies evaluated on the same seeds, comma separated (e.g.
+    /// coordinated,nearest): prints one table with a column per policy and
+    /// the paper's Table I beside it.
+    #[arg(long, value_delimiter = ',')]
+    compare: Vec<String>,
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -258,6 +282,10 @@ struct RenderArgs {
     /// The PNG of the last frame (default: the GIF's path with .png).
     #[arg(long)]
     png: Option<PathBuf>,
+    /// A second policy played on the same map and seed, drawn to the right
+    /// (e.g. --policy models/table1 --beside coordinated).
+    #[arg(long)]
+    beside: Option<String>,
     /// Pixels per cell.
     #[arg(long, default_value_t = 16)]
     cell: usize,
@@ -336,8 +364,17 @@ fn main() -> Result<()> {
         Command::Train(a) => train_cmd(a),
         Command::Serve(a) => serve_cmd(a),
         Command::Health(a) => health_cmd(a),
-        Command::Plot { run_dir, out } => plot_cmd(&run_dir, out),
+        Command::Plot {
+            run_dir,
+            compare,
+            out,
+        } => plot_cmd(&run_dir, &compare, out),
         Command::Eval(a) => eval(a),
+        Command::Export { policy, out } => {
+            let dir = cmappo_learner::checkpoint::export(&policy, &out)?;
+            info!(from = %policy.display(), to = %dir.display(), "exported the policy");
+            Ok(())
+        }
         Command::Render(a) => render_cmd(a),
         Command::Map(a) => map(a),
         Command::Bench { what } => match what {
@@ -379,7 +416,6 @@ fn parse_maps(maps: &[String]) -> Result<Vec<MapKind>> {
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
-    let source = PolicySource::open(&a.policy, a.action, a.world.height, a.world.width)?;
     let maps = parse_maps(&a.maps)?;
     if let Some(&bad) = a.agents.iter().find(|&&k| k == 0) {
         bail!("--agents: a team needs at least one agent (got {bad})");
@@ -387,18 +423,89 @@ fn eval(a: EvalArgs) -> Result<()> {
     let env = a
         .world
         .config(MapKind::Maze, a.agents.first().copied().unwrap_or(1))?;
-    let spec = EvalSpec {
-        policy: source.name(),
-        maps,
-        agents: a.agents.clone(),
-        episodes: a.episodes,
-        seed: a.seed,
-        env,
-    };
-    spec.validate()?;
     let threads = a
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    // Open every policy first, so that a bad name fails before any work.
+    let mut sources = vec![PolicySource::open(
+        &a.policy,
+        a.action,
+        a.world.height,
+        a.world.width,
+    )?];
+    for name in &a.compare {
+        sources.push(PolicySource::open(
+            name,
+            a.action,
+            a.world.height,
+            a.world.width,
+        )?);
+    }
+    let mut reports = Vec::new();
+    for source in &sources {
+        let spec = EvalSpec {
+            policy: source.name(),
+            maps: maps.clone(),
+            agents: a.agents.clone(),
+            episodes: a.episodes,
+            seed: a.seed,
+            env: env.clone(),
+        };
+        spec.validate()?;
+        reports.push(eval_one(source, spec, threads)?);
+    }
+    let (first, rest) = reports.split_first().context("no policy evaluated")?;
+    let md = report::markdown(first);
+    if rest.is_empty() {
+        print!("{md}");
+    } else {
+        let names: Vec<String> = std::iter::once(&a.policy)
+            .chain(&a.compare)
+            .map(|n| policy_label(n))
+            .collect();
+        let table = report::comparison_markdown(&reports, &names);
+        print!("{table}");
+        if let Some(dir) = &a.out {
+            fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            let p = dir.join("table1.md");
+            fs::write(&p, &table).with_context(|| format!("writing {}", p.display()))?;
+            for (r, n) in rest.iter().zip(&names[1..]) {
+                write_eval_outputs(&dir.join(n), r, &report::markdown(r))?;
+            }
+        }
+    }
+    if let Some(dir) = &a.out {
+        write_eval_outputs(dir, first, &md)?;
+        info!(dir = %dir.display(), "wrote summary.md, summary.csv, summary.json and episodes.jsonl{}",
+              if rest.is_empty() { "" } else { ", table1.md and one such set per --compare policy" });
+    }
+    Ok(())
+}
+
+/// A short name for a policy argument: a baseline's name, or a path's last
+/// component (what labels a column and names its output directory).
+fn policy_label(name: &str) -> String {
+    let p = Path::new(name);
+    let base = p
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| name.to_string());
+    base.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+fn eval_one(
+    source: &PolicySource,
+    spec: EvalSpec,
+    threads: usize,
+) -> Result<cmappo_learner::eval::EvalReport> {
     let total = spec.maps.len() * spec.agents.len() * spec.episodes;
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
@@ -414,18 +521,13 @@ fn eval(a: EvalArgs) -> Result<()> {
     let report = evaluate(&spec, &factory, threads, &|| bar.inc(1))?;
     bar.finish_and_clear();
     info!(
+        policy = %spec.policy,
         episodes = report.episodes.len(),
         threads,
         seconds = format!("{:.2}", start.elapsed().as_secs_f64()),
         "evaluation done"
     );
-    let md = report::markdown(&report);
-    print!("{md}");
-    if let Some(dir) = &a.out {
-        write_eval_outputs(dir, &report, &md)?;
-        info!(dir = %dir.display(), "wrote summary.md, summary.csv, summary.json and episodes.jsonl");
-    }
-    Ok(())
+    Ok(report)
 }
 
 fn write_eval_outputs(
@@ -454,32 +556,45 @@ fn write_eval_outputs(
 }
 
 fn render_cmd(a: RenderArgs) -> Result<()> {
-    let source = PolicySource::open(&a.policy, a.action, a.world.height, a.world.width)?;
     let kind: MapKind = a.map.parse()?;
     if a.cell == 0 || a.cell > 64 {
         bail!("--cell must be 1 to 64 pixels");
     }
     let cfg = a.world.config(kind, a.agents)?;
-    let mut policy = source.build(a.seed);
-    let label = match &source {
-        PolicySource::Baseline(b) => format!("{} {}", b.name(), kind),
-        PolicySource::Learned { version, .. } => format!("cmappo v{version} {kind}"),
+    let play = |name: &str| -> Result<render::Rendered> {
+        let source = PolicySource::open(name, a.action, a.world.height, a.world.width)?;
+        let mut policy = source.build(a.seed);
+        let label = match &source {
+            PolicySource::Baseline(b) => format!("{} {}", b.name(), kind),
+            PolicySource::Learned { version, .. } => format!("cmappo v{version} {kind}"),
+        };
+        let r = render::play(&cfg, a.seed, policy.as_mut(), &label, a.cell, a.every)?;
+        info!(
+            policy = name,
+            steps = r.env.steps(),
+            success = r.env.is_terminated(),
+            coverage = format!("{:.3}", r.env.coverage()),
+            "played"
+        );
+        Ok(r)
     };
-    let r = render::play(&cfg, a.seed, policy.as_mut(), &label, a.cell, a.every)?;
+    let r = play(&a.policy)?;
+    let other = a.beside.as_deref().map(play).transpose()?;
+    let (frames, width, height) = match &other {
+        Some(o) => render::beside(&r, o, a.cell),
+        None => (r.frames.clone(), r.width, r.height),
+    };
     let gif = fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    render::write_gif(BufWriter::new(gif), &r, a.delay)?;
+    render::write_gif(BufWriter::new(gif), &frames, width, height, a.delay)?;
     let png_path = a.png.clone().unwrap_or_else(|| a.out.with_extension("png"));
     let png =
         fs::File::create(&png_path).with_context(|| format!("creating {}", png_path.display()))?;
-    let last = r.frames.last().context("no frames were drawn")?;
-    render::write_png(BufWriter::new(png), last, r.width, r.height)?;
+    let last = frames.last().context("no frames were drawn")?;
+    render::write_png(BufWriter::new(png), last, width, height)?;
     info!(
         gif = %a.out.display(),
         png = %png_path.display(),
-        frames = r.frames.len(),
-        steps = r.env.steps(),
-        success = r.env.is_terminated(),
-        coverage = format!("{:.3}", r.env.coverage()),
+        frames = frames.len(),
         "rendered"
     );
     Ok(())
@@ -735,9 +850,22 @@ fn finish_run(run_dir: &Path, summary: &cmappo_learner::train::run::TrainSummary
     Ok(())
 }
 
-fn plot_cmd(run_dir: &Path, out: Option<PathBuf>) -> Result<()> {
-    let panels = plot::training_panels(run_dir)?;
-    let out = out.unwrap_or_else(|| run_dir.join("curves.png"));
+fn plot_cmd(run_dir: &Path, compare: &[PathBuf], out: Option<PathBuf>) -> Result<()> {
+    let (panels, default_name) = if compare.is_empty() {
+        (plot::training_panels(run_dir)?, "curves.png")
+    } else {
+        let label = |p: &Path| {
+            p.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| p.display().to_string())
+        };
+        let runs: Vec<(String, PathBuf)> = std::iter::once(run_dir)
+            .chain(compare.iter().map(PathBuf::as_path))
+            .map(|p| (label(p), p.to_path_buf()))
+            .collect();
+        (plot::compare_panels(&runs)?, "compare.png")
+    };
+    let out = out.unwrap_or_else(|| run_dir.join(default_name));
     let f = fs::File::create(&out).with_context(|| format!("creating {}", out.display()))?;
     plot::write_figure(BufWriter::new(f), &panels, 2)?;
     info!(png = %out.display(), "wrote training curves");
@@ -763,7 +891,7 @@ impl Peer {
     ) -> Result<serde_json::Value> {
         let mut cmd = std::process::Command::new(&self.python);
         match preset {
-            ModelPreset::Grid => cmd.arg(&self.grid).args([
+            ModelPreset::Grid | ModelPreset::Ego => cmd.arg(&self.grid).args([
                 "--height",
                 &height.to_string(),
                 "--width",

@@ -251,6 +251,33 @@ pub fn smooth(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// Several runs on shared axes (an ablation): AMD, success rate and
+/// curriculum stage against trained samples, one series per run, labelled
+/// by `runs[i].0`.
+pub fn compare_panels(runs: &[(String, std::path::PathBuf)]) -> Result<Vec<Panel>, PlotError> {
+    let panel = |title: &str, col: &str, w: usize| -> Result<Panel, PlotError> {
+        let series = runs
+            .iter()
+            .map(|(label, dir)| {
+                Ok(Series {
+                    label: label.clone(),
+                    points: smooth(&column(&dir.join("metrics.csv"), col)?, w),
+                })
+            })
+            .collect::<Result<Vec<_>, PlotError>>()?;
+        Ok(Panel {
+            title: title.to_string(),
+            series,
+        })
+    };
+    Ok(vec![
+        panel("AMD (episode mean)", "charts/amd", 25)?,
+        panel("success rate", "charts/success_rate", 25)?,
+        panel("curriculum stage", "charts/stage", 1)?,
+        panel("entropy", "losses/entropy", 5)?,
+    ])
+}
+
 /// The standard training-curve figure of a run directory.
 pub fn training_panels(run_dir: &Path) -> Result<Vec<Panel>, PlotError> {
     let csv = run_dir.join("metrics.csv");

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use cmappo_common::frontier::{Baseline, TeamPolicy};
-use cmappo_common::nets::{NetPolicy, PolicyModel};
+use cmappo_common::nets::{ModelPreset, NetPolicy, PolicyModel};
 use thiserror::Error;
 
 use crate::checkpoint::{self, CheckpointError};
@@ -73,16 +73,34 @@ impl PolicySource {
             path: loaded.path.clone(),
             msg,
         };
-        if s.model == cmappo_common::nets::ModelPreset::Grid
-            && (s.height, s.width) != (height, width)
-        {
+        // grid: the trained size only; ego: that size or larger (seen
+        // through a window of the trained size); paper: any size.
+        let fits = match s.model {
+            ModelPreset::Grid => (s.height, s.width) == (height, width),
+            ModelPreset::Ego => height >= s.height && width >= s.width,
+            ModelPreset::Paper => true,
+        };
+        if !fits {
             return Err(load(format!(
-                "the grid preset was trained on {}x{} maps; evaluate with --height {} --width {} (or train the paper preset for any size)",
-                s.height, s.width, s.height, s.width
+                "the {} preset was trained on {}x{} maps and cannot run on {height}x{width}; evaluate with --height {} --width {}{} (or train the paper preset for any size)",
+                s.model,
+                s.height,
+                s.width,
+                s.height,
+                s.width,
+                if s.model == ModelPreset::Ego {
+                    " or larger"
+                } else {
+                    ""
+                }
             )));
         }
-        let model = PolicyModel::new(s.model, height, width, &Device::Cpu)
-            .map_err(|e| load(e.to_string()))?;
+        let (mh, mw) = match s.model {
+            ModelPreset::Paper => (height, width),
+            _ => (s.height, s.width),
+        };
+        let model =
+            PolicyModel::new(s.model, mh, mw, &Device::Cpu).map_err(|e| load(e.to_string()))?;
         model
             .load_bytes(&loaded.model)
             .map_err(|e| load(e.to_string()))?;

@@ -190,21 +190,51 @@ pub fn play(
     })
 }
 
+/// Two episodes side by side, frame by frame, with a `gap`-pixel dark
+/// stripe between them; the shorter episode holds its last frame. Returns
+/// the frames and their width and height.
+pub fn beside(left: &Rendered, right: &Rendered, gap: usize) -> (Vec<Vec<u8>>, usize, usize) {
+    let width = left.width + gap + right.width;
+    let height = left.height.max(right.height);
+    let n = left.frames.len().max(right.frames.len());
+    fn pick(r: &Rendered, i: usize) -> Option<&[u8]> {
+        r.frames
+            .get(i.min(r.frames.len().saturating_sub(1)))
+            .map(Vec::as_slice)
+    }
+    let frames = (0..n)
+        .map(|i| {
+            let mut f = vec![HEADER; width * height];
+            for (r, x0) in [(left, 0), (right, left.width + gap)] {
+                if let Some(src) = pick(r, i) {
+                    for (y, row) in src.chunks_exact(r.width).enumerate() {
+                        f[y * width + x0..y * width + x0 + r.width].copy_from_slice(row);
+                    }
+                }
+            }
+            f
+        })
+        .collect();
+    (frames, width, height)
+}
+
 /// Writes the frames as a looping GIF, `delay_cs` hundredths of a second per
 /// frame and two seconds on the last one.
-pub fn write_gif(out: impl Write, r: &Rendered, delay_cs: u16) -> Result<(), RenderError> {
-    let mut enc = gif::Encoder::new(out, r.width as u16, r.height as u16, &palette())?;
+pub fn write_gif(
+    out: impl Write,
+    frames: &[Vec<u8>],
+    width: usize,
+    height: usize,
+    delay_cs: u16,
+) -> Result<(), RenderError> {
+    let mut enc = gif::Encoder::new(out, width as u16, height as u16, &palette())?;
     enc.set_repeat(gif::Repeat::Infinite)?;
-    for (i, f) in r.frames.iter().enumerate() {
+    for (i, f) in frames.iter().enumerate() {
         let frame = gif::Frame {
-            width: r.width as u16,
-            height: r.height as u16,
+            width: width as u16,
+            height: height as u16,
             buffer: Cow::Borrowed(f),
-            delay: if i + 1 == r.frames.len() {
-                200
-            } else {
-                delay_cs
-            },
+            delay: if i + 1 == frames.len() { 200 } else { delay_cs },
             ..gif::Frame::default()
         };
         enc.write_frame(&frame)?;
@@ -231,4 +261,42 @@ pub fn write_png(
     writer.write_image_data(&rgb)?;
     writer.finish()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cmappo_common::MapKind;
+    use cmappo_common::frontier::Baseline;
+
+    #[test]
+    fn two_episodes_side_by_side_keep_both_pictures_and_hold_the_shorter() {
+        let cfg = EnvConfig {
+            height: 8,
+            width: 8,
+            agents: 2,
+            map_kind: MapKind::Office,
+            ..EnvConfig::default()
+        };
+        let mut fast = Baseline::Coordinated.build(1);
+        let mut slow = Baseline::Random.build(1);
+        let a = play(&cfg, 3, fast.as_mut(), "a", 4, 1).unwrap();
+        let b = play(&cfg, 3, slow.as_mut(), "b", 4, 1).unwrap();
+        assert!(a.frames.len() < b.frames.len());
+        let (frames, w, h) = beside(&a, &b, 4);
+        assert_eq!((w, h), (a.width + 4 + b.width, a.height));
+        assert_eq!(frames.len(), b.frames.len());
+        let crop = |f: &[u8], x0: usize, cw: usize| -> Vec<u8> {
+            f.chunks_exact(w)
+                .flat_map(|row| row[x0..x0 + cw].to_vec())
+                .collect()
+        };
+        let last = frames.last().unwrap();
+        assert_eq!(crop(last, 0, a.width), *a.frames.last().unwrap());
+        assert_eq!(crop(last, a.width + 4, b.width), *b.frames.last().unwrap());
+        assert!(crop(last, a.width, 4).iter().all(|&p| p == HEADER));
+        // Frame 0 shows both first frames.
+        assert_eq!(crop(&frames[0], 0, a.width), a.frames[0]);
+        assert_eq!(crop(&frames[0], a.width + 4, b.width), b.frames[0]);
+    }
 }

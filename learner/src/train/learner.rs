@@ -8,8 +8,8 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::metrics::EpisodeMetrics;
-use cmappo_common::nets::{ModelPreset, Networks};
-use cmappo_common::obs::{CHANNELS, PAPER_SIDE};
+use cmappo_common::nets::{ModelPreset, Networks, encode_agent_input};
+use cmappo_common::obs::CHANNELS;
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{CommonError, MapKind, Stage};
 use rand::SeedableRng;
@@ -484,10 +484,7 @@ fn encode_rows(
     buf.resize(rows.len() * per, 0.0);
     for (r, out) in rows.iter().zip(buf.chunks_exact_mut(per)) {
         let obs = segs[r.seg as usize].obs(r.t as usize);
-        match preset {
-            ModelPreset::Grid => obs.encode_agent(r.agent as usize, out),
-            ModelPreset::Paper => obs.encode_agent_upsampled(r.agent as usize, PAPER_SIDE, out),
-        }
+        encode_agent_input(preset, &obs, r.agent as usize, out);
     }
     Ok(Tensor::from_slice(
         buf,
@@ -525,10 +522,7 @@ impl Batch<'_> {
         buf.resize(rows.len() * per, 0.0);
         for (r, out) in rows.iter().zip(buf.chunks_exact_mut(per)) {
             let obs = self.segs[r.seg as usize].obs(r.t as usize);
-            match self.preset {
-                ModelPreset::Grid => obs.encode_agent(r.agent as usize, out),
-                ModelPreset::Paper => obs.encode_agent_upsampled(r.agent as usize, PAPER_SIDE, out),
-            }
+            encode_agent_input(self.preset, &obs, r.agent as usize, out);
         }
         Ok(Tensor::from_slice(
             buf,
