@@ -329,17 +329,17 @@ fn curriculum_region_starts_known_outside() {
                     stack.push(i + 1);
                 }
             }
-            for i in 0..n {
+            for (i, &reached) in reach.iter().enumerate() {
                 if !inside(i) {
                     assert_ne!(env.team_map()[i], CELL_UNKNOWN, "outside cells start known");
                     assert!(!env.is_target(i));
                 } else if !env.grid().is_wall_at(i) {
                     assert_eq!(
                         env.is_target(i),
-                        reach[i],
+                        reached,
                         "targets: the free cells reachable inside the region"
                     );
-                    if !reach[i] {
+                    if !reached {
                         assert_eq!(
                             env.team_map()[i],
                             CELL_FREE,
