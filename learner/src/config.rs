@@ -223,9 +223,7 @@ impl TrainConfig {
             }
             // The paper's "No C&I" (Fig. 4): neither.
             "table1-no-ci" => {
-                let mut c = Self::table1();
-                c.curriculum.enabled = false;
-                c.env.stage = Stage::FULL;
+                let mut c = Self::preset("table1-no-curriculum")?;
                 c.icm.enabled = false;
                 Ok(c)
             }

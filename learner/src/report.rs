@@ -2,16 +2,13 @@
 
 use std::fmt::Write as _;
 
-use crate::eval::EvalReport;
+use crate::eval::{EvalReport, EvalSpec};
 
-/// Table I (AMD, mean with 95% CI) followed by the detailed metrics.
-pub fn markdown(report: &EvalReport) -> String {
-    let spec = &report.spec;
-    let mut s = String::new();
-    let _ = writeln!(
-        s,
-        "Table I: AMD (mean ± 95% CI), policy `{}`, {} episodes per cell, {}x{} maps, stage {}, scan range {}, max steps {}, seeds {}..{}",
-        spec.policy,
+/// What an evaluation ran on: episodes, map size, stage, scan range, step
+/// limit and seed range (the title line of both tables).
+fn settings(spec: &EvalSpec) -> String {
+    format!(
+        "{} episodes per cell, {}x{} maps, stage {}, scan range {}, max steps {}, seeds {}..{}",
         spec.episodes,
         spec.env.height,
         spec.env.width,
@@ -20,6 +17,18 @@ pub fn markdown(report: &EvalReport) -> String {
         spec.env.max_steps,
         spec.seed,
         spec.seed.wrapping_add(spec.episodes as u64 - 1),
+    )
+}
+
+/// Table I (AMD, mean with 95% CI) followed by the detailed metrics.
+pub fn markdown(report: &EvalReport) -> String {
+    let spec = &report.spec;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "Table I: AMD (mean ± 95% CI), policy `{}`, {}",
+        spec.policy,
+        settings(spec)
     );
     s.push('\n');
     s.push_str("| agents |");
@@ -108,15 +117,8 @@ pub fn comparison_markdown(reports: &[EvalReport], names: &[String]) -> String {
     let spec = &first.spec;
     let _ = writeln!(
         s,
-        "Table I: AMD (mean ± 95% CI), {} episodes per cell, {}x{} maps, stage {}, scan range {}, max steps {}, seeds {}..{}; paper: Table I of the CMAPPO paper",
-        spec.episodes,
-        spec.env.height,
-        spec.env.width,
-        spec.env.stage,
-        spec.env.scan_range,
-        spec.env.max_steps,
-        spec.seed,
-        spec.seed.wrapping_add(spec.episodes as u64 - 1),
+        "Table I: AMD (mean ± 95% CI), {}; paper: Table I of the CMAPPO paper",
+        settings(spec)
     );
     for (r, n) in reports.iter().zip(names) {
         let _ = writeln!(s, "- `{n}`: {}", r.spec.policy);

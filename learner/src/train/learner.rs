@@ -517,18 +517,14 @@ impl Batch<'_> {
 
     /// The network input of `rows`, built straight from the compact form.
     fn encode(&self, rows: &[Row], buf: &mut Vec<f32>) -> Result<Tensor, LearnerError> {
-        let (ih, iw) = self.preset.input_hw(self.height, self.width);
-        let per = CHANNELS * ih * iw;
-        buf.resize(rows.len() * per, 0.0);
-        for (r, out) in rows.iter().zip(buf.chunks_exact_mut(per)) {
-            let obs = self.segs[r.seg as usize].obs(r.t as usize);
-            encode_agent_input(self.preset, &obs, r.agent as usize, out);
-        }
-        Ok(Tensor::from_slice(
+        encode_rows(
+            self.preset,
+            (self.height, self.width),
+            self.segs,
+            rows,
             buf,
-            (rows.len(), CHANNELS, ih, iw),
             self.device,
-        )?)
+        )
     }
 
     /// Shuffled minibatches of sample indices, one list per epoch.
