@@ -14,7 +14,7 @@
 //! Checked against Candle's own `conv2d` (values and all three gradients)
 //! in the tests below.
 
-use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor, bail};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, bail};
 
 /// Memory layout of a 4-D activation tensor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -174,6 +174,20 @@ fn f32_slice<'a>(op: &str, s: &'a CpuStorage, l: &Layout, want: usize) -> Result
     Ok(&v[a..b])
 }
 
+/// Appends a run of the input. Runs of a first layer (channels-first, a
+/// 3 x 3 kernel) are two or three floats: moved by hand, not by a call to
+/// `memcpy` each (which had been a tenth of a `grid` forward pass).
+#[inline(always)]
+fn push_run(out: &mut Vec<f32>, run: &[f32]) {
+    match *run {
+        [a] => out.push(a),
+        [a, b] => out.extend_from_slice(&[a, b]),
+        [a, b, c] => out.extend_from_slice(&[a, b, c]),
+        [a, b, c, d] => out.extend_from_slice(&[a, b, c, d]),
+        _ => out.extend_from_slice(run),
+    }
+}
+
 /// Input -> patch matrix (rows, patch); backward: [`Col2Im`].
 #[derive(Debug, Clone, Copy)]
 pub struct Im2Col(pub Geom);
@@ -187,29 +201,20 @@ impl CustomOp1 for Im2Col {
         let g = &self.0;
         let x = f32_slice(self.name(), s, l, g.input_len())?;
         let len = g.rows() * g.width();
-        let out = if g.pad == 0 {
-            // Without padding the runs tile the matrix in order: append,
-            // no zeroing pass.
-            let mut out = Vec::with_capacity(len);
-            g.for_each_run(|_, src, n| {
-                if src == ONES {
-                    out.push(1.0);
-                } else {
-                    out.extend_from_slice(&x[src..src + n]);
-                }
-            });
-            out
-        } else {
-            let mut out = vec![0f32; len];
-            g.for_each_run(|at, src, n| {
-                if src == ONES {
-                    out[at] = 1.0;
-                } else {
-                    out[at..at + n].copy_from_slice(&x[src..src + n]);
-                }
-            });
-            out
-        };
+        // The runs come in matrix order: append them, zero only the gaps
+        // (padding taps) instead of zeroing the whole matrix first.
+        let mut out = Vec::with_capacity(len);
+        g.for_each_run(|at, src, n| {
+            if out.len() < at {
+                out.resize(at, 0.0);
+            }
+            if src == ONES {
+                out.push(1.0);
+            } else {
+                push_run(&mut out, &x[src..src + n]);
+            }
+        });
+        out.resize(len, 0.0);
         if out.len() != len {
             bail!("{}: wrote {} of {len} values", self.name(), out.len())
         }
@@ -330,6 +335,75 @@ fn conv2d_whole(
     cols.matmul(&wm.t()?)?.reshape((g.batch, g.oh, g.ow, o))
 }
 
+/// ReLU with a one-pass backward. Candle's own `relu` differentiates as
+/// `grad * (x >= 0).to_dtype()`: two zero tensors, a comparison, a cast and
+/// a product, five passes over every activation of the network at every
+/// backward step; [`ReluGrad`] is one.
+#[derive(Debug, Clone, Copy)]
+pub struct Relu;
+
+impl CustomOp1 for Relu {
+    fn name(&self) -> &'static str {
+        "cmappo-relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(self.name(), s, l, l.shape().elem_count())?;
+        // Not `max(0.0)`, which turns NaN into 0: a NaN must reach the
+        // loss, where the non-finite guard skips the step.
+        let out = x.iter().map(|&v| if v < 0.0 { 0.0 } else { v }).collect();
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op2_no_bwd(arg, &ReluGrad)?))
+    }
+}
+
+/// (grad, x) -> grad where x >= 0, else 0 (Candle's convention at 0).
+#[derive(Debug, Clone, Copy)]
+pub struct ReluGrad;
+
+impl CustomOp2 for ReluGrad {
+    fn name(&self) -> &'static str {
+        "cmappo-relu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        gs: &CpuStorage,
+        gl: &Layout,
+        xs: &CpuStorage,
+        xl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let n = xl.shape().elem_count();
+        if gl.shape() != xl.shape() {
+            bail!(
+                "{}: gradient {:?}, input {:?}",
+                self.name(),
+                gl.shape(),
+                xl.shape()
+            )
+        }
+        let g = f32_slice(self.name(), gs, gl, n)?;
+        let x = f32_slice(self.name(), xs, xl, n)?;
+        let out = g
+            .iter()
+            .zip(x)
+            .map(|(&g, &x)| if x >= 0.0 { g } else { 0.0 })
+            .collect();
+        Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
+}
+
+/// `x.relu()` with [`Relu`]'s one-pass backward (f32 only).
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    if x.dtype() != DType::F32 {
+        bail!("relu: f32 only, got {:?}", x.dtype())
+    }
+    x.contiguous()?.apply_op1(Relu)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -431,6 +505,34 @@ mod tests {
             max_rel(g.get(wt.as_tensor()).unwrap(), &want[1]) < 1e-4,
             "{what}: NHWC kernel gradient"
         );
+    }
+
+    /// Our ReLU against Candle's (values and the gradient of sum(relu(x) * r)),
+    /// zeros included: both pass the gradient at exactly 0.
+    #[test]
+    fn relu_matches_candle() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut v: Vec<f32> = (0..600).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        v[..20].fill(0.0);
+        let x = Var::from_vec(v, (4, 150), &Device::Cpu).unwrap();
+        let r = rand_tensor(&mut rng, &[4, 150]);
+        let ours = relu(x.as_tensor()).unwrap();
+        let theirs = x.as_tensor().relu().unwrap();
+        assert_eq!(max_rel(&ours, &theirs), 0.0);
+        let grad = |t: &Tensor| {
+            let g = (t * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            g.get(x.as_tensor()).unwrap().clone()
+        };
+        assert_eq!(max_rel(&grad(&ours), &grad(&theirs)), 0.0);
+        // A transposed (non-contiguous) input works too.
+        let t = relu(&x.as_tensor().t().unwrap()).unwrap();
+        assert_eq!(max_rel(&t, &theirs.t().unwrap()), 0.0);
+        assert!(relu(&x.as_tensor().to_dtype(DType::F64).unwrap()).is_err());
+        // NaN passes through (Candle's relu makes it 0, hiding it from the
+        // non-finite guard).
+        let nan = Tensor::new(&[f32::NAN, -1.0, 2.0], &Device::Cpu).unwrap();
+        let out: Vec<f32> = relu(&nan).unwrap().to_vec1().unwrap();
+        assert!(out[0].is_nan() && out[1..] == [0.0, 2.0]);
     }
 
     #[test]

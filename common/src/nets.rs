@@ -181,8 +181,14 @@ impl Module for ConvNet {
         let mut act = Act::Nchw;
         for c in &self.convs {
             let cfg = c.config();
-            x = crate::conv::conv2d(&x, act, c.weight(), c.bias(), cfg.stride, cfg.padding)?
-                .relu()?;
+            x = crate::conv::relu(&crate::conv::conv2d(
+                &x,
+                act,
+                c.weight(),
+                c.bias(),
+                cfg.stride,
+                cfg.padding,
+            )?)?;
             act = Act::Nhwc;
         }
         if act == Act::Nhwc {
@@ -190,7 +196,7 @@ impl Module for ConvNet {
         }
         let mut x = x.flatten_from(1)?;
         for f in &self.fcs {
-            x = f.forward(&x)?.relu()?;
+            x = crate::conv::relu(&f.forward(&x)?)?;
         }
         match &self.head {
             Some(h) => h.forward(&x),
@@ -229,13 +235,15 @@ impl Icm {
     /// Inverse-model logits from the two encodings.
     pub fn inverse(&self, phi: &Tensor, phi_next: &Tensor) -> Result<Tensor> {
         let x = Tensor::cat(&[phi, phi_next], 1)?;
-        self.inv2.forward(&self.inv1.forward(&x)?.relu()?)
+        self.inv2
+            .forward(&crate::conv::relu(&self.inv1.forward(&x)?)?)
     }
 
     /// Forward-model prediction of phi(s') from phi(s) and the one-hot action.
     pub fn forward_model(&self, phi: &Tensor, action_one_hot: &Tensor) -> Result<Tensor> {
         let x = Tensor::cat(&[phi, action_one_hot], 1)?;
-        self.fwd2.forward(&self.fwd1.forward(&x)?.relu()?)
+        self.fwd2
+            .forward(&crate::conv::relu(&self.fwd1.forward(&x)?)?)
     }
 }
 

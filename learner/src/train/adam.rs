@@ -18,8 +18,10 @@ pub struct StepOutcome {
 pub struct Adam {
     names: Vec<String>,
     vars: Vec<Var>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    /// First and second moments, one flat vector per variable: plain data,
+    /// updated in place in one fused pass per variable.
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
     step: u64,
     pub lr: f64,
     beta1: f64,
@@ -34,8 +36,9 @@ impl Adam {
         let mut m = Vec::new();
         let mut v = Vec::new();
         for (n, var) in vars {
-            m.push(var.as_tensor().zeros_like()?);
-            v.push(var.as_tensor().zeros_like()?);
+            let len = var.as_tensor().elem_count();
+            m.push(vec![0f32; len]);
+            v.push(vec![0f32; len]);
             names.push(n);
             vs.push(var);
         }
@@ -57,19 +60,22 @@ impl Adam {
     }
 
     /// One step on `grads`, clipping the global gradient norm to `max_norm`.
+    ///
+    /// The update is one loop over each variable's values (gradient scale,
+    /// both moments, bias correction, the step), not a dozen tensor ops with
+    /// a fresh buffer each.
     pub fn step(&mut self, grads: &GradStore, max_norm: f32) -> Result<StepOutcome> {
         let mut gs = Vec::with_capacity(self.vars.len());
         let mut sq = 0f64;
         for var in &self.vars {
-            // Gradients come out of backward() still attached to the graph
-            // that made them (they are functions of the variables); keeping
-            // them, or moments computed from them, attached would keep every
-            // earlier step's graph alive. The optimizer state is plain data.
-            let g = match grads.get(var.as_tensor()) {
-                Some(g) => g.detach(),
-                None => var.as_tensor().zeros_like()?,
+            // Plain copies of the gradients: nothing of the autograd graph
+            // that made them is kept (moments computed from attached
+            // gradients once kept every earlier step's graph alive).
+            let g: Vec<f32> = match grads.get(var.as_tensor()) {
+                Some(g) => g.flatten_all()?.to_vec1()?,
+                None => vec![0f32; var.as_tensor().elem_count()],
             };
-            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            sq += g.iter().map(|&x| x as f64 * x as f64).sum::<f64>();
             gs.push(g);
         }
         let norm = sq.sqrt() as f32;
@@ -80,7 +86,7 @@ impl Adam {
             });
         }
         let scale = if norm > max_norm {
-            (max_norm / (norm + 1e-6)) as f64
+            max_norm / (norm + 1e-6)
         } else {
             1.0
         };
@@ -88,20 +94,25 @@ impl Adam {
         let t = self.step as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
         let bc2 = 1.0 - self.beta2.powi(t);
-        let step_size = self.lr / bc1;
+        let step_size = (self.lr / bc1) as f32;
+        let inv_sqrt_bc2 = (1.0 / bc2.sqrt()) as f32;
+        let (b1, b2, eps) = (self.beta1 as f32, self.beta2 as f32, self.eps as f32);
         for (i, var) in self.vars.iter().enumerate() {
-            let g = if scale != 1.0 {
-                gs[i].affine(scale, 0.0)?
-            } else {
-                gs[i].clone()
-            };
-            let m = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
-            let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
-            let denom = v.sqrt()?.affine(1.0 / bc2.sqrt(), self.eps)?;
-            let update = (m.div(&denom)? * step_size)?;
-            var.set(&(var.as_tensor().detach() - update)?)?;
-            self.m[i] = m.detach();
-            self.v[i] = v.detach();
+            let w = var.as_tensor();
+            let mut data: Vec<f32> = w.detach().flatten_all()?.to_vec1()?;
+            let (m, v) = (&mut self.m[i], &mut self.v[i]);
+            for (((x, &g), m), v) in data
+                .iter_mut()
+                .zip(&gs[i])
+                .zip(m.iter_mut())
+                .zip(v.iter_mut())
+            {
+                let g = g * scale;
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *x -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
+            }
+            var.set(&Tensor::from_vec(data, w.shape(), w.device())?)?;
         }
         Ok(StepOutcome {
             grad_norm: norm,
@@ -114,17 +125,21 @@ impl Adam {
     pub fn state(&self, prefix: &str) -> Result<Vec<(String, Tensor)>> {
         let mut out = Vec::new();
         for (i, n) in self.names.iter().enumerate() {
-            out.push((format!("{prefix}m.{n}"), self.m[i].clone()));
-            out.push((format!("{prefix}v.{n}"), self.v[i].clone()));
+            let w = self.vars[i].as_tensor();
+            for (kind, data) in [("m", &self.m[i]), ("v", &self.v[i])] {
+                out.push((
+                    format!("{prefix}{kind}.{n}"),
+                    Tensor::from_slice(data, w.shape(), w.device())?,
+                ));
+            }
         }
+        let device = self
+            .vars
+            .first()
+            .map_or(&candle_core::Device::Cpu, |v| v.as_tensor().device());
         out.push((
             format!("{prefix}step"),
-            Tensor::new(
-                &[self.step as f32],
-                self.m
-                    .first()
-                    .map_or(&candle_core::Device::Cpu, |t| t.device()),
-            )?,
+            Tensor::new(&[self.step as f32], device)?,
         ));
         Ok(out)
     }
@@ -136,19 +151,23 @@ impl Adam {
         tensors: &std::collections::HashMap<String, Tensor>,
     ) -> std::result::Result<(), String> {
         for (i, n) in self.names.iter().enumerate() {
+            let want = self.vars[i].as_tensor().dims().to_vec();
             for (slot, kind) in [(&mut self.m[i], "m"), (&mut self.v[i], "v")] {
                 let key = format!("{prefix}{kind}.{n}");
                 let t = tensors
                     .get(&key)
                     .ok_or_else(|| format!("optimizer state {key:?} is missing"))?;
-                if t.dims() != slot.dims() {
+                if t.dims() != want.as_slice() {
                     return Err(format!(
-                        "optimizer state {key:?} has shape {:?}, expected {:?}",
+                        "optimizer state {key:?} has shape {:?}, expected {want:?}",
                         t.dims(),
-                        slot.dims()
                     ));
                 }
-                *slot = t.detach();
+                *slot = t
+                    .flatten_all()
+                    .and_then(|t| t.to_dtype(candle_core::DType::F32))
+                    .and_then(|t| t.to_vec1())
+                    .map_err(|e| format!("optimizer state {key:?}: {e}"))?;
             }
         }
         let key = format!("{prefix}step");
@@ -211,7 +230,7 @@ mod tests {
             );
             opt.step(&grads, 1e9).unwrap();
         }
-        assert!(opt.m.iter().chain(&opt.v).all(|t| !t.track_op()));
+        assert!(opt.state("p.").unwrap().iter().all(|(_, t)| !t.track_op()));
     }
 
     #[test]

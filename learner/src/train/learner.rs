@@ -118,7 +118,6 @@ pub struct Learner {
     /// Episodes and promotions since the last drain (for logging).
     pub episodes: Vec<EpisodeNote>,
     pub promotions: Vec<(u64, Promotion)>,
-    buf: Vec<f32>,
 }
 
 impl std::fmt::Debug for Learner {
@@ -156,7 +155,6 @@ impl Learner {
             pending_samples: 0,
             episodes: Vec::new(),
             promotions: Vec::new(),
-            buf: Vec::new(),
         })
     }
 
@@ -234,22 +232,23 @@ impl Learner {
         seg.validate(self.cfg.segment_steps)
     }
 
-    /// Runs `f` over `rows` in chunks and concatenates the (n, d) outputs.
+    /// Runs `f` over `rows` in chunks of 512 and concatenates the (n, d)
+    /// outputs.
     fn map_rows(
-        &mut self,
+        &self,
         segs: &[Segment],
         rows: &[Row],
         f: impl Fn(&Networks, &Tensor) -> candle_core::Result<Tensor>,
     ) -> Result<Tensor, LearnerError> {
-        let chunk = 512;
+        let mut buf = Vec::new();
         let mut parts = Vec::new();
-        for c in rows.chunks(chunk) {
+        for c in rows.chunks(512) {
             let x = encode_rows(
                 self.cfg.model,
                 (self.cfg.env.height, self.cfg.env.width),
                 segs,
                 c,
-                &mut self.buf,
+                &mut buf,
                 &self.device,
             )?;
             parts.push(f(&self.nets, &x)?.detach());
@@ -291,15 +290,23 @@ impl Learner {
             stats.lag_max = stats.lag_max.max(lag);
             stats.lag_mean += lag as f32 / segs.len() as f32;
         }
-        let values: Vec<f32> = self
-            .map_rows(&segs, &rows, |n, x| n.value.forward(x))?
-            .flatten_all()?
-            .to_vec1()?;
-        let phi = if cfg.icm.enabled {
-            Some(self.map_rows(&segs, &rows, |n, x| n.icm.encoder.forward(x))?)
-        } else {
-            None
-        };
+        // V(s) and phi(s) of every row, one on each core.
+        let (values, phi) = std::thread::scope(|scope| {
+            let phi = cfg.icm.enabled.then(|| {
+                scope.spawn(|| self.map_rows(&segs, &rows, |n, x| n.icm.encoder.forward(x)))
+            });
+            let values = self.map_rows(&segs, &rows, |n, x| n.value.forward(x));
+            let phi = phi.map(|h| {
+                h.join().unwrap_or_else(|_| {
+                    Err(LearnerError::Common(CommonError::Weights(
+                        "ICM encoder thread panicked".into(),
+                    )))
+                })
+            });
+            (values, phi)
+        });
+        let values: Vec<f32> = values?.flatten_all()?.to_vec1()?;
+        let phi = phi.transpose()?;
 
         // Samples: one per agent per step, with the row of s_t and s_t+1.
         let n: usize = segs.iter().map(Segment::samples).sum();
