@@ -143,8 +143,9 @@ pub fn save(run_dir: &Path, learner: &Learner) -> Result<PathBuf, CheckpointErro
 
 /// Writes the policy of checkpoint (or run directory) `src` to `out` as a
 /// small, self-describing model: `model.safetensors` with the `policy.*`
-/// tensors only and `state.json` (the source's version, stage, counters and
-/// config, the file's size and CRC-32C). `learner eval --policy OUT` loads
+/// tensors only, `state.json` (the source's version, stage, counters and
+/// config, the file's size and CRC-32C) and `config.json` (the run's config
+/// alone, as `learner train --config` reads it). `learner eval --policy OUT` loads
 /// it; it cannot be resumed (no value, ICM or optimizer state). `out` is
 /// replaced atomically.
 pub fn export(src: &Path, out: &Path) -> Result<PathBuf, CheckpointError> {
@@ -189,6 +190,8 @@ pub fn export(src: &Path, out: &Path) -> Result<PathBuf, CheckpointError> {
     )]);
     let json = serde_json::to_vec_pretty(&state).map_err(|e| invalid(e.to_string()))?;
     write_synced(&tmp.join("state.json"), &json)?;
+    let cfg = serde_json::to_vec_pretty(&state.config).map_err(|e| invalid(e.to_string()))?;
+    write_synced(&tmp.join("config.json"), &cfg)?;
     if out.exists() {
         fs::remove_dir_all(out).map_err(io(out))?;
     }
@@ -457,6 +460,8 @@ mod tests {
         export(&dir, &out).unwrap();
         let e = read(&out).unwrap();
         assert!(e.optimizer.is_none());
+        let text = fs::read_to_string(out.join("config.json")).unwrap();
+        assert_eq!(TrainConfig::from_json("config.json", &text).unwrap(), cfg);
         assert_eq!(e.state.version, l.version);
         assert_eq!(e.model, l.nets.policy_bytes().unwrap());
         let m = cmappo_common::nets::PolicyModel::new(

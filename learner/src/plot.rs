@@ -236,9 +236,11 @@ pub fn column(path: &Path, name: &str) -> Result<Vec<(f64, f64)>, PlotError> {
         .collect())
 }
 
-/// Moving average over `w` points (curves of noisy episode means).
+/// Moving average over `w` points (curves of noisy episode means), or over
+/// 1% of the points where that is more (a run of thousands of updates would
+/// otherwise draw a solid band of noise); `w` = 1 leaves the points as they are.
 pub fn smooth(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
-    let w = w.max(1);
+    let w = if w > 1 { w.max(points.len() / 100) } else { 1 };
     (0..points.len())
         .map(|i| {
             let lo = i.saturating_sub(w - 1);
@@ -307,4 +309,21 @@ pub fn training_panels(run_dir: &Path) -> Result<Vec<Panel>, PlotError> {
         return Err(PlotError::Empty(csv.display().to_string()));
     }
     Ok(panels)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::smooth;
+
+    #[test]
+    fn the_smoothing_window_grows_with_the_run() {
+        let pts =
+            |n: usize| -> Vec<(f64, f64)> { (0..n).map(|i| (i as f64, (i % 2) as f64)).collect() };
+        // 300 points: the window stays 5; points 1..=5 are 1,0,1,0,1.
+        assert!((smooth(&pts(300), 5)[5].1 - 0.6).abs() < 1e-12);
+        // 1000 points: 10 (1%); a window of 5 would give 0.4 at 500.
+        assert!((smooth(&pts(1000), 5)[500].1 - 0.5).abs() < 1e-12);
+        // w = 1 leaves the points as they are.
+        assert_eq!(smooth(&pts(1000), 1), pts(1000));
+    }
 }
