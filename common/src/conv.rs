@@ -281,6 +281,18 @@ pub fn conv2d_sliced(
     max_patch_floats: usize,
 ) -> Result<Tensor> {
     let g = Geom::new(act, x.dims(), weight.dim(2)?, stride, pad)?;
+    if act == Act::Nchw && g.c > 1 && g.k > 1 {
+        // A channels-first patch row is C x k runs of at most k floats (15
+        // runs of 3 for the grid network's first layer; im2col was a sixth
+        // of an update); channels-last it is k runs of k x C. One transpose
+        // of the input costs less than the short runs.
+        // (Candle's strided copy for the permute costs more than it saves.)
+        let x = x.contiguous()?.apply_op1(Transpose {
+            to_nhwc: true,
+            dims: [g.batch, g.c, g.h, g.w],
+        })?;
+        return conv2d_sliced(&x, Act::Nhwc, weight, bias, stride, pad, max_patch_floats);
+    }
     let per_sample = g.oh * g.ow * (g.patch() + 1);
     let slice = (max_patch_floats / per_sample.max(1)).max(1);
     if g.batch <= slice {
@@ -326,13 +338,69 @@ fn conv2d_whole(
     let cols = x.contiguous()?.apply_op1(Im2Col(g))?;
     let mut wm = match act {
         Act::Nchw => weight.reshape((o, g.patch()))?,
-        Act::Nhwc => weight.permute((0, 2, 3, 1))?.reshape((o, g.patch()))?,
+        Act::Nhwc => weight
+            .contiguous()?
+            .apply_op1(Transpose {
+                to_nhwc: true,
+                dims: [o, g.c, k, k],
+            })?
+            .reshape((o, g.patch()))?,
     };
     if let Some(b) = bias {
         // The bias is the kernel matrix's last column, against the ones.
         wm = Tensor::cat(&[&wm, &b.reshape((o, 1))?], 1)?;
     }
     cols.matmul(&wm.t()?)?.reshape((g.batch, g.oh, g.ow, o))
+}
+
+/// (batch, C, H, W) <-> (batch, H, W, C), `dims` = [batch, C, H, W]
+/// either way; the backward is the opposite transpose.
+#[derive(Debug, Clone, Copy)]
+pub struct Transpose {
+    pub to_nhwc: bool,
+    pub dims: [usize; 4],
+}
+
+impl CustomOp1 for Transpose {
+    fn name(&self) -> &'static str {
+        "cmappo-nchw-nhwc"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [b, c, h, w] = self.dims;
+        let hw = h * w;
+        let x = f32_slice(self.name(), s, l, b * c * hw)?;
+        // One plane at a time: contiguous reads (to NHWC) or writes (back).
+        let mut out = vec![0f32; x.len()];
+        for (src, dst) in x.chunks_exact(c * hw).zip(out.chunks_exact_mut(c * hw)) {
+            for ch in 0..c {
+                if self.to_nhwc {
+                    for (p, &v) in src[ch * hw..(ch + 1) * hw].iter().enumerate() {
+                        dst[p * c + ch] = v;
+                    }
+                } else {
+                    for (p, d) in dst[ch * hw..(ch + 1) * hw].iter_mut().enumerate() {
+                        *d = src[p * c + ch];
+                    }
+                }
+            }
+        }
+        let shape: Shape = if self.to_nhwc {
+            (b, h, w, c).into()
+        } else {
+            (b, c, h, w).into()
+        };
+        Ok((CpuStorage::F32(out), shape))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let back = Transpose {
+            to_nhwc: !self.to_nhwc,
+            dims: self.dims,
+        };
+        let g = grad.contiguous()?.apply_op1_no_bwd(&back)?;
+        Ok(Some(g))
+    }
 }
 
 /// ReLU with a one-pass backward. Candle's own `relu` differentiates as
@@ -505,6 +573,35 @@ mod tests {
             max_rel(g.get(wt.as_tensor()).unwrap(), &want[1]) < 1e-4,
             "{what}: NHWC kernel gradient"
         );
+    }
+
+    /// The transpose against Candle's permute, both ways, and its gradient
+    /// (the opposite transpose) against the permute's.
+    #[test]
+    fn transpose_matches_permute() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let x = Var::from_tensor(&rand_tensor(&mut rng, &[2, 3, 4, 5])).unwrap();
+        let op = Transpose {
+            to_nhwc: true,
+            dims: [2, 3, 4, 5],
+        };
+        let ours = x.as_tensor().apply_op1(op).unwrap();
+        let theirs = x.as_tensor().permute((0, 2, 3, 1)).unwrap();
+        assert_eq!(ours.dims(), &[2, 4, 5, 3]);
+        assert_eq!(max_rel(&ours, &theirs), 0.0);
+        let back = ours
+            .apply_op1(Transpose {
+                to_nhwc: false,
+                ..op
+            })
+            .unwrap();
+        assert_eq!(max_rel(&back, x.as_tensor()), 0.0);
+        let r = rand_tensor(&mut rng, &[2, 4, 5, 3]);
+        let grad = |t: &Tensor| {
+            let g = (t * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            g.get(x.as_tensor()).unwrap().clone()
+        };
+        assert_eq!(max_rel(&grad(&ours), &grad(&theirs)), 0.0);
     }
 
     /// Our ReLU against Candle's (values and the gradient of sum(relu(x) * r)),

@@ -192,7 +192,11 @@ impl Module for ConvNet {
             act = Act::Nhwc;
         }
         if act == Act::Nhwc {
-            x = x.permute((0, 3, 1, 2))?;
+            let (b, h, w, c) = x.dims4()?;
+            x = x.apply_op1(crate::conv::Transpose {
+                to_nhwc: false,
+                dims: [b, c, h, w],
+            })?;
         }
         let mut x = x.flatten_from(1)?;
         for f in &self.fcs {
