@@ -249,7 +249,7 @@ impl TrainConfig {
     /// The run behind the README's Table I: one shared policy for 1 to 4
     /// agents on 20 x 20 maze and office maps, curriculum stages 1 to 4,
     /// ICM, the `ego` network (the grid network on agent-centred input),
-    /// 8 M trained samples (about 1.5 hours on two cores). The ablations
+    /// 8 M trained samples (73 minutes alone on two cores). The ablations
     /// `table1-no-curriculum` (stage 4 from the start) and `table1-no-icm`
     /// change one thing each; `table1-no-ci` both (the paper's "No C&I").
     pub fn table1() -> Self {
