@@ -287,10 +287,7 @@ pub fn conv2d_sliced(
         // of an update); channels-last it is k runs of k x C. One transpose
         // of the input costs less than the short runs.
         // (Candle's strided copy for the permute costs more than it saves.)
-        let x = x.contiguous()?.apply_op1(Transpose {
-            to_nhwc: true,
-            dims: [g.batch, g.c, g.h, g.w],
-        })?;
+        let x = to_nhwc(x)?;
         return conv2d_sliced(&x, Act::Nhwc, weight, bias, stride, pad, max_patch_floats);
     }
     let per_sample = g.oh * g.ow * (g.patch() + 1);
@@ -338,13 +335,7 @@ fn conv2d_whole(
     let cols = x.contiguous()?.apply_op1(Im2Col(g))?;
     let mut wm = match act {
         Act::Nchw => weight.reshape((o, g.patch()))?,
-        Act::Nhwc => weight
-            .contiguous()?
-            .apply_op1(Transpose {
-                to_nhwc: true,
-                dims: [o, g.c, k, k],
-            })?
-            .reshape((o, g.patch()))?,
+        Act::Nhwc => to_nhwc(weight)?.reshape((o, g.patch()))?,
     };
     if let Some(b) = bias {
         // The bias is the kernel matrix's last column, against the ones.
@@ -401,6 +392,24 @@ impl CustomOp1 for Transpose {
         let g = grad.contiguous()?.apply_op1_no_bwd(&back)?;
         Ok(Some(g))
     }
+}
+
+/// (batch, C, H, W) -> (batch, H, W, C) with [`Transpose`].
+pub fn to_nhwc(x: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    x.contiguous()?.apply_op1(Transpose {
+        to_nhwc: true,
+        dims: [b, c, h, w],
+    })
+}
+
+/// (batch, H, W, C) -> (batch, C, H, W) with [`Transpose`].
+pub fn to_nchw(x: &Tensor) -> Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    x.contiguous()?.apply_op1(Transpose {
+        to_nhwc: false,
+        dims: [b, c, h, w],
+    })
 }
 
 /// ReLU with a one-pass backward. Candle's own `relu` differentiates as

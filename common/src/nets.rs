@@ -192,11 +192,7 @@ impl Module for ConvNet {
             act = Act::Nhwc;
         }
         if act == Act::Nhwc {
-            let (b, h, w, c) = x.dims4()?;
-            x = x.apply_op1(crate::conv::Transpose {
-                to_nhwc: false,
-                dims: [b, c, h, w],
-            })?;
+            x = crate::conv::to_nchw(&x)?;
         }
         let mut x = x.flatten_from(1)?;
         for f in &self.fcs {
