@@ -2,7 +2,8 @@
 """PyTorch peer of cmappo's `grid` network preset, for `learner bench nets`.
 
 The `grid` preset (common/src/nets.rs): input 5 x H x W (one-hot cells plus
-own / other agents), conv 16 @ 3x3 stride 2, conv 32 @ 3x3 stride 2, one
+own / other agents; 6 x H x W for `ego-frontier`, `--channels 6`), conv 16
+@ 3x3 stride 2 padding 1, conv 32 @ 3x3 stride 2 padding 1, one
 hidden layer of 128, a head (4 logits for the policy, 1 for the value); ReLU
 after every layer but the head. This script times the same four operations
 as the Rust benchmark: policy inference at batch 1 and 64 (with sampling),
@@ -21,14 +22,14 @@ from torch import nn
 from torch.nn import functional as F
 
 
-def grid_net(h: int, w: int, out: int) -> nn.Sequential:
+def grid_net(h: int, w: int, out: int, channels: int = 5) -> nn.Sequential:
     def after(n: int) -> int:
-        return (n - 3) // 2 + 1
+        return (n + 2 * 1 - 3) // 2 + 1
 
     oh, ow = after(after(h)), after(after(w))
     return nn.Sequential(
-        nn.Conv2d(5, 16, 3, 2), nn.ReLU(),
-        nn.Conv2d(16, 32, 3, 2), nn.ReLU(),
+        nn.Conv2d(channels, 16, 3, 2, padding=1), nn.ReLU(),
+        nn.Conv2d(16, 32, 3, 2, padding=1), nn.ReLU(),
         nn.Flatten(),
         nn.Linear(32 * oh * ow, 128), nn.ReLU(),
         nn.Linear(128, out),
@@ -50,17 +51,19 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--height", type=int, default=20)
     p.add_argument("--width", type=int, default=20)
+    p.add_argument("--channels", type=int, default=5)
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(1)
-    policy, value = grid_net(a.height, a.width, 4), grid_net(a.height, a.width, 1)
+    policy = grid_net(a.height, a.width, 4, a.channels)
+    value = grid_net(a.height, a.width, 1, a.channels)
     p_opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
     v_opt = torch.optim.Adam(value.parameters(), lr=2e-3)
 
     def obs(n: int) -> torch.Tensor:
-        return (torch.rand(n, 5, a.height, a.width) < 0.25).float()
+        return (torch.rand(n, a.channels, a.height, a.width) < 0.25).float()
 
     out = {}
     for b in (1, 64):

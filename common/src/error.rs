@@ -45,7 +45,7 @@ pub enum CommonError {
         col: usize,
         what: &'static str,
     },
-    #[error("unknown model preset {0:?} (expected paper, grid or ego)")]
+    #[error("unknown model preset {0:?} (expected paper, grid, ego or ego-frontier)")]
     Preset(String),
     #[error("weights: {0}")]
     Weights(String),

@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::bfs::{Bfs, UNREACHED};
 use crate::env::{Action, random_actions};
 use crate::error::CommonError;
-use crate::obs::{CELL_FREE, CELL_UNKNOWN, CompactObs};
+use crate::obs::{CELL_FREE, CompactObs};
 
 /// A policy for a whole team: one action per agent from the compact team view.
 pub trait TeamPolicy: Send {
@@ -173,20 +173,6 @@ impl Frontier {
     }
 }
 
-/// A known free cell with an unknown 4-neighbour.
-fn is_frontier(obs: &CompactObs<'_>, c: usize) -> bool {
-    let (h, w) = (obs.height, obs.width);
-    let cells = obs.cells;
-    if cells[c] != CELL_FREE {
-        return false;
-    }
-    let (r, col) = (c / w, c % w);
-    (r > 0 && cells[c - w] == CELL_UNKNOWN)
-        || (r + 1 < h && cells[c + w] == CELL_UNKNOWN)
-        || (col > 0 && cells[c - 1] == CELL_UNKNOWN)
-        || (col + 1 < w && cells[c + 1] == CELL_UNKNOWN)
-}
-
 /// The first move of a shortest path from the distance field's source to
 /// `target` (walking back along strictly decreasing distances).
 fn first_move(dist: &[u32], h: usize, w: usize, target: usize) -> Option<Action> {
@@ -229,7 +215,7 @@ impl TeamPolicy for Frontier {
         self.dists.resize_with(k, Vec::new);
         self.frontier.clear();
         self.frontier
-            .extend((0..h * w).filter(|&c| is_frontier(&obs, c)));
+            .extend((0..h * w).filter(|&c| obs.is_frontier(c)));
         for i in 0..k {
             self.plan_from(&obs, i, false);
             if !self.reaches_frontier(i) {
@@ -320,7 +306,7 @@ mod tests {
     use crate::episode::run_episode;
     use crate::grid::Pos;
     use crate::mapgen::MapKind;
-    use crate::obs::CELL_WALL;
+    use crate::obs::{CELL_UNKNOWN, CELL_WALL};
     use crate::{EnvConfig, Stage};
 
     /// A team map from ASCII: `#` known wall, `.` known free, `?` unknown,

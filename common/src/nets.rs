@@ -16,6 +16,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::bfs::Bfs;
 use crate::error::CommonError;
 use crate::obs::{CHANNELS, CompactObs, PAPER_SIDE};
 
@@ -33,6 +34,12 @@ pub enum ModelPreset {
     /// cost, and what the agent should do next no longer depends on where
     /// it stands.
     Ego,
+    /// The `ego` network with a sixth input channel, the frontier progress
+    /// of every cell relative to the agent's
+    /// ([`CompactObs::encode_agent_window_field`]), centred like the other
+    /// five: the same torso, one more input plane.
+    #[serde(rename = "ego-frontier")]
+    EgoFrontier,
 }
 
 impl ModelPreset {
@@ -41,6 +48,7 @@ impl ModelPreset {
             ModelPreset::Paper => "paper",
             ModelPreset::Grid => "grid",
             ModelPreset::Ego => "ego",
+            ModelPreset::EgoFrontier => "ego-frontier",
         }
     }
 
@@ -48,21 +56,38 @@ impl ModelPreset {
     pub fn input_hw(self, h: usize, w: usize) -> (usize, usize) {
         match self {
             ModelPreset::Paper => (PAPER_SIDE, PAPER_SIDE),
-            ModelPreset::Grid | ModelPreset::Ego => (h, w),
+            ModelPreset::Grid | ModelPreset::Ego | ModelPreset::EgoFrontier => (h, w),
         }
+    }
+
+    /// Input planes per agent: the five 0/1 channels of [`crate::obs::Channel`],
+    /// plus the frontier-progress plane for `ego-frontier`.
+    pub fn channels(self) -> usize {
+        match self {
+            ModelPreset::EgoFrontier => CHANNELS + 1,
+            _ => CHANNELS,
+        }
+    }
+
+    /// Whether the input is centred on the agent (a torus), so that a larger
+    /// map can be seen through a window of the trained size.
+    pub fn centred(self) -> bool {
+        matches!(self, ModelPreset::Ego | ModelPreset::EgoFrontier)
     }
 
     /// Floats of one agent's input.
     pub fn input_len(self, h: usize, w: usize) -> usize {
         let (ih, iw) = self.input_hw(h, w);
-        CHANNELS * ih * iw
+        self.channels() * ih * iw
     }
 
     /// Convolutions as (out channels, kernel, stride, padding).
     fn convs(self) -> &'static [(usize, usize, usize, usize)] {
         match self {
             ModelPreset::Paper => &[(16, 8, 4, 0), (32, 4, 2, 0), (32, 4, 2, 0)],
-            ModelPreset::Grid | ModelPreset::Ego => &[(16, 3, 2, 1), (32, 3, 2, 1)],
+            ModelPreset::Grid | ModelPreset::Ego | ModelPreset::EgoFrontier => {
+                &[(16, 3, 2, 1), (32, 3, 2, 1)]
+            }
         }
     }
 
@@ -70,7 +95,7 @@ impl ModelPreset {
     fn hidden(self) -> &'static [usize] {
         match self {
             ModelPreset::Paper => &[256, 256],
-            ModelPreset::Grid | ModelPreset::Ego => &[128],
+            ModelPreset::Grid | ModelPreset::Ego | ModelPreset::EgoFrontier => &[128],
         }
     }
 
@@ -86,7 +111,7 @@ impl ModelPreset {
     /// Multiply-adds x 2 of one forward pass of a policy (or value) network.
     pub fn flops_per_sample(self, h: usize, w: usize) -> u64 {
         let (mut ih, mut iw) = self.input_hw(h, w);
-        let mut c = CHANNELS;
+        let mut c = self.channels();
         let mut flops = 0u64;
         for &(oc, k, s, p) in self.convs() {
             ih = (ih + 2 * p - k) / s + 1;
@@ -116,6 +141,7 @@ impl FromStr for ModelPreset {
             "paper" => Ok(ModelPreset::Paper),
             "grid" => Ok(ModelPreset::Grid),
             "ego" => Ok(ModelPreset::Ego),
+            "ego-frontier" => Ok(ModelPreset::EgoFrontier),
             _ => Err(CommonError::Preset(s.to_string())),
         }
     }
@@ -141,7 +167,7 @@ impl ConvNet {
         vb: VarBuilder,
     ) -> Result<Self> {
         let (ih, iw) = preset.input_hw(h, w);
-        let mut c = CHANNELS;
+        let mut c = preset.channels();
         let mut convs = Vec::new();
         for (i, &(oc, k, s, p)) in preset.convs().iter().enumerate() {
             let cfg = Conv2dConfig {
@@ -432,6 +458,7 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
     match preset {
         ModelPreset::Grid => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
+        ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
         ModelPreset::Paper => obs.encode_team_upsampled(PAPER_SIDE, out),
     }
 }
@@ -446,6 +473,11 @@ pub fn encode_agent_input(
     match preset {
         ModelPreset::Grid => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
+        ModelPreset::EgoFrontier => {
+            let mut bfs = Bfs::default();
+            obs.frontier_distances(&mut bfs);
+            obs.encode_agent_window_field(agent, obs.height, obs.width, &bfs.dist, out);
+        }
         ModelPreset::Paper => obs.encode_agent_upsampled(agent, PAPER_SIDE, out),
     }
 }
@@ -528,7 +560,8 @@ impl PolicyModel {
     /// Logits (rows x 4) for `rows` inputs laid out one after the other.
     pub fn logits(&self, input: &[f32], rows: usize) -> Result<Vec<f32>> {
         let (ih, iw) = self.preset.input_hw(self.height, self.width);
-        let x = Tensor::from_slice(input, (rows, CHANNELS, ih, iw), &self.device)?;
+        let c = self.preset.channels();
+        let x = Tensor::from_slice(input, (rows, c, ih, iw), &self.device)?;
         self.net.forward(&x)?.flatten_all()?.to_vec1::<f32>()
     }
 }
@@ -566,6 +599,7 @@ pub struct NetPolicy {
     greedy: bool,
     rng: ChaCha8Rng,
     input: Vec<f32>,
+    bfs: Bfs,
 }
 
 impl fmt::Debug for NetPolicy {
@@ -583,6 +617,7 @@ impl NetPolicy {
             greedy,
             rng: ChaCha8Rng::seed_from_u64(seed),
             input: Vec::new(),
+            bfs: Bfs::default(),
         }
     }
 }
@@ -593,11 +628,19 @@ impl crate::frontier::TeamPolicy for NetPolicy {
         let m = &self.model;
         let per = m.preset.input_len(m.height, m.width);
         self.input.resize(k * per, 0.0);
-        if m.preset == ModelPreset::Ego && (obs.height, obs.width) != (m.height, m.width) {
+        if m.preset.centred() && (obs.height, obs.width) != (m.height, m.width) {
             // A map larger than the training size, seen through a window of
-            // the trained size around each agent.
+            // the trained size around each agent (the frontier distances
+            // are computed on the whole map).
+            if m.preset == ModelPreset::EgoFrontier {
+                obs.frontier_distances(&mut self.bfs);
+            }
             for (a, chunk) in self.input.chunks_exact_mut(per).enumerate() {
-                obs.encode_agent_window(a, m.height, m.width, chunk);
+                if m.preset == ModelPreset::EgoFrontier {
+                    obs.encode_agent_window_field(a, m.height, m.width, &self.bfs.dist, chunk);
+                } else {
+                    obs.encode_agent_window(a, m.height, m.width, chunk);
+                }
             }
         } else {
             encode_input(m.preset, &obs, &mut self.input);
@@ -625,18 +668,33 @@ mod tests {
     #[test]
     fn shapes_flops_and_team_size_independence() {
         let dev = Device::Cpu;
-        for preset in [ModelPreset::Grid, ModelPreset::Ego, ModelPreset::Paper] {
+        for preset in [
+            ModelPreset::Grid,
+            ModelPreset::Ego,
+            ModelPreset::EgoFrontier,
+            ModelPreset::Paper,
+        ] {
             let nets = Networks::new(preset, 20, 20, 1, &dev).unwrap();
             let len = preset.input_len(20, 20);
             let (ih, iw) = preset.input_hw(20, 20);
+            let c = preset.channels();
+            assert_eq!(
+                c,
+                if preset == ModelPreset::EgoFrontier {
+                    6
+                } else {
+                    5
+                }
+            );
+            assert_eq!(preset.name().parse::<ModelPreset>().unwrap(), preset);
             for k in [1usize, 3, 8] {
-                let x = Tensor::zeros((k, CHANNELS, ih, iw), DType::F32, &dev).unwrap();
+                let x = Tensor::zeros((k, c, ih, iw), DType::F32, &dev).unwrap();
                 assert_eq!(nets.policy.forward(&x).unwrap().dims(), &[k, 4]);
                 assert_eq!(nets.value.forward(&x).unwrap().dims(), &[k, 1]);
                 let phi = nets.icm.encoder.forward(&x).unwrap();
                 assert_eq!(phi.dims(), &[k, ConvNet::feature_dim(preset)]);
             }
-            assert_eq!(len, CHANNELS * ih * iw);
+            assert_eq!(len, c * ih * iw);
         }
         // The paper network: 84 -> 20 -> 9 -> 3, FC 288 -> 256 -> 256 -> 4.
         let paper = Networks::new(ModelPreset::Paper, 20, 20, 1, &dev).unwrap();
@@ -663,6 +721,17 @@ mod tests {
         assert_eq!(
             ModelPreset::Paper.flops_per_sample(20, 20),
             4_096_000 + 1_327_104 + 294_912 + 280_576
+        );
+        // grid on 20 x 20: conv1 2*10*10*16*5*9 = 144,000, conv2
+        // 2*5*5*32*16*9 = 230,400, fc 2*800*128 = 204,800, head 2*128*4 =
+        // 1,024; ego-frontier's conv1 sees 6 planes: 2*10*10*16*6*9 = 172,800.
+        assert_eq!(
+            ModelPreset::Grid.flops_per_sample(20, 20),
+            144_000 + 230_400 + 204_800 + 1_024
+        );
+        assert_eq!(
+            ModelPreset::EgoFrontier.flops_per_sample(20, 20),
+            172_800 + 230_400 + 204_800 + 1_024
         );
     }
 

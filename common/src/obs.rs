@@ -6,8 +6,11 @@
 //!
 //! Tensor form: per agent 5 channels over the grid, each 0/1, in the order of
 //! [`Channel`]. The `paper` preset upsamples each channel to 84 x 84 by
-//! nearest neighbour. Both are pure functions of the compact form.
+//! nearest neighbour. The `ego-frontier` preset adds a sixth channel, the
+//! frontier-progress plane ([`CompactObs::encode_agent_window_field`]). All
+//! are pure functions of the compact form.
 
+use crate::bfs::{Bfs, UNREACHED};
 use crate::error::{CommonError, Result};
 use crate::grid::Pos;
 
@@ -26,6 +29,13 @@ pub enum Channel {
 }
 
 pub const CHANNELS: usize = 5;
+/// Index of the frontier-progress channel of the `ego-frontier` preset,
+/// after the five 0/1 channels.
+pub const FRONTIER_CHANNEL: usize = CHANNELS;
+/// Steps of progress towards the nearest frontier that make 1 in the
+/// frontier-progress channel: a neighbour of the agent reads +-1/4, a cell
+/// 4 or more steps closer (farther) +1 (-1).
+pub const FRONTIER_SCALE: f32 = 4.0;
 /// Side of the `paper` preset's upsampled input.
 pub const PAPER_SIDE: usize = 84;
 
@@ -167,10 +177,43 @@ impl CompactObs<'_> {
     /// this is [`Self::encode_agent_centered`]; a larger map is seen through
     /// a window of the size the `ego` network was trained on.
     pub fn encode_agent_window(&self, agent: usize, oh: usize, ow: usize, out: &mut [f32]) {
+        self.encode_window(agent, oh, ow, None, out);
+    }
+
+    /// [`Self::encode_agent_window`] plus a sixth plane, the frontier
+    /// progress (`out.len() == 6 * oh * ow`; `dist` from
+    /// [`Self::frontier_distances`]): at a known free cell with path length
+    /// d to the nearest frontier, `clamp((d_agent - d) / FRONTIER_SCALE, -1,
+    /// 1)`, i.e. how many steps closer to a frontier it is than the agent's
+    /// own cell (the neighbours on a shortest path to one read +1/4); 0 at
+    /// walls, unknown cells, cells without such a path, and everywhere when
+    /// the agent has none. It is computed from the team map alone (what the
+    /// other planes show): a two-layer CNN cannot work out a shortest path
+    /// through the walls of a maze by itself. The input of the
+    /// `ego-frontier` network preset.
+    pub fn encode_agent_window_field(
+        &self,
+        agent: usize,
+        oh: usize,
+        ow: usize,
+        dist: &[u32],
+        out: &mut [f32],
+    ) {
+        self.encode_window(agent, oh, ow, Some(dist), out);
+    }
+
+    fn encode_window(
+        &self,
+        agent: usize,
+        oh: usize,
+        ow: usize,
+        dist: Option<&[u32]>,
+        out: &mut [f32],
+    ) {
         let (h, w) = (self.height, self.width);
         let n = oh * ow;
         debug_assert!(oh <= h && ow <= w);
-        debug_assert_eq!(out.len(), CHANNELS * n);
+        debug_assert_eq!(out.len(), (CHANNELS + dist.is_some() as usize) * n);
         out.fill(0.0);
         let Some(me) = self.positions.get(agent) else {
             return;
@@ -178,6 +221,10 @@ impl CompactObs<'_> {
         // Window coordinate of map row r: (r - r_i + oh/2) mod H, kept when < oh.
         let wr = |r: usize| (r + h + oh / 2 - me.row() % h) % h;
         let wc = |c: usize| (c + w + ow / 2 - me.col() % w) % w;
+        // The agent's own path length to a frontier, when it has one.
+        let mine = dist
+            .map(|d| d[me.row() * w + me.col()])
+            .filter(|&d| d != UNREACHED);
         for (j, p) in self.positions.iter().enumerate() {
             let (r, c) = (wr(p.row()), wc(p.col()));
             if r < oh && c < ow {
@@ -201,7 +248,52 @@ impl CompactObs<'_> {
                     _ => 4,
                 };
                 out[channel * n + r * ow + c] = 1.0;
+                if let (Some(dist), Some(mine)) = (dist, mine) {
+                    let d = dist[row_i * w + col_i];
+                    if d != UNREACHED {
+                        out[FRONTIER_CHANNEL * n + r * ow + c] =
+                            ((mine as f32 - d as f32) / FRONTIER_SCALE).clamp(-1.0, 1.0);
+                    }
+                }
             }
+        }
+    }
+
+    /// A known free cell with an unknown 4-neighbour: where the frontier
+    /// baselines go, and the sources of [`Self::frontier_distances`].
+    pub fn is_frontier(&self, c: usize) -> bool {
+        let (h, w) = (self.height, self.width);
+        let cells = self.cells;
+        if cells[c] != CELL_FREE {
+            return false;
+        }
+        let (r, col) = (c / w, c % w);
+        (r > 0 && cells[c - w] == CELL_UNKNOWN)
+            || (r + 1 < h && cells[c + w] == CELL_UNKNOWN)
+            || (col > 0 && cells[c - 1] == CELL_UNKNOWN)
+            || (col + 1 < w && cells[c + 1] == CELL_UNKNOWN)
+    }
+
+    /// Leaves in `bfs.dist` every cell's path length through known free
+    /// cells to the nearest frontier cell ([`crate::bfs::UNREACHED`] where
+    /// there is no such path: walls, unknown cells, or nothing left to
+    /// explore).
+    pub fn frontier_distances(&self, bfs: &mut Bfs) {
+        let (h, w) = (self.height, self.width);
+        let sources: Vec<usize> = (0..h * w).filter(|&c| self.is_frontier(c)).collect();
+        let cells = self.cells;
+        bfs.run(h, w, &sources, |c| cells[c] == CELL_FREE, |_, _| false);
+    }
+
+    /// Every agent's `ego-frontier` input (6 x H x W each, centred on the
+    /// agent), agent after agent; one BFS per team step.
+    pub fn encode_team_centered_field(&self, out: &mut [f32]) {
+        let (h, w) = (self.height, self.width);
+        let mut bfs = Bfs::default();
+        self.frontier_distances(&mut bfs);
+        let per = (CHANNELS + 1) * h * w;
+        for (a, chunk) in out.chunks_exact_mut(per).enumerate() {
+            self.encode_agent_window_field(a, h, w, &bfs.dist, chunk);
         }
     }
 
@@ -344,5 +436,133 @@ mod tests {
         assert_eq!(planes(&win, 2, 6), [1, 1, 1, 0, 1, 1]);
         assert_eq!(planes(&win, 3, 6), [0; 6]);
         assert_eq!(planes(&win, 4, 6), [0, 0, 0, 1, 0, 0]);
+    }
+
+    /// Hand-worked on a 4 x 6 map (`F` free, `U` unknown): row 1 "W F F F U
+    /// W", row 2 "W F W W W W". The one frontier cell is (1, 3); BFS through
+    /// free cells gives (1, 2) 1, (1, 1) 2, (2, 1) 3 steps. The agent at
+    /// (1, 2) (d = 1; the window is the centred torus, agent at (2, 3)):
+    /// (1, 3) reads (1 - 0) / 4, (1, 1) (1 - 2) / 4, (2, 1) (1 - 3) / 4; the
+    /// agent's cell 0; walls and the unknown cell 0. With nothing unknown
+    /// left the plane is 0.
+    #[test]
+    fn frontier_plane_is_progress_towards_the_nearest_frontier() {
+        const W: u8 = CELL_WALL;
+        const F: u8 = CELL_FREE;
+        const U: u8 = CELL_UNKNOWN;
+        #[rustfmt::skip]
+        let mut cells = vec![
+            W, W, W, W, W, W,
+            W, F, F, F, U, W,
+            W, F, W, W, W, W,
+            W, W, W, W, W, W,
+        ];
+        let positions = [Pos::new(1, 2)];
+        let obs = CompactObs {
+            height: 4,
+            width: 6,
+            cells: &cells,
+            positions: &positions,
+        };
+        let mut bfs = Bfs::default();
+        obs.frontier_distances(&mut bfs);
+        let u = UNREACHED;
+        #[rustfmt::skip]
+        let want = [
+            u, u, u, u, u, u,
+            u, 2, 1, 0, u, u,
+            u, 3, u, u, u, u,
+            u, u, u, u, u, u,
+        ];
+        assert_eq!(bfs.dist, want);
+        assert!(obs.is_frontier(9) && !obs.is_frontier(8) && !obs.is_frontier(10));
+        let mut out = vec![f32::NAN; 6 * 24];
+        obs.encode_agent_window_field(0, 4, 6, &bfs.dist, &mut out);
+        let plane = &out[5 * 24..];
+        // Map (r, c) lands at ((r + 1) mod 4, (c + 1) mod 6).
+        let mut expect = [0.0f32; 24];
+        expect[2 * 6 + 4] = 0.25;
+        expect[2 * 6 + 2] = -0.25;
+        expect[3 * 6 + 2] = -0.5;
+        assert_eq!(plane, expect);
+        let mut ego = vec![0.0; 5 * 24];
+        obs.encode_agent_window(0, 4, 6, &mut ego);
+        assert_eq!(&out[..5 * 24], &ego[..]);
+
+        cells[10] = F;
+        let done = CompactObs {
+            height: 4,
+            width: 6,
+            cells: &cells,
+            positions: &positions,
+        };
+        done.frontier_distances(&mut bfs);
+        assert!(bfs.dist.iter().all(|&d| d == UNREACHED));
+        done.encode_agent_window_field(0, 4, 6, &bfs.dist, &mut out);
+        assert!(out[5 * 24..].iter().all(|&v| v == 0.0));
+    }
+
+    /// The `ego-frontier` input is the `ego` input plus the progress plane
+    /// rolled by the same torus shift: on a generated map mid-episode,
+    /// plane 5 at window cell (r', c') is clamp((d_agent - d) / 4) of the
+    /// map cell the other planes show there; a neighbour of the agent reads
+    /// +-1/4 or 0, and the agent's cell 0.
+    #[test]
+    fn centred_field_plane_follows_the_other_planes() {
+        use crate::env::{Action, Env, EnvConfig};
+        use crate::mapgen::MapKind;
+        let cfg = EnvConfig {
+            height: 12,
+            width: 10,
+            map_kind: MapKind::Maze,
+            agents: 3,
+            ..EnvConfig::default()
+        };
+        let mut env = Env::new(cfg, 7).unwrap();
+        for t in 0..15 {
+            let acts: Vec<Action> = (0..3).map(|a| Action::from_index((t + a) % 4)).collect();
+            if env.step(&acts).unwrap().done() {
+                break;
+            }
+        }
+        let step = env.observation().to_owned_step();
+        let obs = step.view();
+        let (h, w) = (12, 10);
+        let n = h * w;
+        let mut bfs = Bfs::default();
+        obs.frontier_distances(&mut bfs);
+        let dist = bfs.dist.clone();
+        let mut team = vec![0.0; 3 * 6 * n];
+        obs.encode_team_centered_field(&mut team);
+        let mut ego = vec![0.0; 5 * n];
+        let mut nonzero = 0;
+        for (a, chunk) in team.chunks_exact(6 * n).enumerate() {
+            obs.encode_agent_centered(a, &mut ego);
+            assert_eq!(&chunk[..5 * n], &ego[..]);
+            let me = obs.positions[a];
+            let mine = dist[me.row() * w + me.col()];
+            assert_ne!(mine, UNREACHED);
+            for r in 0..h {
+                for c in 0..w {
+                    let mr = (me.row() + r + h - h / 2) % h;
+                    let mc = (me.col() + c + w - w / 2) % w;
+                    let d = dist[mr * w + mc];
+                    let want = if d == UNREACHED {
+                        0.0
+                    } else {
+                        ((mine as f32 - d as f32) / 4.0).clamp(-1.0, 1.0)
+                    };
+                    let got = chunk[5 * n + r * w + c];
+                    assert_eq!(got, want, "agent {a} ({r}, {c})");
+                    nonzero += (got != 0.0) as usize;
+                }
+            }
+            let centre = 5 * n + (h / 2) * w + w / 2;
+            assert_eq!(chunk[centre], 0.0);
+            for nb in [centre - w, centre + w, centre - 1, centre + 1] {
+                assert!([0.0, 0.25, -0.25].contains(&chunk[nb]), "{}", chunk[nb]);
+            }
+        }
+        assert!(nonzero > 0);
     }
 }

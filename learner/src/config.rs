@@ -17,7 +17,7 @@ pub enum ConfigError {
         source: serde_json::Error,
     },
     #[error(
-        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-no-curriculum, table1-no-icm or table1-no-ci)"
+        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-ego, table1-no-curriculum, table1-no-icm or table1-no-ci)"
     )]
     Preset(String),
 }
@@ -65,6 +65,14 @@ pub struct PpoConfig {
     pub max_grad_norm: f32,
     /// Normalize advantages per batch.
     pub normalize_advantages: bool,
+    /// k of the potential-based shaping term gamma Phi(s') - Phi(s) added
+    /// to every agent's reward at the learner, with Phi(s) = -k d and d the
+    /// agent's path length to the nearest frontier cell of the team map
+    /// (0 when none is reachable, and in a terminal state). Potential-based
+    /// shaping leaves the optimal policy unchanged (Ng, Harada and Russell
+    /// 1999); it turns "a frontier 30 steps away" into a signal on every
+    /// step. 0 (the default and the paper): off.
+    pub frontier_shaping: f32,
 }
 
 impl Default for PpoConfig {
@@ -89,6 +97,7 @@ impl Default for PpoConfig {
             clip: Some(0.2),
             max_grad_norm: 0.5,
             normalize_advantages: true,
+            frontier_shaping: 0.0,
         }
     }
 }
@@ -210,6 +219,7 @@ impl TrainConfig {
             "paper" => Ok(Self::paper()),
             "smoke" => Ok(Self::smoke()),
             "table1" => Ok(Self::table1()),
+            "table1-ego" => Ok(Self::table1_ego()),
             "table1-no-curriculum" => {
                 let mut c = Self::table1();
                 c.curriculum.enabled = false;
@@ -248,11 +258,25 @@ impl TrainConfig {
 
     /// The run behind the README's Table I: one shared policy for 1 to 4
     /// agents on 20 x 20 maze and office maps, curriculum stages 1 to 4,
-    /// ICM, the `ego` network (the grid network on agent-centred input),
-    /// 8 M trained samples (73 minutes alone on two cores). The ablations
+    /// ICM, the `ego-frontier` network (the grid network on agent-centred
+    /// input plus the frontier-distance channel) and potential-based
+    /// frontier shaping (k = 0.02), 4 M trained samples. The ablations
     /// `table1-no-curriculum` (stage 4 from the start) and `table1-no-icm`
-    /// change one thing each; `table1-no-ci` both (the paper's "No C&I").
+    /// change one thing each; `table1-no-ci` both (the paper's "No C&I");
+    /// `table1-ego` is the recipe before the frontier channel and shaping
+    /// (the paper's five input channels and rewards, `ego` network).
     pub fn table1() -> Self {
+        let mut c = Self::table1_ego();
+        c.model = ModelPreset::EgoFrontier;
+        c.ppo.frontier_shaping = 0.02;
+        c.max_samples = 4_000_000;
+        c
+    }
+
+    /// [`Self::table1`] with the paper's five input channels (the `ego`
+    /// network) and rewards, and 8 M samples (73 minutes alone on two
+    /// cores): the policy reaches stage 2 and stays there.
+    pub fn table1_ego() -> Self {
         let mut c = Self {
             model: ModelPreset::Ego,
             max_samples: 8_000_000,
@@ -331,6 +355,9 @@ impl TrainConfig {
         if !(0.0..=1.0).contains(&p.gamma) || !(0.0..=1.0).contains(&p.lambda) {
             return bad("ppo.gamma and ppo.lambda must lie in [0, 1]");
         }
+        if !(p.frontier_shaping.is_finite() && p.frontier_shaping >= 0.0) {
+            return bad("ppo.frontier_shaping must be a finite number >= 0");
+        }
         if p.minibatch == 0 || p.batch < p.minibatch {
             return bad("ppo.minibatch must be at least 1 and at most ppo.batch");
         }
@@ -372,6 +399,7 @@ mod tests {
             "paper",
             "smoke",
             "table1",
+            "table1-ego",
             "table1-no-curriculum",
             "table1-no-icm",
             "table1-no-ci",
@@ -410,6 +438,16 @@ mod tests {
         assert!(!ni.icm.enabled && ni.curriculum == t.curriculum);
         let nci = TrainConfig::preset("table1-no-ci").unwrap();
         assert!(!nci.icm.enabled && !nci.curriculum.enabled && nci.env.stage == Stage::FULL);
+        // table1-ego: the paper's channels and rewards, otherwise table1.
+        let mut e = TrainConfig::preset("table1-ego").unwrap();
+        assert_eq!(
+            (e.model, e.ppo.frontier_shaping, e.max_samples),
+            (ModelPreset::Ego, 0.0, 8_000_000)
+        );
+        e.model = t.model;
+        e.ppo.frontier_shaping = t.ppo.frontier_shaping;
+        e.max_samples = t.max_samples;
+        assert_eq!(e, t);
     }
 
     #[test]

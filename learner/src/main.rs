@@ -123,7 +123,8 @@ struct RunArgs {
     /// default (grid network, 20x20, curriculum), paper (the paper's network
     /// and hyperparameters), smoke (tiny, a minute), table1 (the README's
     /// Table I run) or its ablations table1-no-curriculum, table1-no-icm,
-    /// table1-no-ci (neither).
+    /// table1-no-ci (neither), table1-ego (the paper's five input channels
+    /// and rewards).
     #[arg(long, default_value = "default")]
     preset: String,
     /// A JSON training config (every field optional; see README); replaces --preset.
@@ -140,7 +141,7 @@ struct RunArgs {
     /// Override the config's seed.
     #[arg(long)]
     seed: Option<u64>,
-    /// Override the model preset (grid or paper).
+    /// Override the model preset (grid, ego, ego-frontier or paper).
     #[arg(long)]
     model: Option<String>,
     /// Override the config's checkpoint period (updates).
@@ -891,14 +892,18 @@ impl Peer {
     ) -> Result<serde_json::Value> {
         let mut cmd = std::process::Command::new(&self.python);
         match preset {
-            ModelPreset::Grid | ModelPreset::Ego => cmd.arg(&self.grid).args([
-                "--height",
-                &height.to_string(),
-                "--width",
-                &width.to_string(),
-                "--seconds",
-                &seconds.to_string(),
-            ]),
+            ModelPreset::Grid | ModelPreset::Ego | ModelPreset::EgoFrontier => {
+                cmd.arg(&self.grid).args([
+                    "--height",
+                    &height.to_string(),
+                    "--width",
+                    &width.to_string(),
+                    "--channels",
+                    &preset.channels().to_string(),
+                    "--seconds",
+                    &seconds.to_string(),
+                ])
+            }
             // The paper network's input is 84x84 whatever the grid.
             ModelPreset::Paper => cmd.arg(&self.paper),
         };

@@ -73,11 +73,11 @@ impl PolicySource {
             path: loaded.path.clone(),
             msg,
         };
-        // grid: the trained size only; ego: that size or larger (seen
+        // grid: the trained size only; ego, ego-frontier: that size or larger (seen
         // through a window of the trained size); paper: any size.
         let fits = match s.model {
             ModelPreset::Grid => (s.height, s.width) == (height, width),
-            ModelPreset::Ego => height >= s.height && width >= s.width,
+            ModelPreset::Ego | ModelPreset::EgoFrontier => height >= s.height && width >= s.width,
             ModelPreset::Paper => true,
         };
         if !fits {
@@ -88,11 +88,7 @@ impl PolicySource {
                 s.width,
                 s.height,
                 s.width,
-                if s.model == ModelPreset::Ego {
-                    " or larger"
-                } else {
-                    ""
-                }
+                if s.model.centred() { " or larger" } else { "" }
             )));
         }
         let (mh, mw) = match s.model {

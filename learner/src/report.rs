@@ -196,15 +196,27 @@ pub fn comparison_markdown(reports: &[EvalReport], names: &[String]) -> String {
 
 pub const CSV_HEADER: &str = "policy,map_kind,agents,episodes,amd_mean,amd_ci95,amd_lower_bound,steps_to_100,steps_to_90,steps_lower_bound,success_rate,overlap";
 
+/// A CSV field (RFC 4180): quoted, with quotes doubled, when it holds a
+/// comma, a quote or a line break (a checkpoint's label, "models/table1
+/// (v3873, sampled)", does); as it is otherwise.
+fn csv_field(text: &str) -> String {
+    if text.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", text.replace('"', "\"\""))
+    } else {
+        text.to_string()
+    }
+}
+
 pub fn csv(report: &EvalReport) -> String {
     let mut s = String::from(CSV_HEADER);
     s.push('\n');
+    let policy = csv_field(&report.spec.policy);
     for c in &report.cells {
         let m = &c.summary;
         let _ = writeln!(
             s,
             "{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4}",
-            report.spec.policy,
+            policy,
             c.map_kind,
             c.agents,
             m.episodes,
@@ -227,6 +239,16 @@ mod tests {
     use crate::eval::{EvalSpec, evaluate};
     use cmappo_common::frontier::{Baseline, TeamPolicy};
     use cmappo_common::{EnvConfig, MapKind};
+
+    #[test]
+    fn csv_fields_with_commas_or_quotes_are_quoted() {
+        assert_eq!(csv_field("coordinated"), "coordinated");
+        assert_eq!(
+            csv_field("models/table1 (v3873, sampled)"),
+            "\"models/table1 (v3873, sampled)\""
+        );
+        assert_eq!(csv_field("a \"b\""), "\"a \"\"b\"\"\"");
+    }
 
     #[test]
     fn paper_cells_are_the_papers_table() {

@@ -7,9 +7,9 @@
 use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
+use cmappo_common::bfs::{Bfs, UNREACHED};
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::nets::{ModelPreset, Networks, encode_agent_input};
-use cmappo_common::obs::CHANNELS;
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{CommonError, MapKind, Stage};
 use rand::SeedableRng;
@@ -342,6 +342,14 @@ impl Learner {
             None => vec![0.0; n],
         };
 
+        // Potential-based frontier shaping: Phi of every row (0 unless
+        // enabled), gamma Phi(s_t+1) - Phi(s_t) added per sample below.
+        let potentials = if cfg.ppo.frontier_shaping > 0.0 {
+            frontier_potentials(&segs, cfg.ppo.frontier_shaping)
+        } else {
+            vec![0.0; rows.len()]
+        };
+
         // Truncated GAE per segment and agent.
         let mut advantages = vec![0.0f32; n];
         let mut returns = vec![0.0f32; n];
@@ -351,11 +359,15 @@ impl Learner {
         for (si, s) in segs.iter().enumerate() {
             let (k, t_len) = (s.agents, s.steps());
             let m = t_len * k;
-            let rewards: Vec<f32> = (0..m)
-                .map(|j| s.rewards[j] + cfg.icm.zeta * intrinsic[offset + j])
-                .collect();
-            ext_sum += s.rewards.iter().map(|&r| r as f64).sum::<f64>();
             let base = first_row[si];
+            let rewards = segment_rewards(
+                s,
+                &intrinsic[offset..offset + m],
+                &potentials[base..base + m + k],
+                cfg.icm.zeta,
+                cfg.ppo.gamma,
+            );
+            ext_sum += s.rewards.iter().map(|&r| r as f64).sum::<f64>();
             let vals = &values[base..base + m];
             let boot = &values[base + m..base + m + k];
             v_old[offset..offset + m].copy_from_slice(vals);
@@ -487,17 +499,58 @@ fn encode_rows(
     device: &Device,
 ) -> Result<Tensor, LearnerError> {
     let (ih, iw) = preset.input_hw(h, w);
-    let per = CHANNELS * ih * iw;
+    let c = preset.channels();
+    let per = c * ih * iw;
     buf.resize(rows.len() * per, 0.0);
     for (r, out) in rows.iter().zip(buf.chunks_exact_mut(per)) {
         let obs = segs[r.seg as usize].obs(r.t as usize);
         encode_agent_input(preset, &obs, r.agent as usize, out);
     }
-    Ok(Tensor::from_slice(
-        buf,
-        (rows.len(), CHANNELS, ih, iw),
-        device,
-    )?)
+    Ok(Tensor::from_slice(buf, (rows.len(), c, ih, iw), device)?)
+}
+
+/// The rewards GAE sees for one segment (agent after agent per step): the
+/// environment's, plus zeta times the intrinsic reward, plus the shaping
+/// gamma Phi(s_t+1) - Phi(s_t) from `potentials` (the segment's rows, final
+/// state included; Phi of a terminal state is 0).
+fn segment_rewards(
+    s: &Segment,
+    intrinsic: &[f32],
+    potentials: &[f32],
+    zeta: f32,
+    gamma: f32,
+) -> Vec<f32> {
+    let (k, m) = (s.agents, s.samples());
+    (0..m)
+        .map(|j| {
+            let phi_next = if j + k >= m && s.terminated {
+                0.0
+            } else {
+                potentials[j + k]
+            };
+            s.rewards[j] + zeta * intrinsic[j] + gamma * phi_next - potentials[j]
+        })
+        .collect()
+}
+
+/// Phi(s) = -k d of every row (every state of every segment, agent after
+/// agent, the final state included), d the agent's path length through
+/// known free cells to the nearest frontier cell of the team map, 0 when
+/// none is reachable. One BFS per team step.
+fn frontier_potentials(segs: &[Segment], k: f32) -> Vec<f32> {
+    let mut bfs = Bfs::default();
+    let mut out = Vec::new();
+    for s in segs {
+        for t in 0..=s.steps() {
+            let obs = s.obs(t);
+            obs.frontier_distances(&mut bfs);
+            for p in obs.positions {
+                let d = bfs.dist[p.row() * obs.width + p.col()];
+                out.push(if d == UNREACHED { 0.0 } else { -k * d as f32 });
+            }
+        }
+    }
+    out
 }
 
 /// Everything the three training phases read, shared between threads.
@@ -791,6 +844,44 @@ mod tests {
         s.final_cells = cells.clone();
         s.final_positions = vec![Pos::new(1, 2)];
         s
+    }
+
+    /// A walled 10 x 10 map whose only open cells are the corridor (1, 1),
+    /// (1, 2), (1, 3) and the unknown (1, 4): (1, 3) is the one frontier
+    /// cell. The agent stands at (1, 1) (2 steps from it), then (1, 2)
+    /// (1 step), and ends back at (1, 1). With k = 0.1, Phi = -0.2, -0.1,
+    /// -0.2; with gamma 0.9 the shaping gamma Phi' - Phi is 0.9 * -0.1 +
+    /// 0.2 = 0.11, then 0.9 * -0.2 + 0.1 = -0.08; had the episode
+    /// terminated there, Phi' = 0 and the second term is 0.1.
+    #[test]
+    fn frontier_shaping_is_gamma_phi_next_minus_phi() {
+        let mut cells = vec![2u8; 100];
+        cells[11..14].fill(1);
+        cells[14] = 0;
+        let mut s = Segment::new(10, 10, 1, MapKind::Office, 1, 0);
+        for (col, r) in [(1, 0.199f32), (2, -0.001)] {
+            let p = [Pos::new(1, col)];
+            let obs = cmappo_common::obs::CompactObs {
+                height: 10,
+                width: 10,
+                cells: &cells,
+                positions: &p,
+            };
+            s.push(&obs, &[3], &[0.0; 4], &[r]);
+        }
+        s.final_cells = cells.clone();
+        s.final_positions = vec![Pos::new(1, 1)];
+        let phi = frontier_potentials(std::slice::from_ref(&s), 0.1);
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
+        assert!(close(&phi, &[-0.2, -0.1, -0.2]), "{phi:?}");
+        let r = segment_rewards(&s, &[0.0; 2], &phi, 0.01, 0.9);
+        assert!(close(&r, &[0.199 + 0.11, -0.001 - 0.08]), "{r:?}");
+        s.terminated = true;
+        let r = segment_rewards(&s, &[1.0; 2], &phi, 0.01, 0.9);
+        assert!(
+            close(&r, &[0.199 + 0.01 + 0.11, -0.001 + 0.01 + 0.1]),
+            "{r:?}"
+        );
     }
 
     #[test]
