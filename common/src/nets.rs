@@ -464,19 +464,30 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
 }
 
 /// Encodes agent `agent` of a team step as network input into `out`.
+/// `frontier`: the step's [`CompactObs::frontier_distances`] when the caller
+/// already has them (the learner computes them once per state for all its
+/// passes); `ego-frontier` computes them otherwise, the other presets do not
+/// read them.
 pub fn encode_agent_input(
     preset: ModelPreset,
     obs: &CompactObs<'_>,
     agent: usize,
+    frontier: Option<&[u32]>,
     out: &mut [f32],
 ) {
     match preset {
         ModelPreset::Grid => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier => {
-            let mut bfs = Bfs::default();
-            obs.frontier_distances(&mut bfs);
-            obs.encode_agent_window_field(agent, obs.height, obs.width, &bfs.dist, out);
+            let (h, w) = (obs.height, obs.width);
+            match frontier {
+                Some(dist) => obs.encode_agent_window_field(agent, h, w, dist, out),
+                None => {
+                    let mut bfs = Bfs::default();
+                    obs.frontier_distances(&mut bfs);
+                    obs.encode_agent_window_field(agent, h, w, &bfs.dist, out);
+                }
+            }
         }
         ModelPreset::Paper => obs.encode_agent_upsampled(agent, PAPER_SIDE, out),
     }

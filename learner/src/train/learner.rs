@@ -237,6 +237,7 @@ impl Learner {
     fn map_rows(
         &self,
         segs: &[Segment],
+        frontier: Option<&FrontierDists>,
         rows: &[Row],
         f: impl Fn(&Networks, &Tensor) -> candle_core::Result<Tensor>,
     ) -> Result<Tensor, LearnerError> {
@@ -247,6 +248,7 @@ impl Learner {
                 self.cfg.model,
                 (self.cfg.env.height, self.cfg.env.width),
                 segs,
+                frontier,
                 c,
                 &mut buf,
                 &self.device,
@@ -290,12 +292,19 @@ impl Learner {
             stats.lag_max = stats.lag_max.max(lag);
             stats.lag_mean += lag as f32 / segs.len() as f32;
         }
+        // Every state's frontier distances, once, for the ego-frontier
+        // input of every pass and epoch and for the shaping.
+        let frontier = (cfg.model == ModelPreset::EgoFrontier || cfg.ppo.frontier_shaping > 0.0)
+            .then(|| FrontierDists::new(&segs));
+        let frontier = frontier.as_ref();
         // V(s) and phi(s) of every row, one on each core.
         let (values, phi) = std::thread::scope(|scope| {
             let phi = cfg.icm.enabled.then(|| {
-                scope.spawn(|| self.map_rows(&segs, &rows, |n, x| n.icm.encoder.forward(x)))
+                scope.spawn(|| {
+                    self.map_rows(&segs, frontier, &rows, |n, x| n.icm.encoder.forward(x))
+                })
             });
-            let values = self.map_rows(&segs, &rows, |n, x| n.value.forward(x));
+            let values = self.map_rows(&segs, frontier, &rows, |n, x| n.value.forward(x));
             let phi = phi.map(|h| {
                 h.join().unwrap_or_else(|_| {
                     Err(LearnerError::Common(CommonError::Weights(
@@ -344,10 +353,11 @@ impl Learner {
 
         // Potential-based frontier shaping: Phi of every row (0 unless
         // enabled), gamma Phi(s_t+1) - Phi(s_t) added per sample below.
-        let potentials = if cfg.ppo.frontier_shaping > 0.0 {
-            frontier_potentials(&segs, cfg.ppo.frontier_shaping)
-        } else {
-            vec![0.0; rows.len()]
+        let potentials = match frontier {
+            Some(f) if cfg.ppo.frontier_shaping > 0.0 => {
+                frontier_potentials(&segs, f, cfg.ppo.frontier_shaping)
+            }
+            _ => vec![0.0; rows.len()],
         };
 
         // Truncated GAE per segment and agent.
@@ -405,6 +415,7 @@ impl Learner {
             width: cfg.env.width,
             device: &self.device,
             segs: &segs,
+            frontier,
             cur: &cur_rows,
             next: &next_rows,
             actions: &actions,
@@ -494,6 +505,7 @@ fn encode_rows(
     preset: ModelPreset,
     (h, w): (usize, usize),
     segs: &[Segment],
+    frontier: Option<&FrontierDists>,
     rows: &[Row],
     buf: &mut Vec<f32>,
     device: &Device,
@@ -503,8 +515,9 @@ fn encode_rows(
     let per = c * ih * iw;
     buf.resize(rows.len() * per, 0.0);
     for (r, out) in rows.iter().zip(buf.chunks_exact_mut(per)) {
-        let obs = segs[r.seg as usize].obs(r.t as usize);
-        encode_agent_input(preset, &obs, r.agent as usize, out);
+        let (seg, t) = (r.seg as usize, r.t as usize);
+        let dist = frontier.map(|f| f.of(seg, t));
+        encode_agent_input(preset, &segs[seg].obs(t), r.agent as usize, dist, out);
     }
     Ok(Tensor::from_slice(buf, (rows.len(), c, ih, iw), device)?)
 }
@@ -533,19 +546,53 @@ fn segment_rewards(
         .collect()
 }
 
+/// Every state's [`CompactObs::frontier_distances`] (every step of every
+/// segment, the final state included): one BFS per team step per update,
+/// read by every pass and epoch of the `ego-frontier` encoding and by the
+/// shaping.
+///
+/// [`CompactObs::frontier_distances`]: cmappo_common::obs::CompactObs::frontier_distances
+struct FrontierDists {
+    /// Index of each segment's state 0.
+    first: Vec<usize>,
+    cells: usize,
+    dist: Vec<u32>,
+}
+
+impl FrontierDists {
+    fn new(segs: &[Segment]) -> Self {
+        let cells = segs.first().map_or(0, |s| s.height * s.width);
+        let mut first = Vec::with_capacity(segs.len());
+        let mut dist = Vec::new();
+        let mut bfs = Bfs::default();
+        for s in segs {
+            first.push(dist.len() / cells.max(1));
+            for t in 0..=s.steps() {
+                s.obs(t).frontier_distances(&mut bfs);
+                dist.extend_from_slice(&bfs.dist);
+            }
+        }
+        Self { first, cells, dist }
+    }
+
+    /// The distances of segment `seg`'s state `t`.
+    fn of(&self, seg: usize, t: usize) -> &[u32] {
+        let i = self.first[seg] + t;
+        &self.dist[i * self.cells..(i + 1) * self.cells]
+    }
+}
+
 /// Phi(s) = -k d of every row (every state of every segment, agent after
 /// agent, the final state included), d the agent's path length through
 /// known free cells to the nearest frontier cell of the team map, 0 when
-/// none is reachable. One BFS per team step.
-fn frontier_potentials(segs: &[Segment], k: f32) -> Vec<f32> {
-    let mut bfs = Bfs::default();
+/// none is reachable.
+fn frontier_potentials(segs: &[Segment], frontier: &FrontierDists, k: f32) -> Vec<f32> {
     let mut out = Vec::new();
-    for s in segs {
+    for (si, s) in segs.iter().enumerate() {
         for t in 0..=s.steps() {
-            let obs = s.obs(t);
-            obs.frontier_distances(&mut bfs);
-            for p in obs.positions {
-                let d = bfs.dist[p.row() * obs.width + p.col()];
+            let dist = frontier.of(si, t);
+            for p in &s.obs(t).positions[..] {
+                let d = dist[p.row() * s.width + p.col()];
                 out.push(if d == UNREACHED { 0.0 } else { -k * d as f32 });
             }
         }
@@ -560,6 +607,7 @@ struct Batch<'a> {
     width: usize,
     device: &'a Device,
     segs: &'a [Segment],
+    frontier: Option<&'a FrontierDists>,
     cur: &'a [Row],
     next: &'a [Row],
     actions: &'a [u32],
@@ -581,6 +629,7 @@ impl Batch<'_> {
             self.preset,
             (self.height, self.width),
             self.segs,
+            self.frontier,
             rows,
             buf,
             self.device,
@@ -847,14 +896,9 @@ mod tests {
     }
 
     /// A walled 10 x 10 map whose only open cells are the corridor (1, 1),
-    /// (1, 2), (1, 3) and the unknown (1, 4): (1, 3) is the one frontier
-    /// cell. The agent stands at (1, 1) (2 steps from it), then (1, 2)
-    /// (1 step), and ends back at (1, 1). With k = 0.1, Phi = -0.2, -0.1,
-    /// -0.2; with gamma 0.9 the shaping gamma Phi' - Phi is 0.9 * -0.1 +
-    /// 0.2 = 0.11, then 0.9 * -0.2 + 0.1 = -0.08; had the episode
-    /// terminated there, Phi' = 0 and the second term is 0.1.
-    #[test]
-    fn frontier_shaping_is_gamma_phi_next_minus_phi() {
+    /// (1, 2), (1, 3) and the unknown (1, 4); one agent at (1, 1), then
+    /// (1, 2), ending at (1, 1).
+    fn corridor() -> Segment {
         let mut cells = vec![2u8; 100];
         cells[11..14].fill(1);
         cells[14] = 0;
@@ -871,7 +915,21 @@ mod tests {
         }
         s.final_cells = cells.clone();
         s.final_positions = vec![Pos::new(1, 1)];
-        let phi = frontier_potentials(std::slice::from_ref(&s), 0.1);
+        s
+    }
+
+    /// A walled 10 x 10 map whose only open cells are the corridor (1, 1),
+    /// (1, 2), (1, 3) and the unknown (1, 4): (1, 3) is the one frontier
+    /// cell. The agent stands at (1, 1) (2 steps from it), then (1, 2)
+    /// (1 step), and ends back at (1, 1). With k = 0.1, Phi = -0.2, -0.1,
+    /// -0.2; with gamma 0.9 the shaping gamma Phi' - Phi is 0.9 * -0.1 +
+    /// 0.2 = 0.11, then 0.9 * -0.2 + 0.1 = -0.08; had the episode
+    /// terminated there, Phi' = 0 and the second term is 0.1.
+    #[test]
+    fn frontier_shaping_is_gamma_phi_next_minus_phi() {
+        let mut s = corridor();
+        let segs = std::slice::from_ref(&s);
+        let phi = frontier_potentials(segs, &FrontierDists::new(segs), 0.1);
         let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
         assert!(close(&phi, &[-0.2, -0.1, -0.2]), "{phi:?}");
         let r = segment_rewards(&s, &[0.0; 2], &phi, 0.01, 0.9);
@@ -882,6 +940,37 @@ mod tests {
             close(&r, &[0.199 + 0.01 + 0.11, -0.001 + 0.01 + 0.1]),
             "{r:?}"
         );
+    }
+
+    /// The learner's once-per-update frontier distances give the same
+    /// `ego-frontier` input as computing them per row.
+    #[test]
+    fn cached_frontier_distances_encode_like_fresh_ones() {
+        let segs = vec![corridor(), segment()];
+        let rows: Vec<Row> = (0..2u32)
+            .flat_map(|seg| (0..3u32).map(move |t| Row { seg, t, agent: 0 }))
+            .collect();
+        let frontier = FrontierDists::new(&segs);
+        let enc = |f: Option<&FrontierDists>| {
+            let mut buf = Vec::new();
+            encode_rows(
+                ModelPreset::EgoFrontier,
+                (10, 10),
+                &segs,
+                f,
+                &rows,
+                &mut buf,
+                &Device::Cpu,
+            )
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+        };
+        let (cached, fresh) = (enc(Some(&frontier)), enc(None));
+        assert_eq!(cached, fresh);
+        assert!(cached.iter().any(|&v| v != 0.0 && v != 1.0));
     }
 
     #[test]
