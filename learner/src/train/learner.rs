@@ -591,7 +591,7 @@ fn frontier_potentials(segs: &[Segment], frontier: &FrontierDists, k: f32) -> Ve
     for (si, s) in segs.iter().enumerate() {
         for t in 0..=s.steps() {
             let dist = frontier.of(si, t);
-            for p in &s.obs(t).positions[..] {
+            for p in s.obs(t).positions {
                 let d = dist[p.row() * s.width + p.col()];
                 out.push(if d == UNREACHED { 0.0 } else { -k * d as f32 });
             }
