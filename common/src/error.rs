@@ -45,7 +45,7 @@ pub enum CommonError {
         col: usize,
         what: &'static str,
     },
-    #[error("unknown model preset {0:?} (expected paper, grid, ego or ego-frontier)")]
+    #[error("unknown model preset {0:?} (expected paper, grid, ego, ego-frontier or ego-voronoi)")]
     Preset(String),
     #[error("weights: {0}")]
     Weights(String),

@@ -40,6 +40,56 @@ pub enum ModelPreset {
     /// five: the same torso, one more input plane.
     #[serde(rename = "ego-frontier")]
     EgoFrontier,
+    /// The `ego-frontier` network whose progress plane counts only the
+    /// frontier cells the agent owns, those no team-mate is nearer
+    /// ([`CompactObs::owned_frontier_distances`]); with one agent it is
+    /// `ego-frontier`.
+    #[serde(rename = "ego-voronoi")]
+    EgoVoronoi,
+}
+
+/// Which frontier-distance field a preset's progress plane reads (and the
+/// learner's frontier shaping, when it is on).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrontierField {
+    /// One field for the team: every frontier cell
+    /// ([`CompactObs::frontier_distances`]).
+    Nearest,
+    /// One field per agent: the frontier cells it owns
+    /// ([`CompactObs::owned_frontier_distances`]).
+    Owned,
+}
+
+impl FrontierField {
+    /// Fills `out` with the step's fields: `H * W` values for `Nearest`,
+    /// `agents * H * W` for `Owned`.
+    pub fn compute(self, obs: &CompactObs<'_>, bfs: &mut Bfs, out: &mut Vec<u32>) {
+        match self {
+            FrontierField::Nearest => {
+                obs.frontier_distances(bfs);
+                out.clear();
+                out.extend_from_slice(&bfs.dist);
+            }
+            FrontierField::Owned => obs.owned_frontier_distances(bfs, out),
+        }
+    }
+
+    /// Agent `agent`'s field among `fields` (as [`Self::compute`] left
+    /// them) for a grid of `cells` cells.
+    pub fn of(self, fields: &[u32], agent: usize, cells: usize) -> &[u32] {
+        match self {
+            FrontierField::Nearest => &fields[..cells],
+            FrontierField::Owned => &fields[agent * cells..(agent + 1) * cells],
+        }
+    }
+
+    /// Fields per team step of `agents` agents.
+    pub fn per_step(self, agents: usize) -> usize {
+        match self {
+            FrontierField::Nearest => 1,
+            FrontierField::Owned => agents,
+        }
+    }
 }
 
 impl ModelPreset {
@@ -49,6 +99,7 @@ impl ModelPreset {
             ModelPreset::Grid => "grid",
             ModelPreset::Ego => "ego",
             ModelPreset::EgoFrontier => "ego-frontier",
+            ModelPreset::EgoVoronoi => "ego-voronoi",
         }
     }
 
@@ -56,23 +107,32 @@ impl ModelPreset {
     pub fn input_hw(self, h: usize, w: usize) -> (usize, usize) {
         match self {
             ModelPreset::Paper => (PAPER_SIDE, PAPER_SIDE),
-            ModelPreset::Grid | ModelPreset::Ego | ModelPreset::EgoFrontier => (h, w),
+            _ => (h, w),
         }
     }
 
     /// Input planes per agent: the five 0/1 channels of [`crate::obs::Channel`],
-    /// plus the frontier-progress plane for `ego-frontier`.
+    /// plus the frontier-progress plane for `ego-frontier` and `ego-voronoi`.
     pub fn channels(self) -> usize {
+        CHANNELS + self.frontier_field().is_some() as usize
+    }
+
+    /// The field the preset's progress plane reads, if it has one.
+    pub fn frontier_field(self) -> Option<FrontierField> {
         match self {
-            ModelPreset::EgoFrontier => CHANNELS + 1,
-            _ => CHANNELS,
+            ModelPreset::EgoFrontier => Some(FrontierField::Nearest),
+            ModelPreset::EgoVoronoi => Some(FrontierField::Owned),
+            _ => None,
         }
     }
 
     /// Whether the input is centred on the agent (a torus), so that a larger
     /// map can be seen through a window of the trained size.
     pub fn centred(self) -> bool {
-        matches!(self, ModelPreset::Ego | ModelPreset::EgoFrontier)
+        matches!(
+            self,
+            ModelPreset::Ego | ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi
+        )
     }
 
     /// Floats of one agent's input.
@@ -85,9 +145,7 @@ impl ModelPreset {
     fn convs(self) -> &'static [(usize, usize, usize, usize)] {
         match self {
             ModelPreset::Paper => &[(16, 8, 4, 0), (32, 4, 2, 0), (32, 4, 2, 0)],
-            ModelPreset::Grid | ModelPreset::Ego | ModelPreset::EgoFrontier => {
-                &[(16, 3, 2, 1), (32, 3, 2, 1)]
-            }
+            _ => &[(16, 3, 2, 1), (32, 3, 2, 1)],
         }
     }
 
@@ -95,7 +153,7 @@ impl ModelPreset {
     fn hidden(self) -> &'static [usize] {
         match self {
             ModelPreset::Paper => &[256, 256],
-            ModelPreset::Grid | ModelPreset::Ego | ModelPreset::EgoFrontier => &[128],
+            _ => &[128],
         }
     }
 
@@ -142,6 +200,7 @@ impl FromStr for ModelPreset {
             "grid" => Ok(ModelPreset::Grid),
             "ego" => Ok(ModelPreset::Ego),
             "ego-frontier" => Ok(ModelPreset::EgoFrontier),
+            "ego-voronoi" => Ok(ModelPreset::EgoVoronoi),
             _ => Err(CommonError::Preset(s.to_string())),
         }
     }
@@ -459,15 +518,16 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
         ModelPreset::Grid => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
+        ModelPreset::EgoVoronoi => obs.encode_team_centered_owned(out),
         ModelPreset::Paper => obs.encode_team_upsampled(PAPER_SIDE, out),
     }
 }
 
 /// Encodes agent `agent` of a team step as network input into `out`.
-/// `frontier`: the step's [`CompactObs::frontier_distances`] when the caller
-/// already has them (the learner computes them once per state for all its
-/// passes); `ego-frontier` computes them otherwise, the other presets do not
-/// read them.
+/// `frontier`: the agent's field of the preset's [`FrontierField`] when the
+/// caller already has it (the learner computes them once per state for all
+/// its passes); `ego-frontier` and `ego-voronoi` compute it otherwise, the
+/// other presets do not read it.
 pub fn encode_agent_input(
     preset: ModelPreset,
     obs: &CompactObs<'_>,
@@ -478,14 +538,16 @@ pub fn encode_agent_input(
     match preset {
         ModelPreset::Grid => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
-        ModelPreset::EgoFrontier => {
+        ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
             let (h, w) = (obs.height, obs.width);
             match frontier {
                 Some(dist) => obs.encode_agent_window_field(agent, h, w, dist, out),
                 None => {
-                    let mut bfs = Bfs::default();
-                    obs.frontier_distances(&mut bfs);
-                    obs.encode_agent_window_field(agent, h, w, &bfs.dist, out);
+                    let field = preset.frontier_field().unwrap_or(FrontierField::Nearest);
+                    let mut fields = Vec::new();
+                    field.compute(obs, &mut Bfs::default(), &mut fields);
+                    let dist = field.of(&fields, agent, h * w);
+                    obs.encode_agent_window_field(agent, h, w, dist, out);
                 }
             }
         }
@@ -608,15 +670,19 @@ pub fn greedy_action(logits: &[f32]) -> usize {
 pub struct NetPolicy {
     model: std::sync::Arc<PolicyModel>,
     greedy: bool,
+    temperature: f32,
     rng: ChaCha8Rng,
+    scaled: Vec<f32>,
     input: Vec<f32>,
     bfs: Bfs,
+    fields: Vec<u32>,
 }
 
 impl fmt::Debug for NetPolicy {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("NetPolicy")
             .field("greedy", &self.greedy)
+            .field("temperature", &self.temperature)
             .finish_non_exhaustive()
     }
 }
@@ -626,10 +692,22 @@ impl NetPolicy {
         Self {
             model,
             greedy,
+            temperature: 1.0,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            scaled: Vec::new(),
             input: Vec::new(),
             bfs: Bfs::default(),
+            fields: Vec::new(),
         }
+    }
+}
+
+impl NetPolicy {
+    /// Samples from softmax(logits / `t`) instead of softmax(logits)
+    /// (`t` > 0; below 1 sharper, above 1 flatter). Greedy ignores it.
+    pub fn with_temperature(mut self, t: f32) -> Self {
+        self.temperature = t;
+        self
     }
 }
 
@@ -643,14 +721,18 @@ impl crate::frontier::TeamPolicy for NetPolicy {
             // A map larger than the training size, seen through a window of
             // the trained size around each agent (the frontier distances
             // are computed on the whole map).
-            if m.preset == ModelPreset::EgoFrontier {
-                obs.frontier_distances(&mut self.bfs);
+            let field = m.preset.frontier_field();
+            if let Some(f) = field {
+                f.compute(&obs, &mut self.bfs, &mut self.fields);
             }
+            let n = obs.height * obs.width;
             for (a, chunk) in self.input.chunks_exact_mut(per).enumerate() {
-                if m.preset == ModelPreset::EgoFrontier {
-                    obs.encode_agent_window_field(a, m.height, m.width, &self.bfs.dist, chunk);
-                } else {
-                    obs.encode_agent_window(a, m.height, m.width, chunk);
+                match field {
+                    Some(f) => {
+                        let dist = f.of(&self.fields, a, n);
+                        obs.encode_agent_window_field(a, m.height, m.width, dist, chunk);
+                    }
+                    None => obs.encode_agent_window(a, m.height, m.width, chunk),
                 }
             }
         } else {
@@ -659,7 +741,13 @@ impl crate::frontier::TeamPolicy for NetPolicy {
         // A forward pass cannot fail for inputs of the model's own shape; if
         // it ever does, the team falls back to random moves rather than
         // aborting an evaluation.
-        let logits = self.model.logits(&self.input, k).unwrap_or_default();
+        let mut logits = self.model.logits(&self.input, k).unwrap_or_default();
+        if !self.greedy && self.temperature != 1.0 {
+            self.scaled.clear();
+            self.scaled
+                .extend(logits.iter().map(|l| l / self.temperature));
+            std::mem::swap(&mut logits, &mut self.scaled);
+        }
         for (i, a) in actions.iter_mut().enumerate() {
             let l = logits.get(i * 4..i * 4 + 4);
             let idx = match l {
@@ -683,20 +771,18 @@ mod tests {
             ModelPreset::Grid,
             ModelPreset::Ego,
             ModelPreset::EgoFrontier,
+            ModelPreset::EgoVoronoi,
             ModelPreset::Paper,
         ] {
             let nets = Networks::new(preset, 20, 20, 1, &dev).unwrap();
             let len = preset.input_len(20, 20);
             let (ih, iw) = preset.input_hw(20, 20);
             let c = preset.channels();
-            assert_eq!(
-                c,
-                if preset == ModelPreset::EgoFrontier {
-                    6
-                } else {
-                    5
-                }
-            );
+            let planes = match preset {
+                ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => 6,
+                _ => 5,
+            };
+            assert_eq!(c, planes);
             assert_eq!(preset.name().parse::<ModelPreset>().unwrap(), preset);
             for k in [1usize, 3, 8] {
                 let x = Tensor::zeros((k, c, ih, iw), DType::F32, &dev).unwrap();
@@ -744,6 +830,52 @@ mod tests {
             ModelPreset::EgoFrontier.flops_per_sample(20, 20),
             172_800 + 230_400 + 204_800 + 1_024
         );
+    }
+
+    /// A near-zero temperature samples the greedy action; temperature 1
+    /// is the plain sampler; a high one spreads the choices.
+    #[test]
+    fn temperature_sharpens_or_flattens_sampling() {
+        use crate::env::{Action, Env, EnvConfig};
+        use crate::frontier::TeamPolicy;
+        let dev = Device::Cpu;
+        let cfg = EnvConfig {
+            height: 10,
+            width: 10,
+            agents: 2,
+            ..EnvConfig::default()
+        };
+        let env = Env::new(cfg, 3).unwrap();
+        let nets = Networks::new(ModelPreset::EgoVoronoi, 10, 10, 5, &dev).unwrap();
+        let model = PolicyModel::new(ModelPreset::EgoVoronoi, 10, 10, &dev).unwrap();
+        model.load_bytes(&nets.policy_bytes().unwrap()).unwrap();
+        let model = std::sync::Arc::new(model);
+        let obs = env.observation();
+        let run = |greedy: bool, t: f32| -> Vec<Action> {
+            let mut p = NetPolicy::new(model.clone(), greedy, 9).with_temperature(t);
+            let mut out = Vec::new();
+            for _ in 0..200 {
+                let mut acts = [Action::Up; 2];
+                p.act(obs, &mut acts);
+                out.extend(acts);
+            }
+            out
+        };
+        let greedy = run(true, 1.0);
+        assert_eq!(run(false, 1e-4), greedy);
+        assert_eq!(run(true, 0.3), greedy, "greedy ignores the temperature");
+        let distinct = |v: &[Action]| {
+            let mut seen = [false; 4];
+            for &a in v {
+                seen[a as usize] = true;
+            }
+            seen.iter().filter(|&&x| x).count()
+        };
+        // A fresh network's logits are close together: sampling at 1 and
+        // above visits every action.
+        assert_eq!(distinct(&run(false, 1.0)), 4);
+        assert_eq!(distinct(&run(false, 10.0)), 4);
+        assert_ne!(run(false, 1.0), run(false, 10.0));
     }
 
     #[test]

@@ -285,6 +285,74 @@ impl CompactObs<'_> {
         bfs.run(h, w, &sources, |c| cells[c] == CELL_FREE, |_, _| false);
     }
 
+    /// Every agent's own frontier-distance field, agent after agent, in
+    /// `out` (`agents * H * W` values, replaced): the path lengths through
+    /// known free cells to the nearest of the frontier cells the agent
+    /// *owns*, i.e. those no team-mate reaches in fewer steps (a geodesic
+    /// Voronoi split of the frontier; a tie is owned by every agent in
+    /// it). An agent that owns none (all of its reachable frontier is
+    /// nearer a team-mate) gets the field of every frontier cell, as in
+    /// [`Self::frontier_distances`]; so does an agent alone. 2 BFS per
+    /// agent. The plane of the `ego-voronoi` preset: each agent is drawn
+    /// to its own part of the frontier, the split a coordinated planner
+    /// makes by assignment.
+    pub fn owned_frontier_distances(&self, bfs: &mut Bfs, out: &mut Vec<u32>) {
+        let (h, w) = (self.height, self.width);
+        let n = h * w;
+        let k = self.positions.len();
+        let cells = self.cells;
+        let free = |c: usize| cells[c] == CELL_FREE;
+        let frontier: Vec<usize> = (0..n).filter(|&c| self.is_frontier(c)).collect();
+        out.clear();
+        if k <= 1 {
+            self.frontier_distances(bfs);
+            out.extend_from_slice(&bfs.dist);
+            out.resize(k * n, UNREACHED);
+            return;
+        }
+        // d_a(f) for every agent a and frontier cell f.
+        let mut to_frontier = vec![UNREACHED; k * frontier.len()];
+        for (a, p) in self.positions.iter().enumerate() {
+            let start = p.row() * w + p.col();
+            bfs.run(h, w, &[start], free, |_, _| false);
+            for (j, &f) in frontier.iter().enumerate() {
+                to_frontier[a * frontier.len() + j] = bfs.dist[f];
+            }
+        }
+        let mut owned = Vec::with_capacity(frontier.len());
+        for a in 0..k {
+            owned.clear();
+            for (j, &f) in frontier.iter().enumerate() {
+                let mine = to_frontier[a * frontier.len() + j];
+                let best = (0..k)
+                    .map(|b| to_frontier[b * frontier.len() + j])
+                    .min()
+                    .unwrap_or(UNREACHED);
+                if mine != UNREACHED && mine == best {
+                    owned.push(f);
+                }
+            }
+            let sources = if owned.is_empty() { &frontier } else { &owned };
+            bfs.run(h, w, sources, free, |_, _| false);
+            out.extend_from_slice(&bfs.dist);
+        }
+    }
+
+    /// Every agent's `ego-voronoi` input (6 x H x W each, centred on the
+    /// agent): the `ego-frontier` planes with each agent's progress plane
+    /// read from its own field ([`Self::owned_frontier_distances`]).
+    pub fn encode_team_centered_owned(&self, out: &mut [f32]) {
+        let (h, w) = (self.height, self.width);
+        let n = h * w;
+        let mut bfs = Bfs::default();
+        let mut fields = Vec::new();
+        self.owned_frontier_distances(&mut bfs, &mut fields);
+        let per = (CHANNELS + 1) * n;
+        for (a, chunk) in out.chunks_exact_mut(per).enumerate() {
+            self.encode_agent_window_field(a, h, w, &fields[a * n..(a + 1) * n], chunk);
+        }
+    }
+
     /// Every agent's `ego-frontier` input (6 x H x W each, centred on the
     /// agent), agent after agent; one BFS per team step.
     pub fn encode_team_centered_field(&self, out: &mut [f32]) {
@@ -500,6 +568,76 @@ mod tests {
         assert!(bfs.dist.iter().all(|&d| d == UNREACHED));
         done.encode_agent_window_field(0, 4, 6, &bfs.dist, &mut out);
         assert!(out[5 * 24..].iter().all(|&v| v == 0.0));
+    }
+
+    /// Hand-worked on a 3 x 9 corridor (row 1 free from column 1 to 7,
+    /// unknown at columns 0 and 8; in case A also above column 4). Frontier
+    /// cells: (1, 1), (1, 7) and in case A (1, 4).
+    /// A: agents at (1, 2) and (1, 6) are 1 step from (1, 1) and (1, 7)
+    /// respectively and both 2 from (1, 4), so agent 0 owns {(1, 1), (1,
+    /// 4)}, agent 1 {(1, 4), (1, 7)}; along the corridor (columns 1..=7)
+    /// agent 0's field is 0 1 1 0 1 2 3 and agent 1's 3 2 1 0 1 1 0.
+    /// B: agents at (1, 2), (1, 6) and (1, 4); the one in the middle is 3
+    /// steps from both frontier cells, each of which a team-mate reaches
+    /// in 1, so it owns none and gets the nearest-frontier field 0 1 2 3 2
+    /// 1 0; the others' fields are |c - 1| and |7 - c|.
+    #[test]
+    fn owned_frontier_is_a_geodesic_voronoi_split() {
+        const W: u8 = CELL_WALL;
+        const F: u8 = CELL_FREE;
+        const U: u8 = CELL_UNKNOWN;
+        #[rustfmt::skip]
+        let mut cells = vec![
+            W, W, W, W, U, W, W, W, W,
+            U, F, F, F, F, F, F, F, U,
+            W, W, W, W, W, W, W, W, W,
+        ];
+        let corridor = |fields: &[u32], a: usize| -> Vec<u32> {
+            (1..=7).map(|c| fields[a * 27 + 9 + c]).collect()
+        };
+        let mut bfs = Bfs::default();
+        let mut fields = vec![7; 3];
+        let two = [Pos::new(1, 2), Pos::new(1, 6)];
+        let obs = CompactObs {
+            height: 3,
+            width: 9,
+            cells: &cells,
+            positions: &two,
+        };
+        obs.owned_frontier_distances(&mut bfs, &mut fields);
+        assert_eq!(fields.len(), 2 * 27);
+        assert_eq!(corridor(&fields, 0), [0, 1, 1, 0, 1, 2, 3]);
+        assert_eq!(corridor(&fields, 1), [3, 2, 1, 0, 1, 1, 0]);
+        // Walls and unknown cells are unreached.
+        assert_eq!(fields[4], UNREACHED);
+        assert_eq!(fields[27 + 9], UNREACHED);
+
+        cells[4] = W;
+        let three = [Pos::new(1, 2), Pos::new(1, 6), Pos::new(1, 4)];
+        let obs = CompactObs {
+            height: 3,
+            width: 9,
+            cells: &cells,
+            positions: &three,
+        };
+        obs.owned_frontier_distances(&mut bfs, &mut fields);
+        assert_eq!(corridor(&fields, 0), [0, 1, 2, 3, 4, 5, 6]);
+        assert_eq!(corridor(&fields, 1), [6, 5, 4, 3, 2, 1, 0]);
+        assert_eq!(corridor(&fields, 2), [0, 1, 2, 3, 2, 1, 0]);
+        obs.frontier_distances(&mut bfs);
+        assert_eq!(fields[2 * 27..], bfs.dist[..]);
+
+        // Alone, an agent's field is the nearest-frontier one.
+        let obs = CompactObs {
+            height: 3,
+            width: 9,
+            cells: &cells,
+            positions: &three[2..],
+        };
+        obs.owned_frontier_distances(&mut bfs, &mut fields);
+        let mine = fields.clone();
+        obs.frontier_distances(&mut bfs);
+        assert_eq!(mine, bfs.dist);
     }
 
     /// The `ego-frontier` input is the `ego` input plus the progress plane

@@ -17,7 +17,7 @@ pub enum ConfigError {
         source: serde_json::Error,
     },
     #[error(
-        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-ego, table1-no-curriculum, table1-no-icm or table1-no-ci)"
+        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-ego, table1-voronoi, table1-no-curriculum, table1-no-icm or table1-no-ci)"
     )]
     Preset(String),
 }
@@ -73,6 +73,11 @@ pub struct PpoConfig {
     /// 1999); it turns "a frontier 30 steps away" into a signal on every
     /// step. 0 (the default and the paper): off.
     pub frontier_shaping: f32,
+    /// Anneal the policy and value learning rates linearly from their
+    /// values to 0 over `max_samples` (CleanRL's `anneal_lr`): each update
+    /// uses lr x (1 - samples trained before it / max_samples). Off when
+    /// `max_samples` is 0 (no limit).
+    pub anneal_lr: bool,
 }
 
 impl Default for PpoConfig {
@@ -98,6 +103,7 @@ impl Default for PpoConfig {
             max_grad_norm: 0.5,
             normalize_advantages: true,
             frontier_shaping: 0.0,
+            anneal_lr: false,
         }
     }
 }
@@ -220,6 +226,11 @@ impl TrainConfig {
             "smoke" => Ok(Self::smoke()),
             "table1" => Ok(Self::table1()),
             "table1-ego" => Ok(Self::table1_ego()),
+            "table1-voronoi" => {
+                let mut c = Self::table1();
+                c.model = ModelPreset::EgoVoronoi;
+                Ok(c)
+            }
             "table1-no-curriculum" => {
                 let mut c = Self::table1();
                 c.curriculum.enabled = false;
@@ -400,6 +411,7 @@ mod tests {
             "smoke",
             "table1",
             "table1-ego",
+            "table1-voronoi",
             "table1-no-curriculum",
             "table1-no-icm",
             "table1-no-ci",
@@ -448,6 +460,11 @@ mod tests {
         e.ppo.frontier_shaping = t.ppo.frontier_shaping;
         e.max_samples = t.max_samples;
         assert_eq!(e, t);
+        // table1-voronoi: the owned-frontier plane, otherwise table1.
+        let mut v = TrainConfig::preset("table1-voronoi").unwrap();
+        assert_eq!(v.model, ModelPreset::EgoVoronoi);
+        v.model = t.model;
+        assert_eq!(v, t);
     }
 
     #[test]

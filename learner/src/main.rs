@@ -141,7 +141,7 @@ struct RunArgs {
     /// Override the config's seed.
     #[arg(long)]
     seed: Option<u64>,
-    /// Override the model preset (grid, ego, ego-frontier or paper).
+    /// Override the model preset (grid, ego, ego-frontier, ego-voronoi or paper).
     #[arg(long)]
     model: Option<String>,
     /// Override the config's checkpoint period (updates).
@@ -234,6 +234,11 @@ struct EvalArgs {
     /// Action selection of a learned policy.
     #[arg(long, value_enum, default_value_t = ActionMode::Sample)]
     action: ActionMode,
+    /// Sample a learned policy from softmax(logits / T): below 1 sharper.
+    /// A diagnostic of how much the policy's randomness costs; the README's
+    /// tables use 1.
+    #[arg(long, default_value_t = 1.0)]
+    temperature: f32,
     /// Map kinds, comma separated.
     #[arg(long, value_delimiter = ',', default_value = "maze,office")]
     maps: Vec<String>,
@@ -428,19 +433,19 @@ fn eval(a: EvalArgs) -> Result<()> {
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     // Open every policy first, so that a bad name fails before any work.
-    let mut sources = vec![PolicySource::open(
-        &a.policy,
-        a.action,
-        a.world.height,
-        a.world.width,
-    )?];
+    if !(a.temperature > 0.0 && a.temperature.is_finite()) {
+        bail!(
+            "--temperature must be a positive number, got {}",
+            a.temperature
+        );
+    }
+    let open = |name: &str| {
+        PolicySource::open(name, a.action, a.world.height, a.world.width)
+            .map(|s| s.with_temperature(a.temperature))
+    };
+    let mut sources = vec![open(&a.policy)?];
     for name in &a.compare {
-        sources.push(PolicySource::open(
-            name,
-            a.action,
-            a.world.height,
-            a.world.width,
-        )?);
+        sources.push(open(name)?);
     }
     let mut reports = Vec::new();
     for source in &sources {
@@ -892,18 +897,19 @@ impl Peer {
     ) -> Result<serde_json::Value> {
         let mut cmd = std::process::Command::new(&self.python);
         match preset {
-            ModelPreset::Grid | ModelPreset::Ego | ModelPreset::EgoFrontier => {
-                cmd.arg(&self.grid).args([
-                    "--height",
-                    &height.to_string(),
-                    "--width",
-                    &width.to_string(),
-                    "--channels",
-                    &preset.channels().to_string(),
-                    "--seconds",
-                    &seconds.to_string(),
-                ])
-            }
+            ModelPreset::Grid
+            | ModelPreset::Ego
+            | ModelPreset::EgoFrontier
+            | ModelPreset::EgoVoronoi => cmd.arg(&self.grid).args([
+                "--height",
+                &height.to_string(),
+                "--width",
+                &width.to_string(),
+                "--channels",
+                &preset.channels().to_string(),
+                "--seconds",
+                &seconds.to_string(),
+            ]),
             // The paper network's input is 84x84 whatever the grid.
             ModelPreset::Paper => cmd.arg(&self.paper),
         };

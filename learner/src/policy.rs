@@ -40,6 +40,8 @@ pub enum PolicySource {
         model: Arc<PolicyModel>,
         path: PathBuf,
         mode: ActionMode,
+        /// Sampling temperature (1: the policy's own distribution).
+        temperature: f32,
         version: u64,
     },
 }
@@ -73,11 +75,13 @@ impl PolicySource {
             path: loaded.path.clone(),
             msg,
         };
-        // grid: the trained size only; ego, ego-frontier: that size or larger (seen
+        // grid: the trained size only; ego, ego-frontier, ego-voronoi: that size or larger (seen
         // through a window of the trained size); paper: any size.
         let fits = match s.model {
             ModelPreset::Grid => (s.height, s.width) == (height, width),
-            ModelPreset::Ego | ModelPreset::EgoFrontier => height >= s.height && width >= s.width,
+            ModelPreset::Ego | ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
+                height >= s.height && width >= s.width
+            }
             ModelPreset::Paper => true,
         };
         if !fits {
@@ -104,8 +108,18 @@ impl PolicySource {
             model: Arc::new(model),
             path: loaded.path.clone(),
             mode,
+            temperature: 1.0,
             version: s.version,
         })
+    }
+
+    /// A learned policy sampling from softmax(logits / `t`) (a diagnostic:
+    /// the README's tables use `t` = 1); baselines and greedy ignore it.
+    pub fn with_temperature(mut self, t: f32) -> Self {
+        if let Self::Learned { temperature, .. } = &mut self {
+            *temperature = t;
+        }
+        self
     }
 
     pub fn name(&self) -> String {
@@ -115,17 +129,15 @@ impl PolicySource {
                 path,
                 version,
                 mode,
+                temperature,
                 ..
             } => {
-                format!(
-                    "{} (v{version}, {})",
-                    path.display(),
-                    if *mode == ActionMode::Greedy {
-                        "greedy"
-                    } else {
-                        "sampled"
-                    }
-                )
+                let how = match mode {
+                    ActionMode::Greedy => "greedy".to_string(),
+                    ActionMode::Sample if *temperature == 1.0 => "sampled".to_string(),
+                    ActionMode::Sample => format!("sampled at temperature {temperature}"),
+                };
+                format!("{} (v{version}, {how})", path.display())
             }
         }
     }
@@ -134,11 +146,15 @@ impl PolicySource {
     pub fn build(&self, seed: u64) -> Box<dyn TeamPolicy> {
         match self {
             Self::Baseline(b) => b.build(seed),
-            Self::Learned { model, mode, .. } => Box::new(NetPolicy::new(
-                model.clone(),
-                *mode == ActionMode::Greedy,
-                seed,
-            )),
+            Self::Learned {
+                model,
+                mode,
+                temperature,
+                ..
+            } => Box::new(
+                NetPolicy::new(model.clone(), *mode == ActionMode::Greedy, seed)
+                    .with_temperature(*temperature),
+            ),
         }
     }
 }

@@ -9,7 +9,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::bfs::{Bfs, UNREACHED};
 use cmappo_common::metrics::EpisodeMetrics;
-use cmappo_common::nets::{ModelPreset, Networks, encode_agent_input};
+use cmappo_common::nets::{FrontierField, ModelPreset, Networks, encode_agent_input};
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{CommonError, MapKind, Stage};
 use rand::SeedableRng;
@@ -92,6 +92,9 @@ pub struct UpdateStats {
     pub lag_mean: f32,
     pub lag_max: u64,
     pub seconds: f32,
+    /// The factor of the configured learning rates this update used
+    /// (`ppo.anneal_lr`).
+    pub lr_fraction: f32,
 }
 
 /// One observation row: segment, step (== steps for the final state), agent.
@@ -292,10 +295,12 @@ impl Learner {
             stats.lag_max = stats.lag_max.max(lag);
             stats.lag_mean += lag as f32 / segs.len() as f32;
         }
-        // Every state's frontier distances, once, for the ego-frontier
-        // input of every pass and epoch and for the shaping.
-        let frontier = (cfg.model == ModelPreset::EgoFrontier || cfg.ppo.frontier_shaping > 0.0)
-            .then(|| FrontierDists::new(&segs));
+        // Every state's frontier distances, once, for the progress plane
+        // of every pass and epoch and for the shaping: the model's field,
+        // or the nearest-frontier one for shaping a model without a plane.
+        let field = cfg.model.frontier_field();
+        let frontier = (field.is_some() || cfg.ppo.frontier_shaping > 0.0)
+            .then(|| FrontierDists::new(&segs, field.unwrap_or(FrontierField::Nearest)));
         let frontier = frontier.as_ref();
         // V(s) and phi(s) of every row, one on each core.
         let (values, phi) = std::thread::scope(|scope| {
@@ -426,6 +431,10 @@ impl Learner {
             minibatch: cfg.ppo.minibatch.min(n),
         };
         let seed = cfg.seed ^ self.version.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        let frac = lr_fraction(&cfg, self.counters.samples_trained);
+        self.policy_opt.lr = cfg.ppo.policy_lr * frac;
+        self.value_opt.lr = cfg.ppo.value_lr * frac;
+        stats.lr_fraction = frac as f32;
 
         // The policy phase runs here while the value and ICM phases run on a
         // second thread: the three networks and optimizers are disjoint.
@@ -516,7 +525,7 @@ fn encode_rows(
     buf.resize(rows.len() * per, 0.0);
     for (r, out) in rows.iter().zip(buf.chunks_exact_mut(per)) {
         let (seg, t) = (r.seg as usize, r.t as usize);
-        let dist = frontier.map(|f| f.of(seg, t));
+        let dist = frontier.map(|f| f.of(seg, t, r.agent as usize));
         encode_agent_input(preset, &segs[seg].obs(t), r.agent as usize, dist, out);
     }
     Ok(Tensor::from_slice(buf, (rows.len(), c, ih, iw), device)?)
@@ -546,52 +555,73 @@ fn segment_rewards(
         .collect()
 }
 
-/// Every state's [`CompactObs::frontier_distances`] (every step of every
-/// segment, the final state included): one BFS per team step per update,
-/// read by every pass and epoch of the `ego-frontier` encoding and by the
-/// shaping.
-///
-/// [`CompactObs::frontier_distances`]: cmappo_common::obs::CompactObs::frontier_distances
+/// The factor of the configured learning rates for an update that starts
+/// after `samples` trained samples: 1 without `ppo.anneal_lr` (or without a
+/// budget), else 1 - samples / max_samples, floored at 0.
+fn lr_fraction(cfg: &TrainConfig, samples: u64) -> f64 {
+    if !cfg.ppo.anneal_lr || cfg.max_samples == 0 {
+        return 1.0;
+    }
+    (1.0 - samples as f64 / cfg.max_samples as f64).max(0.0)
+}
+
+/// Every state's frontier-distance fields of one [`FrontierField`] (every
+/// step of every segment, the final state included): computed once per
+/// team step per update, read by every pass and epoch of the progress
+/// plane's encoding and by the shaping.
 struct FrontierDists {
-    /// Index of each segment's state 0.
+    field: FrontierField,
+    /// Index into `dist` (in fields) of each segment's state 0.
     first: Vec<usize>,
+    /// Fields per state of each segment (1, or its team size).
+    per_step: Vec<usize>,
     cells: usize,
     dist: Vec<u32>,
 }
 
 impl FrontierDists {
-    fn new(segs: &[Segment]) -> Self {
+    fn new(segs: &[Segment], field: FrontierField) -> Self {
         let cells = segs.first().map_or(0, |s| s.height * s.width);
         let mut first = Vec::with_capacity(segs.len());
+        let mut per_step = Vec::with_capacity(segs.len());
         let mut dist = Vec::new();
         let mut bfs = Bfs::default();
+        let mut fields = Vec::new();
         for s in segs {
             first.push(dist.len() / cells.max(1));
+            per_step.push(field.per_step(s.agents));
             for t in 0..=s.steps() {
-                s.obs(t).frontier_distances(&mut bfs);
-                dist.extend_from_slice(&bfs.dist);
+                field.compute(&s.obs(t), &mut bfs, &mut fields);
+                dist.extend_from_slice(&fields);
             }
         }
-        Self { first, cells, dist }
+        Self {
+            field,
+            first,
+            per_step,
+            cells,
+            dist,
+        }
     }
 
-    /// The distances of segment `seg`'s state `t`.
-    fn of(&self, seg: usize, t: usize) -> &[u32] {
-        let i = self.first[seg] + t;
-        &self.dist[i * self.cells..(i + 1) * self.cells]
+    /// Agent `agent`'s field in segment `seg`'s state `t`.
+    fn of(&self, seg: usize, t: usize, agent: usize) -> &[u32] {
+        let i = self.first[seg] + t * self.per_step[seg];
+        let state = &self.dist[i * self.cells..(i + self.per_step[seg]) * self.cells];
+        self.field.of(state, agent, self.cells)
     }
 }
 
 /// Phi(s) = -k d of every row (every state of every segment, agent after
 /// agent, the final state included), d the agent's path length through
-/// known free cells to the nearest frontier cell of the team map, 0 when
-/// none is reachable.
+/// known free cells to the nearest frontier cell of its field (the team
+/// map's, or the frontier it owns), 0 when none is reachable.
 fn frontier_potentials(segs: &[Segment], frontier: &FrontierDists, k: f32) -> Vec<f32> {
     let mut out = Vec::new();
     for (si, s) in segs.iter().enumerate() {
         for t in 0..=s.steps() {
-            let dist = frontier.of(si, t);
-            for p in s.obs(t).positions {
+            for (a, p) in s.obs(t).positions.iter().enumerate() {
+                let dist = frontier.of(si, t, a);
                 let d = dist[p.row() * s.width + p.col()];
                 out.push(if d == UNREACHED { 0.0 } else { -k * d as f32 });
             }
@@ -929,7 +959,7 @@ mod tests {
     fn frontier_shaping_is_gamma_phi_next_minus_phi() {
         let mut s = corridor();
         let segs = std::slice::from_ref(&s);
-        let phi = frontier_potentials(segs, &FrontierDists::new(segs), 0.1);
+        let phi = frontier_potentials(segs, &FrontierDists::new(segs, FrontierField::Nearest), 0.1);
         let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
         assert!(close(&phi, &[-0.2, -0.1, -0.2]), "{phi:?}");
         let r = segment_rewards(&s, &[0.0; 2], &phi, 0.01, 0.9);
@@ -942,35 +972,92 @@ mod tests {
         );
     }
 
-    /// The learner's once-per-update frontier distances give the same
-    /// `ego-frontier` input as computing them per row.
+    /// CleanRL's linear schedule: the full rate first, half at half the
+    /// budget, 0 at (and past) the end; always 1 when off or unbounded.
+    #[test]
+    fn learning_rate_anneals_linearly_over_the_budget() {
+        let mut c = cfg();
+        c.max_samples = 1000;
+        assert_eq!(lr_fraction(&c, 500), 1.0, "off by default");
+        c.ppo.anneal_lr = true;
+        assert_eq!(lr_fraction(&c, 0), 1.0);
+        assert_eq!(lr_fraction(&c, 250), 0.75);
+        assert_eq!(lr_fraction(&c, 500), 0.5);
+        assert_eq!(lr_fraction(&c, 1000), 0.0);
+        assert_eq!(lr_fraction(&c, 1500), 0.0);
+        c.max_samples = 0;
+        assert_eq!(lr_fraction(&c, 1500), 1.0);
+    }
+
+    /// A 3-agent segment of 6 team steps on a generated 10 x 10 maze.
+    fn team_segment() -> Segment {
+        use cmappo_common::env::{Action, Env, EnvConfig};
+        let cfg = EnvConfig {
+            height: 10,
+            width: 10,
+            map_kind: MapKind::Maze,
+            agents: 3,
+            ..EnvConfig::default()
+        };
+        let mut env = Env::new(cfg, 11).unwrap();
+        let mut s = Segment::new(10, 10, 3, MapKind::Maze, 4, 0);
+        for t in 0..6 {
+            let acts: Vec<Action> = (0..3)
+                .map(|a| Action::from_index((t + 2 * a) % 4))
+                .collect();
+            let codes: Vec<u8> = acts.iter().map(|&a| a as u8).collect();
+            let obs = env.observation().to_owned_step();
+            env.step(&acts).unwrap();
+            s.push(&obs.view(), &codes, &[0.25; 12], env.rewards());
+        }
+        let last = env.observation().to_owned_step();
+        s.final_cells = last.cells.clone();
+        s.final_positions = last.positions.clone();
+        s
+    }
+
+    /// The learner's once-per-update frontier fields give the same
+    /// `ego-frontier` and `ego-voronoi` input as computing them per row,
+    /// for every agent of a team; the two presets differ on a team.
     #[test]
     fn cached_frontier_distances_encode_like_fresh_ones() {
-        let segs = vec![corridor(), segment()];
-        let rows: Vec<Row> = (0..2u32)
-            .flat_map(|seg| (0..3u32).map(move |t| Row { seg, t, agent: 0 }))
+        let segs = vec![corridor(), segment(), team_segment()];
+        let rows: Vec<Row> = segs
+            .iter()
+            .enumerate()
+            .flat_map(|(seg, s)| {
+                (0..=s.steps() as u32).flat_map(move |t| {
+                    (0..s.agents as u8).map(move |agent| Row {
+                        seg: seg as u32,
+                        t,
+                        agent,
+                    })
+                })
+            })
             .collect();
-        let frontier = FrontierDists::new(&segs);
-        let enc = |f: Option<&FrontierDists>| {
+        let enc = |preset: ModelPreset, f: Option<&FrontierDists>| {
             let mut buf = Vec::new();
-            encode_rows(
-                ModelPreset::EgoFrontier,
-                (10, 10),
-                &segs,
-                f,
-                &rows,
-                &mut buf,
-                &Device::Cpu,
-            )
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap()
+            encode_rows(preset, (10, 10), &segs, f, &rows, &mut buf, &Device::Cpu)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
         };
-        let (cached, fresh) = (enc(Some(&frontier)), enc(None));
-        assert_eq!(cached, fresh);
-        assert!(cached.iter().any(|&v| v != 0.0 && v != 1.0));
+        let mut planes = Vec::new();
+        for preset in [ModelPreset::EgoFrontier, ModelPreset::EgoVoronoi] {
+            let field = preset.frontier_field().unwrap();
+            let frontier = FrontierDists::new(&segs, field);
+            let (cached, fresh) = (enc(preset, Some(&frontier)), enc(preset, None));
+            assert_eq!(cached, fresh, "{preset}");
+            assert!(cached.iter().any(|&v| v != 0.0 && v != 1.0));
+            planes.push(cached);
+        }
+        // One agent: the same; the team's rows (the last 7 x 3): not.
+        let per = 6 * 100;
+        let single = (rows.len() - 21) * per;
+        assert_eq!(planes[0][..single], planes[1][..single]);
+        assert_ne!(planes[0][single..], planes[1][single..]);
     }
 
     #[test]

@@ -591,6 +591,10 @@ fn update_values(s: &UpdateStats, l: &Learner, wall: f64, sps: f64) -> Vec<(Stri
         ("charts/intrinsic_reward".into(), s.intrinsic_reward as f64),
         ("charts/extrinsic_reward".into(), s.extrinsic_reward as f64),
         ("charts/samples_per_s".into(), sps),
+        (
+            "charts/learning_rate".into(),
+            l.cfg.ppo.policy_lr * s.lr_fraction as f64,
+        ),
         ("charts/policy_lag_min".into(), s.lag_min as f64),
         ("charts/policy_lag_mean".into(), s.lag_mean as f64),
         ("charts/policy_lag_max".into(), s.lag_max as f64),
