@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use cmappo_common::metrics::EpisodeMetrics;
-use cmappo_common::nets::{PolicyModel, encode_input, mask_blocked, sample_action};
+use cmappo_common::nets::{PolicyModel, encode_input, sample_action};
 pub use cmappo_common::trajectory::RolloutConfig;
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{Action, CommonError, Env, EnvConfig, MapKind, Stage};
@@ -205,15 +205,10 @@ impl RolloutWorker {
             );
             offset += k;
         }
-        let mut logits = self.model.logits(&self.input, rows)?;
+        let logits = self.model.logits(&self.input, rows)?;
         let mut row = 0;
         for i in 0..self.slots.len() {
             let k = self.slots[i].env.agents();
-            mask_blocked(
-                preset,
-                &self.slots[i].env.observation(),
-                &mut logits[row * 4..(row + k) * 4],
-            );
             self.actions.clear();
             self.action_ids.clear();
             for j in 0..k {

@@ -117,14 +117,6 @@ impl ModelPreset {
         CHANNELS + self.frontier_field().is_some() as usize
     }
 
-    /// Whether the policy never picks a move into a known wall or off the
-    /// grid ([`mask_blocked`]): `ego-voronoi`. Such a move leaves the agent
-    /// where it is; the other presets learn to avoid it, and a policy that
-    /// puts most of its mass on one can stand still for many steps.
-    pub fn masks_blocked(self) -> bool {
-        self == ModelPreset::EgoVoronoi
-    }
-
     /// The field the preset's progress plane reads, if it has one.
     pub fn frontier_field(self) -> Option<FrontierField> {
         match self {
@@ -531,33 +523,6 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
     }
 }
 
-/// The logit a blocked move gets under [`mask_blocked`]: far enough below
-/// any trained logit that its probability is exactly 0 in f32 (exp(-1000)
-/// underflows), small enough that log-probabilities stay finite and that a
-/// segment's logits pass validation (|logit| <= 1e4).
-pub const MASKED_LOGIT: f32 = -1000.0;
-
-/// Sets the logits (4 per agent, agent after agent) of every agent's
-/// blocked moves ([`CompactObs::blocked_moves`]) to [`MASKED_LOGIT`] when
-/// `preset` masks them; a no-op otherwise. An agent with all four blocked
-/// (impossible on a generated map) keeps its logits.
-pub fn mask_blocked(preset: ModelPreset, obs: &CompactObs<'_>, logits: &mut [f32]) {
-    if !preset.masks_blocked() {
-        return;
-    }
-    for (a, l) in logits.chunks_exact_mut(4).enumerate() {
-        let blocked = obs.blocked_moves(a);
-        if blocked.iter().all(|&b| b) {
-            continue;
-        }
-        for (x, b) in l.iter_mut().zip(blocked) {
-            if b {
-                *x = MASKED_LOGIT;
-            }
-        }
-    }
-}
-
 /// Encodes agent `agent` of a team step as network input into `out`.
 /// `frontier`: the agent's field of the preset's [`FrontierField`] when the
 /// caller already has it (the learner computes them once per state for all
@@ -777,9 +742,6 @@ impl crate::frontier::TeamPolicy for NetPolicy {
         // it ever does, the team falls back to random moves rather than
         // aborting an evaluation.
         let mut logits = self.model.logits(&self.input, k).unwrap_or_default();
-        if logits.len() == 4 * k {
-            mask_blocked(m.preset, &obs, &mut logits);
-        }
         if !self.greedy && self.temperature != 1.0 {
             self.scaled.clear();
             self.scaled
@@ -870,36 +832,6 @@ mod tests {
         );
     }
 
-    /// Only `ego-voronoi` masks; the blocked moves of every agent of the
-    /// team get MASKED_LOGIT, the others keep their logits.
-    #[test]
-    fn mask_blocked_sets_only_the_blocked_moves_of_masking_presets() {
-        use crate::grid::Pos;
-        use crate::obs::{CELL_FREE, CELL_WALL};
-        let (f, w) = (CELL_FREE, CELL_WALL);
-        // 2 x 3: free, free, wall / free, free, free.
-        let cells = [f, f, w, f, f, f];
-        let p = [Pos::new(0, 1), Pos::new(1, 0)];
-        let obs = CompactObs {
-            height: 2,
-            width: 3,
-            cells: &cells,
-            positions: &p,
-        };
-        let raw: Vec<f32> = (0..8).map(|i| i as f32).collect();
-        let mut l = raw.clone();
-        mask_blocked(ModelPreset::EgoFrontier, &obs, &mut l);
-        assert_eq!(l, raw);
-        mask_blocked(ModelPreset::EgoVoronoi, &obs, &mut l);
-        let m = MASKED_LOGIT;
-        // Agent 0 at (0, 1): Up off the grid, Right the wall (0, 2).
-        // Agent 1 at (1, 0): Down off the grid, Left off the grid.
-        assert_eq!(l, [m, 1.0, 2.0, m, 4.0, m, m, 7.0]);
-        let p = sample_action(&l[..4], 0.999);
-        assert!(p == 1 || p == 2);
-        assert_eq!(greedy_action(&l[..4]), 2);
-    }
-
     /// A near-zero temperature samples the greedy action; temperature 1
     /// is the plain sampler; a high one spreads the choices.
     #[test]
@@ -914,8 +846,8 @@ mod tests {
             ..EnvConfig::default()
         };
         let env = Env::new(cfg, 3).unwrap();
-        let nets = Networks::new(ModelPreset::EgoFrontier, 10, 10, 5, &dev).unwrap();
-        let model = PolicyModel::new(ModelPreset::EgoFrontier, 10, 10, &dev).unwrap();
+        let nets = Networks::new(ModelPreset::EgoVoronoi, 10, 10, 5, &dev).unwrap();
+        let model = PolicyModel::new(ModelPreset::EgoVoronoi, 10, 10, &dev).unwrap();
         model.load_bytes(&nets.policy_bytes().unwrap()).unwrap();
         let model = std::sync::Arc::new(model);
         let obs = env.observation();

@@ -259,24 +259,6 @@ impl CompactObs<'_> {
         }
     }
 
-    /// Which of agent `agent`'s moves (Up, Down, Left, Right, the order of
-    /// [`crate::env::Action`]) cannot move it: off the grid or into a
-    /// known wall. Team-mates do not block here (they may move first).
-    pub fn blocked_moves(&self, agent: usize) -> [bool; 4] {
-        let (h, w) = (self.height, self.width);
-        let Some(p) = self.positions.get(agent) else {
-            return [false; 4];
-        };
-        let (r, c) = (p.row(), p.col());
-        let wall = |cell: usize| self.cells[cell] == CELL_WALL;
-        [
-            r == 0 || wall((r - 1) * w + c),
-            r + 1 >= h || wall((r + 1) * w + c),
-            c == 0 || wall(r * w + c - 1),
-            c + 1 >= w || wall(r * w + c + 1),
-        ]
-    }
-
     /// A known free cell with an unknown 4-neighbour: where the frontier
     /// baselines go, and the sources of [`Self::frontier_distances`].
     pub fn is_frontier(&self, c: usize) -> bool {
@@ -586,42 +568,6 @@ mod tests {
         assert!(bfs.dist.iter().all(|&d| d == UNREACHED));
         done.encode_agent_window_field(0, 4, 6, &bfs.dist, &mut out);
         assert!(out[5 * 24..].iter().all(|&v| v == 0.0));
-    }
-
-    /// On the 3 x 9 corridor below: at (1, 1) Up and Down are walls and
-    /// Left the unknown (1, 0), which does not block; at (1, 7) Right is
-    /// unknown; a 1 x 1 view of a corner blocks the two moves off the grid.
-    #[test]
-    fn blocked_moves_are_known_walls_and_the_grid_edge() {
-        const W: u8 = CELL_WALL;
-        const F: u8 = CELL_FREE;
-        const U: u8 = CELL_UNKNOWN;
-        #[rustfmt::skip]
-        let cells = vec![
-            W, W, W, W, U, W, W, W, W,
-            U, F, F, F, F, F, F, F, U,
-            W, W, W, W, W, W, W, W, W,
-        ];
-        let positions = [Pos::new(1, 1), Pos::new(1, 4), Pos::new(1, 7)];
-        let obs = CompactObs {
-            height: 3,
-            width: 9,
-            cells: &cells,
-            positions: &positions,
-        };
-        assert_eq!(obs.blocked_moves(0), [true, true, false, false]);
-        assert_eq!(obs.blocked_moves(1), [false, true, false, false]);
-        assert_eq!(obs.blocked_moves(2), [true, true, false, false]);
-        assert_eq!(obs.blocked_moves(3), [false; 4], "no such agent");
-        let corner = [F, F, F, F];
-        let p = [Pos::new(0, 0)];
-        let small = CompactObs {
-            height: 2,
-            width: 2,
-            cells: &corner,
-            positions: &p,
-        };
-        assert_eq!(small.blocked_moves(0), [true, false, true, false]);
     }
 
     /// Hand-worked on a 3 x 9 corridor (row 1 free from column 1 to 7,

@@ -9,7 +9,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::bfs::{Bfs, UNREACHED};
 use cmappo_common::metrics::EpisodeMetrics;
-use cmappo_common::nets::{FrontierField, ModelPreset, Networks, encode_agent_input, mask_blocked};
+use cmappo_common::nets::{FrontierField, ModelPreset, Networks, encode_agent_input};
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{CommonError, MapKind, Stage};
 use rand::SeedableRng;
@@ -328,11 +328,6 @@ impl Learner {
         let mut next = Vec::with_capacity(n);
         let mut actions = Vec::with_capacity(n);
         let mut old_logits = Vec::with_capacity(n * 4);
-        // A preset that masks blocked moves: the behaviour logits as the
-        // actor sampled them (masked here again, whatever the actor sent),
-        // and keep / bias with logits * keep + bias the masked new logits.
-        let masks = cfg.model.masks_blocked();
-        let (mut keep, mut bias) = (Vec::new(), Vec::new());
         for (si, s) in segs.iter().enumerate() {
             let k = s.agents;
             for t in 0..s.steps() {
@@ -341,28 +336,11 @@ impl Learner {
                     next.push(first_row[si] + (t + 1) * k + a);
                     actions.push(s.actions[t * k + a] as u32);
                 }
-                let start = old_logits.len();
-                old_logits.extend_from_slice(&s.logits[t * k * 4..(t + 1) * k * 4]);
-                if masks {
-                    let obs = s.obs(t);
-                    mask_blocked(cfg.model, &obs, &mut old_logits[start..]);
-                    let mut m = vec![0.0f32; k * 4];
-                    mask_blocked(cfg.model, &obs, &mut m);
-                    keep.extend(m.iter().map(|&x| if x == 0.0 { 1.0f32 } else { 0.0 }));
-                    bias.extend(m);
-                }
             }
+            old_logits.extend_from_slice(&s.logits);
         }
         let actions_t = Tensor::from_slice(&actions, n, &self.device)?;
         let old_logits_t = Tensor::from_slice(&old_logits, (n, 4), &self.device)?;
-        let mask = if masks {
-            Some((
-                Tensor::from_slice(&keep, (n, 4), &self.device)?,
-                Tensor::from_slice(&bias, (n, 4), &self.device)?,
-            ))
-        } else {
-            None
-        };
 
         // Intrinsic reward eta * L_F per sample.
         let intrinsic: Vec<f32> = match &phi {
@@ -448,7 +426,6 @@ impl Learner {
             actions: &actions,
             actions_t: &actions_t,
             old_logits: &old_logits_t,
-            mask: mask.as_ref(),
             advantages: &adv_t,
             returns: &ret_t,
             minibatch: cfg.ppo.minibatch.min(n),
@@ -666,9 +643,6 @@ struct Batch<'a> {
     actions: &'a [u32],
     actions_t: &'a Tensor,
     old_logits: &'a Tensor,
-    /// (keep, bias), each (samples, 4): the masked logits of the samples'
-    /// states are logits * keep + bias (presets that mask blocked moves).
-    mask: Option<&'a (Tensor, Tensor)>,
     advantages: &'a Tensor,
     returns: &'a Tensor,
     minibatch: usize,
@@ -705,19 +679,6 @@ impl Batch<'_> {
                     .collect()
             })
             .collect()
-    }
-
-    /// `logits` of some samples with their blocked moves masked; `pick`
-    /// selects those samples' rows of a (samples, 4) tensor.
-    fn masked(
-        &self,
-        logits: Tensor,
-        pick: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
-    ) -> candle_core::Result<Tensor> {
-        match self.mask {
-            None => Ok(logits),
-            Some((keep, bias)) => logits.mul(&pick(keep)?)?.add(&pick(bias)?),
-        }
     }
 
     fn index(&self, chunk: &[usize]) -> candle_core::Result<Tensor> {
@@ -757,7 +718,7 @@ fn policy_phase(
             let idx = b.index(&chunk)?;
             let x = b.encode(&Batch::rows(b.cur, &chunk), &mut buf)?;
             let terms = policy_terms(
-                &b.masked(net.forward(&x)?, |t| t.index_select(&idx, 0))?,
+                &net.forward(&x)?,
                 &b.old_logits.index_select(&idx, 0)?,
                 &b.actions_t.index_select(&idx, 0)?,
                 &b.advantages.index_select(&idx, 0)?,
@@ -789,8 +750,7 @@ fn policy_phase(
         let x = b.encode(rows, &mut buf)?;
         let start = ci * 512;
         let old = b.old_logits.narrow(0, start, rows.len())?;
-        let new = b.masked(net.forward(&x)?, |t| t.narrow(0, start, rows.len()))?;
-        let kl = super::losses::categorical_kl(&old, &new)?;
+        let kl = super::losses::categorical_kl(&old, &net.forward(&x)?)?;
         kl_sum += kl.sum_all()?.to_scalar::<f32>()? as f64;
     }
     let avg = |s: f32| {
@@ -1009,63 +969,6 @@ mod tests {
         assert!(
             close(&r, &[0.199 + 0.01 + 0.11, -0.001 + 0.01 + 0.1]),
             "{r:?}"
-        );
-    }
-
-    /// With `ego-voronoi` (which masks blocked moves) the actor never
-    /// samples a move into a known wall or off the grid, the learner's
-    /// behaviour logits of those moves are the masked value, and an update
-    /// on such segments stays finite.
-    #[test]
-    fn masked_preset_never_samples_blocked_moves_and_trains() {
-        use cmappo_actor::rollout::{RolloutConfig, RolloutWorker};
-        use cmappo_common::nets::MASKED_LOGIT;
-        let mut c = cfg();
-        c.model = ModelPreset::EgoVoronoi;
-        c.ppo.frontier_shaping = 0.02;
-        let mut l = Learner::new(c.clone()).unwrap();
-        let rc = RolloutConfig {
-            preset: c.model,
-            env: c.env.clone(),
-            agents_min: 1,
-            agents_max: 2,
-            maps: c.maps.clone(),
-            envs: 4,
-            segment_steps: c.segment_steps,
-            seed: 3,
-        };
-        let mut w = RolloutWorker::new(rc, &l.nets.policy_bytes().unwrap(), 0, l.stage()).unwrap();
-        let (mut segs, mut ended) = (Vec::new(), Vec::new());
-        let mut masked = 0;
-        while !l.ready() {
-            w.step(&mut segs, &mut ended).unwrap();
-            for s in segs.drain(..) {
-                let k = s.agents;
-                for t in 0..s.steps() {
-                    let obs = s.obs(t);
-                    for a in 0..k {
-                        let blocked = obs.blocked_moves(a);
-                        let act = s.actions[t * k + a] as usize;
-                        assert!(!blocked[act], "step {t} agent {a} took blocked move {act}");
-                        for (m, &b) in blocked.iter().enumerate() {
-                            let logit = s.logits[(t * k + a) * 4 + m];
-                            assert_eq!(logit == MASKED_LOGIT, b);
-                            masked += b as usize;
-                        }
-                    }
-                }
-                assert!(matches!(l.ingest(s), Ingest::Accepted));
-            }
-        }
-        assert!(masked > 0, "walls beside the agents were masked");
-        let stats = l.update().unwrap().unwrap();
-        for v in [stats.policy_loss, stats.entropy, stats.kl, stats.value_loss] {
-            assert!(v.is_finite(), "{stats:?}");
-        }
-        // The entropy is over the unmasked moves only: below ln 4.
-        assert!(
-            stats.entropy > 0.0 && stats.entropy < 4f32.ln(),
-            "{stats:?}"
         );
     }
 
