@@ -17,7 +17,7 @@ pub enum ConfigError {
         source: serde_json::Error,
     },
     #[error(
-        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-ego, table1-voronoi, table1-no-curriculum, table1-no-icm or table1-no-ci)"
+        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-frontier, table1-ego, table1-no-curriculum, table1-no-icm or table1-no-ci)"
     )]
     Preset(String),
 }
@@ -226,11 +226,7 @@ impl TrainConfig {
             "smoke" => Ok(Self::smoke()),
             "table1" => Ok(Self::table1()),
             "table1-ego" => Ok(Self::table1_ego()),
-            "table1-voronoi" => {
-                let mut c = Self::table1();
-                c.model = ModelPreset::EgoVoronoi;
-                Ok(c)
-            }
+            "table1-frontier" => Ok(Self::table1_frontier()),
             "table1-no-curriculum" => {
                 let mut c = Self::table1();
                 c.curriculum.enabled = false;
@@ -269,14 +265,25 @@ impl TrainConfig {
 
     /// The run behind the README's Table I: one shared policy for 1 to 4
     /// agents on 20 x 20 maze and office maps, curriculum stages 1 to 4,
-    /// ICM, the `ego-frontier` network (the grid network on agent-centred
-    /// input plus the frontier-distance channel) and potential-based
-    /// frontier shaping (k = 0.02), 4 M trained samples. The ablations
+    /// ICM, the `ego-voronoi` network (the grid network on agent-centred
+    /// input plus the progress towards the frontier cells the agent owns),
+    /// potential-based shaping on the same field (k = 0.02), learning
+    /// rates annealed to 0, 4 M trained samples. The ablations
     /// `table1-no-curriculum` (stage 4 from the start) and `table1-no-icm`
-    /// change one thing each; `table1-no-ci` both (the paper's "No C&I");
-    /// `table1-ego` is the recipe before the frontier channel and shaping
-    /// (the paper's five input channels and rewards, `ego` network).
+    /// change one thing each; `table1-no-ci` both (the paper's "No C&I").
+    /// `table1-frontier` is the recipe before it (the `ego-frontier`
+    /// network, constant learning rates) and `table1-ego` the one before
+    /// that (the paper's five input channels and rewards, `ego` network).
     pub fn table1() -> Self {
+        let mut c = Self::table1_frontier();
+        c.model = ModelPreset::EgoVoronoi;
+        c.ppo.anneal_lr = true;
+        c
+    }
+
+    /// [`Self::table1`] with the `ego-frontier` network (the progress
+    /// towards the team's nearest frontier) and constant learning rates.
+    pub fn table1_frontier() -> Self {
         let mut c = Self::table1_ego();
         c.model = ModelPreset::EgoFrontier;
         c.ppo.frontier_shaping = 0.02;
@@ -411,7 +418,7 @@ mod tests {
             "smoke",
             "table1",
             "table1-ego",
-            "table1-voronoi",
+            "table1-frontier",
             "table1-no-curriculum",
             "table1-no-icm",
             "table1-no-ci",
@@ -450,21 +457,29 @@ mod tests {
         assert!(!ni.icm.enabled && ni.curriculum == t.curriculum);
         let nci = TrainConfig::preset("table1-no-ci").unwrap();
         assert!(!nci.icm.enabled && !nci.curriculum.enabled && nci.env.stage == Stage::FULL);
-        // table1-ego: the paper's channels and rewards, otherwise table1.
+        // table1-frontier: the nearest-frontier plane and constant rates,
+        // otherwise table1.
+        assert_eq!((t.model, t.ppo.anneal_lr), (ModelPreset::EgoVoronoi, true));
+        let mut f = TrainConfig::preset("table1-frontier").unwrap();
+        assert_eq!(
+            (f.model, f.ppo.anneal_lr),
+            (ModelPreset::EgoFrontier, false)
+        );
+        f.model = t.model;
+        f.ppo.anneal_lr = true;
+        assert_eq!(f, t);
+        // table1-ego: the paper's channels and rewards, otherwise
+        // table1-frontier.
+        let f = TrainConfig::preset("table1-frontier").unwrap();
         let mut e = TrainConfig::preset("table1-ego").unwrap();
         assert_eq!(
             (e.model, e.ppo.frontier_shaping, e.max_samples),
             (ModelPreset::Ego, 0.0, 8_000_000)
         );
-        e.model = t.model;
-        e.ppo.frontier_shaping = t.ppo.frontier_shaping;
-        e.max_samples = t.max_samples;
-        assert_eq!(e, t);
-        // table1-voronoi: the owned-frontier plane, otherwise table1.
-        let mut v = TrainConfig::preset("table1-voronoi").unwrap();
-        assert_eq!(v.model, ModelPreset::EgoVoronoi);
-        v.model = t.model;
-        assert_eq!(v, t);
+        e.model = f.model;
+        e.ppo.frontier_shaping = f.ppo.frontier_shaping;
+        e.max_samples = f.max_samples;
+        assert_eq!(e, f);
     }
 
     #[test]
