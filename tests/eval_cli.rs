@@ -192,6 +192,9 @@ fn bad_arguments_fail_with_a_clear_message() {
     eval(&["--height", "100"]).failure_mentioning("outside the supported range");
     eval(&["--episodes", "0"]).failure_mentioning("--episodes");
     eval(&["--stage", "7"]).failure_mentioning("stage 7");
+    eval(&["--temperature", "0"]).failure_mentioning("--temperature");
+    eval(&["--temperature=-1"]).failure_mentioning("--temperature");
+    eval(&["--temperature", "inf"]).failure_mentioning("--temperature");
 }
 
 /// The policy shipped under models/ loads on a fresh clone: evaluated beside
