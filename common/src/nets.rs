@@ -672,7 +672,6 @@ pub struct NetPolicy {
     greedy: bool,
     temperature: f32,
     rng: ChaCha8Rng,
-    scaled: Vec<f32>,
     input: Vec<f32>,
     bfs: Bfs,
     fields: Vec<u32>,
@@ -694,7 +693,6 @@ impl NetPolicy {
             greedy,
             temperature: 1.0,
             rng: ChaCha8Rng::seed_from_u64(seed),
-            scaled: Vec::new(),
             input: Vec::new(),
             bfs: Bfs::default(),
             fields: Vec::new(),
@@ -743,10 +741,7 @@ impl crate::frontier::TeamPolicy for NetPolicy {
         // aborting an evaluation.
         let mut logits = self.model.logits(&self.input, k).unwrap_or_default();
         if !self.greedy && self.temperature != 1.0 {
-            self.scaled.clear();
-            self.scaled
-                .extend(logits.iter().map(|l| l / self.temperature));
-            std::mem::swap(&mut logits, &mut self.scaled);
+            logits.iter_mut().for_each(|l| *l /= self.temperature);
         }
         for (i, a) in actions.iter_mut().enumerate() {
             let l = logits.get(i * 4..i * 4 + 4);

@@ -342,27 +342,28 @@ impl CompactObs<'_> {
     /// agent): the `ego-frontier` planes with each agent's progress plane
     /// read from its own field ([`Self::owned_frontier_distances`]).
     pub fn encode_team_centered_owned(&self, out: &mut [f32]) {
+        let mut fields = Vec::new();
+        self.owned_frontier_distances(&mut Bfs::default(), &mut fields);
+        self.encode_team_fields(&fields, true, out);
+    }
+
+    /// Every agent's 6-plane centred input from `fields`: one field per
+    /// agent (`per_agent`) or one for the whole team.
+    fn encode_team_fields(&self, fields: &[u32], per_agent: bool, out: &mut [f32]) {
         let (h, w) = (self.height, self.width);
         let n = h * w;
-        let mut bfs = Bfs::default();
-        let mut fields = Vec::new();
-        self.owned_frontier_distances(&mut bfs, &mut fields);
-        let per = (CHANNELS + 1) * n;
-        for (a, chunk) in out.chunks_exact_mut(per).enumerate() {
-            self.encode_agent_window_field(a, h, w, &fields[a * n..(a + 1) * n], chunk);
+        for (a, chunk) in out.chunks_exact_mut((CHANNELS + 1) * n).enumerate() {
+            let i = if per_agent { a } else { 0 };
+            self.encode_agent_window_field(a, h, w, &fields[i * n..(i + 1) * n], chunk);
         }
     }
 
     /// Every agent's `ego-frontier` input (6 x H x W each, centred on the
     /// agent), agent after agent; one BFS per team step.
     pub fn encode_team_centered_field(&self, out: &mut [f32]) {
-        let (h, w) = (self.height, self.width);
         let mut bfs = Bfs::default();
         self.frontier_distances(&mut bfs);
-        let per = (CHANNELS + 1) * h * w;
-        for (a, chunk) in out.chunks_exact_mut(per).enumerate() {
-            self.encode_agent_window_field(a, h, w, &bfs.dist, chunk);
-        }
+        self.encode_team_fields(&bfs.dist, false, out);
     }
 
     /// Every agent's centred tensor ([`Self::encode_agent_centered`]),
