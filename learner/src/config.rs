@@ -17,7 +17,7 @@ pub enum ConfigError {
         source: serde_json::Error,
     },
     #[error(
-        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-frontier, table1-ego, table1-no-curriculum, table1-no-icm or table1-no-ci)"
+        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-voronoi, table1-frontier, table1-ego, table1-no-curriculum, table1-no-icm or table1-no-ci)"
     )]
     Preset(String),
 }
@@ -78,6 +78,15 @@ pub struct PpoConfig {
     /// uses lr x (1 - samples trained before it / max_samples). Off when
     /// `max_samples` is 0 (no limit).
     pub anneal_lr: bool,
+    /// Weight c of an auxiliary policy loss, c x -log sum of pi(a | s) over
+    /// the moves a that bring the agent one step closer to the frontier of
+    /// its field (the model's progress plane: the team's nearest frontier,
+    /// or the part the agent owns), on the samples where such a move
+    /// exists. It pulls the policy towards the planner's direction where the
+    /// return is too weak a signal (long transits); unlike the shaping it
+    /// can change which policy is optimal. 0 (the default and the paper):
+    /// off.
+    pub progress_loss: f32,
 }
 
 impl Default for PpoConfig {
@@ -104,6 +113,7 @@ impl Default for PpoConfig {
             normalize_advantages: true,
             frontier_shaping: 0.0,
             anneal_lr: false,
+            progress_loss: 0.0,
         }
     }
 }
@@ -225,6 +235,7 @@ impl TrainConfig {
             "paper" => Ok(Self::paper()),
             "smoke" => Ok(Self::smoke()),
             "table1" => Ok(Self::table1()),
+            "table1-voronoi" => Ok(Self::table1_voronoi()),
             "table1-ego" => Ok(Self::table1_ego()),
             "table1-frontier" => Ok(Self::table1_frontier()),
             "table1-no-curriculum" => {
@@ -267,14 +278,23 @@ impl TrainConfig {
     /// agents on 20 x 20 maze and office maps, curriculum stages 1 to 4,
     /// ICM, the `ego-voronoi` network (the grid network on agent-centred
     /// input plus the progress towards the frontier cells the agent owns),
-    /// potential-based shaping on the same field (k = 0.02), learning
-    /// rates annealed to 0, 4 M trained samples. The ablations
-    /// `table1-no-curriculum` (stage 4 from the start) and `table1-no-icm`
-    /// change one thing each; `table1-no-ci` both (the paper's "No C&I").
-    /// `table1-frontier` is the recipe before it (the `ego-frontier`
-    /// network, constant learning rates) and `table1-ego` the one before
-    /// that (the paper's five input channels and rewards, `ego` network).
+    /// potential-based shaping on the same field (k = 0.02), the auxiliary
+    /// progress loss towards that field (c = 0.1), learning rates annealed
+    /// to 0, 4 M trained samples. The ablations `table1-no-curriculum`
+    /// (stage 4 from the start) and `table1-no-icm` change one thing each;
+    /// `table1-no-ci` both (the paper's "No C&I"). The recipes before it,
+    /// newest first: `table1-voronoi` (no progress loss), `table1-frontier`
+    /// (the `ego-frontier` network, constant learning rates) and
+    /// `table1-ego` (the paper's five input channels and rewards, `ego`
+    /// network).
     pub fn table1() -> Self {
+        let mut c = Self::table1_voronoi();
+        c.ppo.progress_loss = 0.1;
+        c
+    }
+
+    /// [`Self::table1`] without the progress loss.
+    pub fn table1_voronoi() -> Self {
         let mut c = Self::table1_frontier();
         c.model = ModelPreset::EgoVoronoi;
         c.ppo.anneal_lr = true;
@@ -376,6 +396,9 @@ impl TrainConfig {
         if !(p.frontier_shaping.is_finite() && p.frontier_shaping >= 0.0) {
             return bad("ppo.frontier_shaping must be a finite number >= 0");
         }
+        if !(p.progress_loss.is_finite() && p.progress_loss >= 0.0) {
+            return bad("ppo.progress_loss must be a finite number >= 0");
+        }
         if p.minibatch == 0 || p.batch < p.minibatch {
             return bad("ppo.minibatch must be at least 1 and at most ppo.batch");
         }
@@ -417,6 +440,7 @@ mod tests {
             "paper",
             "smoke",
             "table1",
+            "table1-voronoi",
             "table1-ego",
             "table1-frontier",
             "table1-no-curriculum",
@@ -457,8 +481,14 @@ mod tests {
         assert!(!ni.icm.enabled && ni.curriculum == t.curriculum);
         let nci = TrainConfig::preset("table1-no-ci").unwrap();
         assert!(!nci.icm.enabled && !nci.curriculum.enabled && nci.env.stage == Stage::FULL);
+        // table1-voronoi: table1 without the progress loss.
+        let mut v = TrainConfig::preset("table1-voronoi").unwrap();
+        assert_eq!((t.ppo.progress_loss, v.ppo.progress_loss), (0.1, 0.0));
+        v.ppo.progress_loss = t.ppo.progress_loss;
+        assert_eq!(v, t);
         // table1-frontier: the nearest-frontier plane and constant rates,
-        // otherwise table1.
+        // otherwise table1-voronoi.
+        let t = TrainConfig::preset("table1-voronoi").unwrap();
         assert_eq!((t.model, t.ppo.anneal_lr), (ModelPreset::EgoVoronoi, true));
         let mut f = TrainConfig::preset("table1-frontier").unwrap();
         assert_eq!(

@@ -123,9 +123,9 @@ struct RunArgs {
     /// default (grid network, 20x20, curriculum), paper (the paper's network
     /// and hyperparameters), smoke (tiny, a minute), table1 (the README's
     /// Table I run) or its ablations table1-no-curriculum, table1-no-icm,
-    /// table1-no-ci (neither), table1-frontier (the recipe before: the
-    /// ego-frontier network), table1-ego (the paper's five input channels
-    /// and rewards).
+    /// table1-no-ci (neither); the recipes before it: table1-voronoi (no
+    /// progress loss), table1-frontier (the ego-frontier network),
+    /// table1-ego (the paper's five input channels and rewards).
     #[arg(long, default_value = "default")]
     preset: String,
     /// A JSON training config (every field optional; see README); replaces --preset.

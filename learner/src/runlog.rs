@@ -26,6 +26,7 @@ pub fn columns(agents_max: usize) -> Vec<String> {
         "losses/explained_variance",
         "losses/icm_inverse",
         "losses/icm_forward",
+        "losses/progress",
         "charts/intrinsic_reward",
         "charts/extrinsic_reward",
         "charts/samples_per_s",
@@ -47,6 +48,7 @@ pub fn columns(agents_max: usize) -> Vec<String> {
         "service/segments_duplicate",
         "service/agent_steps_received",
         "service/bytes_per_agent_step",
+        "charts/learning_rate",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -68,18 +70,27 @@ pub struct RunLog {
 }
 
 impl RunLog {
-    /// Opens (appending) `metrics.csv` and a new event file in `tb/`.
+    /// Opens (appending) `metrics.csv` and a new event file in `tb/`. A
+    /// resumed run keeps the columns its file was started with, so that
+    /// every row lines up with the header (a scalar that file has no column
+    /// for still goes to TensorBoard).
     pub fn open(run_dir: &Path, agents_max: usize) -> std::io::Result<Self> {
         fs::create_dir_all(run_dir)?;
         let csv_path = run_dir.join("metrics.csv");
         let fresh = !csv_path.exists() || fs::metadata(&csv_path)?.len() == 0;
+        let columns = if fresh {
+            columns(agents_max)
+        } else {
+            let text = fs::read_to_string(&csv_path)?;
+            let header = text.lines().next().unwrap_or("");
+            header.split(',').map(str::to_string).collect()
+        };
         let mut csv = BufWriter::new(
             fs::OpenOptions::new()
                 .create(true)
                 .append(true)
                 .open(&csv_path)?,
         );
-        let columns = columns(agents_max);
         if fresh {
             writeln!(csv, "{}", columns.join(","))?;
             csv.flush()?;
@@ -142,4 +153,41 @@ pub fn read_csv(path: &Path) -> std::io::Result<(Vec<String>, Vec<Vec<f64>>)> {
         })
         .collect();
     Ok((header, rows))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_resumed_log_keeps_the_columns_of_its_file() {
+        let dir = std::env::temp_dir().join(format!("cmappo-runlog-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        fs::create_dir_all(&dir).unwrap();
+        // A file written before `charts/learning_rate` had a column.
+        fs::write(dir.join("metrics.csv"), "samples,charts/amd\n10,5\n").unwrap();
+        let mut log = RunLog::open(&dir, 4).unwrap();
+        log.row(&[
+            ("samples", 20.0),
+            ("charts/learning_rate", 0.001),
+            ("charts/amd", 4.0),
+        ])
+        .unwrap();
+        let (header, rows) = read_csv(&dir.join("metrics.csv")).unwrap();
+        assert_eq!(header, ["samples", "charts/amd"]);
+        assert_eq!(rows, vec![vec![10.0, 5.0], vec![20.0, 4.0]]);
+        // A fresh file gets every column of this build.
+        fs::remove_dir_all(&dir).unwrap();
+        let mut log = RunLog::open(&dir, 2).unwrap();
+        log.row(&[("samples", 1.0), ("charts/learning_rate", 0.5)])
+            .unwrap();
+        let (header, rows) = read_csv(&dir.join("metrics.csv")).unwrap();
+        assert_eq!(header, columns(2));
+        let lr = header
+            .iter()
+            .position(|c| c == "charts/learning_rate")
+            .unwrap();
+        assert_eq!(rows[0][lr], 0.5);
+        fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -20,7 +20,9 @@ use thiserror::Error;
 
 use super::adam::Adam;
 use super::gae::gae;
-use super::losses::{adapt_beta, forward_error, inverse_loss, policy_terms, value_loss};
+use super::losses::{
+    adapt_beta, forward_error, inverse_loss, policy_terms, progress_loss, value_loss,
+};
 use super::teacher::{Promotion, Teacher};
 use crate::config::TrainConfig;
 
@@ -95,6 +97,9 @@ pub struct UpdateStats {
     /// The factor of the configured learning rates this update used
     /// (`ppo.anneal_lr`).
     pub lr_fraction: f32,
+    /// Mean auxiliary progress loss of the policy steps (without its
+    /// weight; NaN when `ppo.progress_loss` is off).
+    pub progress_loss: f32,
 }
 
 /// One observation row: segment, step (== steps for the final state), agent.
@@ -299,8 +304,9 @@ impl Learner {
         // of every pass and epoch and for the shaping: the model's field,
         // or the nearest-frontier one for shaping a model without a plane.
         let field = cfg.model.frontier_field();
-        let frontier = (field.is_some() || cfg.ppo.frontier_shaping > 0.0)
-            .then(|| FrontierDists::new(&segs, field.unwrap_or(FrontierField::Nearest)));
+        let frontier =
+            (field.is_some() || cfg.ppo.frontier_shaping > 0.0 || cfg.ppo.progress_loss > 0.0)
+                .then(|| FrontierDists::new(&segs, field.unwrap_or(FrontierField::Nearest)));
         let frontier = frontier.as_ref();
         // V(s) and phi(s) of every row, one on each core.
         let (values, phi) = std::thread::scope(|scope| {
@@ -410,6 +416,17 @@ impl Learner {
                 *a = (*a - mean) / sd;
             }
         }
+        // The moves towards each sample's frontier, for the progress loss.
+        let progress = match frontier {
+            Some(f) if cfg.ppo.progress_loss > 0.0 => {
+                let (mask, weight) = progress_moves(&segs, f);
+                Some((
+                    Tensor::from_vec(mask, (n, 4), &self.device)?,
+                    Tensor::from_vec(weight, n, &self.device)?,
+                ))
+            }
+            _ => None,
+        };
         let adv_t = Tensor::from_slice(&advantages, n, &self.device)?;
         let ret_t = Tensor::from_slice(&returns, n, &self.device)?;
         let cur_rows: Vec<Row> = cur.iter().map(|&i| rows[i]).collect();
@@ -428,6 +445,7 @@ impl Learner {
             old_logits: &old_logits_t,
             advantages: &adv_t,
             returns: &ret_t,
+            progress: progress.as_ref(),
             minibatch: cfg.ppo.minibatch.min(n),
         };
         let seed = cfg.seed ^ self.version.wrapping_mul(0x9e37_79b9_7f4a_7c15);
@@ -463,6 +481,7 @@ impl Learner {
         stats.early_stopped = p.early_stopped;
         stats.policy_loss = p.loss;
         stats.entropy = p.entropy;
+        stats.progress_loss = p.progress;
         stats.kl = p.kl;
         if p.kl.is_finite() {
             self.beta = adapt_beta(
@@ -630,6 +649,37 @@ fn frontier_potentials(segs: &[Segment], frontier: &FrontierDists, k: f32) -> Ve
     out
 }
 
+/// Per sample (segment, step, agent, in the order of the batch), a 0/1 mask
+/// of the moves (Up, Down, Left, Right) onto a cell whose distance in the
+/// agent's field is below that of its own cell, and a weight: 1 where some
+/// move is marked, 0 where none is (no frontier reachable).
+fn progress_moves(segs: &[Segment], frontier: &FrontierDists) -> (Vec<f32>, Vec<f32>) {
+    let mut mask = Vec::new();
+    let mut weight = Vec::new();
+    for (si, s) in segs.iter().enumerate() {
+        let (h, w) = (s.height as isize, s.width as isize);
+        for t in 0..s.steps() {
+            for (a, p) in s.obs(t).positions.iter().enumerate() {
+                let dist = frontier.of(si, t, a);
+                let (r, c) = (p.row() as isize, p.col() as isize);
+                let d = dist[(r * w + c) as usize];
+                let mut any = false;
+                for (dr, dc) in [(-1, 0), (1, 0), (0, -1), (0, 1)] {
+                    let (nr, nc) = (r + dr, c + dc);
+                    let closer = d != UNREACHED
+                        && (0..h).contains(&nr)
+                        && (0..w).contains(&nc)
+                        && dist[(nr * w + nc) as usize] < d;
+                    any |= closer;
+                    mask.push(closer as u8 as f32);
+                }
+                weight.push(any as u8 as f32);
+            }
+        }
+    }
+    (mask, weight)
+}
+
 /// Everything the three training phases read, shared between threads.
 struct Batch<'a> {
     preset: ModelPreset,
@@ -645,6 +695,8 @@ struct Batch<'a> {
     old_logits: &'a Tensor,
     advantages: &'a Tensor,
     returns: &'a Tensor,
+    /// Mask (n, 4) and weight (n,) of the progress loss, when it is on.
+    progress: Option<&'a (Tensor, Tensor)>,
     minibatch: usize,
 }
 
@@ -693,6 +745,7 @@ impl Batch<'_> {
 struct PolicyOut {
     loss: f32,
     entropy: f32,
+    progress: f32,
     kl: f32,
     steps: usize,
     early_stopped: bool,
@@ -712,13 +765,15 @@ fn policy_phase(
 ) -> Result<PolicyOut, LearnerError> {
     let mut buf = Vec::new();
     let (mut loss_sum, mut ent_sum, mut steps, mut skipped) = (0.0f32, 0.0f32, 0usize, 0u64);
+    let mut progress_sum = 0.0f32;
     let mut early_stopped = false;
     'epochs: for epoch in b.epochs(cfg.ppo.policy_epochs, seed) {
         for chunk in epoch {
             let idx = b.index(&chunk)?;
             let x = b.encode(&Batch::rows(b.cur, &chunk), &mut buf)?;
-            let terms = policy_terms(
-                &net.forward(&x)?,
+            let logits = net.forward(&x)?;
+            let mut terms = policy_terms(
+                &logits,
                 &b.old_logits.index_select(&idx, 0)?,
                 &b.actions_t.index_select(&idx, 0)?,
                 &b.advantages.index_select(&idx, 0)?,
@@ -726,6 +781,18 @@ fn policy_phase(
                 cfg.ppo.entropy,
                 cfg.ppo.clip,
             )?;
+            let progress = match b.progress {
+                Some((mask, weight)) => {
+                    let l = progress_loss(
+                        &logits,
+                        &mask.index_select(&idx, 0)?,
+                        &weight.index_select(&idx, 0)?,
+                    )?;
+                    terms.loss = (&terms.loss + (&l * cfg.ppo.progress_loss as f64)?)?;
+                    l.to_scalar::<f32>()?
+                }
+                None => f32::NAN,
+            };
             if terms.kl.to_scalar::<f32>()? > cfg.ppo.kl_stop * cfg.ppo.kl_target {
                 early_stopped = true;
                 break 'epochs;
@@ -741,6 +808,7 @@ fn policy_phase(
             }
             loss_sum += loss;
             ent_sum += terms.entropy.to_scalar::<f32>()?;
+            progress_sum += progress;
             steps += 1;
         }
     }
@@ -763,6 +831,7 @@ fn policy_phase(
     Ok(PolicyOut {
         loss: avg(loss_sum),
         entropy: avg(ent_sum),
+        progress: avg(progress_sum),
         kl: (kl_sum / b.len().max(1) as f64) as f32,
         steps,
         early_stopped,
@@ -972,6 +1041,61 @@ mod tests {
         );
     }
 
+    /// In the corridor, (1, 1) is 2 steps from the frontier cell (1, 3) and
+    /// (1, 2) one: Right is the one move closer from both; the other three
+    /// lead into walls.
+    #[test]
+    fn progress_moves_mark_the_steps_towards_the_frontier() {
+        let s = corridor();
+        let segs = std::slice::from_ref(&s);
+        let (mask, weight) =
+            progress_moves(segs, &FrontierDists::new(segs, FrontierField::Nearest));
+        assert_eq!(mask, [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        assert_eq!(weight, [1.0, 1.0]);
+    }
+
+    /// On a real 3-agent segment, for both fields: a marked move lands on a
+    /// cell of the grid strictly closer in the agent's field, every move
+    /// that does is marked, and the weight says whether one is.
+    #[test]
+    fn progress_moves_are_exactly_the_closer_neighbours() {
+        let s = team_segment();
+        let segs = std::slice::from_ref(&s);
+        for field in [FrontierField::Nearest, FrontierField::Owned] {
+            let f = FrontierDists::new(segs, field);
+            let (mask, weight) = progress_moves(segs, &f);
+            assert_eq!(weight.len(), s.samples());
+            assert_eq!(mask.len(), 4 * s.samples());
+            let mut marked = 0;
+            for t in 0..s.steps() {
+                for (a, p) in s.obs(t).positions.iter().enumerate() {
+                    let i = t * s.agents + a;
+                    let dist = f.of(0, t, a);
+                    let d = dist[p.row() * s.width + p.col()];
+                    let steps = [(-1isize, 0isize), (1, 0), (0, -1), (0, 1)];
+                    for (m, (dr, dc)) in steps.into_iter().enumerate() {
+                        let (r, c) = (p.row() as isize + dr, p.col() as isize + dc);
+                        let inside =
+                            r >= 0 && c >= 0 && r < s.height as isize && c < s.width as isize;
+                        let closer = inside && dist[r as usize * s.width + c as usize] < d;
+                        assert_eq!(
+                            mask[4 * i + m] == 1.0,
+                            closer,
+                            "{field:?} t {t} agent {a} move {m}"
+                        );
+                    }
+                    let any = mask[4 * i..4 * i + 4].contains(&1.0);
+                    assert_eq!(weight[i] == 1.0, any);
+                    marked += any as usize;
+                }
+            }
+            assert!(
+                marked > 0,
+                "{field:?}: some sample has a move towards a frontier"
+            );
+        }
+    }
+
     /// CleanRL's linear schedule: the full rate first, half at half the
     /// budget, 0 at (and past) the end; always 1 when off or unbounded.
     #[test]
@@ -1108,5 +1232,33 @@ mod tests {
         assert!(l.weights_finite().unwrap());
         assert_ne!(before, l.nets.policy_bytes().unwrap());
         assert!(l.update().unwrap().is_none(), "nothing queued");
+        assert!(s.progress_loss.is_nan(), "off by default");
+    }
+
+    /// With a large `ppo.progress_loss` (it outweighs the surrogate, whose
+    /// normalised advantages push Right up in one state and down in the
+    /// other), repeated updates on the corridor, whose one move towards the
+    /// frontier is Right, lower the logged loss -log pi(Right) (no KL early
+    /// stop, which such a weight would trigger at once).
+    #[test]
+    fn the_progress_loss_pulls_towards_the_frontier() {
+        let mut c = cfg();
+        c.ppo.progress_loss = 10.0;
+        c.ppo.kl_stop = f32::INFINITY;
+        c.icm.enabled = false;
+        let mut l = Learner::new(c).unwrap();
+        let mut losses = Vec::new();
+        for _ in 0..5 {
+            for _ in 0..40 {
+                let mut seg = corridor();
+                seg.policy_version = l.version;
+                l.ingest(seg);
+            }
+            let s = l.update().unwrap().unwrap();
+            assert!(s.progress_loss.is_finite(), "{s:?}");
+            losses.push(s.progress_loss);
+        }
+        assert!(l.weights_finite().unwrap());
+        assert!(losses[4] < losses[0], "{losses:?}");
     }
 }

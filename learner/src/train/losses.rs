@@ -61,6 +61,15 @@ pub fn policy_terms(
     })
 }
 
+/// The auxiliary progress loss per minibatch: the mean over rows of
+/// weight x -log sum_a mask_a pi(a), for logits and a 0/1 `mask` of shape
+/// (B, 4) and `weight` (B,) (0 where no move is marked; such a row adds 0).
+pub fn progress_loss(logits: &Tensor, mask: &Tensor, weight: &Tensor) -> Result<Tensor> {
+    let p = log_softmax(logits, D::Minus1)?.exp()?;
+    let marked = (p * mask)?.sum(D::Minus1)?.clamp(1e-12, 1.0)?;
+    (marked.log()?.neg()? * weight)?.mean_all()
+}
+
 /// Mean squared error of the value predictions (B, 1) to the returns (B,).
 pub fn value_loss(pred: &Tensor, returns: &Tensor) -> Result<Tensor> {
     (pred.squeeze(1)? - returns)?.sqr()?.mean_all()
@@ -106,6 +115,39 @@ mod tests {
 
     fn t(v: &[f32], shape: (usize, usize)) -> Tensor {
         Tensor::from_slice(v, shape, &Device::Cpu).unwrap()
+    }
+
+    /// Golden value from a plain-Python computation with math.exp / log:
+    /// logits [0.5, -1, 2, 0] with moves 0 and 3 marked give
+    /// -log((e^0.5 + 1) / (e^0.5 + e^-1 + e^2 + 1)) = 1.36827260; a second
+    /// row of weight 0 (nothing marked) adds 0 to the sum of the mean over 2.
+    #[test]
+    fn progress_loss_matches_the_reference() {
+        let logits = t(&[0.5, -1.0, 2.0, 0.0, 1.0, 0.0, 0.0, -1.0], (2, 4));
+        let mask = t(&[1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], (2, 4));
+        let weight = Tensor::from_slice(&[1.0f32, 0.0], 2, &Device::Cpu).unwrap();
+        let l = progress_loss(&logits, &mask, &weight)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!((l - 0.684_136_3).abs() < 1e-6, "{l}");
+        // Its gradient is finite on the weight-0 row too, and pulls the
+        // marked logits up.
+        let v = Var::from_tensor(&logits).unwrap();
+        let g = progress_loss(v.as_tensor(), &mask, &weight)
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g = g
+            .get(&v)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(g.iter().all(|x| x.is_finite()), "{g:?}");
+        assert!(g[0] < 0.0 && g[3] < 0.0 && g[2] > 0.0, "{g:?}");
+        assert!(g[4..].iter().all(|&x| x == 0.0), "{g:?}");
     }
 
     /// Golden values from a plain-Python computation with math.exp / log:

@@ -353,30 +353,10 @@ impl Source {
 
     /// TensorBoard / CSV values of the service.
     fn values(&self) -> Vec<(String, f64)> {
-        let Source::Service(s) = self else {
-            return Vec::new();
-        };
-        let st = &s.hub.stats;
-        let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed) as f64;
-        vec![
-            ("service/actors".into(), s.hub.active_actors(30.0) as f64),
-            ("service/queue_depth".into(), s.hub.queue_depth() as f64),
-            ("service/segments_accepted".into(), g(&st.accepted)),
-            ("service/segments_stale".into(), g(&st.stale)),
-            (
-                "service/segments_rejected".into(),
-                st.rejected_total() as f64,
-            ),
-            ("service/segments_duplicate".into(), g(&st.duplicates)),
-            (
-                "service/agent_steps_received".into(),
-                g(&st.agent_steps_received),
-            ),
-            (
-                "service/bytes_per_agent_step".into(),
-                g(&st.bytes) / g(&st.agent_steps_received).max(1.0),
-            ),
-        ]
+        match self {
+            Source::Service(s) => hub_values(&s.hub),
+            Source::Sync { .. } => Vec::new(),
+        }
     }
 
     fn failed(&self) -> bool {
@@ -531,6 +511,31 @@ fn start_service(
     })))
 }
 
+/// The service's counters as TensorBoard / CSV values.
+fn hub_values(hub: &Hub) -> Vec<(String, f64)> {
+    let st = &hub.stats;
+    let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed) as f64;
+    vec![
+        ("service/actors".into(), hub.active_actors(30.0) as f64),
+        ("service/queue_depth".into(), hub.queue_depth() as f64),
+        ("service/segments_accepted".into(), g(&st.accepted)),
+        ("service/segments_stale".into(), g(&st.stale)),
+        (
+            "service/segments_rejected".into(),
+            st.rejected_total() as f64,
+        ),
+        ("service/segments_duplicate".into(), g(&st.duplicates)),
+        (
+            "service/agent_steps_received".into(),
+            g(&st.agent_steps_received),
+        ),
+        (
+            "service/bytes_per_agent_step".into(),
+            g(&st.bytes) / g(&st.agent_steps_received).max(1.0),
+        ),
+    ]
+}
+
 /// Episode means over `notes` (all, and per team size).
 fn episode_values(notes: &[EpisodeNote], agents_max: usize) -> Vec<(String, f64)> {
     let mut v = Vec::new();
@@ -588,6 +593,7 @@ fn update_values(s: &UpdateStats, l: &Learner, wall: f64, sps: f64) -> Vec<(Stri
         ),
         ("losses/icm_inverse".into(), s.icm_inverse_loss as f64),
         ("losses/icm_forward".into(), s.icm_forward_loss as f64),
+        ("losses/progress".into(), s.progress_loss as f64),
         ("charts/intrinsic_reward".into(), s.intrinsic_reward as f64),
         ("charts/extrinsic_reward".into(), s.extrinsic_reward as f64),
         ("charts/samples_per_s".into(), sps),
@@ -772,4 +778,61 @@ pub fn train(
     )
     .map_err(io(&sp))?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cmappo_common::MapKind;
+    use cmappo_common::metrics::EpisodeMetrics;
+
+    /// Every scalar a training row carries has a `metrics.csv` column (a
+    /// name missing there would reach TensorBoard only).
+    #[test]
+    fn every_logged_scalar_has_a_csv_column() {
+        let cfg = TrainConfig::smoke();
+        let learner = Learner::new(cfg.clone()).unwrap();
+        let rollout = RolloutConfig {
+            preset: cfg.model,
+            env: cfg.env.clone(),
+            agents_min: cfg.agents_min,
+            agents_max: cfg.agents_max,
+            maps: cfg.maps.clone(),
+            envs: 1,
+            segment_steps: cfg.segment_steps,
+            seed: 0,
+        };
+        let (hub, _rx) = Hub::new(HubConfig {
+            rollout,
+            token: None,
+            max_chunk_bytes: 1 << 20,
+            queue: 1,
+            ahead_samples: 16,
+        });
+        let metrics = EpisodeMetrics {
+            team_steps: 4,
+            success: true,
+            amd: 3.0,
+            steps_to_90: 3,
+            steps_to_100: 4,
+            overlap: 0.0,
+            lower_bound_amd: 2.0,
+            lower_bound_steps: 2,
+        };
+        let notes: Vec<EpisodeNote> = (1..=cfg.agents_max)
+            .map(|agents| EpisodeNote {
+                map_kind: MapKind::Office,
+                agents,
+                stage: 1,
+                metrics,
+            })
+            .collect();
+        let mut values = update_values(&UpdateStats::default(), &learner, 1.0, 1.0);
+        values.extend(episode_values(&notes, cfg.agents_max));
+        values.extend(hub_values(&hub));
+        let columns = crate::runlog::columns(cfg.agents_max);
+        for (name, _) in &values {
+            assert!(columns.contains(name), "{name} has no metrics.csv column");
+        }
+    }
 }
