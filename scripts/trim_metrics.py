@@ -3,15 +3,18 @@
 
   python3 scripts/trim_metrics.py runs/table1-no-icm/metrics.csv results/table1-no-icm/metrics.csv
 
-`learner plot --run-dir DIR --compare DIR2,...` and `scripts/metrics_summary.py`
-read only these columns, so a directory holding the trimmed file can stand in
-for the run directory (runs/ is not committed): the figures of the README are
-redrawn from `results/*/metrics.csv` on a fresh clone. Values keep 6
+Every column that `learner plot --run-dir DIR` (with or without `--compare`)
+and `scripts/metrics_summary.py` read is kept, with a few more, so a directory
+holding the trimmed file can stand in for the run directory (runs/ is not
+committed): the figures of the README are redrawn from
+`results/*/metrics.csv` on a fresh clone. Values keep 6
 significant digits; a column the source lacks is left out. Standard library
 only.
 """
 import argparse
 import csv
+import re
+import sys
 
 KEEP = [
     "samples",
@@ -27,7 +30,10 @@ KEEP = [
     "charts/episode_length",
     "charts/samples_per_s",
     "charts/learning_rate",
-] + [f"charts/{m}_agents_{k}" for k in range(1, 9) for m in ("amd", "success")]
+    "charts/extrinsic_reward",
+]
+# Per team size, whatever sizes the run had.
+TEAM = re.compile(r"charts/(amd|success)_agents_\d+$")
 
 
 def short(v: str) -> str:
@@ -45,8 +51,11 @@ def main() -> None:
     a = p.parse_args()
     with open(a.src, newline="") as f:
         reader = csv.reader(f)
-        header = next(reader)
+        header = next(reader, None)
+        if header is None:
+            sys.exit(f"{a.src}: empty file, no header")
         idx = [header.index(c) for c in KEEP if c in header]
+        idx += [i for i, c in enumerate(header) if TEAM.match(c)]
         rows = [[short(r[i]) if i < len(r) else "" for i in idx] for r in reader if r]
     with open(a.dst, "w", newline="") as f:
         w = csv.writer(f, lineterminator="\n")

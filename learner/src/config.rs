@@ -67,8 +67,9 @@ pub struct PpoConfig {
     pub normalize_advantages: bool,
     /// k of the potential-based shaping term gamma Phi(s') - Phi(s) added
     /// to every agent's reward at the learner, with Phi(s) = -k d and d the
-    /// agent's path length to the nearest frontier cell of the team map
-    /// (0 when none is reachable, and in a terminal state). Potential-based
+    /// agent's path length to the nearest frontier cell of its field (the
+    /// team map's, or for `ego-voronoi` the part the agent owns; 0 when none
+    /// is reachable, and in a terminal state). Potential-based
     /// shaping leaves the optimal policy unchanged (Ng, Harada and Russell
     /// 1999); it turns "a frontier 30 steps away" into a signal on every
     /// step. 0 (the default and the paper): off.
@@ -78,11 +79,11 @@ pub struct PpoConfig {
     /// uses lr x (1 - samples trained before it / max_samples). Off when
     /// `max_samples` is 0 (no limit).
     pub anneal_lr: bool,
-    /// Weight c of an auxiliary policy loss, c x -log sum of pi(a | s) over
-    /// the moves a that bring the agent one step closer to the frontier of
-    /// its field (the model's progress plane: the team's nearest frontier,
-    /// or the part the agent owns), on the samples where such a move
-    /// exists. It pulls the policy towards the planner's direction where the
+    /// Weight c of an auxiliary policy loss, c x the minibatch mean of
+    /// -log sum of pi(a | s) over the moves a that bring the agent one step
+    /// closer to the frontier of its field (the model's progress plane: the
+    /// team's nearest frontier, or the part the agent owns); a sample where
+    /// no move does counts 0. It pulls the policy towards the planner's direction where the
     /// return is too weak a signal (long transits); unlike the shaping it
     /// can change which policy is optimal. 0 (the default and the paper):
     /// off.

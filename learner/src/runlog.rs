@@ -81,9 +81,22 @@ impl RunLog {
         let columns = if fresh {
             columns(agents_max)
         } else {
-            let text = fs::read_to_string(&csv_path)?;
-            let header = text.lines().next().unwrap_or("");
-            header.split(',').map(str::to_string).collect()
+            let mut header = String::new();
+            std::io::BufRead::read_line(
+                &mut std::io::BufReader::new(fs::File::open(&csv_path)?),
+                &mut header,
+            )?;
+            let header: Vec<String> = header.trim_end().split(',').map(str::to_string).collect();
+            if header.first().map(String::as_str) != Some("samples") {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    format!(
+                        "{}: the first line is not a metrics header (it should start with \"samples\"); move the file away to start a new log",
+                        csv_path.display()
+                    ),
+                ));
+            }
+            header
         };
         let mut csv = BufWriter::new(
             fs::OpenOptions::new()
@@ -176,6 +189,10 @@ mod tests {
         let (header, rows) = read_csv(&dir.join("metrics.csv")).unwrap();
         assert_eq!(header, ["samples", "charts/amd"]);
         assert_eq!(rows, vec![vec![10.0, 5.0], vec![20.0, 4.0]]);
+        // A file whose first line is no header is refused, not overwritten.
+        fs::write(dir.join("metrics.csv"), "\n1,2\n").unwrap();
+        let e = RunLog::open(&dir, 4).unwrap_err().to_string();
+        assert!(e.contains("metrics.csv") && e.contains("samples"), "{e}");
         // A fresh file gets every column of this build.
         fs::remove_dir_all(&dir).unwrap();
         let mut log = RunLog::open(&dir, 2).unwrap();

@@ -98,7 +98,8 @@ pub struct UpdateStats {
     /// (`ppo.anneal_lr`).
     pub lr_fraction: f32,
     /// Mean auxiliary progress loss of the policy steps (without its
-    /// weight; NaN when `ppo.progress_loss` is off).
+    /// weight; NaN when `ppo.progress_loss` is off). `policy_loss` is the
+    /// PPO-KL objective alone, so it compares across recipes.
     pub progress_loss: f32,
 }
 
@@ -793,6 +794,11 @@ fn policy_phase(
                 }
                 None => f32::NAN,
             };
+            let weighted = if progress.is_nan() {
+                0.0
+            } else {
+                cfg.ppo.progress_loss * progress
+            };
             if terms.kl.to_scalar::<f32>()? > cfg.ppo.kl_stop * cfg.ppo.kl_target {
                 early_stopped = true;
                 break 'epochs;
@@ -806,7 +812,7 @@ fn policy_phase(
                 skipped += 1;
                 continue;
             }
-            loss_sum += loss;
+            loss_sum += loss - weighted;
             ent_sum += terms.entropy.to_scalar::<f32>()?;
             progress_sum += progress;
             steps += 1;
@@ -1077,12 +1083,21 @@ mod tests {
                         let (r, c) = (p.row() as isize + dr, p.col() as isize + dc);
                         let inside =
                             r >= 0 && c >= 0 && r < s.height as isize && c < s.width as isize;
-                        let closer = inside && dist[r as usize * s.width + c as usize] < d;
+                        let q = inside.then(|| dist[r as usize * s.width + c as usize]);
+                        let closer = d != UNREACHED && q.is_some_and(|q| q < d);
                         assert_eq!(
                             mask[4 * i + m] == 1.0,
                             closer,
                             "{field:?} t {t} agent {a} move {m}"
                         );
+                        // Path lengths of neighbours differ by at most 1: a
+                        // marked move is exactly one step closer, onto a
+                        // known free cell (reached in the field).
+                        if closer {
+                            assert_eq!(q, Some(d - 1), "{field:?} t {t} agent {a} move {m}");
+                            let cell = s.obs(t).cells[r as usize * s.width + c as usize];
+                            assert_eq!(cell, 1, "marked move onto a known free cell");
+                        }
                     }
                     let any = mask[4 * i..4 * i + 4].contains(&1.0);
                     assert_eq!(weight[i] == 1.0, any);
