@@ -83,10 +83,10 @@ pub struct PpoConfig {
     /// -log sum of pi(a | s) over the moves a that bring the agent one step
     /// closer to the frontier of its field (the model's progress plane: the
     /// team's nearest frontier, or the part the agent owns); a sample where
-    /// no move does counts 0. It pulls the policy towards the planner's direction where the
-    /// return is too weak a signal (long transits); unlike the shaping it
-    /// can change which policy is optimal. 0 (the default and the paper):
-    /// off.
+    /// no move does counts 0. It pulls the policy towards the planner's
+    /// direction where the return is too weak a signal (long transits);
+    /// unlike the shaping it can change which policy is optimal. 0 (the
+    /// default and the paper): off.
     pub progress_loss: f32,
 }
 
@@ -302,8 +302,9 @@ impl TrainConfig {
         c
     }
 
-    /// [`Self::table1`] with the `ego-frontier` network (the progress
-    /// towards the team's nearest frontier) and constant learning rates.
+    /// [`Self::table1_voronoi`] with the `ego-frontier` network (the
+    /// progress towards the team's nearest frontier) and constant learning
+    /// rates.
     pub fn table1_frontier() -> Self {
         let mut c = Self::table1_ego();
         c.model = ModelPreset::EgoFrontier;

@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::bfs::{Bfs, UNREACHED};
+use cmappo_common::env::Action;
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::nets::{FrontierField, ModelPreset, Networks, encode_agent_input};
 use cmappo_common::trajectory::Segment;
@@ -665,7 +666,7 @@ fn progress_moves(segs: &[Segment], frontier: &FrontierDists) -> (Vec<f32>, Vec<
                 let (r, c) = (p.row() as isize, p.col() as isize);
                 let d = dist[(r * w + c) as usize];
                 let mut any = false;
-                for (dr, dc) in [(-1, 0), (1, 0), (0, -1), (0, 1)] {
+                for (dr, dc) in Action::ALL.map(Action::delta) {
                     let (nr, nc) = (r + dr, c + dc);
                     let closer = d != UNREACHED
                         && (0..h).contains(&nr)
@@ -790,14 +791,9 @@ fn policy_phase(
                         &weight.index_select(&idx, 0)?,
                     )?;
                     terms.loss = (&terms.loss + (&l * cfg.ppo.progress_loss as f64)?)?;
-                    l.to_scalar::<f32>()?
+                    Some(l.to_scalar::<f32>()?)
                 }
-                None => f32::NAN,
-            };
-            let weighted = if progress.is_nan() {
-                0.0
-            } else {
-                cfg.ppo.progress_loss * progress
+                None => None,
             };
             if terms.kl.to_scalar::<f32>()? > cfg.ppo.kl_stop * cfg.ppo.kl_target {
                 early_stopped = true;
@@ -812,9 +808,9 @@ fn policy_phase(
                 skipped += 1;
                 continue;
             }
-            loss_sum += loss - weighted;
+            loss_sum += loss - progress.map_or(0.0, |p| cfg.ppo.progress_loss * p);
             ent_sum += terms.entropy.to_scalar::<f32>()?;
-            progress_sum += progress;
+            progress_sum += progress.unwrap_or(f32::NAN);
             steps += 1;
         }
     }
@@ -1130,7 +1126,7 @@ mod tests {
 
     /// A 3-agent segment of 6 team steps on a generated 10 x 10 maze.
     fn team_segment() -> Segment {
-        use cmappo_common::env::{Action, Env, EnvConfig};
+        use cmappo_common::env::{Env, EnvConfig};
         let cfg = EnvConfig {
             height: 10,
             width: 10,
