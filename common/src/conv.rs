@@ -1,20 +1,30 @@
-//! 2-D convolution on the CPU as im2col plus one matrix product, with its
-//! backward pass, plugged into Candle's autograd.
+//! 2-D convolution on the CPU as blocked im2col plus matrix products, with
+//! its backward pass, plugged into Candle's autograd.
 //!
 //! Candle 0.11's CPU `conv2d` backward goes through `conv_transpose2d` and a
-//! direct convolution for the kernel gradient, both slow loops. Here the
-//! input is unfolded into a (rows = batch x out_h x out_w, patch = C x k x k)
-//! matrix by a custom op ([`Im2Col`], whose backward is the scatter-add
-//! [`Col2Im`]), and everything else is ops Candle already differentiates: the
-//! product with the (O, patch) kernel matrix (a GEMM forward, two GEMMs
-//! backward), the bias and the ReLU. The output is channels-last
+//! direct convolution for the kernel gradient, both slow loops. Here one
+//! custom op ([`Conv`]) takes the input and the (O, patch + 1) kernel matrix
+//! (the bias is its last column, against a column of ones) and walks the
+//! output positions in blocks: it unfolds a block of the input into a
+//! (block rows, patch) matrix in a small buffer that stays in cache and
+//! multiplies it by the kernel matrix ([`crate::matmul`]). The backward
+//! ([`ConvGradWeight`], [`ConvGradInput`]) rebuilds the same blocks: the
+//! kernel gradient is the sum over blocks of dY^T x patches, the input
+//! gradient the scatter-add of dY x kernel. The full patch matrix (131 MB
+//! for the `paper` network's first layer at minibatch 256) never exists,
+//! and neither does its gradient, which Candle's autograd would zero and
+//! add into as a tensor of the same size. The output is channels-last
 //! (batch, out_h, out_w, O), the layout the next convolution reads fastest
 //! (a patch row is then `k` runs of `k x C` contiguous floats).
 //!
 //! Checked against Candle's own `conv2d` (values and all three gradients)
 //! in the tests below.
 
+use std::ops::Range;
+
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, bail};
+
+use crate::matmul::{View, matmul};
 
 /// Memory layout of a 4-D activation tensor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -99,65 +109,98 @@ impl Geom {
         }
     }
 
-    /// Visits every in-bounds tap of the patch matrix in runs, in matrix
-    /// order: `f(matrix_offset, input_offset, len)` pairs `len` consecutive
-    /// floats of the matrix with `len` consecutive floats of the input; the
-    /// ones column comes as `f(offset, ONES, 1)` at the end of each row.
-    fn for_each_run(&self, mut f: impl FnMut(usize, usize, usize)) {
+    /// Visits every in-bounds tap of `rows` of the patch matrix in runs, in
+    /// matrix order: `f(offset, input_offset, len)` pairs `len` consecutive
+    /// floats of the block (offset 0 = the first of `rows`) with `len`
+    /// consecutive floats of the input; the ones column comes as
+    /// `f(offset, ONES, 1)` at the end of each row.
+    fn for_each_run(&self, rows: Range<usize>, mut f: impl FnMut(usize, usize, usize)) {
         let (k, s, p) = (self.k, self.stride, self.pad as isize);
         let (patch, width) = (self.patch(), self.width());
-        for b in 0..self.batch {
-            for oy in 0..self.oh {
-                for ox in 0..self.ow {
-                    let row = ((b * self.oh + oy) * self.ow + ox) * width;
-                    let y0 = (oy * s) as isize - p;
-                    let x0 = (ox * s) as isize - p;
-                    // Columns of the patch that fall inside the input.
-                    let kx_lo = (-x0).max(0) as usize;
-                    let kx_hi = ((self.w as isize - x0).min(k as isize)).max(0) as usize;
-                    if kx_lo >= kx_hi {
-                        if self.ones {
-                            f(row + patch, ONES, 1);
-                        }
-                        continue;
-                    }
-                    let ix = (x0 + kx_lo as isize) as usize;
-                    // Runs come in increasing patch offset.
-                    match self.act {
-                        // Patch order (c, ky, kx): runs along kx.
-                        Act::Nchw => {
-                            for c in 0..self.c {
-                                for ky in 0..k {
-                                    let iy = y0 + ky as isize;
-                                    if iy < 0 || iy >= self.h as isize {
-                                        continue;
-                                    }
-                                    let at = row + (c * k + ky) * k + kx_lo;
-                                    let src =
-                                        ((b * self.c + c) * self.h + iy as usize) * self.w + ix;
-                                    f(at, src, kx_hi - kx_lo);
-                                }
-                            }
-                        }
-                        // Patch order (ky, kx, c): one run of (kx, c) per ky.
-                        Act::Nhwc => {
+        let per_sample = self.oh * self.ow;
+        for r in rows.clone() {
+            let (b, pos) = (r / per_sample, r % per_sample);
+            let (oy, ox) = (pos / self.ow, pos % self.ow);
+            let row = (r - rows.start) * width;
+            let y0 = (oy * s) as isize - p;
+            let x0 = (ox * s) as isize - p;
+            // Columns of the patch that fall inside the input.
+            let kx_lo = (-x0).max(0) as usize;
+            let kx_hi = ((self.w as isize - x0).min(k as isize)).max(0) as usize;
+            if kx_lo < kx_hi {
+                let ix = (x0 + kx_lo as isize) as usize;
+                // Runs come in increasing patch offset.
+                match self.act {
+                    // Patch order (c, ky, kx): runs along kx.
+                    Act::Nchw => {
+                        for c in 0..self.c {
                             for ky in 0..k {
                                 let iy = y0 + ky as isize;
                                 if iy < 0 || iy >= self.h as isize {
                                     continue;
                                 }
-                                let at = row + (ky * k + kx_lo) * self.c;
-                                let src = ((b * self.h + iy as usize) * self.w + ix) * self.c;
-                                f(at, src, (kx_hi - kx_lo) * self.c);
+                                let at = row + (c * k + ky) * k + kx_lo;
+                                let src = ((b * self.c + c) * self.h + iy as usize) * self.w + ix;
+                                f(at, src, kx_hi - kx_lo);
                             }
                         }
                     }
-                    if self.ones {
-                        f(row + patch, ONES, 1);
+                    // Patch order (ky, kx, c): one run of (kx, c) per ky.
+                    Act::Nhwc => {
+                        for ky in 0..k {
+                            let iy = y0 + ky as isize;
+                            if iy < 0 || iy >= self.h as isize {
+                                continue;
+                            }
+                            let at = row + (ky * k + kx_lo) * self.c;
+                            let src = ((b * self.h + iy as usize) * self.w + ix) * self.c;
+                            f(at, src, (kx_hi - kx_lo) * self.c);
+                        }
                     }
                 }
             }
+            if self.ones {
+                f(row + patch, ONES, 1);
+            }
         }
+    }
+
+    /// `rows` of the patch matrix of input `x`, into `buf` (resized to
+    /// `rows.len() x width`). The runs come in matrix order: they are
+    /// appended, and only the gaps (padding taps) are zeroed.
+    fn unfold(&self, x: &[f32], rows: Range<usize>, buf: &mut Vec<f32>) {
+        let len = rows.len() * self.width();
+        buf.clear();
+        self.for_each_run(rows, |at, src, n| {
+            if buf.len() < at {
+                buf.resize(at, 0.0);
+            }
+            if src == ONES {
+                buf.push(1.0);
+            } else {
+                push_run(buf, &x[src..src + n]);
+            }
+        });
+        buf.resize(len, 0.0);
+    }
+
+    /// The adjoint of [`Geom::unfold`]: adds `rows` of a patch-matrix
+    /// gradient into the input gradient `dx`, summing overlapping taps.
+    fn fold_add(&self, cols: &[f32], rows: Range<usize>, dx: &mut [f32]) {
+        self.for_each_run(rows, |at, dst, n| {
+            if dst == ONES {
+                return;
+            }
+            for (d, c) in dx[dst..dst + n].iter_mut().zip(&cols[at..at + n]) {
+                *d += c;
+            }
+        });
+    }
+
+    /// The output rows in blocks of at most `block`.
+    fn blocks(&self, block: usize) -> impl Iterator<Item = Range<usize>> + use<> {
+        let (rows, block) = (self.rows(), block.max(1));
+        (0..rows.div_ceil(block)).map(move |i| i * block..((i + 1) * block).min(rows))
     }
 }
 
@@ -188,74 +231,144 @@ fn push_run(out: &mut Vec<f32>, run: &[f32]) {
     }
 }
 
-/// Input -> patch matrix (rows, patch); backward: [`Col2Im`].
-#[derive(Debug, Clone, Copy)]
-pub struct Im2Col(pub Geom);
+/// Floats of the patch-matrix block built at once (128 KiB): small enough
+/// to stay in a core's L2 cache between the unfolding and the product.
+pub const BLOCK_FLOATS: usize = 32 << 10;
 
-impl CustomOp1 for Im2Col {
+/// (input, kernel matrix (O, width)) -> output (rows, O); backward:
+/// [`ConvGradInput`] and [`ConvGradWeight`].
+#[derive(Debug, Clone, Copy)]
+pub struct Conv {
+    pub g: Geom,
+    /// Output channels.
+    pub o: usize,
+    /// Patch rows per block.
+    pub block: usize,
+}
+
+fn wrap(op: &str, e: crate::matmul::MatmulError) -> candle_core::Error {
+    candle_core::Error::Msg(format!("{op}: {e}"))
+}
+
+impl CustomOp2 for Conv {
     fn name(&self) -> &'static str {
-        "cmappo-im2col"
+        "cmappo-conv"
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = &self.0;
-        let x = f32_slice(self.name(), s, l, g.input_len())?;
-        let len = g.rows() * g.width();
-        // The runs come in matrix order: append them, zero only the gaps
-        // (padding taps) instead of zeroing the whole matrix first.
-        let mut out = Vec::with_capacity(len);
-        g.for_each_run(|at, src, n| {
-            if out.len() < at {
-                out.resize(at, 0.0);
-            }
-            if src == ONES {
-                out.push(1.0);
-            } else {
-                push_run(&mut out, &x[src..src + n]);
-            }
-        });
-        out.resize(len, 0.0);
-        if out.len() != len {
-            bail!("{}: wrote {} of {len} values", self.name(), out.len())
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (g, o) = (&self.g, self.o);
+        let x = f32_slice(self.name(), xs, xl, g.input_len())?;
+        let wm = f32_slice(self.name(), ws, wl, o * g.width())?;
+        let mut out = vec![0f32; g.rows() * o];
+        let mut buf = Vec::with_capacity(self.block * g.width());
+        for rows in g.blocks(self.block) {
+            let n = rows.len();
+            let dst = &mut out[rows.start * o..rows.end * o];
+            g.unfold(x, rows, &mut buf);
+            let (cols, kernel) = (View::rows(&buf, n, g.width()), View::rows(wm, o, g.width()));
+            matmul(dst, o, cols, kernel.t(), false).map_err(|e| wrap(self.name(), e))?;
         }
-        Ok((CpuStorage::F32(out), (g.rows(), g.width()).into()))
+        Ok((CpuStorage::F32(out), (g.rows(), o).into()))
     }
 
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Col2Im(self.0))?))
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wm: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = grad.contiguous()?;
+        let dw = dy.apply_op2_no_bwd(x, &ConvGradWeight(*self))?;
+        // The network's input needs no gradient: skip the largest product.
+        let dx = if x.track_op() {
+            Some(dy.apply_op2_no_bwd(wm, &ConvGradInput(*self))?)
+        } else {
+            None
+        };
+        Ok((dx, Some(dw)))
     }
 }
 
-/// Patch matrix -> input, summing overlapping taps (the adjoint of
-/// [`Im2Col`]).
+/// (dY (rows, O), input) -> dKernel (O, width) = sum over blocks of
+/// dY_block^T x patches_block.
 #[derive(Debug, Clone, Copy)]
-pub struct Col2Im(pub Geom);
+pub struct ConvGradWeight(pub Conv);
 
-impl CustomOp1 for Col2Im {
+impl CustomOp2 for ConvGradWeight {
     fn name(&self) -> &'static str {
-        "cmappo-col2im"
+        "cmappo-conv-grad-weight"
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = &self.0;
-        let cols = f32_slice(self.name(), s, l, g.rows() * g.width())?;
-        let mut x = vec![0f32; g.input_len()];
-        g.for_each_run(|at, dst, n| {
-            if dst == ONES {
-                return;
-            }
-            for (d, c) in x[dst..dst + n].iter_mut().zip(&cols[at..at + n]) {
-                *d += c;
-            }
-        });
-        Ok((CpuStorage::F32(x), g.input_shape()))
+    fn cpu_fwd(
+        &self,
+        ds: &CpuStorage,
+        dl: &Layout,
+        xs: &CpuStorage,
+        xl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let Conv { g, o, block } = self.0;
+        let dy = f32_slice(self.name(), ds, dl, g.rows() * o)?;
+        let x = f32_slice(self.name(), xs, xl, g.input_len())?;
+        let width = g.width();
+        let mut dw = vec![0f32; o * width];
+        let mut buf = Vec::with_capacity(block * width);
+        for (i, rows) in g.blocks(block).enumerate() {
+            let n = rows.len();
+            let dy_block = View::rows(&dy[rows.start * o..rows.end * o], n, o);
+            g.unfold(x, rows, &mut buf);
+            matmul(
+                &mut dw,
+                width,
+                dy_block.t(),
+                View::rows(&buf, n, width),
+                i > 0,
+            )
+            .map_err(|e| wrap(self.name(), e))?;
+        }
+        Ok((CpuStorage::F32(dw), (o, width).into()))
     }
 }
 
-/// Largest patch matrix built at once, in floats (16 MiB): a bigger batch is
-/// convolved in slices, so the matrix stays below glibc's mmap threshold
-/// (reused, not mapped and faulted in afresh) and in cache.
-pub const MAX_PATCH_FLOATS: usize = 4 << 20;
+/// (dY (rows, O), kernel matrix (O, width)) -> dInput: dY x kernel, block
+/// by block, folded back onto the input.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvGradInput(pub Conv);
+
+impl CustomOp2 for ConvGradInput {
+    fn name(&self) -> &'static str {
+        "cmappo-conv-grad-input"
+    }
+
+    fn cpu_fwd(
+        &self,
+        ds: &CpuStorage,
+        dl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let Conv { g, o, block } = self.0;
+        let dy = f32_slice(self.name(), ds, dl, g.rows() * o)?;
+        let width = g.width();
+        let wm = View::rows(f32_slice(self.name(), ws, wl, o * width)?, o, width);
+        let mut dx = vec![0f32; g.input_len()];
+        let mut buf = vec![0f32; block.max(1) * width];
+        for rows in g.blocks(block) {
+            let n = rows.len();
+            let dy_block = View::rows(&dy[rows.start * o..rows.end * o], n, o);
+            matmul(&mut buf[..n * width], width, dy_block, wm, false)
+                .map_err(|e| wrap(self.name(), e))?;
+            g.fold_add(&buf, rows, &mut dx);
+        }
+        Ok((CpuStorage::F32(dx), g.input_shape()))
+    }
+}
 
 /// `x` (layout `act`) convolved with `weight` (O, C, k, k) (PyTorch's and
 /// Candle's layout) plus `bias` (O): channels-last (batch, out_h, out_w, O).
@@ -267,58 +380,18 @@ pub fn conv2d(
     stride: usize,
     pad: usize,
 ) -> Result<Tensor> {
-    conv2d_sliced(x, act, weight, bias, stride, pad, MAX_PATCH_FLOATS)
+    conv2d_blocked(x, act, weight, bias, stride, pad, BLOCK_FLOATS)
 }
 
-/// [`conv2d`] with an explicit patch-matrix limit.
-pub fn conv2d_sliced(
+/// [`conv2d`] with an explicit patch-block size in floats.
+pub fn conv2d_blocked(
     x: &Tensor,
     act: Act,
     weight: &Tensor,
     bias: Option<&Tensor>,
     stride: usize,
     pad: usize,
-    max_patch_floats: usize,
-) -> Result<Tensor> {
-    let g = Geom::new(act, x.dims(), weight.dim(2)?, stride, pad)?;
-    if act == Act::Nchw && g.c > 1 && g.k > 1 {
-        // A channels-first patch row is C x k runs of at most k floats (15
-        // runs of 3 for the grid network's first layer; im2col was a sixth
-        // of an update); channels-last it is k runs of k x C. One transpose
-        // of the input costs less than the short runs.
-        // (Candle's strided copy for the permute costs more than it saves.)
-        let x = to_nhwc(x)?;
-        return conv2d_sliced(&x, Act::Nhwc, weight, bias, stride, pad, max_patch_floats);
-    }
-    let per_sample = g.oh * g.ow * (g.patch() + 1);
-    let slice = (max_patch_floats / per_sample.max(1)).max(1);
-    if g.batch <= slice {
-        return conv2d_whole(x, act, weight, bias, stride, pad);
-    }
-    let mut parts = Vec::with_capacity(g.batch.div_ceil(slice));
-    let mut start = 0;
-    while start < g.batch {
-        let n = slice.min(g.batch - start);
-        parts.push(conv2d_whole(
-            &x.narrow(0, start, n)?,
-            act,
-            weight,
-            bias,
-            stride,
-            pad,
-        )?);
-        start += n;
-    }
-    Tensor::cat(&parts, 0)
-}
-
-fn conv2d_whole(
-    x: &Tensor,
-    act: Act,
-    weight: &Tensor,
-    bias: Option<&Tensor>,
-    stride: usize,
-    pad: usize,
+    block_floats: usize,
 ) -> Result<Tensor> {
     let (o, wc, k, k2) = weight.dims4()?;
     if k != k2 {
@@ -331,8 +404,16 @@ fn conv2d_whole(
     if g.c != wc {
         bail!("conv2d: input has {} channels, the kernel {wc}", g.c)
     }
+    if act == Act::Nchw && g.c > 1 && g.k > 1 {
+        // A channels-first patch row is C x k runs of at most k floats (15
+        // runs of 3 for the grid network's first layer; im2col was a sixth
+        // of an update); channels-last it is k runs of k x C. One transpose
+        // of the input costs less than the short runs.
+        // (Candle's strided copy for the permute costs more than it saves.)
+        let x = to_nhwc(x)?;
+        return conv2d_blocked(&x, Act::Nhwc, weight, bias, stride, pad, block_floats);
+    }
     g.ones = bias.is_some();
-    let cols = x.contiguous()?.apply_op1(Im2Col(g))?;
     let mut wm = match act {
         Act::Nchw => weight.reshape((o, g.patch()))?,
         Act::Nhwc => to_nhwc(weight)?.reshape((o, g.patch()))?,
@@ -341,7 +422,14 @@ fn conv2d_whole(
         // The bias is the kernel matrix's last column, against the ones.
         wm = Tensor::cat(&[&wm, &b.reshape((o, 1))?], 1)?;
     }
-    cols.matmul(&wm.t()?)?.reshape((g.batch, g.oh, g.ow, o))
+    let op = Conv {
+        g,
+        o,
+        block: (block_floats / g.width()).clamp(1, g.rows().max(1)),
+    };
+    x.contiguous()?
+        .apply_op2(&wm.contiguous()?, op)?
+        .reshape((g.batch, g.oh, g.ow, o))
 }
 
 /// (batch, C, H, W) <-> (batch, H, W, C), `dims` = [batch, C, H, W]
@@ -666,13 +754,13 @@ mod tests {
     }
 
     #[test]
-    fn slicing_the_batch_changes_nothing() {
+    fn the_block_size_changes_nothing() {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let x = Var::from_tensor(&rand_tensor(&mut rng, &[7, 3, 10, 10])).unwrap();
         let w = Var::from_tensor(&rand_tensor(&mut rng, &[4, 3, 3, 3])).unwrap();
         let b = Var::from_tensor(&rand_tensor(&mut rng, &[4])).unwrap();
         let run = |limit: usize| {
-            let y = conv2d_sliced(
+            let y = conv2d_blocked(
                 x.as_tensor(),
                 Act::Nchw,
                 w.as_tensor(),
@@ -688,11 +776,36 @@ mod tests {
             (y, grads)
         };
         let (whole, gw) = run(usize::MAX);
-        // 25 output positions x 28 columns per sample: 3 samples per slice.
-        let (sliced, gs) = run(25 * 28 * 3);
-        assert!(max_rel(&sliced, &whole) < 1e-6);
-        for (a, b) in gs.iter().zip(&gw) {
-            assert!(max_rel(a, b) < 1e-5);
+        // 28 columns per patch row: blocks of 1 row, 3 rows (not a divisor
+        // of 25 positions per sample: blocks straddle samples) and 3 samples.
+        for rows in [1, 3, 75] {
+            let (blocked, gs) = run(28 * rows);
+            assert!(max_rel(&blocked, &whole) < 1e-6, "{rows} rows: values");
+            for (a, b) in gs.iter().zip(&gw) {
+                assert!(max_rel(a, b) < 1e-5, "{rows} rows: gradients");
+            }
+        }
+    }
+
+    /// Without a bias (no ones column): values and both gradients.
+    #[test]
+    fn no_bias_matches_candle() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let x = Var::from_tensor(&rand_tensor(&mut rng, &[2, 3, 7, 7])).unwrap();
+        let w = Var::from_tensor(&rand_tensor(&mut rng, &[4, 3, 3, 3])).unwrap();
+        let theirs = x.as_tensor().conv2d(w.as_tensor(), 1, 2, 1, 1).unwrap();
+        let ours = conv2d(x.as_tensor(), Act::Nchw, w.as_tensor(), None, 2, 1)
+            .unwrap()
+            .permute((0, 3, 1, 2))
+            .unwrap();
+        assert!(max_rel(&ours, &theirs) < 1e-5);
+        let r = rand_tensor(&mut rng, theirs.dims());
+        let grads = |t: &Tensor| {
+            let g = (t * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            [x.as_tensor(), w.as_tensor()].map(|v| g.get(v).unwrap().clone())
+        };
+        for (a, b) in grads(&ours).iter().zip(&grads(&theirs)) {
+            assert!(max_rel(a, b) < 1e-4);
         }
     }
 

@@ -12,6 +12,7 @@ pub mod error;
 pub mod frontier;
 pub mod grid;
 pub mod mapgen;
+pub mod matmul;
 pub mod metrics;
 pub mod nets;
 pub mod obs;
