@@ -217,9 +217,10 @@ fn f32_slice<'a>(op: &str, s: &'a CpuStorage, l: &Layout, want: usize) -> Result
     Ok(&v[a..b])
 }
 
-/// Appends a run of the input. Runs of a first layer (channels-first, a
-/// 3 x 3 kernel) are two or three floats: moved by hand, not by a call to
-/// `memcpy` each (which had been a tenth of a `grid` forward pass).
+/// Appends a run of the input. Runs are short (2-3 floats for the `grid`
+/// network's first layer, 40-128 for the `paper` network's): moved in
+/// fixed-size pieces the compiler inlines as vector moves, not by a call to
+/// `memcpy` each (which had been a fifth of a `paper` update).
 #[inline(always)]
 fn push_run(out: &mut Vec<f32>, run: &[f32]) {
     match *run {
@@ -227,7 +228,23 @@ fn push_run(out: &mut Vec<f32>, run: &[f32]) {
         [a, b] => out.extend_from_slice(&[a, b]),
         [a, b, c] => out.extend_from_slice(&[a, b, c]),
         [a, b, c, d] => out.extend_from_slice(&[a, b, c, d]),
-        _ => out.extend_from_slice(run),
+        _ => {
+            let mut pieces = run.chunks_exact(16);
+            for p in &mut pieces {
+                if let Ok(p) = <&[f32; 16]>::try_from(p) {
+                    out.extend_from_slice(p);
+                }
+            }
+            let mut rest = pieces.remainder().chunks_exact(8);
+            for p in &mut rest {
+                if let Ok(p) = <&[f32; 8]>::try_from(p) {
+                    out.extend_from_slice(p);
+                }
+            }
+            for &v in rest.remainder() {
+                out.push(v);
+            }
+        }
     }
 }
 
@@ -449,17 +466,35 @@ impl CustomOp1 for Transpose {
         let [b, c, h, w] = self.dims;
         let hw = h * w;
         let x = f32_slice(self.name(), s, l, b * c * hw)?;
-        // One plane at a time: contiguous reads (to NHWC) or writes (back).
+        // One pixel at a time, its C values from (to NHWC) or to (back) C
+        // planes; the five planes of an observation (36 MB of `paper`
+        // input at minibatch 256) without a bounds check or a loop over C.
         let mut out = vec![0f32; x.len()];
-        for (src, dst) in x.chunks_exact(c * hw).zip(out.chunks_exact_mut(c * hw)) {
-            for ch in 0..c {
-                if self.to_nhwc {
-                    for (p, &v) in src[ch * hw..(ch + 1) * hw].iter().enumerate() {
-                        dst[p * c + ch] = v;
+        let n = (c * hw).max(1);
+        for (src, dst) in x.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
+            match (self.to_nhwc, c) {
+                (true, 5) => {
+                    let (a, rest) = src.split_at(hw);
+                    let (b, rest) = rest.split_at(hw);
+                    let (cc, rest) = rest.split_at(hw);
+                    let (d, e) = rest.split_at(hw);
+                    let planes = a.iter().zip(b).zip(cc).zip(d).zip(e);
+                    for (px, ((((a, b), c), d), e)) in dst.chunks_exact_mut(5).zip(planes) {
+                        px.copy_from_slice(&[*a, *b, *c, *d, *e]);
                     }
-                } else {
-                    for (p, d) in dst[ch * hw..(ch + 1) * hw].iter_mut().enumerate() {
-                        *d = src[p * c + ch];
+                }
+                (true, _) => {
+                    for (p, px) in dst.chunks_exact_mut(c).enumerate() {
+                        for (ch, d) in px.iter_mut().enumerate() {
+                            *d = src[ch * hw + p];
+                        }
+                    }
+                }
+                (false, _) => {
+                    for (p, px) in src.chunks_exact(c).enumerate() {
+                        for (ch, &v) in px.iter().enumerate() {
+                            dst[ch * hw + p] = v;
+                        }
                     }
                 }
             }
