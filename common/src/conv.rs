@@ -114,6 +114,7 @@ impl Geom {
     /// floats of the block (offset 0 = the first of `rows`) with `len`
     /// consecutive floats of the input; the ones column comes as
     /// `f(offset, ONES, 1)` at the end of each row.
+    #[inline(always)]
     fn for_each_run(&self, rows: Range<usize>, mut f: impl FnMut(usize, usize, usize)) {
         let (k, s, p) = (self.k, self.stride, self.pad as isize);
         let (patch, width) = (self.patch(), self.width());
@@ -169,32 +170,56 @@ impl Geom {
     /// `rows.len() x width`). The runs come in matrix order: they are
     /// appended, and only the gaps (padding taps) are zeroed.
     fn unfold(&self, x: &[f32], rows: Range<usize>, buf: &mut Vec<f32>) {
+        crate::kernels::fast(
+            #[inline(always)]
+            || self.unfold_body(x, rows, buf),
+        )
+    }
+
+    #[inline(always)]
+    fn unfold_body(&self, x: &[f32], rows: Range<usize>, buf: &mut Vec<f32>) {
         let len = rows.len() * self.width();
         buf.clear();
-        self.for_each_run(rows, |at, src, n| {
-            if buf.len() < at {
-                buf.resize(at, 0.0);
-            }
-            if src == ONES {
-                buf.push(1.0);
-            } else {
-                push_run(buf, &x[src..src + n]);
-            }
-        });
+        self.for_each_run(
+            rows,
+            #[inline(always)]
+            |at, src, n| {
+                if buf.len() < at {
+                    buf.resize(at, 0.0);
+                }
+                if src == ONES {
+                    buf.push(1.0);
+                } else {
+                    push_run(buf, &x[src..src + n]);
+                }
+            },
+        );
         buf.resize(len, 0.0);
     }
 
     /// The adjoint of [`Geom::unfold`]: adds `rows` of a patch-matrix
     /// gradient into the input gradient `dx`, summing overlapping taps.
     fn fold_add(&self, cols: &[f32], rows: Range<usize>, dx: &mut [f32]) {
-        self.for_each_run(rows, |at, dst, n| {
-            if dst == ONES {
-                return;
-            }
-            for (d, c) in dx[dst..dst + n].iter_mut().zip(&cols[at..at + n]) {
-                *d += c;
-            }
-        });
+        crate::kernels::fast(
+            #[inline(always)]
+            || self.fold_add_body(cols, rows, dx),
+        )
+    }
+
+    #[inline(always)]
+    fn fold_add_body(&self, cols: &[f32], rows: Range<usize>, dx: &mut [f32]) {
+        self.for_each_run(
+            rows,
+            #[inline(always)]
+            |at, dst, n| {
+                if dst == ONES {
+                    return;
+                }
+                for (d, c) in dx[dst..dst + n].iter_mut().zip(&cols[at..at + n]) {
+                    *d += c;
+                }
+            },
+        );
     }
 
     /// The output rows in blocks of at most `block`.

@@ -11,6 +11,7 @@ pub mod episode;
 pub mod error;
 pub mod frontier;
 pub mod grid;
+pub mod kernels;
 pub mod mapgen;
 pub mod matmul;
 pub mod metrics;

@@ -75,7 +75,7 @@ impl Adam {
                 Some(g) => g.flatten_all()?.to_vec1()?,
                 None => vec![0f32; var.as_tensor().elem_count()],
             };
-            sq += g.iter().map(|&x| x as f64 * x as f64).sum::<f64>();
+            sq += cmappo_common::kernels::sum_sq(&g);
             gs.push(g);
         }
         let norm = sq.sqrt() as f32;
@@ -101,17 +101,17 @@ impl Adam {
             let w = var.as_tensor();
             let mut data: Vec<f32> = w.detach().flatten_all()?.to_vec1()?;
             let (m, v) = (&mut self.m[i], &mut self.v[i]);
-            for (((x, &g), m), v) in data
-                .iter_mut()
-                .zip(&gs[i])
-                .zip(m.iter_mut())
-                .zip(v.iter_mut())
-            {
-                let g = g * scale;
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *x -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
-            }
+            cmappo_common::kernels::adam_update(
+                &mut data,
+                &gs[i],
+                m,
+                v,
+                scale,
+                (b1, b2),
+                step_size,
+                inv_sqrt_bc2,
+                eps,
+            );
             var.set(&Tensor::from_vec(data, w.shape(), w.device())?)?;
         }
         Ok(StepOutcome {
