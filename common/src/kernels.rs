@@ -56,25 +56,22 @@ pub fn adam_update(
     )
 }
 
-/// Sum of squares, in f64: f32 partial sums over blocks of 1024 in 16
-/// lanes (vectorizable), each block added in f64.
+/// Sum of squares, in f64 (a gradient of 1e20 squares to 1e40, not to
+/// infinity): 16 independent partial sums, so the loop vectorizes (one f64
+/// accumulator would be a chain of dependent adds).
 pub fn sum_sq(g: &[f32]) -> f64 {
     fast(
         #[inline(always)]
         || {
-            let mut total = 0f64;
-            for block in g.chunks(1024) {
-                let mut lanes = [0f32; 16];
-                let mut it = block.chunks_exact(16);
-                for c in &mut it {
-                    for (l, &x) in lanes.iter_mut().zip(c) {
-                        *l += x * x;
-                    }
+            let mut lanes = [0f64; 16];
+            let mut it = g.chunks_exact(16);
+            for c in &mut it {
+                for (l, &x) in lanes.iter_mut().zip(c) {
+                    *l += x as f64 * x as f64;
                 }
-                let tail: f32 = it.remainder().iter().map(|&x| x * x).sum();
-                total += lanes.iter().map(|&l| l as f64).sum::<f64>() + tail as f64;
             }
-            total
+            let tail: f64 = it.remainder().iter().map(|&x| x as f64 * x as f64).sum();
+            lanes.iter().sum::<f64>() + tail
         },
     )
 }
