@@ -492,8 +492,9 @@ impl CustomOp1 for Transpose {
         let hw = h * w;
         let x = f32_slice(self.name(), s, l, b * c * hw)?;
         // One pixel at a time, its C values from (to NHWC) or to (back) C
-        // planes; the five planes of an observation (36 MB of `paper`
-        // input at minibatch 256) without a bounds check or a loop over C.
+        // planes; the five or six planes of an observation (36 MB of
+        // `paper` input at minibatch 256) without a bounds check or a loop
+        // over C.
         let mut out = vec![0f32; x.len()];
         let n = (c * hw).max(1);
         for (src, dst) in x.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
@@ -506,6 +507,17 @@ impl CustomOp1 for Transpose {
                     let planes = a.iter().zip(b).zip(cc).zip(d).zip(e);
                     for (px, ((((a, b), c), d), e)) in dst.chunks_exact_mut(5).zip(planes) {
                         px.copy_from_slice(&[*a, *b, *c, *d, *e]);
+                    }
+                }
+                (true, 6) => {
+                    let (a, rest) = src.split_at(hw);
+                    let (b, rest) = rest.split_at(hw);
+                    let (cc, rest) = rest.split_at(hw);
+                    let (d, rest) = rest.split_at(hw);
+                    let (e, f) = rest.split_at(hw);
+                    let planes = a.iter().zip(b).zip(cc).zip(d).zip(e).zip(f);
+                    for (px, (((((a, b), c), d), e), f)) in dst.chunks_exact_mut(6).zip(planes) {
+                        px.copy_from_slice(&[*a, *b, *c, *d, *e, *f]);
                     }
                 }
                 (true, _) => {
@@ -734,6 +746,19 @@ mod tests {
 
     /// The transpose against Candle's permute, both ways, and its gradient
     /// (the opposite transpose) against the permute's.
+    #[test]
+    fn transpose_matches_permute_for_observation_planes() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        // 5 and 6 planes (the unrolled paths) and 7 (the general one).
+        for dims in [[2, 5, 20, 20], [3, 6, 9, 7], [1, 7, 9, 7], [2, 5, 3, 3]] {
+            let x = rand_tensor(&mut rng, &dims);
+            let ours = to_nhwc(&x).unwrap();
+            let theirs = x.permute((0, 2, 3, 1)).unwrap();
+            assert_eq!(max_rel(&ours, &theirs), 0.0, "{dims:?}");
+            assert_eq!(max_rel(&to_nchw(&ours).unwrap(), &x), 0.0, "{dims:?} back");
+        }
+    }
+
     #[test]
     fn transpose_matches_permute() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
