@@ -286,6 +286,9 @@ pub struct Conv {
     pub o: usize,
     /// Patch rows per block.
     pub block: usize,
+    /// The output goes through a ReLU (fused: one tensor and one pass
+    /// fewer, forward and backward).
+    pub relu: bool,
 }
 
 fn wrap(op: &str, e: crate::matmul::MatmulError) -> candle_core::Error {
@@ -316,6 +319,14 @@ impl CustomOp2 for Conv {
             let (cols, kernel) = (View::rows(&buf, n, g.width()), View::rows(wm, o, g.width()));
             matmul(dst, o, cols, kernel.t(), false).map_err(|e| wrap(self.name(), e))?;
         }
+        if self.relu {
+            // Not `max(0.0)`, which turns NaN into 0: a NaN must reach the
+            // loss, where the non-finite guard skips the step.
+            // A select, not a branch: signs are random, a branch mispredicts.
+            for v in &mut out {
+                *v = if *v < 0.0 { 0.0 } else { *v };
+            }
+        }
         Ok((CpuStorage::F32(out), (g.rows(), o).into()))
     }
 
@@ -323,10 +334,13 @@ impl CustomOp2 for Conv {
         &self,
         x: &Tensor,
         wm: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let dy = grad.contiguous()?;
+        let mut dy = grad.contiguous()?;
+        if self.relu {
+            dy = dy.apply_op2_no_bwd(&res.contiguous()?, &PositiveGrad)?;
+        }
         let dw = dy.apply_op2_no_bwd(x, &ConvGradWeight(*self))?;
         // The network's input needs no gradient: skip the largest product.
         let dx = if x.track_op() {
@@ -355,7 +369,7 @@ impl CustomOp2 for ConvGradWeight {
         xs: &CpuStorage,
         xl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let Conv { g, o, block } = self.0;
+        let Conv { g, o, block, .. } = self.0;
         let dy = f32_slice(self.name(), ds, dl, g.rows() * o)?;
         let x = f32_slice(self.name(), xs, xl, g.input_len())?;
         let width = g.width();
@@ -395,7 +409,7 @@ impl CustomOp2 for ConvGradInput {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let Conv { g, o, block } = self.0;
+        let Conv { g, o, block, .. } = self.0;
         let dy = f32_slice(self.name(), ds, dl, g.rows() * o)?;
         let width = g.width();
         let wm = View::rows(f32_slice(self.name(), ws, wl, o * width)?, o, width);
@@ -422,10 +436,26 @@ pub fn conv2d(
     stride: usize,
     pad: usize,
 ) -> Result<Tensor> {
-    conv2d_blocked(x, act, weight, bias, stride, pad, BLOCK_FLOATS)
+    conv2d_blocked(x, act, weight, bias, stride, pad, BLOCK_FLOATS, false)
 }
 
-/// [`conv2d`] with an explicit patch-block size in floats.
+/// `relu(conv2d(..))` in one op. Its gradient passes where the output is
+/// positive (PyTorch's convention; [`relu`] follows Candle's, which also
+/// passes at exactly 0).
+pub fn conv2d_relu(
+    x: &Tensor,
+    act: Act,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+) -> Result<Tensor> {
+    conv2d_blocked(x, act, weight, bias, stride, pad, BLOCK_FLOATS, true)
+}
+
+/// [`conv2d`] (or [`conv2d_relu`] when `relu`) with an explicit patch-block
+/// size in floats.
+#[allow(clippy::too_many_arguments)]
 pub fn conv2d_blocked(
     x: &Tensor,
     act: Act,
@@ -434,6 +464,7 @@ pub fn conv2d_blocked(
     stride: usize,
     pad: usize,
     block_floats: usize,
+    relu: bool,
 ) -> Result<Tensor> {
     let (o, wc, k, k2) = weight.dims4()?;
     if k != k2 {
@@ -453,7 +484,7 @@ pub fn conv2d_blocked(
         // of the input costs less than the short runs.
         // (Candle's strided copy for the permute costs more than it saves.)
         let x = to_nhwc(x)?;
-        return conv2d_blocked(&x, Act::Nhwc, weight, bias, stride, pad, block_floats);
+        return conv2d_blocked(&x, Act::Nhwc, weight, bias, stride, pad, block_floats, relu);
     }
     g.ones = bias.is_some();
     let mut wm = match act {
@@ -468,6 +499,7 @@ pub fn conv2d_blocked(
         g,
         o,
         block: (block_floats / g.width()).clamp(1, g.rows().max(1)),
+        relu,
     };
     x.contiguous()?
         .apply_op2(&wm.contiguous()?, op)?
@@ -630,6 +662,43 @@ impl CustomOp2 for ReluGrad {
             .map(|(&g, &x)| if x >= 0.0 { g } else { 0.0 })
             .collect();
         Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
+}
+
+/// (grad, y) -> grad where y > 0, else 0: the backward of a ReLU fused
+/// into the op that made y.
+#[derive(Debug, Clone, Copy)]
+pub struct PositiveGrad;
+
+impl CustomOp2 for PositiveGrad {
+    fn name(&self) -> &'static str {
+        "cmappo-positive-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        gs: &CpuStorage,
+        gl: &Layout,
+        ys: &CpuStorage,
+        yl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let n = yl.shape().elem_count();
+        if gl.shape() != yl.shape() {
+            bail!(
+                "{}: gradient {:?}, output {:?}",
+                self.name(),
+                gl.shape(),
+                yl.shape()
+            )
+        }
+        let g = f32_slice(self.name(), gs, gl, n)?;
+        let y = f32_slice(self.name(), ys, yl, n)?;
+        let out = g
+            .iter()
+            .zip(y)
+            .map(|(&g, &y)| if y > 0.0 { g } else { 0.0 })
+            .collect();
+        Ok((CpuStorage::F32(out), yl.shape().clone()))
     }
 }
 
@@ -853,6 +922,7 @@ mod tests {
                 2,
                 1,
                 limit,
+                false,
             )
             .unwrap();
             let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
@@ -891,6 +961,50 @@ mod tests {
         };
         for (a, b) in grads(&ours).iter().zip(&grads(&theirs)) {
             assert!(max_rel(a, b) < 1e-4);
+        }
+    }
+
+    /// The fused ReLU against Candle's conv2d + bias + relu, on the grid
+    /// network's layers: values and all three gradients (no output is
+    /// exactly 0 with random input, where the two conventions differ).
+    #[test]
+    fn fused_relu_matches_candle() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for (input, [o, k, s, p]) in [
+            ([3, 5, 20, 20], [16, 3, 2, 1]),
+            ([3, 16, 10, 10], [32, 3, 2, 1]),
+        ] {
+            let x = Var::from_tensor(&rand_tensor(&mut rng, &input)).unwrap();
+            let w = Var::from_tensor(&rand_tensor(&mut rng, &[o, input[1], k, k])).unwrap();
+            let b = Var::from_tensor(&rand_tensor(&mut rng, &[o])).unwrap();
+            let theirs = x
+                .as_tensor()
+                .conv2d(w.as_tensor(), p, s, 1, 1)
+                .unwrap()
+                .broadcast_add(&b.as_tensor().reshape((1, o, 1, 1)).unwrap())
+                .unwrap()
+                .relu()
+                .unwrap();
+            let ours = conv2d_relu(
+                x.as_tensor(),
+                Act::Nchw,
+                w.as_tensor(),
+                Some(b.as_tensor()),
+                s,
+                p,
+            )
+            .unwrap()
+            .permute((0, 3, 1, 2))
+            .unwrap();
+            assert!(max_rel(&ours, &theirs) < 1e-5, "{input:?}: values");
+            let r = rand_tensor(&mut rng, theirs.dims());
+            let grads = |t: &Tensor| {
+                let g = (t * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                [x.as_tensor(), w.as_tensor(), b.as_tensor()].map(|v| g.get(v).unwrap().clone())
+            };
+            for (a, c) in grads(&ours).iter().zip(&grads(&theirs)) {
+                assert!(max_rel(a, c) < 1e-4, "{input:?}: gradients");
+            }
         }
     }
 

@@ -259,21 +259,15 @@ impl ConvNet {
 
 impl Module for ConvNet {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        // im2col + GEMM convolutions (crate::conv), channels-last between
+        // Blocked im2col + GEMM convolutions with the ReLU fused
+        // (crate::conv), channels-last between
         // layers; the last feature map goes back to (batch, C, h, w) so the
         // flattening order (and thus the weights) are PyTorch's.
         let mut x = x.clone();
         let mut act = Act::Nchw;
         for c in &self.convs {
             let cfg = c.config();
-            x = crate::conv::relu(&crate::conv::conv2d(
-                &x,
-                act,
-                c.weight(),
-                c.bias(),
-                cfg.stride,
-                cfg.padding,
-            )?)?;
+            x = crate::conv::conv2d_relu(&x, act, c.weight(), c.bias(), cfg.stride, cfg.padding)?;
             act = Act::Nhwc;
         }
         if act == Act::Nhwc {
