@@ -229,7 +229,12 @@ impl Geom {
     }
 }
 
-fn f32_slice<'a>(op: &str, s: &'a CpuStorage, l: &Layout, want: usize) -> Result<&'a [f32]> {
+pub(crate) fn f32_slice<'a>(
+    op: &str,
+    s: &'a CpuStorage,
+    l: &Layout,
+    want: usize,
+) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
         bail!("{op}: expected f32 storage")
     };
@@ -291,7 +296,7 @@ pub struct Conv {
     pub relu: bool,
 }
 
-fn wrap(op: &str, e: crate::matmul::MatmulError) -> candle_core::Error {
+pub(crate) fn wrap(op: &str, e: crate::matmul::MatmulError) -> candle_core::Error {
     candle_core::Error::Msg(format!("{op}: {e}"))
 }
 

@@ -6,6 +6,7 @@ pub mod bfs;
 pub mod conv;
 pub mod crc32c;
 pub mod curriculum;
+pub mod dense;
 pub mod env;
 pub mod episode;
 pub mod error;

@@ -10,6 +10,7 @@ use std::fmt;
 use std::str::FromStr;
 
 use crate::conv::Act;
+use crate::dense::dense;
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder, VarMap, conv2d, linear};
 use rand::{Rng, SeedableRng};
@@ -275,10 +276,10 @@ impl Module for ConvNet {
         }
         let mut x = x.flatten_from(1)?;
         for f in &self.fcs {
-            x = crate::conv::relu(&f.forward(&x)?)?;
+            x = dense(&x, f.weight(), f.bias(), true)?;
         }
         match &self.head {
-            Some(h) => h.forward(&x),
+            Some(h) => dense(&x, h.weight(), h.bias(), false),
             None => Ok(x),
         }
     }
@@ -314,15 +315,15 @@ impl Icm {
     /// Inverse-model logits from the two encodings.
     pub fn inverse(&self, phi: &Tensor, phi_next: &Tensor) -> Result<Tensor> {
         let x = Tensor::cat(&[phi, phi_next], 1)?;
-        self.inv2
-            .forward(&crate::conv::relu(&self.inv1.forward(&x)?)?)
+        let h = dense(&x, self.inv1.weight(), self.inv1.bias(), true)?;
+        dense(&h, self.inv2.weight(), self.inv2.bias(), false)
     }
 
     /// Forward-model prediction of phi(s') from phi(s) and the one-hot action.
     pub fn forward_model(&self, phi: &Tensor, action_one_hot: &Tensor) -> Result<Tensor> {
         let x = Tensor::cat(&[phi, action_one_hot], 1)?;
-        self.fwd2
-            .forward(&crate::conv::relu(&self.fwd1.forward(&x)?)?)
+        let h = dense(&x, self.fwd1.weight(), self.fwd1.bias(), true)?;
+        dense(&h, self.fwd2.weight(), self.fwd2.bias(), false)
     }
 }
 

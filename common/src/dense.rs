@@ -1,0 +1,249 @@
+//! A fully connected layer (`x W^T + b`, optionally through a ReLU) as one
+//! Candle custom op with its backward.
+//!
+//! Candle's `Linear` is a matmul (whose backward transposes and copies its
+//! operands), a broadcast add (whose backward sums the rows into a fresh
+//! tensor) and, for hidden layers, a separate ReLU: three graph nodes, each
+//! with its own gradient zeroed and added into. [`Dense`] is one node over
+//! the input, the weight and the bias as they are (no copy): the output
+//! rows start at the bias and take one GEMM ([`crate::matmul`]); the
+//! backward masks dY once and runs one GEMM for the weight gradient, a
+//! column sum for the bias and one GEMM for the input gradient, skipped
+//! when the input needs no gradient. Checked against Candle's `Linear` in
+//! the tests below.
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail};
+
+use crate::conv::{PositiveGrad, f32_slice, wrap};
+use crate::matmul::{View, matmul};
+
+/// (x (n, in), weight (out, in), bias (out)) -> (n, out).
+#[derive(Debug, Clone, Copy)]
+pub struct Dense {
+    pub n: usize,
+    pub inp: usize,
+    pub out: usize,
+    /// The output goes through a ReLU; its gradient passes where the
+    /// output is positive.
+    pub relu: bool,
+}
+
+impl CustomOp3 for Dense {
+    fn name(&self) -> &'static str {
+        "cmappo-dense"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, inp, out) = (self.n, self.inp, self.out);
+        let x = f32_slice(self.name(), xs, xl, n * inp)?;
+        let w = f32_slice(self.name(), ws, wl, out * inp)?;
+        let b = f32_slice(self.name(), bs, bl, out)?;
+        let mut y = Vec::with_capacity(n * out);
+        for _ in 0..n {
+            y.extend_from_slice(b);
+        }
+        matmul(
+            &mut y,
+            out,
+            View::rows(x, n, inp),
+            View::rows(w, out, inp).t(),
+            true,
+        )
+        .map_err(|e| wrap(self.name(), e))?;
+        if self.relu {
+            // A select, not a branch; NaN passes (the non-finite guard sees it).
+            for v in &mut y {
+                *v = if *v < 0.0 { 0.0 } else { *v };
+            }
+        }
+        Ok((CpuStorage::F32(y), (n, out).into()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let mut dy = grad.contiguous()?;
+        if self.relu {
+            dy = dy.apply_op2_no_bwd(&res.contiguous()?, &PositiveGrad)?;
+        }
+        let dw = dy.apply_op2_no_bwd(x, &DenseGradWeight(*self))?;
+        let db = dy.sum(0)?;
+        let dx = if x.track_op() {
+            Some(dy.apply_op2_no_bwd(w, &DenseGradInput(*self))?)
+        } else {
+            None
+        };
+        Ok((dx, Some(dw), Some(db)))
+    }
+}
+
+/// (dY (n, out), x (n, in)) -> dW (out, in) = dY^T x.
+#[derive(Debug, Clone, Copy)]
+pub struct DenseGradWeight(pub Dense);
+
+impl CustomOp2 for DenseGradWeight {
+    fn name(&self) -> &'static str {
+        "cmappo-dense-grad-weight"
+    }
+
+    fn cpu_fwd(
+        &self,
+        ds: &CpuStorage,
+        dl: &Layout,
+        xs: &CpuStorage,
+        xl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = &self.0;
+        let (n, inp, out) = (d.n, d.inp, d.out);
+        let dy = f32_slice(self.name(), ds, dl, n * out)?;
+        let x = f32_slice(self.name(), xs, xl, n * inp)?;
+        let mut dw = vec![0f32; out * inp];
+        matmul(
+            &mut dw,
+            inp,
+            View::rows(dy, n, out).t(),
+            View::rows(x, n, inp),
+            false,
+        )
+        .map_err(|e| wrap(self.name(), e))?;
+        Ok((CpuStorage::F32(dw), (out, inp).into()))
+    }
+}
+
+/// (dY (n, out), W (out, in)) -> dX (n, in) = dY W.
+#[derive(Debug, Clone, Copy)]
+pub struct DenseGradInput(pub Dense);
+
+impl CustomOp2 for DenseGradInput {
+    fn name(&self) -> &'static str {
+        "cmappo-dense-grad-input"
+    }
+
+    fn cpu_fwd(
+        &self,
+        ds: &CpuStorage,
+        dl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = &self.0;
+        let (n, inp, out) = (d.n, d.inp, d.out);
+        let dy = f32_slice(self.name(), ds, dl, n * out)?;
+        let w = f32_slice(self.name(), ws, wl, out * inp)?;
+        let mut dx = vec![0f32; n * inp];
+        matmul(
+            &mut dx,
+            inp,
+            View::rows(dy, n, out),
+            View::rows(w, out, inp),
+            false,
+        )
+        .map_err(|e| wrap(self.name(), e))?;
+        Ok((CpuStorage::F32(dx), (n, inp).into()))
+    }
+}
+
+/// `x (n, in) W^T + b` for `weight` (out, in) and `bias` (out), through a
+/// ReLU when `relu`.
+pub fn dense(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, relu: bool) -> Result<Tensor> {
+    let (n, inp) = x.dims2()?;
+    let (out, win) = weight.dims2()?;
+    if win != inp {
+        bail!("dense: input has {inp} features, the weight {win}")
+    }
+    if x.dtype() != DType::F32 || weight.dtype() != DType::F32 {
+        bail!("dense: f32 only")
+    }
+    let b = match bias {
+        Some(b) => b.clone(),
+        None => Tensor::zeros(out, DType::F32, weight.device())?,
+    };
+    if b.dims() != [out] {
+        bail!("dense: bias of shape {:?} for {out} outputs", b.dims())
+    }
+    let op = Dense { n, inp, out, relu };
+    x.contiguous()?
+        .apply_op3(&weight.contiguous()?, &b.contiguous()?, op)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Module, Var};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn rand_var(rng: &mut ChaCha8Rng, shape: &[usize]) -> Var {
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        Var::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
+        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+        a.iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs() / scale)
+            .fold(0f32, f32::max)
+    }
+
+    /// Against Candle's `Linear` (+ `relu`), the independent reference:
+    /// values and the gradients of sum(y * r) for input, weight and bias,
+    /// with and without the ReLU, on the grid network's sizes and odd ones.
+    #[test]
+    fn matches_candle_linear() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for (n, inp, out) in [(128, 800, 128), (7, 128, 4), (1, 3, 2), (33, 17, 9)] {
+            for relu in [false, true] {
+                let x = rand_var(&mut rng, &[n, inp]);
+                let w = rand_var(&mut rng, &[out, inp]);
+                let b = rand_var(&mut rng, &[out]);
+                let lin =
+                    candle_nn::Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
+                let mut theirs = lin.forward(x.as_tensor()).unwrap();
+                if relu {
+                    theirs = theirs.relu().unwrap();
+                }
+                let ours = dense(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), relu).unwrap();
+                let what = format!("{n}x{inp} -> {out}, relu {relu}");
+                assert!(max_rel(&ours, &theirs) < 1e-5, "{what}: values");
+                let r = rand_var(&mut rng, &[n, out]).as_tensor().clone();
+                let grads = |t: &Tensor| {
+                    let g = (t * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                    [x.as_tensor(), w.as_tensor(), b.as_tensor()].map(|v| g.get(v).unwrap().clone())
+                };
+                for (name, (a, c)) in ["input", "weight", "bias"]
+                    .iter()
+                    .zip(grads(&ours).iter().zip(&grads(&theirs)))
+                {
+                    assert!(max_rel(a, c) < 1e-4, "{what}: {name} gradient");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bad_shapes_are_errors() {
+        let x = Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap();
+        let w = Tensor::zeros((4, 5), DType::F32, &Device::Cpu).unwrap();
+        assert!(dense(&x, &w, None, false).is_err());
+        let x3 = Tensor::zeros((2, 3, 1), DType::F32, &Device::Cpu).unwrap();
+        assert!(dense(&x3, &w, None, false).is_err());
+    }
+}
