@@ -325,12 +325,7 @@ impl CustomOp2 for Conv {
             matmul(dst, o, cols, kernel.t(), false).map_err(|e| wrap(self.name(), e))?;
         }
         if self.relu {
-            // Not `max(0.0)`, which turns NaN into 0: a NaN must reach the
-            // loss, where the non-finite guard skips the step.
-            // A select, not a branch: signs are random, a branch mispredicts.
-            for v in &mut out {
-                *v = if *v < 0.0 { 0.0 } else { *v };
-            }
+            relu_in_place(&mut out);
         }
         Ok((CpuStorage::F32(out), (g.rows(), o).into()))
     }
@@ -342,10 +337,7 @@ impl CustomOp2 for Conv {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let mut dy = grad.contiguous()?;
-        if self.relu {
-            dy = dy.apply_op2_no_bwd(&res.contiguous()?, &PositiveGrad)?;
-        }
+        let dy = relu_backward(grad, res, self.relu)?;
         let dw = dy.apply_op2_no_bwd(x, &ConvGradWeight(*self))?;
         // The network's input needs no gradient: skip the largest product.
         let dx = if x.track_op() {
@@ -630,13 +622,21 @@ impl CustomOp1 for Relu {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op2_no_bwd(arg, &ReluGrad)?))
+        Ok(Some(
+            grad.contiguous()?
+                .apply_op2_no_bwd(arg, &ReluGrad { at_zero: true })?,
+        ))
     }
 }
 
-/// (grad, x) -> grad where x >= 0, else 0 (Candle's convention at 0).
+/// (grad, r) -> grad where r > 0 (or r >= 0 when `at_zero`), else 0: the
+/// backward of a ReLU, against its input with Candle's convention at 0
+/// ([`Relu`]: `at_zero`) or against its output where it is fused into the
+/// op that made it ([`relu_backward`]).
 #[derive(Debug, Clone, Copy)]
-pub struct ReluGrad;
+pub struct ReluGrad {
+    pub at_zero: bool,
+}
 
 impl CustomOp2 for ReluGrad {
     fn name(&self) -> &'static str {
@@ -647,64 +647,53 @@ impl CustomOp2 for ReluGrad {
         &self,
         gs: &CpuStorage,
         gl: &Layout,
-        xs: &CpuStorage,
-        xl: &Layout,
+        rs: &CpuStorage,
+        rl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let n = xl.shape().elem_count();
-        if gl.shape() != xl.shape() {
+        let n = rl.shape().elem_count();
+        if gl.shape() != rl.shape() {
             bail!(
-                "{}: gradient {:?}, input {:?}",
+                "{}: gradient {:?}, reference {:?}",
                 self.name(),
                 gl.shape(),
-                xl.shape()
+                rl.shape()
             )
         }
         let g = f32_slice(self.name(), gs, gl, n)?;
-        let x = f32_slice(self.name(), xs, xl, n)?;
+        let r = f32_slice(self.name(), rs, rl, n)?;
+        let at_zero = self.at_zero;
         let out = g
             .iter()
-            .zip(x)
-            .map(|(&g, &x)| if x >= 0.0 { g } else { 0.0 })
+            .zip(r)
+            .map(|(&g, &r)| {
+                if r > 0.0 || (at_zero && r == 0.0) {
+                    g
+                } else {
+                    0.0
+                }
+            })
             .collect();
-        Ok((CpuStorage::F32(out), xl.shape().clone()))
+        Ok((CpuStorage::F32(out), rl.shape().clone()))
     }
 }
 
-/// (grad, y) -> grad where y > 0, else 0: the backward of a ReLU fused
-/// into the op that made y.
-#[derive(Debug, Clone, Copy)]
-pub struct PositiveGrad;
-
-impl CustomOp2 for PositiveGrad {
-    fn name(&self) -> &'static str {
-        "cmappo-positive-grad"
+/// A ReLU in place on an op's output: a select, not a branch (signs are
+/// random, a branch mispredicts), and not `max(0.0)`, which turns NaN into
+/// 0: a NaN must reach the loss, where the non-finite guard skips the step.
+pub(crate) fn relu_in_place(y: &mut [f32]) {
+    for v in y {
+        *v = if *v < 0.0 { 0.0 } else { *v };
     }
+}
 
-    fn cpu_fwd(
-        &self,
-        gs: &CpuStorage,
-        gl: &Layout,
-        ys: &CpuStorage,
-        yl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let n = yl.shape().elem_count();
-        if gl.shape() != yl.shape() {
-            bail!(
-                "{}: gradient {:?}, output {:?}",
-                self.name(),
-                gl.shape(),
-                yl.shape()
-            )
-        }
-        let g = f32_slice(self.name(), gs, gl, n)?;
-        let y = f32_slice(self.name(), ys, yl, n)?;
-        let out = g
-            .iter()
-            .zip(y)
-            .map(|(&g, &y)| if y > 0.0 { g } else { 0.0 })
-            .collect();
-        Ok((CpuStorage::F32(out), yl.shape().clone()))
+/// The output gradient of an op with a fused ReLU (`relu`) on output
+/// `res`: passed where the output is positive (PyTorch's convention).
+pub(crate) fn relu_backward(grad: &Tensor, res: &Tensor, relu: bool) -> Result<Tensor> {
+    let dy = grad.contiguous()?;
+    if !relu {
+        return Ok(dy);
     }
+    dy.apply_op2_no_bwd(&res.contiguous()?, &ReluGrad { at_zero: false })
 }
 
 /// `x.relu()` with [`Relu`]'s one-pass backward (f32 only).
@@ -718,26 +707,10 @@ pub fn relu(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_util::{max_rel, rand_tensor};
     use candle_core::{Device, Var};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
-
-    fn rand_tensor(rng: &mut ChaCha8Rng, shape: &[usize]) -> Tensor {
-        let n: usize = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-    }
-
-    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
-        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
-        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-        assert_eq!(a.len(), b.len());
-        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
-        a.iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs() / scale)
-            .fold(0f32, f32::max)
-    }
 
     /// Our conv against Candle's conv2d (the independent reference): the
     /// output, and the gradients of sum(out * r) for a random r with

@@ -14,7 +14,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail};
 
-use crate::conv::{PositiveGrad, f32_slice, wrap};
+use crate::conv::{f32_slice, relu_backward, relu_in_place, wrap};
 use crate::matmul::{View, matmul};
 
 /// (x (n, in), weight (out, in), bias (out)) -> (n, out).
@@ -59,10 +59,7 @@ impl CustomOp3 for Dense {
         )
         .map_err(|e| wrap(self.name(), e))?;
         if self.relu {
-            // A select, not a branch; NaN passes (the non-finite guard sees it).
-            for v in &mut y {
-                *v = if *v < 0.0 { 0.0 } else { *v };
-            }
+            relu_in_place(&mut y);
         }
         Ok((CpuStorage::F32(y), (n, out).into()))
     }
@@ -75,10 +72,7 @@ impl CustomOp3 for Dense {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let mut dy = grad.contiguous()?;
-        if self.relu {
-            dy = dy.apply_op2_no_bwd(&res.contiguous()?, &PositiveGrad)?;
-        }
+        let dy = relu_backward(grad, res, self.relu)?;
         let dw = dy.apply_op2_no_bwd(x, &DenseGradWeight(*self))?;
         let db = dy.sum(0)?;
         let dx = if x.track_op() {
@@ -182,25 +176,13 @@ pub fn dense(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, relu: bool) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_util::{max_rel, rand_tensor};
     use candle_core::{Device, Module, Var};
-    use rand::{Rng, SeedableRng};
+    use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
     fn rand_var(rng: &mut ChaCha8Rng, shape: &[usize]) -> Var {
-        let n: usize = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
-        Var::from_vec(v, shape, &Device::Cpu).unwrap()
-    }
-
-    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
-        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
-        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-        assert_eq!(a.len(), b.len());
-        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
-        a.iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs() / scale)
-            .fold(0f32, f32::max)
+        Var::from_tensor(&rand_tensor(rng, shape)).unwrap()
     }
 
     /// Against Candle's `Linear` (+ `relu`), the independent reference:

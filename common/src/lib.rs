@@ -18,6 +18,8 @@ pub mod matmul;
 pub mod metrics;
 pub mod nets;
 pub mod obs;
+#[cfg(test)]
+mod test_util;
 pub mod trajectory;
 
 pub use curriculum::{Region, Stage};
