@@ -25,6 +25,7 @@ use std::ops::Range;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, bail};
 
 use crate::matmul::{View, matmul};
+use crate::par;
 
 /// Memory layout of a 4-D activation tensor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -198,16 +199,18 @@ impl Geom {
     }
 
     /// The adjoint of [`Geom::unfold`]: adds `rows` of a patch-matrix
-    /// gradient into the input gradient `dx`, summing overlapping taps.
-    fn fold_add(&self, cols: &[f32], rows: Range<usize>, dx: &mut [f32]) {
+    /// gradient into the input gradient, summing overlapping taps. `dx`
+    /// holds the input gradient from float `base` on (the samples of
+    /// `rows`).
+    fn fold_add(&self, cols: &[f32], rows: Range<usize>, dx: &mut [f32], base: usize) {
         crate::kernels::fast(
             #[inline(always)]
-            || self.fold_add_body(cols, rows, dx),
+            || self.fold_add_body(cols, rows, dx, base),
         )
     }
 
     #[inline(always)]
-    fn fold_add_body(&self, cols: &[f32], rows: Range<usize>, dx: &mut [f32]) {
+    fn fold_add_body(&self, cols: &[f32], rows: Range<usize>, dx: &mut [f32], base: usize) {
         self.for_each_run(
             rows,
             #[inline(always)]
@@ -215,6 +218,7 @@ impl Geom {
                 if dst == ONES {
                     return;
                 }
+                let dst = dst - base;
                 for (d, c) in dx[dst..dst + n].iter_mut().zip(&cols[at..at + n]) {
                     *d += c;
                 }
@@ -222,10 +226,19 @@ impl Geom {
         );
     }
 
-    /// The output rows in blocks of at most `block`.
-    fn blocks(&self, block: usize) -> impl Iterator<Item = Range<usize>> + use<> {
-        let (rows, block) = (self.rows(), block.max(1));
-        (0..rows.div_ceil(block)).map(move |i| i * block..((i + 1) * block).min(rows))
+    /// `rows` of the output in blocks of at most `block`.
+    fn blocks(rows: Range<usize>, block: usize) -> impl Iterator<Item = Range<usize>> {
+        let block = block.max(1);
+        rows.clone()
+            .step_by(block)
+            .map(move |start| start..(start + block).min(rows.end))
+    }
+
+    /// Items (output rows, or samples) per part of an op split over
+    /// threads, at `flops_per_item` each: a part is worth at least
+    /// [`MIN_PART_FLOPS`].
+    fn min_part(flops_per_item: usize) -> usize {
+        MIN_PART_FLOPS.div_ceil(flops_per_item.max(1))
     }
 }
 
@@ -278,6 +291,11 @@ fn push_run(out: &mut Vec<f32>, run: &[f32]) {
     }
 }
 
+/// The least work (floating-point operations) worth a thread of its own:
+/// about a tenth of a millisecond, against the few microseconds of handing
+/// a part to the pool ([`crate::par`]).
+pub const MIN_PART_FLOPS: usize = 1 << 23;
+
 /// Floats of the patch-matrix block built at once (128 KiB): small enough
 /// to stay in a core's L2 cache between the unfolding and the product.
 pub const BLOCK_FLOATS: usize = 32 << 10;
@@ -294,6 +312,9 @@ pub struct Conv {
     /// The output goes through a ReLU (fused: one tensor and one pass
     /// fewer, forward and backward).
     pub relu: bool,
+    /// The forward pass may take [`crate::direct`]'s loop where it applies
+    /// (otherwise always im2col; tests compare the two).
+    pub direct: bool,
 }
 
 pub(crate) fn wrap(op: &str, e: crate::matmul::MatmulError) -> candle_core::Error {
@@ -315,18 +336,30 @@ impl CustomOp2 for Conv {
         let (g, o) = (&self.g, self.o);
         let x = f32_slice(self.name(), xs, xl, g.input_len())?;
         let wm = f32_slice(self.name(), ws, wl, o * g.width())?;
+        let width = g.width();
+        let kernel = View::rows(wm, o, width);
         let mut out = vec![0f32; g.rows() * o];
-        let mut buf = Vec::with_capacity(self.block * g.width());
-        for rows in g.blocks(self.block) {
-            let n = rows.len();
-            let dst = &mut out[rows.start * o..rows.end * o];
-            g.unfold(x, rows, &mut buf);
-            let (cols, kernel) = (View::rows(&buf, n, g.width()), View::rows(wm, o, g.width()));
-            matmul(dst, o, cols, kernel.t(), false).map_err(|e| wrap(self.name(), e))?;
+        if self.direct && crate::direct::forward(g, o, x, wm, self.relu, &mut out) {
+            return Ok((CpuStorage::F32(out), (g.rows(), o).into()));
         }
-        if self.relu {
-            relu_in_place(&mut out);
-        }
+        let min = Geom::min_part(2 * width * o);
+        // Parts of the output rows, each with its own block buffer.
+        par::map_parts_mut(&mut out, o, g.rows(), 1, min, |part, dst| {
+            let mut buf = Vec::with_capacity(self.block * width);
+            for rows in Geom::blocks(part.clone(), self.block) {
+                let (n, at) = (rows.len(), rows.start - part.start);
+                g.unfold(x, rows, &mut buf);
+                let cols = View::rows(&buf, n, width);
+                matmul(&mut dst[at * o..(at + n) * o], o, cols, kernel.t(), false)
+                    .map_err(|e| wrap(self.name(), e))?;
+            }
+            if self.relu {
+                relu_in_place(dst);
+            }
+            Ok(())
+        })
+        .into_iter()
+        .collect::<Result<()>>()?;
         Ok((CpuStorage::F32(out), (g.rows(), o).into()))
     }
 
@@ -370,20 +403,30 @@ impl CustomOp2 for ConvGradWeight {
         let dy = f32_slice(self.name(), ds, dl, g.rows() * o)?;
         let x = f32_slice(self.name(), xs, xl, g.input_len())?;
         let width = g.width();
-        let mut dw = vec![0f32; o * width];
-        let mut buf = Vec::with_capacity(block * width);
-        for (i, rows) in g.blocks(block).enumerate() {
-            let n = rows.len();
-            let dy_block = View::rows(&dy[rows.start * o..rows.end * o], n, o);
-            g.unfold(x, rows, &mut buf);
-            matmul(
-                &mut dw,
-                width,
-                dy_block.t(),
-                View::rows(&buf, n, width),
-                i > 0,
-            )
-            .map_err(|e| wrap(self.name(), e))?;
+        let min = Geom::min_part(2 * width * o);
+        // Each part sums its rows' products; the parts' sums are added in
+        // order.
+        let partial = par::map_parts(g.rows(), 1, min, |part| -> Result<Vec<f32>> {
+            let mut dw = vec![0f32; o * width];
+            let mut buf = Vec::with_capacity(block * width);
+            for (i, rows) in Geom::blocks(part, block).enumerate() {
+                let n = rows.len();
+                let dy_block = View::rows(&dy[rows.start * o..rows.end * o], n, o);
+                g.unfold(x, rows, &mut buf);
+                let cols = View::rows(&buf, n, width);
+                matmul(&mut dw, width, dy_block.t(), cols, i > 0)
+                    .map_err(|e| wrap(self.name(), e))?;
+            }
+            Ok(dw)
+        });
+        let mut partial = partial.into_iter();
+        let mut dw = partial
+            .next()
+            .unwrap_or_else(|| Ok(vec![0f32; o * width]))?;
+        for p in partial {
+            for (a, b) in dw.iter_mut().zip(p?) {
+                *a += b;
+            }
         }
         Ok((CpuStorage::F32(dw), (o, width).into()))
     }
@@ -411,14 +454,24 @@ impl CustomOp2 for ConvGradInput {
         let width = g.width();
         let wm = View::rows(f32_slice(self.name(), ws, wl, o * width)?, o, width);
         let mut dx = vec![0f32; g.input_len()];
-        let mut buf = vec![0f32; block.max(1) * width];
-        for rows in g.blocks(block) {
-            let n = rows.len();
-            let dy_block = View::rows(&dy[rows.start * o..rows.end * o], n, o);
-            matmul(&mut buf[..n * width], width, dy_block, wm, false)
-                .map_err(|e| wrap(self.name(), e))?;
-            g.fold_add(&buf, rows, &mut dx);
-        }
+        // Parts of whole samples: their input gradients are disjoint.
+        let per_sample = g.oh * g.ow;
+        let sample_len = g.c * g.h * g.w;
+        let min = Geom::min_part(2 * width * o * per_sample);
+        par::map_parts_mut(&mut dx, sample_len, g.batch, 1, min, |samples, dx| {
+            let mut buf = vec![0f32; block.max(1) * width];
+            let part = samples.start * per_sample..samples.end * per_sample;
+            for rows in Geom::blocks(part, block) {
+                let n = rows.len();
+                let dy_block = View::rows(&dy[rows.start * o..rows.end * o], n, o);
+                matmul(&mut buf[..n * width], width, dy_block, wm, false)
+                    .map_err(|e| wrap(self.name(), e))?;
+                g.fold_add(&buf, rows, dx, samples.start * sample_len);
+            }
+            Ok(())
+        })
+        .into_iter()
+        .collect::<Result<()>>()?;
         Ok((CpuStorage::F32(dx), g.input_shape()))
     }
 }
@@ -497,6 +550,7 @@ pub fn conv2d_blocked(
         o,
         block: (block_floats / g.width()).clamp(1, g.rows().max(1)),
         relu,
+        direct: true,
     };
     x.contiguous()?
         .apply_op2(&wm.contiguous()?, op)?
@@ -874,6 +928,25 @@ mod tests {
         // 5x20x20 -> 16@3/2 -> 32@3/2.
         check([4, 5, 20, 20], [16, 3, 2, 0]);
         check([4, 16, 9, 9], [32, 3, 2, 0]);
+    }
+
+    /// Split over threads (two or three parts of at least
+    /// [`MIN_PART_FLOPS`] each), the op still matches Candle's conv2d.
+    #[test]
+    fn split_over_threads_matches_candle() {
+        // 8 samples of 400 rows of 2 x 321 x 16 flops (4.1 M per sample):
+        // the kernel gradient in 3 parts of rows, the direct forward and
+        // the input gradient in 2 of samples.
+        let per_sample = 400 * 2 * 321 * 16;
+        par::with_op_threads(3, || {
+            assert_eq!(par::parts(3200, 1, Geom::min_part(2 * 321 * 16)).len(), 3);
+            assert_eq!(par::parts(8, 1, Geom::min_part(per_sample)).len(), 2);
+        });
+        par::with_op_threads(3, || {
+            check([8, 5, 84, 84], [16, 8, 4, 0]);
+            check([9, 16, 20, 20], [32, 4, 2, 1]);
+        });
+        par::with_op_threads(2, || check([64, 5, 20, 20], [16, 3, 2, 1]));
     }
 
     #[test]

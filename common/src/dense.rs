@@ -14,8 +14,15 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail};
 
-use crate::conv::{f32_slice, relu_backward, relu_in_place, wrap};
+use crate::conv::{MIN_PART_FLOPS, f32_slice, relu_backward, relu_in_place, wrap};
 use crate::matmul::{View, matmul};
+use crate::par;
+
+/// Rows per part of a product split over threads, for rows of `a x b`
+/// multiply-adds (see [`crate::par`]).
+fn min_rows(a: usize, b: usize) -> usize {
+    MIN_PART_FLOPS.div_ceil((2 * a * b).max(1))
+}
 
 /// (x (n, in), weight (out, in), bias (out)) -> (n, out).
 #[derive(Debug, Clone, Copy)]
@@ -50,17 +57,18 @@ impl CustomOp3 for Dense {
         for _ in 0..n {
             y.extend_from_slice(b);
         }
-        matmul(
-            &mut y,
-            out,
-            View::rows(x, n, inp),
-            View::rows(w, out, inp).t(),
-            true,
-        )
-        .map_err(|e| wrap(self.name(), e))?;
-        if self.relu {
-            relu_in_place(&mut y);
-        }
+        let wt = View::rows(w, out, inp).t();
+        // Parts of the rows, in parallel where the op is large enough.
+        par::map_parts_mut(&mut y, out, n, 1, min_rows(inp, out), |rows, y| {
+            let x = View::rows(&x[rows.start * inp..rows.end * inp], rows.len(), inp);
+            matmul(y, out, x, wt, true).map_err(|e| wrap(self.name(), e))?;
+            if self.relu {
+                relu_in_place(y);
+            }
+            Ok(())
+        })
+        .into_iter()
+        .collect::<Result<()>>()?;
         Ok((CpuStorage::F32(y), (n, out).into()))
     }
 
@@ -105,14 +113,20 @@ impl CustomOp2 for DenseGradWeight {
         let dy = f32_slice(self.name(), ds, dl, n * out)?;
         let x = f32_slice(self.name(), xs, xl, n * inp)?;
         let mut dw = vec![0f32; out * inp];
-        matmul(
-            &mut dw,
-            inp,
-            View::rows(dy, n, out).t(),
-            View::rows(x, n, inp),
-            false,
-        )
-        .map_err(|e| wrap(self.name(), e))?;
+        let x = View::rows(x, n, inp);
+        // Parts of the weight's rows (output features): dW[a..b] = dY[:, a..b]^T x.
+        par::map_parts_mut(&mut dw, inp, out, 1, min_rows(inp, n), |feats, dw| {
+            let dy_t = View {
+                data: &dy[feats.start.min(dy.len())..],
+                rows: feats.len(),
+                cols: n,
+                rs: 1,
+                cs: out,
+            };
+            matmul(dw, inp, dy_t, x, false).map_err(|e| wrap(self.name(), e))
+        })
+        .into_iter()
+        .collect::<Result<()>>()?;
         Ok((CpuStorage::F32(dw), (out, inp).into()))
     }
 }
@@ -138,14 +152,13 @@ impl CustomOp2 for DenseGradInput {
         let dy = f32_slice(self.name(), ds, dl, n * out)?;
         let w = f32_slice(self.name(), ws, wl, out * inp)?;
         let mut dx = vec![0f32; n * inp];
-        matmul(
-            &mut dx,
-            inp,
-            View::rows(dy, n, out),
-            View::rows(w, out, inp),
-            false,
-        )
-        .map_err(|e| wrap(self.name(), e))?;
+        let w = View::rows(w, out, inp);
+        par::map_parts_mut(&mut dx, inp, n, 1, min_rows(inp, out), |rows, dx| {
+            let dy = View::rows(&dy[rows.start * out..rows.end * out], rows.len(), out);
+            matmul(dx, inp, dy, w, false).map_err(|e| wrap(self.name(), e))
+        })
+        .into_iter()
+        .collect::<Result<()>>()?;
         Ok((CpuStorage::F32(dx), (n, inp).into()))
     }
 }
@@ -187,11 +200,18 @@ mod tests {
 
     /// Against Candle's `Linear` (+ `relu`), the independent reference:
     /// values and the gradients of sum(y * r) for input, weight and bias,
-    /// with and without the ReLU, on the grid network's sizes and odd ones.
+    /// with and without the ReLU, on the grid network's sizes and odd ones,
+    /// on one thread and split over three (the 128 x 800 -> 128 layer is
+    /// cut in three parts of rows and of weight rows).
     #[test]
     fn matches_candle_linear() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        for (n, inp, out) in [(128, 800, 128), (7, 128, 4), (1, 3, 2), (33, 17, 9)] {
+        assert_eq!(
+            par::with_op_threads(3, || par::parts(128, 1, min_rows(800, 128)).len()),
+            3
+        );
+        let shapes = [(128, 800, 128), (7, 128, 4), (1, 3, 2), (33, 17, 9)];
+        for (threads, (n, inp, out)) in [1, 3].into_iter().flat_map(|t| shapes.map(|s| (t, s))) {
             for relu in [false, true] {
                 let x = rand_var(&mut rng, &[n, inp]);
                 let w = rand_var(&mut rng, &[out, inp]);
@@ -202,12 +222,18 @@ mod tests {
                 if relu {
                     theirs = theirs.relu().unwrap();
                 }
-                let ours = dense(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), relu).unwrap();
-                let what = format!("{n}x{inp} -> {out}, relu {relu}");
+                let ours = par::with_op_threads(threads, || {
+                    dense(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), relu)
+                })
+                .unwrap();
+                let what = format!("{n}x{inp} -> {out}, relu {relu}, {threads} threads");
                 assert!(max_rel(&ours, &theirs) < 1e-5, "{what}: values");
                 let r = rand_var(&mut rng, &[n, out]).as_tensor().clone();
                 let grads = |t: &Tensor| {
-                    let g = (t * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                    let g = par::with_op_threads(threads, || {
+                        (t * &r).unwrap().sum_all().unwrap().backward()
+                    })
+                    .unwrap();
                     [x.as_tensor(), w.as_tensor(), b.as_tensor()].map(|v| g.get(v).unwrap().clone())
                 };
                 for (name, (a, c)) in ["input", "weight", "bias"]

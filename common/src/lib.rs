@@ -7,6 +7,7 @@ pub mod conv;
 pub mod crc32c;
 pub mod curriculum;
 pub mod dense;
+pub mod direct;
 pub mod env;
 pub mod episode;
 pub mod error;
@@ -18,6 +19,7 @@ pub mod matmul;
 pub mod metrics;
 pub mod nets;
 pub mod obs;
+pub mod par;
 #[cfg(test)]
 mod test_util;
 pub mod trajectory;

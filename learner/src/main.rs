@@ -148,6 +148,13 @@ struct RunArgs {
     /// Override the config's checkpoint period (updates).
     #[arg(long)]
     checkpoint_every: Option<u64>,
+    /// Threads each convolution and fully connected layer of the learner
+    /// may split its work over. 1 (the default) suits a small machine: the
+    /// policy phase already runs beside the value and ICM phases, and the
+    /// actors of `train` share the cores. Raise it for `serve` on a machine
+    /// with cores to spare.
+    #[arg(long, env = "CMAPPO_OP_THREADS", default_value_t = 1)]
+    op_threads: usize,
 }
 
 /// The gRPC service, shared by `train` and `serve`.
@@ -352,9 +359,14 @@ enum BenchCommand {
         /// and print ours, theirs and the ratio.
         #[arg(long)]
         torch: Option<PathBuf>,
-        /// Threads for the PyTorch peers.
+        /// Threads each of our convolutions and fully connected layers may
+        /// split its work over (work too small to share stays on one).
         #[arg(long, default_value_t = 2)]
-        torch_threads: usize,
+        threads: usize,
+        /// Threads for the PyTorch peers (default: --threads, the same
+        /// threads on both sides).
+        #[arg(long)]
+        torch_threads: Option<usize>,
         /// The `grid` preset's peer.
         #[arg(long, default_value = "bench/torch_grid_net.py")]
         grid_peer: PathBuf,
@@ -399,13 +411,18 @@ fn main() -> Result<()> {
                 width,
                 json,
                 torch,
+                threads,
                 torch_threads,
                 grid_peer,
                 paper_peer,
             } => {
+                if threads == 0 {
+                    bail!("--threads must be at least 1");
+                }
+                cmappo_common::par::set_op_threads(threads);
                 let peer = torch.map(|python| Peer {
                     python,
-                    threads: torch_threads,
+                    threads: torch_threads.unwrap_or(threads),
                     grid: grid_peer,
                     paper: paper_peer,
                 });
@@ -649,6 +666,10 @@ fn bench_env(seconds: f64, map: &str, agents: usize, json: bool, world: &WorldAr
 }
 
 fn load_config(a: &RunArgs, unlimited: bool) -> Result<TrainConfig> {
+    if a.op_threads == 0 {
+        bail!("--op-threads must be at least 1");
+    }
+    cmappo_common::par::set_op_threads(a.op_threads);
     let mut cfg = match &a.config {
         Some(path) => {
             let text =
@@ -942,7 +963,7 @@ fn bench_nets(
         "both" => vec![ModelPreset::Grid, ModelPreset::Paper],
         p => vec![p.parse::<ModelPreset>()?],
     };
-    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "1".into());
+    let threads = cmappo_common::par::op_threads();
     for p in presets {
         let ours = bench::nets_throughput(p, height, width, seconds)?;
         let theirs = match peer {
