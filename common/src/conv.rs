@@ -292,9 +292,10 @@ fn push_run(out: &mut Vec<f32>, run: &[f32]) {
 }
 
 /// The least work (floating-point operations) worth a thread of its own:
-/// about a tenth of a millisecond, against the few microseconds of handing
-/// a part to the pool ([`crate::par`]).
-pub const MIN_PART_FLOPS: usize = 1 << 23;
+/// some tens of microseconds, against the few microseconds of handing a
+/// part to the pool ([`crate::par`]). (8 M left the `grid` network's
+/// inference at batch 64 on one thread.)
+pub const MIN_PART_FLOPS: usize = 1 << 21;
 
 /// Floats of the patch-matrix block built at once (128 KiB): small enough
 /// to stay in a core's L2 cache between the unfolding and the product.
@@ -935,12 +936,12 @@ mod tests {
     #[test]
     fn split_over_threads_matches_candle() {
         // 8 samples of 400 rows of 2 x 321 x 16 flops (4.1 M per sample):
-        // the kernel gradient in 3 parts of rows, the direct forward and
-        // the input gradient in 2 of samples.
+        // the kernel gradient, the direct forward and the input gradient
+        // all in 3 parts.
         let per_sample = 400 * 2 * 321 * 16;
         par::with_op_threads(3, || {
             assert_eq!(par::parts(3200, 1, Geom::min_part(2 * 321 * 16)).len(), 3);
-            assert_eq!(par::parts(8, 1, Geom::min_part(per_sample)).len(), 2);
+            assert_eq!(par::parts(8, 1, Geom::min_part(per_sample)).len(), 3);
         });
         par::with_op_threads(3, || {
             check([8, 5, 84, 84], [16, 8, 4, 0]);

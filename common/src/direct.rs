@@ -211,7 +211,10 @@ fn tile<const V: usize, const P: usize>(
             let at = start + ky * row;
             *run_p = &src[at..at + run];
         }
-        for (r, w) in w_ky.chunks_exact(o).enumerate() {
+        // `r < run`, the length of every `runs[p]`: no bounds check in the
+        // loop over positions.
+        for r in 0..run {
+            let w = &w_ky[r * o..(r + 1) * o];
             let mut wv = [acc[0][0]; V];
             for (v, w16) in wv.iter_mut().zip(w.chunks_exact(16)) {
                 if let Ok(w16) = <&[f32; 16]>::try_from(w16) {
