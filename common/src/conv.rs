@@ -383,6 +383,44 @@ impl CustomOp2 for Conv {
     }
 }
 
+/// The kernel gradient: the sum over blocks of dY_block^T x patches_block,
+/// (O, width) in `g`'s patch order.
+fn grad_weight(
+    name: &str,
+    g: &Geom,
+    o: usize,
+    block: usize,
+    dy: &[f32],
+    x: &[f32],
+) -> Result<Vec<f32>> {
+    let width = g.width();
+    let min = Geom::min_part(2 * width * o);
+    // Each part sums its rows' products; the parts' sums are added in
+    // order.
+    let partial = par::map_parts(g.rows(), 1, min, |part| -> Result<Vec<f32>> {
+        let mut dw = vec![0f32; o * width];
+        let mut buf = Vec::with_capacity(block * width);
+        for (i, rows) in Geom::blocks(part, block).enumerate() {
+            let n = rows.len();
+            let dy_block = View::rows(&dy[rows.start * o..rows.end * o], n, o);
+            g.unfold(x, rows, &mut buf);
+            let cols = View::rows(&buf, n, width);
+            matmul(&mut dw, width, dy_block.t(), cols, i > 0).map_err(|e| wrap(name, e))?;
+        }
+        Ok(dw)
+    });
+    let mut partial = partial.into_iter();
+    let mut dw = partial
+        .next()
+        .unwrap_or_else(|| Ok(vec![0f32; o * width]))?;
+    for p in partial {
+        for (a, b) in dw.iter_mut().zip(p?) {
+            *a += b;
+        }
+    }
+    Ok(dw)
+}
+
 /// (dY (rows, O), input) -> dKernel (O, width) = sum over blocks of
 /// dY_block^T x patches_block.
 #[derive(Debug, Clone, Copy)]
@@ -404,31 +442,29 @@ impl CustomOp2 for ConvGradWeight {
         let dy = f32_slice(self.name(), ds, dl, g.rows() * o)?;
         let x = f32_slice(self.name(), xs, xl, g.input_len())?;
         let width = g.width();
-        let min = Geom::min_part(2 * width * o);
-        // Each part sums its rows' products; the parts' sums are added in
-        // order.
-        let partial = par::map_parts(g.rows(), 1, min, |part| -> Result<Vec<f32>> {
+        let dw = if g.act == Act::Nchw && g.c > 1 && g.k > 1 {
+            // A channels-first input (read in place by the direct forward)
+            // is transposed here, where its patches are needed: their rows
+            // are then k runs of k x C floats instead of C x k runs of k.
+            let xt = transpose(x, [g.batch, g.c, g.h, g.w], true);
+            let gt = Geom {
+                act: Act::Nhwc,
+                ..g
+            };
+            let dwt = grad_weight(self.name(), &gt, o, block, dy, &xt)?;
+            // Back from (ky, kx, c) to the kernel matrix's (c, ky, kx).
+            let (c, kk) = (g.c, g.k * g.k);
             let mut dw = vec![0f32; o * width];
-            let mut buf = Vec::with_capacity(block * width);
-            for (i, rows) in Geom::blocks(part, block).enumerate() {
-                let n = rows.len();
-                let dy_block = View::rows(&dy[rows.start * o..rows.end * o], n, o);
-                g.unfold(x, rows, &mut buf);
-                let cols = View::rows(&buf, n, width);
-                matmul(&mut dw, width, dy_block.t(), cols, i > 0)
-                    .map_err(|e| wrap(self.name(), e))?;
+            for (row, rowt) in dw.chunks_exact_mut(width).zip(dwt.chunks_exact(width)) {
+                for (t, &v) in rowt[..g.patch()].iter().enumerate() {
+                    row[(t % c) * kk + t / c] = v;
+                }
+                row[g.patch()..].copy_from_slice(&rowt[g.patch()..]);
             }
-            Ok(dw)
-        });
-        let mut partial = partial.into_iter();
-        let mut dw = partial
-            .next()
-            .unwrap_or_else(|| Ok(vec![0f32; o * width]))?;
-        for p in partial {
-            for (a, b) in dw.iter_mut().zip(p?) {
-                *a += b;
-            }
-        }
+            dw
+        } else {
+            grad_weight(self.name(), &g, o, block, dy, x)?
+        };
         Ok((CpuStorage::F32(dw), (o, width).into()))
     }
 }
@@ -528,12 +564,16 @@ pub fn conv2d_blocked(
     if g.c != wc {
         bail!("conv2d: input has {} channels, the kernel {wc}", g.c)
     }
-    if act == Act::Nchw && g.c > 1 && g.k > 1 {
+    if act == Act::Nchw && g.c > 1 && g.k > 1 && !crate::direct::reads_nchw(o, g.k) {
         // A channels-first patch row is C x k runs of at most k floats (15
         // runs of 3 for the grid network's first layer; im2col was a sixth
         // of an update); channels-last it is k runs of k x C. One transpose
         // of the input costs less than the short runs.
         // (Candle's strided copy for the permute costs more than it saves.)
+        // Where the kernel rows are long (the `paper` network's 8 x 8), the
+        // direct forward reads a channels-first input in place instead,
+        // and the kernel gradient transposes it where it is needed
+        // ([`ConvGradWeight`]): inference never pays for the transpose.
         let x = to_nhwc(x)?;
         return conv2d_blocked(&x, Act::Nhwc, weight, bias, stride, pad, block_floats, relu);
     }
@@ -573,53 +613,8 @@ impl CustomOp1 for Transpose {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let [b, c, h, w] = self.dims;
-        let hw = h * w;
-        let x = f32_slice(self.name(), s, l, b * c * hw)?;
-        // One pixel at a time, its C values from (to NHWC) or to (back) C
-        // planes; the five or six planes of an observation (36 MB of
-        // `paper` input at minibatch 256) without a bounds check or a loop
-        // over C.
-        let mut out = vec![0f32; x.len()];
-        let n = (c * hw).max(1);
-        for (src, dst) in x.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
-            match (self.to_nhwc, c) {
-                (true, 5) => {
-                    let (a, rest) = src.split_at(hw);
-                    let (b, rest) = rest.split_at(hw);
-                    let (cc, rest) = rest.split_at(hw);
-                    let (d, e) = rest.split_at(hw);
-                    let planes = a.iter().zip(b).zip(cc).zip(d).zip(e);
-                    for (px, ((((a, b), c), d), e)) in dst.chunks_exact_mut(5).zip(planes) {
-                        px.copy_from_slice(&[*a, *b, *c, *d, *e]);
-                    }
-                }
-                (true, 6) => {
-                    let (a, rest) = src.split_at(hw);
-                    let (b, rest) = rest.split_at(hw);
-                    let (cc, rest) = rest.split_at(hw);
-                    let (d, rest) = rest.split_at(hw);
-                    let (e, f) = rest.split_at(hw);
-                    let planes = a.iter().zip(b).zip(cc).zip(d).zip(e).zip(f);
-                    for (px, (((((a, b), c), d), e), f)) in dst.chunks_exact_mut(6).zip(planes) {
-                        px.copy_from_slice(&[*a, *b, *c, *d, *e, *f]);
-                    }
-                }
-                (true, _) => {
-                    for (p, px) in dst.chunks_exact_mut(c).enumerate() {
-                        for (ch, d) in px.iter_mut().enumerate() {
-                            *d = src[ch * hw + p];
-                        }
-                    }
-                }
-                (false, _) => {
-                    for (p, px) in src.chunks_exact(c).enumerate() {
-                        for (ch, &v) in px.iter().enumerate() {
-                            dst[ch * hw + p] = v;
-                        }
-                    }
-                }
-            }
-        }
+        let x = f32_slice(self.name(), s, l, b * c * h * w)?;
+        let out = transpose(x, self.dims, self.to_nhwc);
         let shape: Shape = if self.to_nhwc {
             (b, h, w, c).into()
         } else {
@@ -636,6 +631,59 @@ impl CustomOp1 for Transpose {
         let g = grad.contiguous()?.apply_op1_no_bwd(&back)?;
         Ok(Some(g))
     }
+}
+
+/// `x` (batch, C, H, W) to (batch, H, W, C) when `to_nhwc`, else back;
+/// `dims` = [batch, C, H, W] either way.
+fn transpose(x: &[f32], dims: [usize; 4], to_nhwc: bool) -> Vec<f32> {
+    let [_, c, h, w] = dims;
+    let hw = h * w;
+    // One pixel at a time, its C values from (to NHWC) or to (back) C
+    // planes; the five or six planes of an observation (36 MB of
+    // `paper` input at minibatch 256) without a bounds check or a loop
+    // over C.
+    let mut out = vec![0f32; x.len()];
+    let n = (c * hw).max(1);
+    for (src, dst) in x.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
+        match (to_nhwc, c) {
+            (true, 5) => {
+                let (a, rest) = src.split_at(hw);
+                let (b, rest) = rest.split_at(hw);
+                let (cc, rest) = rest.split_at(hw);
+                let (d, e) = rest.split_at(hw);
+                let planes = a.iter().zip(b).zip(cc).zip(d).zip(e);
+                for (px, ((((a, b), c), d), e)) in dst.chunks_exact_mut(5).zip(planes) {
+                    px.copy_from_slice(&[*a, *b, *c, *d, *e]);
+                }
+            }
+            (true, 6) => {
+                let (a, rest) = src.split_at(hw);
+                let (b, rest) = rest.split_at(hw);
+                let (cc, rest) = rest.split_at(hw);
+                let (d, rest) = rest.split_at(hw);
+                let (e, f) = rest.split_at(hw);
+                let planes = a.iter().zip(b).zip(cc).zip(d).zip(e).zip(f);
+                for (px, (((((a, b), c), d), e), f)) in dst.chunks_exact_mut(6).zip(planes) {
+                    px.copy_from_slice(&[*a, *b, *c, *d, *e, *f]);
+                }
+            }
+            (true, _) => {
+                for (p, px) in dst.chunks_exact_mut(c).enumerate() {
+                    for (ch, d) in px.iter_mut().enumerate() {
+                        *d = src[ch * hw + p];
+                    }
+                }
+            }
+            (false, _) => {
+                for (p, px) in src.chunks_exact(c).enumerate() {
+                    for (ch, &v) in px.iter().enumerate() {
+                        dst[ch * hw + p] = v;
+                    }
+                }
+            }
+        }
+    }
+    out
 }
 
 /// (batch, C, H, W) -> (batch, H, W, C) with [`Transpose`].

@@ -20,7 +20,7 @@
 //! `conv2d` through [`crate::conv`]'s tests, and against the im2col path
 //! in the tests below.
 
-use crate::conv::{Geom, MIN_PART_FLOPS, relu_in_place};
+use crate::conv::{Act, Geom, MIN_PART_FLOPS, relu_in_place};
 use crate::par;
 
 /// Whether [`forward`] runs on this CPU for `o` output channels.
@@ -36,12 +36,26 @@ pub fn available(o: usize) -> bool {
     }
 }
 
-/// `out` (rows, O) = the convolution of the channels-last input `x` with
-/// the kernel matrix `wm` (O, width: taps in (ky, kx, c) order, then the
-/// bias column when `g.ones`), through a ReLU when `relu`. `false` (and
-/// nothing written) where [`available`] says no or `g` is channels-first.
+/// Kernel rows of at least this many floats make a channels-first input
+/// worth reading in place: the `paper` network's first layer (8 x 8 over 5
+/// channels: inference at batch 64 1.4-1.6x, its updates 5-10% slower, the
+/// transpose having moved to the backward). The `grid` network's 3 x 3
+/// runs of 3 floats were 5-20% slower than transposing first.
+pub const NCHW_MIN_RUN: usize = 8;
+
+/// Whether the forward pass reads a channels-first input of `k x k`
+/// kernels in place instead of after a transpose.
+pub fn reads_nchw(o: usize, k: usize) -> bool {
+    k >= NCHW_MIN_RUN && available(o)
+}
+
+/// `out` (rows, O) = the convolution of the input `x` (layout `g.act`)
+/// with the kernel matrix `wm` (O, width: taps in the patch order of
+/// `g.act`, (ky, kx, c) or (c, ky, kx), then the bias column when
+/// `g.ones`), through a ReLU when `relu`. `false` (and nothing written)
+/// where [`available`] says no.
 pub fn forward(g: &Geom, o: usize, x: &[f32], wm: &[f32], relu: bool, out: &mut [f32]) -> bool {
-    if g.act != crate::conv::Act::Nhwc || !available(o) {
+    if !available(o) {
         return false;
     }
     match o {
@@ -117,16 +131,46 @@ fn samples_avx512<const V: usize, const P: usize>(
     }
 }
 
-/// The sample `xs` (h, w, c) inside a zero border of `g.pad`, into `buf`.
+/// The sample `xs` ((h, w, c) or (c, h, w)) inside a zero border of
+/// `g.pad`, into `buf`.
 #[inline(always)]
 fn pad_sample(g: &Geom, xs: &[f32], buf: &mut Vec<f32>) {
     let (p, c) = (g.pad, g.c);
-    let wp = g.w + 2 * p;
+    let (hp, wp) = (g.h + 2 * p, g.w + 2 * p);
     buf.clear();
-    buf.resize((g.h + 2 * p) * wp * c, 0.0);
-    for (y, row) in xs.chunks_exact(g.w * c).enumerate() {
-        let at = ((y + p) * wp + p) * c;
-        buf[at..at + row.len()].copy_from_slice(row);
+    buf.resize(hp * wp * c, 0.0);
+    match g.act {
+        Act::Nhwc => {
+            for (y, row) in xs.chunks_exact(g.w * c).enumerate() {
+                let at = ((y + p) * wp + p) * c;
+                buf[at..at + row.len()].copy_from_slice(row);
+            }
+        }
+        Act::Nchw => {
+            // Rows of every plane, plane after plane.
+            for (i, row) in xs.chunks_exact(g.w).enumerate() {
+                let (ch, y) = (i / g.h, i % g.h);
+                let at = (ch * hp + y + p) * wp + p;
+                buf[at..at + row.len()].copy_from_slice(row);
+            }
+        }
+    }
+}
+
+/// Where a position's kernel rows start in the (padded) sample, relative
+/// to its top-left tap, and how many floats each is: channels-last, one
+/// run of `k x c` per kernel row; channels-first, one of `k` per channel
+/// and kernel row, in the patch order.
+fn runs_of(g: &Geom) -> (Vec<usize>, usize) {
+    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+    match g.act {
+        Act::Nhwc => ((0..g.k).map(|ky| ky * wp * g.c).collect(), g.k * g.c),
+        Act::Nchw => (
+            (0..g.c)
+                .flat_map(|ch| (0..g.k).map(move |ky| (ch * hp + ky) * wp))
+                .collect(),
+            g.k,
+        ),
     }
 }
 
@@ -145,10 +189,15 @@ fn sample<const V: usize, const P: usize>(
     bias: &[[f32; 16]; V],
     out: &mut [f32],
 ) {
-    let (s, c, ow, o) = (g.stride, g.c, g.ow, 16 * V);
-    let row = (g.w + 2 * g.pad) * c;
+    let (s, ow, o) = (g.stride, g.ow, 16 * V);
+    // Input floats per image row, and between horizontal neighbours.
+    let (row, px) = match g.act {
+        Act::Nhwc => ((g.w + 2 * g.pad) * g.c, g.c),
+        Act::Nchw => (g.w + 2 * g.pad, 1),
+    };
+    let (offsets, run) = runs_of(g);
     let positions = g.oh * ow;
-    let start = |pos: usize| (pos / ow) * s * row + (pos % ow) * s * c;
+    let start = |pos: usize| (pos / ow) * s * row + (pos % ow) * s * px;
     if positions < P {
         for pos in 0..positions {
             tile::<V, 1>(
@@ -157,8 +206,8 @@ fn sample<const V: usize, const P: usize>(
                 bias,
                 &mut out[pos * o..(pos + 1) * o],
                 [start(pos)],
-                row,
-                g.k,
+                &offsets,
+                run,
             );
         }
         return;
@@ -171,15 +220,15 @@ fn sample<const V: usize, const P: usize>(
             *st = start(first_full + p);
         }
         let dst = &mut out[first_full * o..(first_full + P) * o];
-        tile::<V, P>(src, wt, bias, dst, starts, row, g.k);
+        tile::<V, P>(src, wt, bias, dst, starts, &offsets, run);
         first += P;
     }
 }
 
 /// `P` output positions of `V x 16` channels: `starts` are the input
-/// offsets of their top-left taps, `row` the input floats per image row;
-/// each of the `k` kernel rows is a run of `wt.len() / (k O)` contiguous
-/// input floats per position. The `P x V` sums are vector registers: for
+/// offsets of their top-left taps; each position reads a run of `run`
+/// contiguous input floats at every one of `offsets` from its start, in
+/// the kernel matrix's tap order. The `P x V` sums are vector registers: for
 /// each tap, `V` registers of kernel and one broadcast input float per
 /// position.
 #[cfg(target_arch = "x86_64")]
@@ -191,24 +240,23 @@ fn tile<const V: usize, const P: usize>(
     bias: &[[f32; 16]; V],
     out: &mut [f32],
     starts: [usize; P],
-    row: usize,
-    k: usize,
+    offsets: &[usize],
+    run: usize,
 ) {
     use std::arch::x86_64::{
         __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_storeu_ps,
     };
     let o = 16 * V;
-    let run = wt.len() / (k * o).max(1);
     // SAFETY (every load and store below): each pointer is that of a
     // `[f32; 16]`, 16 floats of which are read or written, as the
     // unaligned intrinsics require.
     #[allow(unsafe_code)]
     let load = |v: &[f32; 16]| -> __m512 { unsafe { _mm512_loadu_ps(v.as_ptr()) } };
     let mut acc: [[__m512; V]; P] = [bias.map(|b| load(&b)); P];
-    for (ky, w_ky) in wt.chunks_exact(run * o).take(k).enumerate() {
+    for (&off, w_ky) in offsets.iter().zip(wt.chunks_exact(run * o)) {
         let mut runs: [&[f32]; P] = [&[]; P];
         for (run_p, &start) in runs.iter_mut().zip(&starts) {
-            let at = start + ky * row;
+            let at = start + off;
             *run_p = &src[at..at + run];
         }
         // `r < run`, the length of every `runs[p]`: no bounds check in the
@@ -253,7 +301,8 @@ mod tests {
     /// The direct forward against the im2col path of the same op (itself
     /// checked against Candle's conv2d in conv.rs), on the presets' 16-
     /// and 32-channel layers, padded ones, rows that do not fill a tile,
-    /// no bias, with and without the ReLU, on one thread and on three.
+    /// no bias, with and without the ReLU, channels-last and channels-first,
+    /// on one thread and on three.
     #[test]
     fn matches_the_im2col_path() {
         if !available(16) {
@@ -271,11 +320,21 @@ mod tests {
             ([1, 5, 5, 2], [32, 5, 1, 0], true),
             ([40, 20, 20, 5], [16, 3, 2, 1], true),
         ] {
-            let x = rand_tensor(&mut rng, &[b, h, w, c]);
-            let mut g = Geom::new(Act::Nhwc, x.dims(), k, s, p).unwrap();
-            g.ones = bias;
-            let wm = rand_tensor(&mut rng, &[o, g.width()]);
-            for (relu, threads) in [(false, 1), (true, 1), (true, 3)] {
+            for (act, relu, threads) in [
+                (Act::Nhwc, false, 1),
+                (Act::Nhwc, true, 1),
+                (Act::Nhwc, true, 3),
+                (Act::Nchw, false, 1),
+                (Act::Nchw, true, 3),
+            ] {
+                let dims = match act {
+                    Act::Nhwc => [b, h, w, c],
+                    Act::Nchw => [b, c, h, w],
+                };
+                let x = rand_tensor(&mut rng, &dims);
+                let mut g = Geom::new(act, x.dims(), k, s, p).unwrap();
+                g.ones = bias;
+                let wm = rand_tensor(&mut rng, &[o, g.width()]);
                 let op = |direct| Conv {
                     g,
                     o,
@@ -287,7 +346,7 @@ mod tests {
                     par::with_op_threads(threads, || x.apply_op2_no_bwd(&wm, &op(direct))).unwrap()
                 });
                 let what = format!(
-                    "{:?} o{o} k{k} s{s} p{p} relu {relu} threads {threads}",
+                    "{act:?} {:?} o{o} k{k} s{s} p{p} relu {relu} threads {threads}",
                     x.dims()
                 );
                 assert!(max_rel(&got, &want) < 1e-5, "{what}");
