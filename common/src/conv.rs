@@ -233,13 +233,6 @@ impl Geom {
             .step_by(block)
             .map(move |start| start..(start + block).min(rows.end))
     }
-
-    /// Items (output rows, or samples) per part of an op split over
-    /// threads, at `flops_per_item` each: a part is worth at least
-    /// [`MIN_PART_FLOPS`].
-    fn min_part(flops_per_item: usize) -> usize {
-        MIN_PART_FLOPS.div_ceil(flops_per_item.max(1))
-    }
 }
 
 pub(crate) fn f32_slice<'a>(
@@ -291,12 +284,6 @@ fn push_run(out: &mut Vec<f32>, run: &[f32]) {
     }
 }
 
-/// The least work (floating-point operations) worth a thread of its own:
-/// some tens of microseconds, against the few microseconds of handing a
-/// part to the pool ([`crate::par`]). (8 M left the `grid` network's
-/// inference at batch 64 on one thread.)
-pub const MIN_PART_FLOPS: usize = 1 << 21;
-
 /// Floats of the patch-matrix block built at once (128 KiB): small enough
 /// to stay in a core's L2 cache between the unfolding and the product.
 pub const BLOCK_FLOATS: usize = 32 << 10;
@@ -343,9 +330,9 @@ impl CustomOp2 for Conv {
         if self.direct && crate::direct::forward(g, o, x, wm, self.relu, &mut out) {
             return Ok((CpuStorage::F32(out), (g.rows(), o).into()));
         }
-        let min = Geom::min_part(2 * width * o);
+        let min = par::min_items(2 * width * o);
         // Parts of the output rows, each with its own block buffer.
-        par::map_parts_mut(&mut out, o, g.rows(), 1, min, |part, dst| {
+        par::try_for_parts_mut(&mut out, o, g.rows(), 1, min, |part, dst| {
             let mut buf = Vec::with_capacity(self.block * width);
             for rows in Geom::blocks(part.clone(), self.block) {
                 let (n, at) = (rows.len(), rows.start - part.start);
@@ -358,9 +345,7 @@ impl CustomOp2 for Conv {
                 relu_in_place(dst);
             }
             Ok(())
-        })
-        .into_iter()
-        .collect::<Result<()>>()?;
+        })?;
         Ok((CpuStorage::F32(out), (g.rows(), o).into()))
     }
 
@@ -394,7 +379,7 @@ fn grad_weight(
     x: &[f32],
 ) -> Result<Vec<f32>> {
     let width = g.width();
-    let min = Geom::min_part(2 * width * o);
+    let min = par::min_items(2 * width * o);
     // Each part sums its rows' products; the parts' sums are added in
     // order.
     let partial = par::map_parts(g.rows(), 1, min, |part| -> Result<Vec<f32>> {
@@ -494,8 +479,8 @@ impl CustomOp2 for ConvGradInput {
         // Parts of whole samples: their input gradients are disjoint.
         let per_sample = g.oh * g.ow;
         let sample_len = g.c * g.h * g.w;
-        let min = Geom::min_part(2 * width * o * per_sample);
-        par::map_parts_mut(&mut dx, sample_len, g.batch, 1, min, |samples, dx| {
+        let min = par::min_items(2 * width * o * per_sample);
+        par::try_for_parts_mut(&mut dx, sample_len, g.batch, 1, min, |samples, dx| {
             let mut buf = vec![0f32; block.max(1) * width];
             let part = samples.start * per_sample..samples.end * per_sample;
             for rows in Geom::blocks(part, block) {
@@ -506,9 +491,7 @@ impl CustomOp2 for ConvGradInput {
                 g.fold_add(&buf, rows, dx, samples.start * sample_len);
             }
             Ok(())
-        })
-        .into_iter()
-        .collect::<Result<()>>()?;
+        })?;
         Ok((CpuStorage::F32(dx), g.input_shape()))
     }
 }
@@ -980,7 +963,7 @@ mod tests {
     }
 
     /// Split over threads (two or three parts of at least
-    /// [`MIN_PART_FLOPS`] each), the op still matches Candle's conv2d.
+    /// [`par::MIN_PART_FLOPS`] each), the op still matches Candle's conv2d.
     #[test]
     fn split_over_threads_matches_candle() {
         // 8 samples of 400 rows of 2 x 321 x 16 flops (4.1 M per sample):
@@ -988,8 +971,8 @@ mod tests {
         // all in 3 parts.
         let per_sample = 400 * 2 * 321 * 16;
         par::with_op_threads(3, || {
-            assert_eq!(par::parts(3200, 1, Geom::min_part(2 * 321 * 16)).len(), 3);
-            assert_eq!(par::parts(8, 1, Geom::min_part(per_sample)).len(), 3);
+            assert_eq!(par::parts(3200, 1, par::min_items(2 * 321 * 16)).len(), 3);
+            assert_eq!(par::parts(8, 1, par::min_items(per_sample)).len(), 3);
         });
         par::with_op_threads(3, || {
             check([8, 5, 84, 84], [16, 8, 4, 0]);

@@ -14,14 +14,14 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail};
 
-use crate::conv::{MIN_PART_FLOPS, f32_slice, relu_backward, relu_in_place, wrap};
+use crate::conv::{f32_slice, relu_backward, relu_in_place, wrap};
 use crate::matmul::{View, matmul};
 use crate::par;
 
 /// Rows per part of a product split over threads, for rows of `a x b`
 /// multiply-adds (see [`crate::par`]).
 fn min_rows(a: usize, b: usize) -> usize {
-    MIN_PART_FLOPS.div_ceil((2 * a * b).max(1))
+    par::min_items(2 * a * b)
 }
 
 /// (x (n, in), weight (out, in), bias (out)) -> (n, out).
@@ -59,16 +59,14 @@ impl CustomOp3 for Dense {
         }
         let wt = View::rows(w, out, inp).t();
         // Parts of the rows, in parallel where the op is large enough.
-        par::map_parts_mut(&mut y, out, n, 1, min_rows(inp, out), |rows, y| {
+        par::try_for_parts_mut(&mut y, out, n, 1, min_rows(inp, out), |rows, y| {
             let x = View::rows(&x[rows.start * inp..rows.end * inp], rows.len(), inp);
             matmul(y, out, x, wt, true).map_err(|e| wrap(self.name(), e))?;
             if self.relu {
                 relu_in_place(y);
             }
             Ok(())
-        })
-        .into_iter()
-        .collect::<Result<()>>()?;
+        })?;
         Ok((CpuStorage::F32(y), (n, out).into()))
     }
 
@@ -115,7 +113,7 @@ impl CustomOp2 for DenseGradWeight {
         let mut dw = vec![0f32; out * inp];
         let x = View::rows(x, n, inp);
         // Parts of the weight's rows (output features): dW[a..b] = dY[:, a..b]^T x.
-        par::map_parts_mut(&mut dw, inp, out, 1, min_rows(inp, n), |feats, dw| {
+        par::try_for_parts_mut(&mut dw, inp, out, 1, min_rows(inp, n), |feats, dw| {
             let dy_t = View {
                 data: &dy[feats.start.min(dy.len())..],
                 rows: feats.len(),
@@ -124,9 +122,7 @@ impl CustomOp2 for DenseGradWeight {
                 cs: out,
             };
             matmul(dw, inp, dy_t, x, false).map_err(|e| wrap(self.name(), e))
-        })
-        .into_iter()
-        .collect::<Result<()>>()?;
+        })?;
         Ok((CpuStorage::F32(dw), (out, inp).into()))
     }
 }
@@ -153,12 +149,10 @@ impl CustomOp2 for DenseGradInput {
         let w = f32_slice(self.name(), ws, wl, out * inp)?;
         let mut dx = vec![0f32; n * inp];
         let w = View::rows(w, out, inp);
-        par::map_parts_mut(&mut dx, inp, n, 1, min_rows(inp, out), |rows, dx| {
+        par::try_for_parts_mut(&mut dx, inp, n, 1, min_rows(inp, out), |rows, dx| {
             let dy = View::rows(&dy[rows.start * out..rows.end * out], rows.len(), out);
             matmul(dx, inp, dy, w, false).map_err(|e| wrap(self.name(), e))
-        })
-        .into_iter()
-        .collect::<Result<()>>()?;
+        })?;
         Ok((CpuStorage::F32(dx), (n, inp).into()))
     }
 }

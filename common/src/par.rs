@@ -27,6 +27,19 @@ use rayon::prelude::*;
 /// The most parts one op is cut into.
 pub const MAX_THREADS: usize = 64;
 
+/// The least work (floating-point operations) worth a thread of its own:
+/// some tens of microseconds, against the few microseconds of handing a
+/// part to the pool. (8 M left the `grid` network's inference at batch 64
+/// on one thread.)
+pub const MIN_PART_FLOPS: usize = 1 << 21;
+
+/// Items (output rows, samples, features) per part of an op split over
+/// threads, at `flops_per_item` each: a part is worth at least
+/// [`MIN_PART_FLOPS`].
+pub fn min_items(flops_per_item: usize) -> usize {
+    MIN_PART_FLOPS.div_ceil(flops_per_item.max(1))
+}
+
 static THREADS: AtomicUsize = AtomicUsize::new(1);
 
 thread_local! {
@@ -138,6 +151,21 @@ pub fn map_parts_mut<T: Send, R: Send>(
         }),
         _ => pieces.into_iter().map(|(r, piece)| f(r, piece)).collect(),
     }
+}
+
+/// [`map_parts_mut`] for a fallible `f`: every part runs, then the first
+/// error in part order is returned.
+pub fn try_for_parts_mut<T: Send>(
+    out: &mut [T],
+    per_item: usize,
+    n: usize,
+    align: usize,
+    min: usize,
+    f: impl Fn(Range<usize>, &mut [T]) -> candle_core::Result<()> + Sync,
+) -> candle_core::Result<()> {
+    map_parts_mut(out, per_item, n, align, min, f)
+        .into_iter()
+        .collect()
 }
 
 #[cfg(test)]
