@@ -1,5 +1,5 @@
-//! The forward pass of a channels-last convolution with 16 or 32 output
-//! channels as a direct loop: no patch matrix, no GEMM call.
+//! The forward pass of a convolution with 16 or 32 output channels as a
+//! direct loop: no patch matrix, no GEMM call.
 //!
 //! With im2col, the `paper` network's first layer (8 x 8 / 4 over 5
 //! channels, 16 outputs) copies 320 floats per output position into the
@@ -7,33 +7,65 @@
 //! AVX-512 register, so the product had 6 independent sums in flight
 //! (`x1x6` in a profile) and spent most of its time waiting on them. Here
 //! a tile of `P` output positions along a row keeps its `P x O` sums in
-//! registers (8 positions x 16 channels, or 4 x 32: eight 16-float
-//! registers either way); for each tap of the kernel, one row of the
-//! (tap, O) kernel matrix is loaded and multiplied into all `P` positions'
-//! sums, each against its own input float read in place. Padding comes
-//! from a zero-padded copy of the sample (only for padded layers).
+//! registers; for each tap of the kernel, one row of the (tap, O) kernel
+//! matrix is loaded and multiplied into all `P` positions' sums, each
+//! against its own input float read in place. Padding comes from a
+//! zero-padded copy of the sample (only for padded layers).
 //!
-//! Only where the CPU has AVX-512F ([`available`]); elsewhere, and for
-//! other widths, [`crate::conv`] keeps its im2col path. The backward pass
-//! always goes through im2col (a direct kernel gradient does a load and a
-//! store per multiply-add; it was 3-5x slower). Checked against Candle's
-//! `conv2d` through [`crate::conv`]'s tests, and against the im2col path
-//! in the tests below.
+//! Two instruction sets, chosen at run time ([`Isa`]):
+//! - AVX-512F: 16-float registers, 8 positions x 16 channels or 4 x 32
+//!   (8 of the 32 registers hold sums);
+//! - AVX2 with FMA (laptops, AMD servers): 8-float registers, 4 positions
+//!   x 16 channels or 2 x 32 (8 of the 16 registers hold sums, as many
+//!   as two FMA units with a latency of 4 keep busy; tiles of 6 x 16 and
+//!   3 x 32, 12 sums, were 15-30% slower on an AMD EPYC).
+//!
+//! The loop is written once, generic over [`Simd`], and compiled into one
+//! `#[target_feature]` entry per set, where everything it calls is inlined.
+//! On other CPUs, and for other widths, [`crate::conv`] keeps its im2col
+//! path. The backward pass always goes through im2col (a direct kernel
+//! gradient does a load and a store per multiply-add; it was 3-5x slower).
+//! Checked against Candle's `conv2d` through [`crate::conv`]'s tests, and
+//! against the im2col path in the tests below.
 
-use crate::conv::{Act, Geom, MIN_PART_FLOPS, relu_in_place};
+use crate::conv::{Act, Geom, relu_in_place};
 use crate::par;
+
+/// The vector instruction sets the direct forward is compiled for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+}
+
+impl Isa {
+    /// Whether this CPU has the instruction set.
+    pub fn supported(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            match self {
+                Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+                Isa::Avx2 => {
+                    std::arch::is_x86_feature_detected!("avx2")
+                        && std::arch::is_x86_feature_detected!("fma")
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+}
+
+/// The best [`Isa`] this CPU has, if any.
+pub fn isa() -> Option<Isa> {
+    [Isa::Avx512, Isa::Avx2].into_iter().find(|i| i.supported())
+}
 
 /// Whether [`forward`] runs on this CPU for `o` output channels.
 pub fn available(o: usize) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        matches!(o, 16 | 32) && std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = o;
-        false
-    }
+    matches!(o, 16 | 32) && isa().is_some()
 }
 
 /// Kernel rows of at least this many floats make a channels-first input
@@ -55,69 +87,252 @@ pub fn reads_nchw(o: usize, k: usize) -> bool {
 /// `g.ones`), through a ReLU when `relu`. `false` (and nothing written)
 /// where [`available`] says no.
 pub fn forward(g: &Geom, o: usize, x: &[f32], wm: &[f32], relu: bool, out: &mut [f32]) -> bool {
-    if !available(o) {
-        return false;
-    }
-    match o {
-        16 => run::<1, 8>(g, x, wm, relu, out),
-        32 => run::<2, 4>(g, x, wm, relu, out),
-        _ => return false,
-    }
-    true
+    isa().is_some_and(|isa| forward_on(isa, g, o, x, wm, relu, out))
 }
 
-/// `V x 16` output channels in tiles of `P` positions.
-fn run<const V: usize, const P: usize>(
+/// [`forward`] with the instruction set `isa` (`false` where the CPU does
+/// not have it).
+pub fn forward_on(
+    isa: Isa,
     g: &Geom,
+    o: usize,
     x: &[f32],
     wm: &[f32],
     relu: bool,
     out: &mut [f32],
-) {
-    const { assert!(V * P <= 24, "the sums must fit in the 32 vector registers") };
-    let o = 16 * V;
-    let (patch, width) = (g.patch(), g.width());
-    // The kernel as (tap, O): one 16- or 32-float row per tap.
-    let mut wt = vec![0f32; patch * o];
-    for (j, row) in wm.chunks_exact(width).take(o).enumerate() {
-        for (t, &v) in row[..patch].iter().enumerate() {
-            wt[t * o + j] = v;
-        }
+) -> bool {
+    if !matches!(o, 16 | 32) || !isa.supported() {
+        return false;
     }
-    let mut bias = [[0f32; 16]; V];
-    if g.ones {
-        for j in 0..o {
-            bias[j / 16][j % 16] = wm[j * width + patch];
-        }
-    }
+    let setup = Setup::new(g, o, wm);
     let sample_out = g.oh * g.ow * o;
-    let min = MIN_PART_FLOPS.div_ceil((2 * patch * sample_out).max(1));
+    let min = par::min_items(2 * g.patch() * sample_out);
     par::map_parts_mut(out, sample_out, g.batch, 1, min, |samples, out| {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: `forward` runs only where `available` found AVX-512F.
+        // SAFETY: `isa.supported()`: the CPU has the instruction set each
+        // entry is compiled for.
         #[allow(unsafe_code)]
         unsafe {
-            samples_avx512::<V, P>(g, x, samples, out, &wt, &bias);
+            match (isa, o) {
+                (Isa::Avx512, 16) => samples_avx512::<1, 8>(g, x, samples, out, &setup),
+                (Isa::Avx512, _) => samples_avx512::<2, 4>(g, x, samples, out, &setup),
+                (Isa::Avx2, 16) => samples_avx2::<2, 4>(g, x, samples, out, &setup),
+                (Isa::Avx2, _) => samples_avx2::<4, 2>(g, x, samples, out, &setup),
+            }
         }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (isa, samples, &setup);
         if relu {
             relu_in_place(out);
         }
     });
+    true
 }
 
-/// `samples` of the input `x` into their outputs `out`. Compiled with
-/// AVX-512F (and the FMA it implies), with everything it calls inlined.
+/// What every sample of one call shares: the kernel as (tap, O), one 16-
+/// or 32-float row per tap, the bias, and where a position's kernel rows
+/// start in the (padded) sample, relative to its top-left tap, with how
+/// many floats each is: channels-last, one run of `k x c` per kernel row;
+/// channels-first, one of `k` per channel and kernel row, in the patch
+/// order.
+struct Setup {
+    wt: Vec<f32>,
+    bias: Vec<f32>,
+    offsets: Vec<usize>,
+    run: usize,
+}
+
+impl Setup {
+    fn new(g: &Geom, o: usize, wm: &[f32]) -> Self {
+        let (patch, width) = (g.patch(), g.width());
+        let mut wt = vec![0f32; patch * o];
+        let mut bias = vec![0f32; o];
+        for (j, row) in wm.chunks_exact(width).take(o).enumerate() {
+            for (t, &v) in row[..patch].iter().enumerate() {
+                wt[t * o + j] = v;
+            }
+            if g.ones {
+                bias[j] = row[patch];
+            }
+        }
+        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+        let (offsets, run) = match g.act {
+            Act::Nhwc => ((0..g.k).map(|ky| ky * wp * g.c).collect(), g.k * g.c),
+            Act::Nchw => (
+                (0..g.c)
+                    .flat_map(|ch| (0..g.k).map(move |ky| (ch * hp + ky) * wp))
+                    .collect(),
+                g.k,
+            ),
+        };
+        Self {
+            wt,
+            bias,
+            offsets,
+            run,
+        }
+    }
+}
+
+/// One vector register of `LANES` floats and the four operations the loop
+/// needs. A value of an implementing type is proof that the CPU has its
+/// instructions (made only by [`samples_avx512`] / [`samples_avx2`], which
+/// are entered after [`isa`]), so the methods are safe to call.
+trait Simd: Copy {
+    const LANES: usize;
+    /// Sums a tile may keep in registers (the rest hold a kernel row and
+    /// a broadcast input float).
+    const SUMS: usize;
+    type R: Copy;
+    /// The first `LANES` floats of `v` (which must hold as many).
+    fn load(self, v: &[f32]) -> Self::R;
+    fn splat(self, x: f32) -> Self::R;
+    /// `a * b + c`, fused.
+    fn fmadd(self, a: Self::R, b: Self::R, c: Self::R) -> Self::R;
+    /// `r` into the first `LANES` floats of `dst` (which must hold as many).
+    fn store(self, r: Self::R, dst: &mut [f32]);
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::{
+        __m256, __m512, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_set1_ps, _mm256_storeu_ps,
+        _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_storeu_ps,
+    };
+
+    /// AVX-512F: made only where the CPU has it.
+    #[derive(Clone, Copy)]
+    pub(super) struct Avx512(());
+
+    /// AVX2 and FMA: made only where the CPU has both.
+    #[derive(Clone, Copy)]
+    pub(super) struct Avx2(());
+
+    impl Avx512 {
+        /// # Safety
+        /// The CPU must support AVX-512F.
+        #[allow(unsafe_code)]
+        #[inline(always)]
+        pub(super) unsafe fn new_unchecked() -> Self {
+            Self(())
+        }
+    }
+
+    impl Avx2 {
+        /// # Safety
+        /// The CPU must support AVX2 and FMA.
+        #[allow(unsafe_code)]
+        #[inline(always)]
+        pub(super) unsafe fn new_unchecked() -> Self {
+            Self(())
+        }
+    }
+
+    // SAFETY (every intrinsic below): a value of `Self` exists only where
+    // the CPU has the instruction set; each load and store first checks
+    // that its slice holds the 16 (8) floats it touches.
+    #[allow(unsafe_code)]
+    impl super::Simd for Avx512 {
+        const LANES: usize = 16;
+        const SUMS: usize = 24;
+        type R = __m512;
+        #[inline(always)]
+        fn load(self, v: &[f32]) -> __m512 {
+            assert!(v.len() >= 16);
+            unsafe { _mm512_loadu_ps(v.as_ptr()) }
+        }
+        #[inline(always)]
+        fn splat(self, x: f32) -> __m512 {
+            unsafe { _mm512_set1_ps(x) }
+        }
+        #[inline(always)]
+        fn fmadd(self, a: __m512, b: __m512, c: __m512) -> __m512 {
+            unsafe { _mm512_fmadd_ps(a, b, c) }
+        }
+        #[inline(always)]
+        fn store(self, r: __m512, dst: &mut [f32]) {
+            assert!(dst.len() >= 16);
+            unsafe { _mm512_storeu_ps(dst.as_mut_ptr(), r) }
+        }
+    }
+
+    #[allow(unsafe_code)]
+    impl super::Simd for Avx2 {
+        const LANES: usize = 8;
+        const SUMS: usize = 12;
+        type R = __m256;
+        #[inline(always)]
+        fn load(self, v: &[f32]) -> __m256 {
+            assert!(v.len() >= 8);
+            unsafe { _mm256_loadu_ps(v.as_ptr()) }
+        }
+        #[inline(always)]
+        fn splat(self, x: f32) -> __m256 {
+            unsafe { _mm256_set1_ps(x) }
+        }
+        #[inline(always)]
+        fn fmadd(self, a: __m256, b: __m256, c: __m256) -> __m256 {
+            unsafe { _mm256_fmadd_ps(a, b, c) }
+        }
+        #[inline(always)]
+        fn store(self, r: __m256, dst: &mut [f32]) {
+            assert!(dst.len() >= 8);
+            unsafe { _mm256_storeu_ps(dst.as_mut_ptr(), r) }
+        }
+    }
+}
+
+/// `samples` of the input `x` into their outputs `out`, `V` 16-float
+/// vectors per position, compiled with AVX-512F (and everything it calls
+/// inlined).
+///
+/// # Safety
+/// The CPU must support AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn samples_avx512<const V: usize, const P: usize>(
+#[allow(unsafe_code)]
+unsafe fn samples_avx512<const V: usize, const P: usize>(
     g: &Geom,
     x: &[f32],
     samples: std::ops::Range<usize>,
     out: &mut [f32],
-    wt: &[f32],
-    bias: &[[f32; 16]; V],
+    setup: &Setup,
 ) {
-    let (sample_in, sample_out) = (g.c * g.h * g.w, g.oh * g.ow * 16 * V);
+    // SAFETY: the caller's promise.
+    let s = unsafe { x86::Avx512::new_unchecked() };
+    samples_in::<_, V, P>(s, g, x, samples, out, setup);
+}
+
+/// [`samples_avx512`] with `V` 8-float vectors per position, compiled with
+/// AVX2 and FMA.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(unsafe_code)]
+unsafe fn samples_avx2<const V: usize, const P: usize>(
+    g: &Geom,
+    x: &[f32],
+    samples: std::ops::Range<usize>,
+    out: &mut [f32],
+    setup: &Setup,
+) {
+    // SAFETY: the caller's promise.
+    let s = unsafe { x86::Avx2::new_unchecked() };
+    samples_in::<_, V, P>(s, g, x, samples, out, setup);
+}
+
+#[inline(always)]
+fn samples_in<S: Simd, const V: usize, const P: usize>(
+    s: S,
+    g: &Geom,
+    x: &[f32],
+    samples: std::ops::Range<usize>,
+    out: &mut [f32],
+    setup: &Setup,
+) {
+    let (sample_in, sample_out) = (g.c * g.h * g.w, g.oh * g.ow * S::LANES * V);
     let mut padded = Vec::new();
     for (b, out) in samples.zip(out.chunks_exact_mut(sample_out)) {
         let xs = &x[b * sample_in..(b + 1) * sample_in];
@@ -127,7 +342,7 @@ fn samples_avx512<const V: usize, const P: usize>(
             pad_sample(g, xs, &mut padded);
             &padded[..]
         };
-        sample::<V, P>(g, src, wt, bias, out);
+        sample::<S, V, P>(s, g, src, setup, out);
     }
 }
 
@@ -157,58 +372,31 @@ fn pad_sample(g: &Geom, xs: &[f32], buf: &mut Vec<f32>) {
     }
 }
 
-/// Where a position's kernel rows start in the (padded) sample, relative
-/// to its top-left tap, and how many floats each is: channels-last, one
-/// run of `k x c` per kernel row; channels-first, one of `k` per channel
-/// and kernel row, in the patch order.
-fn runs_of(g: &Geom) -> (Vec<usize>, usize) {
-    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
-    match g.act {
-        Act::Nhwc => ((0..g.k).map(|ky| ky * wp * g.c).collect(), g.k * g.c),
-        Act::Nchw => (
-            (0..g.c)
-                .flat_map(|ch| (0..g.k).map(move |ky| (ch * hp + ky) * wp))
-                .collect(),
-            g.k,
-        ),
-    }
-}
-
 /// One sample: `src` is its (padded) input, `out` its (oh, ow, O) output.
 /// Its positions go in tiles of `P` consecutive ones (a tile may wrap to
 /// the next output row); the last tile ends at the last position and may
 /// overlap the one before (those positions are computed twice, to the same
 /// values), so every tile is full.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-fn sample<const V: usize, const P: usize>(
+#[inline(always)]
+fn sample<S: Simd, const V: usize, const P: usize>(
+    s: S,
     g: &Geom,
     src: &[f32],
-    wt: &[f32],
-    bias: &[[f32; 16]; V],
+    setup: &Setup,
     out: &mut [f32],
 ) {
-    let (s, ow, o) = (g.stride, g.ow, 16 * V);
+    let (stride, ow, o) = (g.stride, g.ow, S::LANES * V);
     // Input floats per image row, and between horizontal neighbours.
     let (row, px) = match g.act {
         Act::Nhwc => ((g.w + 2 * g.pad) * g.c, g.c),
         Act::Nchw => (g.w + 2 * g.pad, 1),
     };
-    let (offsets, run) = runs_of(g);
     let positions = g.oh * ow;
-    let start = |pos: usize| (pos / ow) * s * row + (pos % ow) * s * px;
+    let start = |pos: usize| (pos / ow) * stride * row + (pos % ow) * stride * px;
     if positions < P {
         for pos in 0..positions {
-            tile::<V, 1>(
-                src,
-                wt,
-                bias,
-                &mut out[pos * o..(pos + 1) * o],
-                [start(pos)],
-                &offsets,
-                run,
-            );
+            let dst = &mut out[pos * o..(pos + 1) * o];
+            tile::<S, V, 1>(s, src, setup, dst, [start(pos)]);
         }
         return;
     }
@@ -220,40 +408,39 @@ fn sample<const V: usize, const P: usize>(
             *st = start(first_full + p);
         }
         let dst = &mut out[first_full * o..(first_full + P) * o];
-        tile::<V, P>(src, wt, bias, dst, starts, &offsets, run);
+        tile::<S, V, P>(s, src, setup, dst, starts);
         first += P;
     }
 }
 
-/// `P` output positions of `V x 16` channels: `starts` are the input
-/// offsets of their top-left taps; each position reads a run of `run`
-/// contiguous input floats at every one of `offsets` from its start, in
-/// the kernel matrix's tap order. The `P x V` sums are vector registers: for
-/// each tap, `V` registers of kernel and one broadcast input float per
-/// position.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-fn tile<const V: usize, const P: usize>(
+/// `P` output positions of `V x LANES` channels: `starts` are the input
+/// offsets of their top-left taps; each position reads a run of
+/// `setup.run` contiguous input floats at every one of `setup.offsets`
+/// from its start, in the kernel matrix's tap order. The `P x V` sums are
+/// vector registers: for each tap, `V` registers of kernel and one
+/// broadcast input float per position.
+#[inline(always)]
+fn tile<S: Simd, const V: usize, const P: usize>(
+    s: S,
     src: &[f32],
-    wt: &[f32],
-    bias: &[[f32; 16]; V],
+    setup: &Setup,
     out: &mut [f32],
     starts: [usize; P],
-    offsets: &[usize],
-    run: usize,
 ) {
-    use std::arch::x86_64::{
-        __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_storeu_ps,
+    const {
+        assert!(
+            V * P <= S::SUMS,
+            "the sums must fit in the vector registers"
+        )
     };
-    let o = 16 * V;
-    // SAFETY (every load and store below): each pointer is that of a
-    // `[f32; 16]`, 16 floats of which are read or written, as the
-    // unaligned intrinsics require.
-    #[allow(unsafe_code)]
-    let load = |v: &[f32; 16]| -> __m512 { unsafe { _mm512_loadu_ps(v.as_ptr()) } };
-    let mut acc: [[__m512; V]; P] = [bias.map(|b| load(&b)); P];
-    for (&off, w_ky) in offsets.iter().zip(wt.chunks_exact(run * o)) {
+    let (lanes, run) = (S::LANES, setup.run);
+    let o = lanes * V;
+    let mut bias = [s.splat(0.0); V];
+    for (b, chunk) in bias.iter_mut().zip(setup.bias.chunks_exact(lanes)) {
+        *b = s.load(chunk);
+    }
+    let mut acc = [bias; P];
+    for (&off, w_ky) in setup.offsets.iter().zip(setup.wt.chunks_exact(run * o)) {
         let mut runs: [&[f32]; P] = [&[]; P];
         for (run_p, &start) in runs.iter_mut().zip(&starts) {
             let at = start + off;
@@ -263,28 +450,21 @@ fn tile<const V: usize, const P: usize>(
         // loop over positions.
         for r in 0..run {
             let w = &w_ky[r * o..(r + 1) * o];
-            let mut wv = [acc[0][0]; V];
-            for (v, w16) in wv.iter_mut().zip(w.chunks_exact(16)) {
-                if let Ok(w16) = <&[f32; 16]>::try_from(w16) {
-                    *v = load(w16);
-                }
+            let mut wv = bias;
+            for (v, chunk) in wv.iter_mut().zip(w.chunks_exact(lanes)) {
+                *v = s.load(chunk);
             }
             for (a, run) in acc.iter_mut().zip(&runs) {
-                let x = _mm512_set1_ps(run[r]);
+                let x = s.splat(run[r]);
                 for (a, &w) in a.iter_mut().zip(&wv) {
-                    *a = _mm512_fmadd_ps(x, w, *a);
+                    *a = s.fmadd(x, w, *a);
                 }
             }
         }
     }
     for (dst, a) in out.chunks_exact_mut(o).zip(&acc) {
-        for (dst, &a) in dst.chunks_exact_mut(16).zip(a) {
-            let mut lanes = [0f32; 16];
-            #[allow(unsafe_code)]
-            unsafe {
-                _mm512_storeu_ps(lanes.as_mut_ptr(), a)
-            };
-            dst.copy_from_slice(&lanes);
+        for (dst, &a) in dst.chunks_exact_mut(lanes).zip(a) {
+            s.store(a, dst);
         }
     }
 }
@@ -305,10 +485,17 @@ mod tests {
     /// on one thread and on three.
     #[test]
     fn matches_the_im2col_path() {
-        if !available(16) {
-            eprintln!("skipped: this CPU has no AVX-512F, the direct forward is not used");
+        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .filter(|i| i.supported())
+            .collect();
+        if isas.is_empty() {
+            eprintln!(
+                "skipped: this CPU has neither AVX-512F nor AVX2, the direct forward is not used"
+            );
             return;
         }
+        eprintln!("direct forward with {isas:?}");
         let mut rng = ChaCha8Rng::seed_from_u64(21);
         // (batch, h, w, c), (o, k, stride, pad), bias
         for ([b, h, w, c], [o, k, s, p], bias) in [
@@ -357,6 +544,14 @@ mod tests {
                 assert!(forward(&g, o, &xv, &wv, relu, &mut out), "{what}");
                 let direct = Tensor::from_vec(out, (g.rows(), o), x.device()).unwrap();
                 assert_eq!(max_rel(&direct, &got), 0.0, "{what}");
+                // Every instruction set this CPU has: the same sums in the
+                // same order, so the same floats.
+                for &isa in &isas {
+                    let mut out = vec![0f32; g.rows() * o];
+                    assert!(forward_on(isa, &g, o, &xv, &wv, relu, &mut out), "{what}");
+                    let on = Tensor::from_vec(out, (g.rows(), o), x.device()).unwrap();
+                    assert_eq!(max_rel(&on, &got), 0.0, "{what} {isa:?}");
+                }
             }
         }
     }

@@ -1,21 +1,34 @@
-//! Hot loops compiled a second time with AVX-512, chosen at run time.
+//! Hot loops compiled a second and a third time, with AVX-512 and with
+//! AVX2, chosen at run time.
 //!
 //! The binaries target baseline x86-64 (SSE2), so they run on any x86-64
 //! machine; the convolution's unfolding and the optimizer's update are then
 //! 4 floats wide. [`fast`] runs a closure inside a function compiled with
-//! AVX-512F when the CPU has it, where the closure's body (inlined there)
-//! is 16 floats wide; elsewhere it runs the closure as is. The numbers are
-//! the same either way: only the width of the vector instructions changes.
+//! AVX-512F when the CPU has it (16 floats wide), else with AVX2 and FMA
+//! when it has those (8 wide; most laptops and AMD servers), where the
+//! closure's body is inlined; elsewhere it runs the closure as is. The
+//! numbers are the same either way: only the width of the vector
+//! instructions changes (the loops write no `mul_add`, so enabling FMA
+//! fuses nothing).
 
-/// Runs `f` with AVX-512F enabled when this CPU has it.
+/// Runs `f` with AVX-512F, or else AVX2 and FMA, enabled when this CPU has
+/// them.
 #[inline(always)]
 pub fn fast<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: `avx512` only needs the CPU to support AVX-512F, which was
-        // just checked.
-        #[allow(unsafe_code)]
-        return unsafe { avx512(f) };
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: `avx512` only needs the CPU to support AVX-512F,
+            // which was just checked.
+            #[allow(unsafe_code)]
+            return unsafe { avx512(f) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: `avx2` only needs AVX2 and FMA, just checked.
+            #[allow(unsafe_code)]
+            return unsafe { avx2(f) };
+        }
     }
     f()
 }
@@ -24,6 +37,13 @@ pub fn fast<R>(f: impl FnOnce() -> R) -> R {
 #[target_feature(enable = "avx512f")]
 #[inline]
 fn avx512<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn avx2<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
