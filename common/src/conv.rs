@@ -381,8 +381,10 @@ fn grad_weight(
     let width = g.width();
     let min = par::min_items(2 * width * o);
     // Each part sums its rows' products; the parts' sums are added in
-    // order.
-    let partial = par::map_parts(g.rows(), 1, min, |part| -> Result<Vec<f32>> {
+    // order. The parts are fixed by the shape, not by the threads: the
+    // same floats on any number of threads.
+    let parts = par::sum_parts(g.rows(), 1, min);
+    let partial = par::map_ranges(parts, |part| -> Result<Vec<f32>> {
         let mut dw = vec![0f32; o * width];
         let mut buf = Vec::with_capacity(block * width);
         for (i, rows) in Geom::blocks(part, block).enumerate() {
@@ -979,6 +981,57 @@ mod tests {
             check([9, 16, 20, 20], [32, 4, 2, 1]);
         });
         par::with_op_threads(2, || check([64, 5, 20, 20], [16, 3, 2, 1]));
+    }
+
+    /// The values and the three gradients are the same floats on 1, 2 and 3
+    /// threads: the kernel gradient's sum is cut by the shape alone
+    /// (`par::sum_parts`), so the learner may change the setting between
+    /// minibatches and stay reproducible.
+    #[test]
+    fn every_thread_count_gives_the_same_floats() {
+        let mut rng = ChaCha8Rng::seed_from_u64(33);
+        // (shape, conv, parts of the kernel gradient's sum)
+        for ([b, c, h, w], [o, k, s, p], sums) in [
+            ([64, 5, 20, 20], [16, 3, 2, 0], 3),
+            ([8, 5, 84, 84], [16, 8, 4, 0], par::SUM_PARTS),
+            ([64, 16, 9, 9], [32, 3, 2, 1], 7),
+        ] {
+            let g = Geom::new(Act::Nchw, &[b, c, h, w], k, s, p).unwrap();
+            let rows_min = par::min_items(2 * (g.patch() + 1) * o);
+            assert_eq!(par::sum_parts(g.rows(), 1, rows_min).len(), sums);
+            let x = Var::from_tensor(&rand_tensor(&mut rng, &[b, c, h, w])).unwrap();
+            let wt = Var::from_tensor(&rand_tensor(&mut rng, &[o, c, k, k])).unwrap();
+            let bias = Var::from_tensor(&rand_tensor(&mut rng, &[o])).unwrap();
+            let run = |threads: usize| {
+                par::with_op_threads(threads, || {
+                    let y = conv2d_relu(
+                        x.as_tensor(),
+                        Act::Nchw,
+                        wt.as_tensor(),
+                        Some(bias.as_tensor()),
+                        s,
+                        p,
+                    )
+                    .unwrap();
+                    let g = (&y * &y).unwrap().sum_all().unwrap().backward().unwrap();
+                    let flat =
+                        |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+                    [
+                        flat(&y),
+                        flat(g.get(x.as_tensor()).unwrap()),
+                        flat(g.get(wt.as_tensor()).unwrap()),
+                        flat(g.get(bias.as_tensor()).unwrap()),
+                    ]
+                })
+            };
+            let one = run(1);
+            for threads in [2, 3] {
+                assert!(
+                    run(threads) == one,
+                    "b{b} c{c} {h}x{w} o{o} k{k}: {threads} threads"
+                );
+            }
+        }
     }
 
     #[test]

@@ -12,10 +12,12 @@
 //! so small ops (inference at batch 1) stay on the calling thread whatever
 //! the setting.
 //!
-//! Results are the same for every thread count up to float rounding of
-//! the sums that are split (the kernel gradients): the parts are fixed by
-//! the shapes and the setting, not by timing, and their partial sums are
-//! added in part order.
+//! Results are the same floats for every thread count: ops split over
+//! rows, samples or features compute each output element as on one thread,
+//! and a sum that is split (a kernel gradient, over its rows) is cut into
+//! [`sum_parts`], fixed by the shapes alone, whose partial sums are added
+//! in part order; the threads only decide which parts run where
+//! ([`map_ranges`]). So `--op-threads` moves no number.
 
 use std::cell::Cell;
 use std::ops::Range;
@@ -94,12 +96,27 @@ fn pool() -> Option<&'static rayon::ThreadPool> {
 /// `0..n` cut into at most `op_threads()` contiguous parts of at least
 /// `min` items, every cut on a multiple of `align`: one part when the work
 /// is too small to share.
-#[allow(clippy::single_range_in_vec_init)] // one part: the whole range
 pub fn parts(n: usize, align: usize, min: usize) -> Vec<Range<usize>> {
+    split(n, align, min, op_threads())
+}
+
+/// The most parts a split sum is cut into ([`sum_parts`]).
+pub const SUM_PARTS: usize = 8;
+
+/// `0..n` cut into the parts of a sum split over threads: [`parts`] as if
+/// for [`SUM_PARTS`] threads, whatever the setting, so that the partial
+/// sums (and their total, added in part order) are the same floats on any
+/// number of threads. Run them with [`map_ranges`].
+pub fn sum_parts(n: usize, align: usize, min: usize) -> Vec<Range<usize>> {
+    split(n, align, min, SUM_PARTS)
+}
+
+#[allow(clippy::single_range_in_vec_init)] // one part: the whole range
+fn split(n: usize, align: usize, min: usize, most: usize) -> Vec<Range<usize>> {
     let align = align.max(1);
     let units = n.div_ceil(align);
     let min_units = min.div_ceil(align).max(1);
-    let k = op_threads().min(units / min_units).max(1);
+    let k = most.min(units / min_units).max(1);
     if k == 1 {
         return vec![0..n];
     }
@@ -108,23 +125,28 @@ pub fn parts(n: usize, align: usize, min: usize) -> Vec<Range<usize>> {
         .collect()
 }
 
-/// `f` on each of [`parts`]`(n, align, min)`, in parallel when there are
-/// several; the results in part order.
-pub fn map_parts<R: Send>(
-    n: usize,
-    align: usize,
-    min: usize,
+/// `f` on each of `ranges` (from [`sum_parts`]), on at most
+/// `op_threads()` threads: contiguous groups of ranges, each group on one
+/// thread; the results in range order.
+pub fn map_ranges<R: Send>(
+    ranges: Vec<Range<usize>>,
     f: impl Fn(Range<usize>) -> R + Sync,
 ) -> Vec<R> {
-    let ranges = parts(n, align, min);
+    let groups = parts(ranges.len(), 1, 1);
     match pool() {
-        Some(p) if ranges.len() > 1 => p.install(|| ranges.into_par_iter().map(&f).collect()),
+        Some(p) if groups.len() > 1 => {
+            let run = |g: Range<usize>| ranges[g].iter().cloned().map(&f).collect::<Vec<R>>();
+            let per_group: Vec<Vec<R>> = p.install(|| groups.into_par_iter().map(run).collect());
+            per_group.into_iter().flatten().collect()
+        }
         _ => ranges.into_iter().map(f).collect(),
     }
 }
 
-/// [`map_parts`] over the items of `out` (`per_item` elements each, `n`
-/// items): each part also gets its own items of `out` to write.
+/// `f` on each of [`parts`]`(n, align, min)`, in parallel when there are
+/// several, over the items of `out` (`per_item` elements each, `n` items):
+/// each part also gets its own items of `out` to write; the results in part
+/// order.
 pub fn map_parts_mut<T: Send, R: Send>(
     out: &mut [T],
     per_item: usize,
@@ -197,6 +219,21 @@ mod tests {
             assert_eq!(parts(10, 1, 5).len(), 2);
         });
         assert_eq!(parts(100, 1, 1), vec![0..100]);
+    }
+
+    #[test]
+    fn sum_parts_ignore_the_setting_and_map_ranges_keeps_their_order() {
+        let want = sum_parts(1000, 4, 10);
+        assert_eq!(want.len(), SUM_PARTS);
+        check(&want, 1000, 4);
+        for threads in [1, 2, 3, 8] {
+            with_op_threads(threads, || {
+                assert_eq!(sum_parts(1000, 4, 10), want);
+                let got = map_ranges(want.clone(), |r| r.start);
+                assert_eq!(got, want.iter().map(|r| r.start).collect::<Vec<_>>());
+            });
+        }
+        assert_eq!(sum_parts(10, 1, 6), vec![0..10]);
     }
 
     #[test]
