@@ -377,7 +377,11 @@ fn grad_weight(
     block: usize,
     dy: &[f32],
     x: &[f32],
+    direct: bool,
 ) -> Result<Vec<f32>> {
+    if direct && let Some(dw) = crate::direct::grad_weight(g, o, x, dy) {
+        return Ok(dw);
+    }
     let width = g.width();
     let min = par::min_items(2 * width * o);
     // Each part sums its rows' products; the parts' sums are added in
@@ -425,7 +429,13 @@ impl CustomOp2 for ConvGradWeight {
         xs: &CpuStorage,
         xl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let Conv { g, o, block, .. } = self.0;
+        let Conv {
+            g,
+            o,
+            block,
+            direct,
+            ..
+        } = self.0;
         let dy = f32_slice(self.name(), ds, dl, g.rows() * o)?;
         let x = f32_slice(self.name(), xs, xl, g.input_len())?;
         let width = g.width();
@@ -438,7 +448,7 @@ impl CustomOp2 for ConvGradWeight {
                 act: Act::Nhwc,
                 ..g
             };
-            let dwt = grad_weight(self.name(), &gt, o, block, dy, &xt)?;
+            let dwt = grad_weight(self.name(), &gt, o, block, dy, &xt, direct)?;
             // Back from (ky, kx, c) to the kernel matrix's (c, ky, kx).
             let (c, kk) = (g.c, g.k * g.k);
             let mut dw = vec![0f32; o * width];
@@ -450,7 +460,7 @@ impl CustomOp2 for ConvGradWeight {
             }
             dw
         } else {
-            grad_weight(self.name(), &g, o, block, dy, x)?
+            grad_weight(self.name(), &g, o, block, dy, x, direct)?
         };
         Ok((CpuStorage::F32(dw), (o, width).into()))
     }

@@ -1,5 +1,5 @@
-//! The forward pass of a convolution with 16 or 32 output channels as a
-//! direct loop: no patch matrix, no GEMM call.
+//! The forward pass and the kernel gradient of a convolution with 16 or 32
+//! output channels as direct loops: no patch matrix, no GEMM call.
 //!
 //! With im2col, the `paper` network's first layer (8 x 8 / 4 over 5
 //! channels, 16 outputs) copies 320 floats per output position into the
@@ -23,15 +23,23 @@
 //! The loop is written once, generic over [`Simd`], and compiled into one
 //! `#[target_feature]` entry per set, where everything it calls is inlined.
 //! On other CPUs, and for other widths, [`crate::conv`] keeps its im2col
-//! path. The backward pass always goes through im2col (a direct kernel
-//! gradient does a load and a store per multiply-add; it was 3-5x slower).
+//! path.
+//!
+//! The kernel gradient ([`grad_weight`], channels-last input) turns the
+//! loop around: a block of `T` taps x O channels of sums stays in
+//! registers while it runs over a sample's positions, each position
+//! loading its O output gradients once and broadcasting one input float
+//! per tap. (An earlier direct kernel gradient that loaded and stored its
+//! sums for every multiply-add was 3-5x slower than im2col.) The input
+//! gradient stays im2col + GEMM + fold.
+//!
 //! Checked against Candle's `conv2d` through [`crate::conv`]'s tests, and
 //! against the im2col path in the tests below.
 
 use crate::conv::{Act, Geom, relu_in_place};
 use crate::par;
 
-/// The vector instruction sets the direct forward is compiled for.
+/// The vector instruction sets the direct loops are compiled for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Isa {
     Avx512,
@@ -155,21 +163,232 @@ impl Setup {
                 bias[j] = row[patch];
             }
         }
-        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
-        let (offsets, run) = match g.act {
-            Act::Nhwc => ((0..g.k).map(|ky| ky * wp * g.c).collect(), g.k * g.c),
-            Act::Nchw => (
-                (0..g.c)
-                    .flat_map(|ch| (0..g.k).map(move |ky| (ch * hp + ky) * wp))
-                    .collect(),
-                g.k,
-            ),
-        };
+        let (offsets, run) = runs_of(g);
         Self {
             wt,
             bias,
             offsets,
             run,
+        }
+    }
+}
+
+/// Where a position's kernel rows start in the (padded) sample, relative
+/// to its top-left tap, in the patch order, and how many floats each is.
+fn runs_of(g: &Geom) -> (Vec<usize>, usize) {
+    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+    match g.act {
+        Act::Nhwc => ((0..g.k).map(|ky| ky * wp * g.c).collect(), g.k * g.c),
+        Act::Nchw => (
+            (0..g.c)
+                .flat_map(|ch| (0..g.k).map(move |ky| (ch * hp + ky) * wp))
+                .collect(),
+            g.k,
+        ),
+    }
+}
+
+/// The kernel gradient (O, width) of a channels-last convolution as a
+/// direct loop, for output gradient `dy` (rows, O) and input `x`: for each
+/// sample and each block of `T` consecutive taps of a kernel row, `T x O`
+/// sums in registers run over the sample's positions (one load of the
+/// position's `O` gradients, one broadcast input float per tap), then are
+/// added to the sample's part. No patch matrix, no GEMM packing: the
+/// `grid` network's updates 10-14% faster than im2col + GEMM on one thread,
+/// the `paper` network's 8-13% (AMD EPYC, AVX2), where the sample (up to
+/// 35,280 floats for the `paper` first layer, transposed to channels-last
+/// first) and its output gradient are read once per block of taps from
+/// the L1 and L2 caches. `None` where it does not apply (channels-first,
+/// other widths, no [`Isa`]).
+///
+/// Parts of whole samples are fixed by the shape ([`par::sum_parts`]) and
+/// added in order: the same floats on any thread count.
+pub fn grad_weight(g: &Geom, o: usize, x: &[f32], dy: &[f32]) -> Option<Vec<f32>> {
+    isa().and_then(|isa| grad_weight_on(isa, g, o, x, dy))
+}
+
+/// [`grad_weight`] with the instruction set `isa` (`None` where the CPU
+/// does not have it).
+pub fn grad_weight_on(isa: Isa, g: &Geom, o: usize, x: &[f32], dy: &[f32]) -> Option<Vec<f32>> {
+    if g.act != Act::Nhwc || !matches!(o, 16 | 32) || !isa.supported() {
+        return None;
+    }
+    let (patch, width) = (g.patch(), g.width());
+    let (offsets, run) = runs_of(g);
+    let sample_out = g.oh * g.ow * o;
+    let min = par::min_items(2 * patch * sample_out);
+    let parts = par::sum_parts(g.batch, 1, min);
+    let partial = par::map_ranges(parts, |samples| {
+        let mut dwt = vec![0f32; patch * o];
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `isa.supported()`: the CPU has the instruction set each
+        // entry is compiled for.
+        #[allow(unsafe_code)]
+        unsafe {
+            let a = (g, x, dy, samples, &offsets[..], run, &mut dwt[..]);
+            match (isa, o) {
+                (Isa::Avx512, 16) => grad_avx512::<1, 8>(a),
+                (Isa::Avx512, _) => grad_avx512::<2, 4>(a),
+                (Isa::Avx2, 16) => grad_avx2::<2, 4>(a),
+                (Isa::Avx2, _) => grad_avx2::<4, 2>(a),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (samples, &offsets, run);
+        dwt
+    });
+    let mut partial = partial.into_iter();
+    let mut dwt = partial.next()?;
+    for p in partial {
+        for (a, b) in dwt.iter_mut().zip(p) {
+            *a += b;
+        }
+    }
+    // (tap, O) -> (O, width), the bias column the sum of each channel's
+    // output gradient.
+    let mut dw = vec![0f32; o * width];
+    for (t, row) in dwt.chunks_exact(o).enumerate() {
+        for (j, &v) in row.iter().enumerate() {
+            dw[j * width + t] = v;
+        }
+    }
+    if g.ones {
+        let mut db = vec![0f32; o];
+        for row in dy.chunks_exact(o) {
+            for (d, &v) in db.iter_mut().zip(row) {
+                *d += v;
+            }
+        }
+        for (j, d) in db.into_iter().enumerate() {
+            dw[j * width + patch] = d;
+        }
+    }
+    Some(dw)
+}
+
+/// The arguments of a kernel-gradient entry: geometry, input, output
+/// gradient, its samples, the run offsets and length, the part's (tap, O)
+/// sums.
+type GradArgs<'a> = (
+    &'a Geom,
+    &'a [f32],
+    &'a [f32],
+    std::ops::Range<usize>,
+    &'a [usize],
+    usize,
+    &'a mut [f32],
+);
+
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(unsafe_code)]
+unsafe fn grad_avx512<const V: usize, const T: usize>(a: GradArgs<'_>) {
+    // SAFETY: the caller's promise.
+    let s = unsafe { x86::Avx512::new_unchecked() };
+    grad_samples::<_, V, T>(s, a);
+}
+
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(unsafe_code)]
+unsafe fn grad_avx2<const V: usize, const T: usize>(a: GradArgs<'_>) {
+    // SAFETY: the caller's promise.
+    let s = unsafe { x86::Avx2::new_unchecked() };
+    grad_samples::<_, V, T>(s, a);
+}
+
+#[inline(always)]
+fn grad_samples<S: Simd, const V: usize, const T: usize>(s: S, a: GradArgs<'_>) {
+    const {
+        assert!(
+            V * T <= S::SUMS,
+            "the sums must fit in the vector registers"
+        )
+    };
+    let (g, x, dy, samples, offsets, run, dwt) = a;
+    let o = S::LANES * V;
+    let (sample_in, positions) = (g.c * g.h * g.w, g.oh * g.ow);
+    let row = (g.w + 2 * g.pad) * g.c;
+    let starts: Vec<usize> = (0..positions)
+        .map(|pos| (pos / g.ow) * g.stride * row + (pos % g.ow) * g.stride * g.c)
+        .collect();
+    let mut padded = Vec::new();
+    for b in samples {
+        let xs = &x[b * sample_in..(b + 1) * sample_in];
+        let src = if g.pad == 0 {
+            xs
+        } else {
+            pad_sample(g, xs, &mut padded);
+            &padded[..]
+        };
+        let dys = &dy[b * positions * o..(b + 1) * positions * o];
+        for (ky, &off) in offsets.iter().enumerate() {
+            // Blocks of T taps along the run, then of 4, 2, 1 for the rest.
+            let mut r0 = 0;
+            macro_rules! block {
+                ($n:expr) => {{
+                    let out = &mut dwt[(ky * run + r0) * o..];
+                    grad_block::<S, V, { $n }>(s, src, dys, &starts, off + r0, out);
+                }};
+            }
+            while run - r0 >= T {
+                block!(T);
+                r0 += T;
+            }
+            if T > 4 && run - r0 >= 4 {
+                block!(4);
+                r0 += 4;
+            }
+            if T > 2 && run - r0 >= 2 {
+                block!(2);
+                r0 += 2;
+            }
+            if T > 1 && run - r0 >= 1 {
+                block!(1);
+            }
+        }
+    }
+}
+
+/// `N` consecutive taps (input floats `at..at + N` from each position's
+/// start) of one sample: their `N x O` sums over the sample's positions,
+/// added to the first `N x O` floats of `out`.
+#[inline(always)]
+fn grad_block<S: Simd, const V: usize, const N: usize>(
+    s: S,
+    src: &[f32],
+    dys: &[f32],
+    starts: &[usize],
+    at: usize,
+    out: &mut [f32],
+) {
+    let (lanes, o) = (S::LANES, S::LANES * V);
+    let zero = s.splat(0.0);
+    let mut acc = [[zero; V]; N];
+    for (&st, d) in starts.iter().zip(dys.chunks_exact(o)) {
+        let mut dv = [zero; V];
+        for (v, c) in dv.iter_mut().zip(d.chunks_exact(lanes)) {
+            *v = s.load(c);
+        }
+        let xs = &src[st + at..st + at + N];
+        for (a, &xv) in acc.iter_mut().zip(xs) {
+            let xb = s.splat(xv);
+            for (a, &d) in a.iter_mut().zip(&dv) {
+                *a = s.fmadd(xb, d, *a);
+            }
+        }
+    }
+    let mut lanes_buf = [0f32; 16];
+    for (a, dst) in acc.iter().zip(out.chunks_exact_mut(o)) {
+        for (&r, dst) in a.iter().zip(dst.chunks_exact_mut(lanes)) {
+            s.store(r, &mut lanes_buf);
+            for (d, &l) in dst.iter_mut().zip(&lanes_buf) {
+                *d += l;
+            }
         }
     }
 }
@@ -477,6 +696,60 @@ mod tests {
     use candle_core::Tensor;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    /// The direct kernel gradient against the im2col one of the same op
+    /// (itself checked against Candle's conv2d gradients in conv.rs): the
+    /// `grid` network's layers, padded and odd shapes, runs that leave a
+    /// tail of 1-7 taps, no bias, on 1 and 3 threads (the same floats on
+    /// both), on every instruction set this CPU has.
+    #[test]
+    fn kernel_gradient_matches_the_im2col_path() {
+        use crate::conv::ConvGradWeight;
+        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .filter(|i| i.supported())
+            .collect();
+        if isas.is_empty() {
+            eprintln!("skipped: this CPU has neither AVX-512F nor AVX2");
+            return;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(22);
+        // (batch, h, w, c), (o, k, stride, pad), bias
+        for ([b, h, w, c], [o, k, s, p], bias) in [
+            ([64, 20, 20, 5], [16, 3, 2, 0], true),
+            ([64, 9, 9, 16], [32, 3, 2, 0], true),
+            ([3, 20, 20, 5], [16, 3, 2, 1], true),
+            ([2, 7, 11, 3], [16, 3, 1, 2], false),
+            ([2, 9, 9, 7], [32, 2, 1, 0], true),
+            ([1, 5, 5, 2], [32, 5, 1, 0], true),
+            ([2, 12, 12, 1], [16, 5, 3, 1], true),
+        ] {
+            let x = rand_tensor(&mut rng, &[b, h, w, c]);
+            let mut g = Geom::new(Act::Nhwc, x.dims(), k, s, p).unwrap();
+            g.ones = bias;
+            let dy = rand_tensor(&mut rng, &[g.rows(), o]);
+            let op = Conv {
+                g,
+                o,
+                block: 64,
+                relu: false,
+                direct: false,
+            };
+            let want = dy.apply_op2_no_bwd(&x, &ConvGradWeight(op)).unwrap();
+            let xv: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+            let dv: Vec<f32> = dy.flatten_all().unwrap().to_vec1().unwrap();
+            let what = format!("{:?} o{o} k{k} s{s} p{p} bias {bias}", x.dims());
+            for &isa in &isas {
+                let [one, three] = [1, 3].map(|t| {
+                    par::with_op_threads(t, || grad_weight_on(isa, &g, o, &xv, &dv)).unwrap()
+                });
+                assert_eq!(one, three, "{what} {isa:?}: 1 and 3 threads");
+                let got = Tensor::from_vec(one, (o, g.width()), x.device()).unwrap();
+                let e = max_rel(&got, &want);
+                assert!(e < 1e-5, "{what} {isa:?}: relative error {e}");
+            }
+        }
+    }
 
     /// The direct forward against the im2col path of the same op (itself
     /// checked against Candle's conv2d in conv.rs), on the presets' 16-
