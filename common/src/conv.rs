@@ -10,7 +10,10 @@
 //! multiplies it by the kernel matrix ([`crate::matmul`]). The backward
 //! ([`ConvGradWeight`], [`ConvGradInput`]) rebuilds the same blocks: the
 //! kernel gradient is the sum over blocks of dY^T x patches, the input
-//! gradient the scatter-add of dY x kernel. The full patch matrix (131 MB
+//! gradient the scatter-add of dY x kernel. For 16- and 32-channel layers
+//! on CPUs with AVX2 or AVX-512, the forward pass and the kernel gradient
+//! take [`crate::direct`]'s loops instead (no patch matrix at all); the
+//! input gradient always goes this way. The full patch matrix (131 MB
 //! for the `paper` network's first layer at minibatch 256) never exists,
 //! and neither does its gradient, which Candle's autograd would zero and
 //! add into as a tensor of the same size. The output is channels-last
@@ -300,8 +303,9 @@ pub struct Conv {
     /// The output goes through a ReLU (fused: one tensor and one pass
     /// fewer, forward and backward).
     pub relu: bool,
-    /// The forward pass may take [`crate::direct`]'s loop where it applies
-    /// (otherwise always im2col; tests compare the two).
+    /// The forward pass and the kernel gradient may take
+    /// [`crate::direct`]'s loops where they apply (otherwise always im2col;
+    /// tests compare the two).
     pub direct: bool,
 }
 
@@ -368,8 +372,9 @@ impl CustomOp2 for Conv {
     }
 }
 
-/// The kernel gradient: the sum over blocks of dY_block^T x patches_block,
-/// (O, width) in `g`'s patch order.
+/// The kernel gradient, (O, width) in `g`'s patch order: where `direct`
+/// and [`crate::direct::grad_weight`] applies, its loop; otherwise the
+/// sum over blocks of dY_block^T x patches_block.
 fn grad_weight(
     name: &str,
     g: &Geom,
@@ -400,20 +405,12 @@ fn grad_weight(
         }
         Ok(dw)
     });
-    let mut partial = partial.into_iter();
-    let mut dw = partial
-        .next()
-        .unwrap_or_else(|| Ok(vec![0f32; o * width]))?;
-    for p in partial {
-        for (a, b) in dw.iter_mut().zip(p?) {
-            *a += b;
-        }
-    }
-    Ok(dw)
+    let partial = partial.into_iter().collect::<Result<Vec<_>>>()?;
+    Ok(par::sum_in_order(partial, o * width))
 }
 
-/// (dY (rows, O), input) -> dKernel (O, width) = sum over blocks of
-/// dY_block^T x patches_block.
+/// (dY (rows, O), input) -> dKernel (O, width) = dY^T x patches, through
+/// [`grad_weight`].
 #[derive(Debug, Clone, Copy)]
 pub struct ConvGradWeight(pub Conv);
 
@@ -979,8 +976,9 @@ mod tests {
     #[test]
     fn split_over_threads_matches_candle() {
         // 8 samples of 400 rows of 2 x 321 x 16 flops (4.1 M per sample):
-        // the kernel gradient, the direct forward and the input gradient
-        // all in 3 parts.
+        // the im2col forward, the direct forward and the input gradient
+        // all in 3 parts on 3 threads (the kernel gradient in
+        // `par::sum_parts`, whatever the threads).
         let per_sample = 400 * 2 * 321 * 16;
         par::with_op_threads(3, || {
             assert_eq!(par::parts(3200, 1, par::min_items(2 * 321 * 16)).len(), 3);
@@ -1000,15 +998,25 @@ mod tests {
     #[test]
     fn every_thread_count_gives_the_same_floats() {
         let mut rng = ChaCha8Rng::seed_from_u64(33);
-        // (shape, conv, parts of the kernel gradient's sum)
-        for ([b, c, h, w], [o, k, s, p], sums) in [
-            ([64, 5, 20, 20], [16, 3, 2, 0], 3),
-            ([8, 5, 84, 84], [16, 8, 4, 0], par::SUM_PARTS),
-            ([64, 16, 9, 9], [32, 3, 2, 1], 7),
+        // (shape, conv): 16 and 32 channels take the direct kernel gradient
+        // where the CPU has AVX2 or AVX-512 (its parts are whole samples),
+        // 8 channels always im2col (parts of rows).
+        for ([b, c, h, w], [o, k, s, p]) in [
+            ([64, 5, 20, 20], [16, 3, 2, 0]),
+            ([8, 5, 84, 84], [16, 8, 4, 0]),
+            ([64, 16, 9, 9], [32, 3, 2, 1]),
+            ([256, 5, 20, 20], [8, 3, 2, 0]),
         ] {
             let g = Geom::new(Act::Nchw, &[b, c, h, w], k, s, p).unwrap();
-            let rows_min = par::min_items(2 * (g.patch() + 1) * o);
-            assert_eq!(par::sum_parts(g.rows(), 1, rows_min).len(), sums);
+            let sums = if crate::direct::available(o) {
+                par::sum_parts(b, 1, par::min_items(2 * g.patch() * g.oh * g.ow * o))
+            } else {
+                par::sum_parts(g.rows(), 1, par::min_items(2 * (g.patch() + 1) * o))
+            };
+            assert!(
+                sums.len() > 1,
+                "b{b} o{o}: the kernel gradient's sum is split"
+            );
             let x = Var::from_tensor(&rand_tensor(&mut rng, &[b, c, h, w])).unwrap();
             let wt = Var::from_tensor(&rand_tensor(&mut rng, &[o, c, k, k])).unwrap();
             let bias = Var::from_tensor(&rand_tensor(&mut rng, &[o])).unwrap();

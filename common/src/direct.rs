@@ -36,6 +36,9 @@
 //! Checked against Candle's `conv2d` through [`crate::conv`]'s tests, and
 //! against the im2col path in the tests below.
 
+// Off x86-64 only the entry points are left (they answer "not here").
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+
 use crate::conv::{Act, Geom, relu_in_place};
 use crate::par;
 
@@ -237,13 +240,7 @@ pub fn grad_weight_on(isa: Isa, g: &Geom, o: usize, x: &[f32], dy: &[f32]) -> Op
         let _ = (samples, &offsets, run);
         dwt
     });
-    let mut partial = partial.into_iter();
-    let mut dwt = partial.next()?;
-    for p in partial {
-        for (a, b) in dwt.iter_mut().zip(p) {
-            *a += b;
-        }
-    }
+    let dwt = par::sum_in_order(partial, patch * o);
     // (tap, O) -> (O, width), the bias column the sum of each channel's
     // output gradient.
     let mut dw = vec![0f32; o * width];
@@ -305,26 +302,17 @@ unsafe fn grad_avx2<const V: usize, const T: usize>(a: GradArgs<'_>) {
 fn grad_samples<S: Simd, const V: usize, const T: usize>(s: S, a: GradArgs<'_>) {
     const {
         assert!(
-            V * T <= S::SUMS,
+            fits(S::REGS, V, T),
             "the sums must fit in the vector registers"
         )
     };
     let (g, x, dy, samples, offsets, run, dwt) = a;
     let o = S::LANES * V;
-    let (sample_in, positions) = (g.c * g.h * g.w, g.oh * g.ow);
-    let row = (g.w + 2 * g.pad) * g.c;
-    let starts: Vec<usize> = (0..positions)
-        .map(|pos| (pos / g.ow) * g.stride * row + (pos % g.ow) * g.stride * g.c)
-        .collect();
+    let positions = g.oh * g.ow;
+    let starts: Vec<usize> = (0..positions).map(|pos| position_start(g, pos)).collect();
     let mut padded = Vec::new();
     for b in samples {
-        let xs = &x[b * sample_in..(b + 1) * sample_in];
-        let src = if g.pad == 0 {
-            xs
-        } else {
-            pad_sample(g, xs, &mut padded);
-            &padded[..]
-        };
+        let src = sample_input(g, x, b, &mut padded);
         let dys = &dy[b * positions * o..(b + 1) * positions * o];
         for (ky, &off) in offsets.iter().enumerate() {
             // Blocks of T taps along the run, then of 4, 2, 1 for the rest.
@@ -393,15 +381,46 @@ fn grad_block<S: Simd, const V: usize, const N: usize>(
     }
 }
 
-/// One vector register of `LANES` floats and the four operations the loop
-/// needs. A value of an implementing type is proof that the CPU has its
-/// instructions (made only by [`samples_avx512`] / [`samples_avx2`], which
-/// are entered after [`isa`]), so the methods are safe to call.
+/// Whether `n x v` sums, a row of `v` vectors and a broadcast fit in
+/// `regs` vector registers.
+const fn fits(regs: usize, v: usize, n: usize) -> bool {
+    n * v + v < regs
+}
+
+/// The input of sample `b` of `x`: as it is, or zero-padded into `buf`.
+#[inline(always)]
+fn sample_input<'a>(g: &Geom, x: &'a [f32], b: usize, buf: &'a mut Vec<f32>) -> &'a [f32] {
+    let len = g.c * g.h * g.w;
+    let xs = &x[b * len..(b + 1) * len];
+    if g.pad == 0 {
+        xs
+    } else {
+        pad_sample(g, xs, buf);
+        &buf[..]
+    }
+}
+
+/// Where output position `pos` of a sample reads its top-left tap in the
+/// (padded) input.
+#[inline(always)]
+fn position_start(g: &Geom, pos: usize) -> usize {
+    let (row, px) = match g.act {
+        Act::Nhwc => ((g.w + 2 * g.pad) * g.c, g.c),
+        Act::Nchw => (g.w + 2 * g.pad, 1),
+    };
+    (pos / g.ow) * g.stride * row + (pos % g.ow) * g.stride * px
+}
+
+/// One vector register of `LANES` floats and the four operations the loops
+/// need. A value of an implementing type is proof that the CPU has its
+/// instructions (made only inside the `#[target_feature]` entries, which
+/// are entered after [`Isa::supported`]), so the methods are safe to call.
 trait Simd: Copy {
     const LANES: usize;
-    /// Sums a tile may keep in registers (the rest hold a kernel row and
-    /// a broadcast input float).
-    const SUMS: usize;
+    /// Vector registers: a tile's sums, one row of `V` vectors (kernel or
+    /// output gradient) and one broadcast input float must fit
+    /// ([`fits`]).
+    const REGS: usize;
     type R: Copy;
     /// The first `LANES` floats of `v` (which must hold as many).
     fn load(self, v: &[f32]) -> Self::R;
@@ -453,7 +472,7 @@ mod x86 {
     #[allow(unsafe_code)]
     impl super::Simd for Avx512 {
         const LANES: usize = 16;
-        const SUMS: usize = 24;
+        const REGS: usize = 32;
         type R = __m512;
         #[inline(always)]
         fn load(self, v: &[f32]) -> __m512 {
@@ -478,7 +497,7 @@ mod x86 {
     #[allow(unsafe_code)]
     impl super::Simd for Avx2 {
         const LANES: usize = 8;
-        const SUMS: usize = 12;
+        const REGS: usize = 16;
         type R = __m256;
         #[inline(always)]
         fn load(self, v: &[f32]) -> __m256 {
@@ -551,16 +570,10 @@ fn samples_in<S: Simd, const V: usize, const P: usize>(
     out: &mut [f32],
     setup: &Setup,
 ) {
-    let (sample_in, sample_out) = (g.c * g.h * g.w, g.oh * g.ow * S::LANES * V);
+    let sample_out = g.oh * g.ow * S::LANES * V;
     let mut padded = Vec::new();
     for (b, out) in samples.zip(out.chunks_exact_mut(sample_out)) {
-        let xs = &x[b * sample_in..(b + 1) * sample_in];
-        let src = if g.pad == 0 {
-            xs
-        } else {
-            pad_sample(g, xs, &mut padded);
-            &padded[..]
-        };
+        let src = sample_input(g, x, b, &mut padded);
         sample::<S, V, P>(s, g, src, setup, out);
     }
 }
@@ -604,14 +617,9 @@ fn sample<S: Simd, const V: usize, const P: usize>(
     setup: &Setup,
     out: &mut [f32],
 ) {
-    let (stride, ow, o) = (g.stride, g.ow, S::LANES * V);
-    // Input floats per image row, and between horizontal neighbours.
-    let (row, px) = match g.act {
-        Act::Nhwc => ((g.w + 2 * g.pad) * g.c, g.c),
-        Act::Nchw => (g.w + 2 * g.pad, 1),
-    };
-    let positions = g.oh * ow;
-    let start = |pos: usize| (pos / ow) * stride * row + (pos % ow) * stride * px;
+    let o = S::LANES * V;
+    let positions = g.oh * g.ow;
+    let start = |pos: usize| position_start(g, pos);
     if positions < P {
         for pos in 0..positions {
             let dst = &mut out[pos * o..(pos + 1) * o];
@@ -648,7 +656,7 @@ fn tile<S: Simd, const V: usize, const P: usize>(
 ) {
     const {
         assert!(
-            V * P <= S::SUMS,
+            fits(S::REGS, V, P),
             "the sums must fit in the vector registers"
         )
     };
@@ -700,8 +708,9 @@ mod tests {
     /// The direct kernel gradient against the im2col one of the same op
     /// (itself checked against Candle's conv2d gradients in conv.rs): the
     /// `grid` network's layers, padded and odd shapes, runs that leave a
-    /// tail of 1-7 taps, no bias, on 1 and 3 threads (the same floats on
-    /// both), on every instruction set this CPU has.
+    /// tail of 1-7 taps for 16 channels and of 1-3 for 32, no bias, on 1 and
+    /// 3 threads, on every instruction set this CPU has (the same floats on
+    /// every thread count and instruction set).
     #[test]
     fn kernel_gradient_matches_the_im2col_path() {
         use crate::conv::ConvGradWeight;
@@ -721,6 +730,8 @@ mod tests {
             ([3, 20, 20, 5], [16, 3, 2, 1], true),
             ([2, 7, 11, 3], [16, 3, 1, 2], false),
             ([2, 9, 9, 7], [32, 2, 1, 0], true),
+            ([2, 9, 9, 5], [32, 3, 2, 0], true),
+            ([2, 8, 8, 1], [32, 3, 1, 1], false),
             ([1, 5, 5, 2], [32, 5, 1, 0], true),
             ([2, 12, 12, 1], [16, 5, 3, 1], true),
         ] {
@@ -739,14 +750,19 @@ mod tests {
             let xv: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
             let dv: Vec<f32> = dy.flatten_all().unwrap().to_vec1().unwrap();
             let what = format!("{:?} o{o} k{k} s{s} p{p} bias {bias}", x.dims());
+            let mut first: Option<Vec<f32>> = None;
             for &isa in &isas {
                 let [one, three] = [1, 3].map(|t| {
                     par::with_op_threads(t, || grad_weight_on(isa, &g, o, &xv, &dv)).unwrap()
                 });
                 assert_eq!(one, three, "{what} {isa:?}: 1 and 3 threads");
-                let got = Tensor::from_vec(one, (o, g.width()), x.device()).unwrap();
+                if let Some(f) = &first {
+                    assert_eq!(f, &one, "{what} {isa:?}: another instruction set");
+                }
+                let got = Tensor::from_vec(one.clone(), (o, g.width()), x.device()).unwrap();
                 let e = max_rel(&got, &want);
                 assert!(e < 1e-5, "{what} {isa:?}: relative error {e}");
+                first = Some(one);
             }
         }
     }

@@ -260,8 +260,8 @@ impl ConvNet {
 
 impl Module for ConvNet {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        // Blocked im2col + GEMM convolutions with the ReLU fused
-        // (crate::conv), channels-last between
+        // Convolutions with the ReLU fused (crate::conv: direct loops or
+        // blocked im2col + GEMM), channels-last between
         // layers; the last feature map goes back to (batch, C, h, w) so the
         // flattening order (and thus the weights) are PyTorch's.
         let mut x = x.clone();

@@ -125,6 +125,19 @@ fn split(n: usize, align: usize, min: usize, most: usize) -> Vec<Range<usize>> {
         .collect()
 }
 
+/// The element-wise sum of the partial sums `parts` (each `len` floats),
+/// added in their order; zeros when there are none.
+pub fn sum_in_order(parts: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
+    let mut parts = parts.into_iter();
+    let mut total = parts.next().unwrap_or_else(|| vec![0f32; len]);
+    for p in parts {
+        for (a, b) in total.iter_mut().zip(p) {
+            *a += b;
+        }
+    }
+    total
+}
+
 /// `f` on each of `ranges` (from [`sum_parts`]), on at most
 /// `op_threads()` threads: contiguous groups of ranges, each group on one
 /// thread; the results in range order.
