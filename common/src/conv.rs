@@ -993,8 +993,7 @@ mod tests {
 
     /// The values and the three gradients are the same floats on 1, 2 and 3
     /// threads: the kernel gradient's sum is cut by the shape alone
-    /// (`par::sum_parts`), so the learner may change the setting between
-    /// minibatches and stay reproducible.
+    /// (`par::sum_parts`), so `--op-threads` moves no number.
     #[test]
     fn every_thread_count_gives_the_same_floats() {
         let mut rng = ChaCha8Rng::seed_from_u64(33);

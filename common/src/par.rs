@@ -8,13 +8,14 @@
 //! and ICM phases, and the actors step beside it, so by default every op
 //! runs on the thread that calls it. The benchmark (`learner bench nets
 //! --threads N`) and a learner given spare cores raise it. A part is never
-//! smaller than the caller's minimum (a few hundred microseconds of work),
+//! smaller than the caller's minimum ([`MIN_PART_FLOPS`]: some tens of
+//! microseconds of work),
 //! so small ops (inference at batch 1) stay on the calling thread whatever
 //! the setting.
 //!
 //! Results are the same floats for every thread count: ops split over
 //! rows, samples or features compute each output element as on one thread,
-//! and a sum that is split (a kernel gradient, over its rows) is cut into
+//! and a sum that is split (a kernel gradient, over its rows or samples) is cut into
 //! [`sum_parts`], fixed by the shapes alone, whose partial sums are added
 //! in part order; the threads only decide which parts run where
 //! ([`map_ranges`]). So `--op-threads` moves no number.
