@@ -56,7 +56,15 @@ fn table_files_and_bounds() {
     }
     let csv = fs::read_to_string(dir.join("summary.csv")).unwrap();
     assert_eq!(csv.lines().count(), 9);
-    assert!(csv.starts_with("policy,map_kind,agents,episodes,amd_mean"));
+    assert!(csv.starts_with("policy,kind,map_kind,agents,episodes,amd_mean"));
+    assert!(
+        csv.lines()
+            .nth(1)
+            .unwrap()
+            .starts_with("coordinated,planner,"),
+        "{csv}"
+    );
+    assert!(r.stderr().contains("time per episode: "), "{}", r.stderr());
     assert!(
         fs::read_to_string(dir.join("summary.md"))
             .unwrap()
@@ -223,10 +231,12 @@ fn the_shipped_model_evaluates_beside_the_frontier() {
     let table = fs::read_to_string(dir.join("table1.md")).unwrap();
     assert_eq!(r.stdout(), table);
     assert!(
-        table.contains("| agents | maze: table1 | maze: coordinated | maze: nearest | maze: paper CMAPPO | maze: paper frontier |"),
+        table.contains("| agents | maze: table1 | maze: coordinated | maze: nearest | maze: lower bound | maze: paper CMAPPO | maze: paper frontier |"),
         "{table}"
     );
     assert!(table.contains("| 501 | 758 |"), "{table}");
+    // The model's kind is recorded with it (state.json) and shown.
+    assert!(table.contains("- `table1` (hybrid):"), "{table}");
     for sub in ["", "coordinated", "nearest"] {
         let lines = fs::read_to_string(dir.join(sub).join("episodes.jsonl")).unwrap();
         assert_eq!(lines.lines().count(), 2 * 2 * 2, "{sub}");
@@ -270,4 +280,92 @@ fn the_shipped_model_evaluates_beside_the_frontier() {
         "9223372036854775807",
     ])
     .failure_mentioning("training seed range");
+}
+
+/// Every planner and the oracle on the dev split against a reference: the
+/// paired rows, the kinds and the split are in the table, compare.csv and
+/// compare.json, and the paired mean equals the one recomputed from the
+/// episode files.
+#[test]
+fn planners_are_compared_paired_on_a_named_split() {
+    let dir = scratch("eval_paired");
+    let out = dir.to_str().unwrap();
+    let r = eval(&[
+        "--policy",
+        "nearest",
+        "--compare",
+        "minpos,utility,assignment,coordinated-gain,oracle",
+        "--reference",
+        "minpos",
+        "--split",
+        "dev",
+        "--episodes",
+        "6",
+        "--agents",
+        "2",
+        "--out",
+        out,
+    ])
+    .success();
+    let table = r.stdout();
+    assert!(
+        table.contains("seeds 1000000000..1000000005: dev split"),
+        "{table}"
+    );
+    assert!(table.contains("Paired against `minpos`"), "{table}");
+    assert!(table.contains("- `oracle` (oracle):"), "{table}");
+    assert!(
+        table.contains("| 2 | maze | minpos | planner |")
+            || table.contains("| 2 | maze | **minpos** | planner |"),
+        "{table}"
+    );
+    let stderr = r.stderr();
+    assert_eq!(stderr.matches("time per episode: ").count(), 6, "{stderr}");
+    let csv = fs::read_to_string(dir.join("compare.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 6 * 2);
+    let cmp: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(dir.join("compare.json")).unwrap()).unwrap();
+    let read = |sub: &str| -> Vec<EpisodeRecord> {
+        fs::read_to_string(dir.join(sub).join("episodes.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .filter(|e: &EpisodeRecord| e.map_kind == cmappo_common::MapKind::Office)
+            .collect()
+    };
+    let (mine, refs) = (read("utility"), read("minpos"));
+    let d: f64 = mine
+        .iter()
+        .zip(&refs)
+        .map(|(a, b)| {
+            assert_eq!(a.seed, b.seed);
+            a.metrics.amd - b.metrics.amd
+        })
+        .sum::<f64>()
+        / mine.len() as f64;
+    let row = cmp["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["label"] == "utility" && r["map_kind"] == "office")
+        .unwrap();
+    assert!((row["amd_vs_reference"]["mean"].as_f64().unwrap() - d).abs() < 1e-9);
+    assert_eq!(row["kind"], "planner");
+    // One best online policy per cell, never the oracle.
+    for map in ["maze", "office"] {
+        let best: Vec<_> = cmp["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|r| r["map_kind"] == map && r["best_online"] == true)
+            .collect();
+        assert_eq!(best.len(), 1, "{map}");
+        assert_ne!(best[0]["kind"], "oracle");
+    }
+    eval(&["--split", "dev", "--seed", "3"]).failure_mentioning("--seed");
+    eval(&["--compare", "nearest", "--reference", "minpos"])
+        .failure_mentioning("--reference minpos");
+    eval(&["--policy", "assignment", "--planner-cluster", "0"])
+        .failure_mentioning("--planner-cluster");
+    eval(&["--planner-tie-break", "best"]).failure_mentioning("expected order or gain");
 }

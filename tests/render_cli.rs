@@ -60,3 +60,50 @@ fn render_refuses_bad_input() {
     run(LEARNER, &["render", "--agents", "0", "--out", o]).failure_mentioning("0 agents");
     run(LEARNER, &["render", "--cell", "0", "--out", o]).failure_mentioning("--cell");
 }
+
+/// Every built-in policy renders beside another on the same map and seed.
+#[test]
+fn every_new_planner_renders_beside_another() {
+    let dir = scratch("render_beside");
+    for (policy, beside) in [
+        ("minpos", "utility"),
+        ("assignment", "oracle"),
+        ("nearest-gain", "coordinated-gain"),
+    ] {
+        let gif = dir.join(format!("{policy}.gif"));
+        let r = run(
+            LEARNER,
+            &[
+                "render",
+                "--policy",
+                policy,
+                "--beside",
+                beside,
+                "--map",
+                "maze",
+                "--agents",
+                "2",
+                "--seed",
+                "5",
+                "--cell",
+                "4",
+                "--every",
+                "10",
+                "--out",
+                gif.to_str().unwrap(),
+            ],
+        )
+        .success();
+        assert_eq!(
+            r.stderr().matches("success=true").count(),
+            2,
+            "{}",
+            r.stderr()
+        );
+        let bytes = fs::read(&gif).unwrap();
+        let d = gif::DecodeOptions::new()
+            .read_info(bytes.as_slice())
+            .unwrap();
+        assert!(d.width() > 2 * 80, "two panels side by side: {}", d.width());
+    }
+}

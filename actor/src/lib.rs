@@ -110,6 +110,9 @@ pub struct EnvPool {
     cfg: PoolConfig,
     rng: ChaCha8Rng,
     envs: Vec<(Env, u64)>,
+    /// Per env: whether its policy has been told the episode began
+    /// ([`TeamPolicy::begin`]).
+    begun: Vec<bool>,
     actions: Vec<Action>,
     team_steps: u64,
     agent_steps: u64,
@@ -122,6 +125,7 @@ impl EnvPool {
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
             cfg,
             envs: Vec::with_capacity(envs),
+            begun: vec![false; envs],
             actions: Vec::new(),
             team_steps: 0,
             agent_steps: 0,
@@ -154,8 +158,11 @@ impl EnvPool {
         self.agent_steps
     }
 
-    /// Steps every environment once with `policies[i]` acting for env i;
-    /// finished episodes are reported to `done` and replaced by new ones.
+    /// Steps every environment once with `policies[i]` acting for env i
+    /// (with fewer policies than envs they are shared round-robin, which
+    /// only stateless policies allow); finished episodes are reported to
+    /// `done` and replaced by new ones, and a policy is told of each new
+    /// episode ([`TeamPolicy::begin`]) before it acts on it.
     pub fn step(
         &mut self,
         policies: &mut [Box<dyn TeamPolicy>],
@@ -165,6 +172,10 @@ impl EnvPool {
             let k = self.envs[i].0.agents();
             self.actions.resize(k, Action::Up);
             let policy = &mut policies[i % policies.len().max(1)];
+            if !self.begun[i] {
+                policy.begin(&self.envs[i].0);
+                self.begun[i] = true;
+            }
             policy.act(self.envs[i].0.observation(), &mut self.actions);
             let info = self.envs[i].0.step(&self.actions)?;
             self.team_steps += 1;
@@ -179,6 +190,7 @@ impl EnvPool {
                     metrics: EpisodeMetrics::of(env),
                 });
                 self.envs[i] = self.fresh_env()?;
+                self.begun[i] = false;
             }
         }
         Ok(())

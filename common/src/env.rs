@@ -268,6 +268,10 @@ pub struct Env {
     cells: Vec<usize>,
     positions: Vec<Pos>,
     moves: Vec<u32>,
+    /// Per agent: team steps since its last move.
+    still: Vec<u32>,
+    /// The longest run of team steps in which one agent did not move.
+    longest_still: u32,
     rewards: Vec<f32>,
     total_targets: u32,
     known_targets: u32,
@@ -356,6 +360,8 @@ impl Env {
             cells: sources,
             positions: starts.clone(),
             moves: vec![0; cfg.agents],
+            still: vec![0; cfg.agents],
+            longest_still: 0,
             rewards: vec![0.0; cfg.agents],
             total_targets,
             known_targets: 0,
@@ -436,6 +442,9 @@ impl Env {
             });
         }
         self.steps += 1;
+        for s in &mut self.still {
+            *s += 1;
+        }
         let walls = self.grid.walls();
         for (i, &a) in actions.iter().enumerate() {
             let cell = self.cells[i];
@@ -450,12 +459,18 @@ impl Env {
             if walls[next] || self.occ[next] != 0 {
                 continue; // blocked: the agent stays, the step counts
             }
+            self.still[i] = 0;
             self.occ[cell] = 0;
             self.occ[next] = (i + 1) as u8;
             self.cells[i] = next;
             self.positions[i] = Pos::new(next / self.w, next % self.w);
             self.moves[i] += 1;
         }
+        self.longest_still = self
+            .still
+            .iter()
+            .copied()
+            .fold(self.longest_still, u32::max);
         let rw = self.cfg.rewards;
         for i in 0..k {
             let revealed = self.scan(i);
@@ -517,6 +532,15 @@ impl Env {
     }
     pub fn steps(&self) -> u32 {
         self.steps
+    }
+    /// Moves that left their agent where it was (into a wall, off the grid
+    /// or into a team-mate), summed over the team.
+    pub fn blocked_moves(&self) -> u32 {
+        self.steps * self.cfg.agents as u32 - self.moves.iter().sum::<u32>()
+    }
+    /// The longest run of team steps in which some agent did not move.
+    pub fn longest_still(&self) -> u32 {
+        self.longest_still
     }
     pub fn is_done(&self) -> bool {
         self.done

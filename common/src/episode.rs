@@ -49,6 +49,7 @@ pub fn run_episode(
     let mut actions = vec![Action::Up; k];
     let mut history = Vec::new();
     let mut paths = vec![Vec::new(); k];
+    policy.begin(&env);
     while !env.is_done() {
         policy.act(env.observation(), &mut actions);
         env.step(&actions)?;

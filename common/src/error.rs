@@ -28,7 +28,9 @@ pub enum CommonError {
     MapKind(String),
     #[error("no map kinds given (expected at least one of maze, office)")]
     NoMapKinds,
-    #[error("unknown policy {0:?} (expected coordinated, nearest or random)")]
+    #[error(
+        "unknown policy {0:?} (expected coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, random or oracle)"
+    )]
     PolicyName(String),
     #[error("action id {0} is not one of 0 up, 1 down, 2 left, 3 right")]
     Action(u8),

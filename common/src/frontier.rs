@@ -1,53 +1,207 @@
-//! Classical baselines that see only the team map (exactly what the learned
+//! The built-in team policies of `learner eval` and their registry: the
+//! classical baselines that see only the team map (exactly what the learned
 //! agents see): nearest-frontier exploration (Yamauchi 1997), coordinated
-//! frontier assignment (Burgard et al. 2005, paper eq. 9) and a uniformly
-//! random policy. Both frontier methods re-plan every step on BFS paths
-//! through known free cells.
+//! frontier assignment (Burgard et al. 2005, paper eq. 9), the stronger
+//! planners of [`crate::planners`], a uniformly random policy, and the
+//! full-map [`crate::oracle`] (not an online method). Both frontier methods
+//! here re-plan every step on BFS paths through known free cells.
 
 use std::fmt;
 use std::str::FromStr;
 
 use rand::SeedableRng;
-use rand::seq::IndexedRandom;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
-use crate::bfs::{Bfs, UNREACHED};
-use crate::env::{Action, random_actions};
+use crate::env::{Action, Env, random_actions};
 use crate::error::CommonError;
-use crate::obs::{CELL_FREE, CompactObs};
+use crate::obs::CompactObs;
+use crate::oracle::Oracle;
+use crate::planners::{Assignment, AssignmentConfig, MinPos, Utility, UtilityConfig};
+use crate::planning::{Plans, TieBreak, idle_move};
 
 /// A policy for a whole team: one action per agent from the compact team view.
 pub trait TeamPolicy: Send {
+    /// Called once at the start of every episode, before the first
+    /// [`TeamPolicy::act`]: a planner resets what it keeps between steps and
+    /// reads the episode's settings (the scan range). Only the oracle reads
+    /// the true map here; every online policy acts on the team map alone.
+    fn begin(&mut self, _env: &Env) {}
     /// Fills `actions` (one per agent) for the team state `obs`.
     fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]);
+}
+
+/// What kind of method a policy is (DESIGN.md section 10); every table
+/// names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyKind {
+    /// Hand-written rules on the team map.
+    Planner,
+    /// Input the five planes in any form, reward eq. 4 + ICM; no planner
+    /// output in input, reward, loss or action choice.
+    Learned,
+    /// Learned, with a planner's output in its input, reward, loss or
+    /// actions.
+    Hybrid,
+    /// A learned choice among candidate goals, walked by a path planner.
+    GoalLevel,
+    /// Knows the true map: not an online method.
+    Oracle,
+}
+
+impl PolicyKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Planner => "planner",
+            PolicyKind::Learned => "learned",
+            PolicyKind::Hybrid => "hybrid",
+            PolicyKind::GoalLevel => "goal-level",
+            PolicyKind::Oracle => "oracle",
+        }
+    }
+    /// Whether the method acts on what the team has seen only.
+    pub fn online(self) -> bool {
+        self != PolicyKind::Oracle
+    }
+}
+
+impl fmt::Display for PolicyKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 /// The built-in policies of `learner eval`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Baseline {
     Coordinated,
+    CoordinatedGain,
     Nearest,
+    NearestGain,
+    MinPos,
+    Utility,
+    Assignment,
     Random,
+    Oracle,
+}
+
+/// Planner parameters from the command line: `None` keeps each planner's
+/// default. Only the planners that have a parameter read it.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PlannerParams {
+    /// `coordinated`: the path-cost weight of eq. 9; `utility`: the weight
+    /// of a step against one cell of information gain.
+    pub beta: Option<f64>,
+    /// `coordinated`: the utility-discount range around an assigned target;
+    /// `utility`: the claim range around an assigned target.
+    pub range: Option<usize>,
+    /// `assignment`: the largest frontier cluster, in cells.
+    pub cluster: Option<usize>,
+    /// Every frontier planner: how equally short moves are chosen.
+    pub tie_break: Option<TieBreak>,
 }
 
 impl Baseline {
-    pub const ALL: [Baseline; 3] = [Baseline::Coordinated, Baseline::Nearest, Baseline::Random];
+    pub const ALL: [Baseline; 9] = [
+        Baseline::Coordinated,
+        Baseline::CoordinatedGain,
+        Baseline::Nearest,
+        Baseline::NearestGain,
+        Baseline::MinPos,
+        Baseline::Utility,
+        Baseline::Assignment,
+        Baseline::Random,
+        Baseline::Oracle,
+    ];
     pub fn name(self) -> &'static str {
         match self {
             Baseline::Coordinated => "coordinated",
+            Baseline::CoordinatedGain => "coordinated-gain",
             Baseline::Nearest => "nearest",
+            Baseline::NearestGain => "nearest-gain",
+            Baseline::MinPos => "minpos",
+            Baseline::Utility => "utility",
+            Baseline::Assignment => "assignment",
             Baseline::Random => "random",
+            Baseline::Oracle => "oracle",
         }
     }
-    /// A fresh policy; `seed` drives the random choices (the random policy,
-    /// and the frontier methods' moves when they have no frontier to go to).
-    pub fn build(self, seed: u64) -> Box<dyn TeamPolicy> {
+    /// One line on what the policy does (the tables' legend).
+    pub fn describe(self) -> &'static str {
         match self {
             Baseline::Coordinated => {
-                Box::new(Frontier::coordinated(seed, CoordinatedConfig::default()))
+                "paper eq. 9 (Burgard et al. 2005), utility 1, beta 0.05, range 2"
             }
-            Baseline::Nearest => Box::new(Frontier::nearest(seed)),
+            Baseline::CoordinatedGain => "coordinated, equally short moves by scan gain",
+            Baseline::Nearest => "nearest frontier (Yamauchi 1997)",
+            Baseline::NearestGain => "nearest frontier, equally short moves by scan gain",
+            Baseline::MinPos => {
+                "MinPos (Bautin et al. 2012): fewest team-mates closer, then nearest"
+            }
+            Baseline::Utility => "cost-utility with information gain (Burgard 2005 / Simmons 2000)",
+            Baseline::Assignment => {
+                "Hungarian assignment of agents to frontier clusters, goal commitment"
+            }
+            Baseline::Random => "uniformly random moves",
+            Baseline::Oracle => "knows the true map: greedy + local-search tour (not online)",
+        }
+    }
+    pub fn kind(self) -> PolicyKind {
+        match self {
+            Baseline::Oracle => PolicyKind::Oracle,
+            _ => PolicyKind::Planner,
+        }
+    }
+    /// A fresh policy with every parameter at its default; `seed` drives the
+    /// random choices (the random policy, and the idle rule).
+    pub fn build(self, seed: u64) -> Box<dyn TeamPolicy> {
+        self.build_with(seed, &PlannerParams::default())
+    }
+    /// A fresh policy with `params` overriding its defaults.
+    pub fn build_with(self, seed: u64, params: &PlannerParams) -> Box<dyn TeamPolicy> {
+        let tie = |default: TieBreak| params.tie_break.unwrap_or(default);
+        let coordinated = |t: TieBreak| {
+            let d = CoordinatedConfig::default();
+            CoordinatedConfig {
+                beta: params.beta.unwrap_or(d.beta),
+                discount_range: params.range.unwrap_or(d.discount_range),
+                tie: tie(t),
+            }
+        };
+        match self {
+            Baseline::Coordinated => {
+                Box::new(Frontier::coordinated(seed, coordinated(TieBreak::Order)))
+            }
+            Baseline::CoordinatedGain => {
+                Box::new(Frontier::coordinated(seed, coordinated(TieBreak::Gain)))
+            }
+            Baseline::Nearest => Box::new(Frontier::nearest_with(seed, tie(TieBreak::Order))),
+            Baseline::NearestGain => Box::new(Frontier::nearest_with(seed, tie(TieBreak::Gain))),
+            Baseline::MinPos => Box::new(MinPos::new(seed, tie(TieBreak::Gain))),
+            Baseline::Utility => {
+                let d = UtilityConfig::default();
+                Box::new(Utility::new(
+                    seed,
+                    UtilityConfig {
+                        beta: params.beta.unwrap_or(d.beta),
+                        range: params.range.unwrap_or(d.range),
+                        tie: tie(d.tie),
+                    },
+                ))
+            }
+            Baseline::Assignment => {
+                let d = AssignmentConfig::default();
+                Box::new(Assignment::new(
+                    seed,
+                    AssignmentConfig {
+                        cluster: params.cluster.unwrap_or(d.cluster),
+                        tie: tie(d.tie),
+                    },
+                ))
+            }
             Baseline::Random => Box::new(RandomPolicy::new(seed)),
+            Baseline::Oracle => Box::new(Oracle::new(seed)),
         }
     }
 }
@@ -96,22 +250,25 @@ pub struct CoordinatedConfig {
     /// After a target is assigned, targets within this Chebyshev distance of
     /// it lose one unit of utility (they will be seen on the way).
     pub discount_range: usize,
+    pub tie: TieBreak,
 }
 
 impl Default for CoordinatedConfig {
     fn default() -> Self {
         Self {
-            // Chosen by a sweep over beta in {0.02 .. 1} and ranges 1 to 6 on
-            // seeds disjoint from the tests' (README, "Frontier baselines").
+            // The paper's baseline, kept as it was first set: beta 0.05 and
+            // range 2, from a sweep over beta in {0.02 .. 1} and ranges 1 to
+            // 6 on seeds disjoint from the tests'.
             beta: 0.05,
             discount_range: 2,
+            tie: TieBreak::Order,
         }
     }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Mode {
-    Nearest,
+    Nearest(TieBreak),
     Coordinated(CoordinatedConfig),
 }
 
@@ -120,16 +277,17 @@ enum Mode {
 pub struct Frontier {
     mode: Mode,
     rng: ChaCha8Rng,
-    bfs: Bfs,
-    /// Per agent: BFS distances from the agent's cell.
-    dists: Vec<Vec<u32>>,
-    frontier: Vec<usize>,
+    plans: Plans,
     utility: Vec<f64>,
+    scan_range: usize,
 }
 
 impl Frontier {
     pub fn nearest(seed: u64) -> Self {
-        Self::with_mode(Mode::Nearest, seed)
+        Self::nearest_with(seed, TieBreak::Order)
+    }
+    pub fn nearest_with(seed: u64, tie: TieBreak) -> Self {
+        Self::with_mode(Mode::Nearest(tie), seed)
     }
     pub fn coordinated(seed: u64, cfg: CoordinatedConfig) -> Self {
         Self::with_mode(Mode::Coordinated(cfg), seed)
@@ -138,116 +296,57 @@ impl Frontier {
         Self {
             mode,
             rng: ChaCha8Rng::seed_from_u64(seed),
-            bfs: Bfs::default(),
-            dists: Vec::new(),
-            frontier: Vec::new(),
+            plans: Plans::default(),
             utility: Vec::new(),
+            scan_range: 1,
         }
     }
-
-    /// Distances from agent `i` through known free cells, other agents
-    /// treated as obstacles unless `through_agents`.
-    fn plan_from(&mut self, obs: &CompactObs<'_>, i: usize, through_agents: bool) {
-        let w = obs.width;
-        let cells = obs.cells;
-        let occupied: Vec<usize> = obs
-            .positions
-            .iter()
-            .enumerate()
-            .filter(|&(j, _)| j != i)
-            .map(|(_, p)| p.row() * w + p.col())
-            .collect();
-        let start = obs.positions[i].row() * w + obs.positions[i].col();
-        self.bfs.run(
-            obs.height,
-            w,
-            &[start],
-            |c| cells[c] == CELL_FREE && (through_agents || !occupied.contains(&c)),
-            |_, _| false,
-        );
-        self.dists[i].clone_from(&self.bfs.dist);
-    }
-
-    fn reaches_frontier(&self, i: usize) -> bool {
-        self.frontier.iter().any(|&f| self.dists[i][f] != UNREACHED)
-    }
-}
-
-/// The first move of a shortest path from the distance field's source to
-/// `target` (walking back along strictly decreasing distances).
-fn first_move(dist: &[u32], h: usize, w: usize, target: usize) -> Option<Action> {
-    let mut cell = target;
-    if dist[cell] == 0 || dist[cell] == UNREACHED {
-        return None;
-    }
-    while dist[cell] > 1 {
-        let d = dist[cell];
-        let (r, c) = (cell / w, cell % w);
-        let prev = [
-            (r > 0).then(|| cell - w),
-            (r + 1 < h).then(|| cell + w),
-            (c > 0).then(|| cell - 1),
-            (c + 1 < w).then(|| cell + 1),
-        ]
-        .into_iter()
-        .flatten()
-        .find(|&n| dist[n] == d - 1)?;
-        cell = prev;
-    }
-    // `cell` is at distance 1: next to the source.
-    let (r, c) = (cell / w, cell % w);
-    let (r, c) = (r as isize, c as isize);
-    Action::ALL.into_iter().find(|a| {
-        let (dr, dc) = a.delta();
-        let (sr, sc) = (r - dr, c - dc);
-        sr >= 0
-            && sc >= 0
-            && (sr as usize) < h
-            && (sc as usize) < w
-            && dist[sr as usize * w + sc as usize] == 0
-    })
 }
 
 impl TeamPolicy for Frontier {
+    fn begin(&mut self, env: &Env) {
+        self.scan_range = env.config().scan_range;
+    }
+
     fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
-        let (h, w) = (obs.height, obs.width);
+        let w = obs.width;
         let k = obs.agents();
-        self.dists.resize_with(k, Vec::new);
-        self.frontier.clear();
-        self.frontier
-            .extend((0..h * w).filter(|&c| obs.is_frontier(c)));
-        for i in 0..k {
-            self.plan_from(&obs, i, false);
-            if !self.reaches_frontier(i) {
-                // Boxed in by team-mates: plan through them and wait behind.
-                self.plan_from(&obs, i, true);
-            }
-        }
-        let mut goals: Vec<Option<usize>> = vec![None; k];
-        match self.mode {
-            Mode::Nearest => {
+        self.plans.update(&obs);
+        let p = &self.plans;
+        // Per agent the goal cells it walks to (several for nearest: every
+        // frontier cell at the nearest distance, which the gain tie-break
+        // chooses among).
+        let mut goals: Vec<Option<Vec<usize>>> = vec![None; k];
+        let tie = match self.mode {
+            Mode::Nearest(tie) => {
                 for (i, goal) in goals.iter_mut().enumerate() {
-                    let d = &self.dists[i];
-                    *goal = self
-                        .frontier
-                        .iter()
-                        .copied()
-                        .filter(|&f| d[f] != UNREACHED)
-                        .min_by_key(|&f| d[f]);
+                    if let Some(d) = p.nearest_frontier(i) {
+                        let at: Vec<usize> = p
+                            .frontier
+                            .iter()
+                            .copied()
+                            .filter(|&f| p.dist(i, f) == d)
+                            .collect();
+                        *goal = Some(match tie {
+                            TieBreak::Order => at[..1].to_vec(),
+                            TieBreak::Gain => at,
+                        });
+                    }
                 }
+                tie
             }
             Mode::Coordinated(cfg) => {
                 self.utility.clear();
-                self.utility.resize(self.frontier.len(), 1.0);
+                self.utility.resize(p.frontier.len(), 1.0);
                 for _ in 0..k {
                     let mut best: Option<(f64, usize, usize)> = None;
                     for (i, goal) in goals.iter().enumerate() {
                         if goal.is_some() {
                             continue;
                         }
-                        for (t, &f) in self.frontier.iter().enumerate() {
-                            let d = self.dists[i][f];
-                            if d == UNREACHED {
+                        for (t, &f) in p.frontier.iter().enumerate() {
+                            let d = p.dist(i, f);
+                            if d == crate::bfs::UNREACHED {
                                 continue;
                             }
                             let score = self.utility[t] - cfg.beta * d as f64;
@@ -257,84 +356,38 @@ impl TeamPolicy for Frontier {
                         }
                     }
                     let Some((_, i, t)) = best else { break };
-                    let target = self.frontier[t];
-                    goals[i] = Some(target);
-                    let (tr, tc) = (target / w, target % w);
-                    for (u, &f) in self.utility.iter_mut().zip(&self.frontier) {
-                        let (fr, fc) = (f / w, f % w);
-                        if fr.abs_diff(tr).max(fc.abs_diff(tc)) <= cfg.discount_range {
+                    let target = p.frontier[t];
+                    goals[i] = Some(vec![target]);
+                    for (u, &f) in self.utility.iter_mut().zip(&p.frontier) {
+                        if crate::planning::chebyshev(w, f, target) <= cfg.discount_range {
                             *u -= 1.0;
                         }
                     }
                 }
+                cfg.tie
             }
-        }
+        };
         for (i, action) in actions.iter_mut().enumerate() {
-            *action = match goals[i].and_then(|g| first_move(&self.dists[i], h, w, g)) {
+            let step = goals[i]
+                .as_deref()
+                .and_then(|g| self.plans.step_towards(&obs, i, g, tie, self.scan_range));
+            *action = match step {
                 Some(a) => a,
-                None => self.idle_move(&obs, i),
+                None => idle_move(&obs, i, &mut self.rng),
             };
         }
-    }
-}
-
-impl Frontier {
-    /// A random move onto a known free neighbour (or any move if none).
-    fn idle_move(&mut self, obs: &CompactObs<'_>, i: usize) -> Action {
-        let (h, w) = (obs.height as isize, obs.width as isize);
-        let p = obs.positions[i];
-        let (r, c) = (p.row() as isize, p.col() as isize);
-        let open: Vec<Action> = Action::ALL
-            .into_iter()
-            .filter(|a| {
-                let (dr, dc) = a.delta();
-                let (nr, nc) = (r + dr, c + dc);
-                nr >= 0
-                    && nc >= 0
-                    && nr < h
-                    && nc < w
-                    && obs.cells[(nr * w + nc) as usize] == CELL_FREE
-            })
-            .collect();
-        *open.choose(&mut self.rng).unwrap_or(&Action::Up)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::bfs::UNREACHED;
     use crate::episode::run_episode;
-    use crate::grid::Pos;
     use crate::mapgen::MapKind;
-    use crate::obs::{CELL_UNKNOWN, CELL_WALL};
+    use crate::planning::first_move;
+    use crate::planning::test_maps::team_view;
     use crate::{EnvConfig, Stage};
-
-    /// A team map from ASCII: `#` known wall, `.` known free, `?` unknown,
-    /// digits agents on known free cells.
-    fn team_view(text: &str) -> (usize, usize, Vec<u8>, Vec<Pos>) {
-        let rows: Vec<&str> = text
-            .lines()
-            .map(str::trim)
-            .filter(|l| !l.is_empty())
-            .collect();
-        let (h, w) = (rows.len(), rows[0].len());
-        let mut cells = Vec::new();
-        let mut agents = vec![];
-        for (r, row) in rows.iter().enumerate() {
-            for (c, ch) in row.bytes().enumerate() {
-                cells.push(match ch {
-                    b'#' => CELL_WALL,
-                    b'?' => CELL_UNKNOWN,
-                    _ => CELL_FREE,
-                });
-                if ch.is_ascii_digit() {
-                    agents.push(((ch - b'0') as usize, Pos::new(r, c)));
-                }
-            }
-        }
-        agents.sort();
-        (h, w, cells, agents.into_iter().map(|(_, p)| p).collect())
-    }
 
     fn act(policy: &mut dyn TeamPolicy, text: &str) -> Vec<Action> {
         let (h, w, cells, positions) = team_view(text);
@@ -381,14 +434,15 @@ mod tests {
 
     #[test]
     fn paths_go_around_walls() {
-        // The only way to the unknown cell is down, along column 1, and right.
+        // The unknown cell borders only (1, 4), which the agent cannot reach:
+        // no useful goal, so the idle rule bumps the wall above (no move).
         let text = "
             #######
             #0#?..#
             #.#####
             #.....#
             #######";
-        assert_eq!(act(&mut Frontier::nearest(0), text), vec![Action::Down]);
+        assert_eq!(act(&mut Frontier::nearest(0), text), vec![Action::Up]);
         // Unknown at the top-right: the frontier is (1, 4), reached via row 3.
         let text = "
             #######
@@ -435,44 +489,88 @@ mod tests {
         assert!(e.contains("greedy") && e.contains("coordinated"), "{e}");
     }
 
-    /// The 100-seed sweep of the issue: every episode finishes on both map
-    /// kinds for 1 to 4 agents, and coordination never loses on average.
+    /// The 100-seed sweep: every planner and the oracle finish every episode
+    /// on both map kinds for 1 to 4 agents; the oracle's mean AMD is below
+    /// every online planner's in every cell; coordination never loses to
+    /// nearest on average, and with one agent the two coincide.
     #[test]
-    fn baselines_finish_every_episode_and_coordination_pays() {
-        for kind in MapKind::ALL {
-            for agents in 1..=4 {
-                let cfg = EnvConfig {
-                    map_kind: kind,
-                    agents,
-                    ..EnvConfig::default()
-                };
-                let mut amd = [0.0f64; 2];
-                for (slot, b) in [Baseline::Coordinated, Baseline::Nearest]
-                    .into_iter()
-                    .enumerate()
-                {
-                    for seed in 0..100 {
-                        let mut p = b.build(seed);
-                        let rec = run_episode(&cfg, seed, b.name(), p.as_mut()).unwrap();
-                        assert!(
-                            rec.metrics.success,
-                            "{b} {kind} {agents} agents seed {seed} did not finish"
-                        );
-                        assert!(rec.metrics.amd >= rec.metrics.lower_bound_amd);
-                        assert!(rec.metrics.team_steps >= rec.metrics.lower_bound_steps);
-                        amd[slot] += rec.metrics.amd / 100.0;
-                    }
-                }
-                if agents >= 2 {
+    fn every_planner_finishes_every_episode_and_the_oracle_is_below_them() {
+        let planners: Vec<Baseline> = Baseline::ALL
+            .into_iter()
+            .filter(|b| *b != Baseline::Random)
+            .collect();
+        let cells: Vec<(MapKind, usize)> = MapKind::ALL
+            .into_iter()
+            .flat_map(|k| (1..=4).map(move |a| (k, a)))
+            .collect();
+        let results: Vec<((MapKind, usize), Vec<f64>)> = std::thread::scope(|s| {
+            let handles: Vec<_> = cells
+                .chunks(cells.len().div_ceil(2))
+                .map(|chunk| {
+                    let planners = &planners;
+                    s.spawn(move || {
+                        chunk
+                            .iter()
+                            .map(|&(kind, agents)| {
+                                let cfg = EnvConfig {
+                                    map_kind: kind,
+                                    agents,
+                                    ..EnvConfig::default()
+                                };
+                                let means = planners
+                                    .iter()
+                                    .map(|b| {
+                                        let mut sum = 0.0;
+                                        for seed in 0..100 {
+                                            let mut p = b.build(seed);
+                                            let rec =
+                                                run_episode(&cfg, seed, b.name(), p.as_mut()).unwrap();
+                                            assert!(
+                                                rec.metrics.success,
+                                                "{b} {kind} {agents} agents seed {seed} did not finish"
+                                            );
+                                            assert!(rec.metrics.amd >= rec.metrics.lower_bound_amd);
+                                            assert!(
+                                                rec.metrics.team_steps >= rec.metrics.lower_bound_steps
+                                            );
+                                            sum += rec.metrics.amd;
+                                        }
+                                        sum / 100.0
+                                    })
+                                    .collect();
+                                ((kind, agents), means)
+                            })
+                            .collect::<Vec<_>>()
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .flat_map(|h| h.join().unwrap())
+                .collect()
+        });
+        let at = |b: Baseline| planners.iter().position(|&p| p == b).unwrap();
+        for ((kind, agents), means) in results {
+            let oracle = means[at(Baseline::Oracle)];
+            for (b, m) in planners.iter().zip(&means) {
+                if b.kind().online() {
                     assert!(
-                        amd[0] <= amd[1],
-                        "{kind}, {agents} agents: coordinated {:.1} > nearest {:.1}",
-                        amd[0],
-                        amd[1]
+                        oracle < *m,
+                        "{kind}, {agents} agents: oracle {oracle:.1} >= {b} {m:.1}"
                     );
-                } else {
-                    assert_eq!(amd[0], amd[1], "one agent: both methods coincide");
                 }
+            }
+            let (c, n) = (
+                means[at(Baseline::Coordinated)],
+                means[at(Baseline::Nearest)],
+            );
+            if agents >= 2 {
+                assert!(
+                    c <= n,
+                    "{kind}, {agents} agents: coordinated {c:.1} > nearest {n:.1}"
+                );
+            } else {
+                assert_eq!(c, n, "one agent: both methods coincide");
             }
         }
     }

@@ -1,6 +1,7 @@
 //! What the cmappo actor and learner share: the exploration simulator, map
-//! generators, curriculum stages, observation encoding, frontier baselines
-//! and evaluation metrics. No sockets and no files: callers do the IO.
+//! generators, curriculum stages, observation encoding, the planners (frontier
+//! baselines, MinPos, utility, assignment, the full-map oracle) and
+//! evaluation metrics. No sockets and no files: callers do the IO.
 
 pub mod bfs;
 pub mod conv;
@@ -13,13 +14,17 @@ pub mod episode;
 pub mod error;
 pub mod frontier;
 pub mod grid;
+pub mod hungarian;
 pub mod kernels;
 pub mod mapgen;
 pub mod matmul;
 pub mod metrics;
 pub mod nets;
 pub mod obs;
+pub mod oracle;
 pub mod par;
+pub mod planners;
+pub mod planning;
 #[cfg(test)]
 mod test_util;
 pub mod trajectory;

@@ -23,6 +23,13 @@ pub struct EpisodeMetrics {
     pub lower_bound_amd: f64,
     /// No team can finish in fewer team steps (see [`lower_bound_steps`]).
     pub lower_bound_steps: u32,
+    /// Moves that left their agent in place, summed over the team (0 in
+    /// records written before this field).
+    #[serde(default)]
+    pub blocked_moves: u32,
+    /// The longest run of team steps in which one agent did not move.
+    #[serde(default)]
+    pub longest_still: u32,
 }
 
 impl EpisodeMetrics {
@@ -49,6 +56,8 @@ impl EpisodeMetrics {
                 env.config().scan_range,
             ),
             lower_bound_steps: lower_bound_steps(env),
+            blocked_moves: env.blocked_moves(),
+            longest_still: env.longest_still(),
         }
     }
 }
@@ -121,6 +130,43 @@ impl MeanCi {
     }
 }
 
+/// A paired comparison of policy A against a reference B on the same
+/// seeds: the mean of the per-seed differences A - B with the half-width of
+/// its 95% t-interval, and how often A is lower (a win: fewer moves or
+/// steps), equal, or higher.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Paired {
+    pub mean: f64,
+    pub ci95: f64,
+    pub wins: usize,
+    pub ties: usize,
+    pub losses: usize,
+}
+
+impl Paired {
+    /// `a[j]` and `b[j]` are the same episode seed; the lengths must match
+    /// (the shorter one bounds the pairs otherwise).
+    pub fn of(a: &[f64], b: &[f64]) -> Self {
+        let d: Vec<f64> = a.iter().zip(b).map(|(x, y)| x - y).collect();
+        let m = MeanCi::of(&d);
+        Self {
+            mean: m.mean,
+            ci95: m.ci95,
+            wins: d.iter().filter(|&&x| x < 0.0).count(),
+            ties: d.iter().filter(|&&x| x == 0.0).count(),
+            losses: d.iter().filter(|&&x| x > 0.0).count(),
+        }
+    }
+    /// The interval lies wholly below 0: A is lower at 95%.
+    pub fn lower(&self) -> bool {
+        self.mean + self.ci95 < 0.0
+    }
+    /// The interval lies wholly above 0.
+    pub fn higher(&self) -> bool {
+        self.mean - self.ci95 > 0.0
+    }
+}
+
 /// The 97.5% quantile of Student's t with `df` degrees of freedom
 /// (values from scipy.stats.t.ppf(0.975, df), rounded to 3 decimals).
 fn t_975(df: usize) -> f64 {
@@ -149,6 +195,13 @@ pub struct CellSummary {
     pub overlap: f64,
     pub lower_bound_amd: f64,
     pub lower_bound_steps: f64,
+    /// Episodes that did not finish.
+    pub failures: usize,
+    /// Mean blocked moves per episode (team total).
+    pub blocked_moves: f64,
+    /// The longest run of steps without a move, over every agent of every
+    /// episode of the cell.
+    pub longest_still: u32,
 }
 
 impl CellSummary {
@@ -166,6 +219,9 @@ impl CellSummary {
             overlap: mean(&|e| e.overlap),
             lower_bound_amd: mean(&|e| e.lower_bound_amd),
             lower_bound_steps: mean(&|e| e.lower_bound_steps as f64),
+            failures: episodes.iter().filter(|e| !e.success).count(),
+            blocked_moves: mean(&|e| e.blocked_moves as f64),
+            longest_still: episodes.iter().map(|e| e.longest_still).max().unwrap_or(0),
         }
     }
 }
@@ -184,6 +240,23 @@ mod tests {
         // U = 10, r = 2 (5 cells a move), k = 4: ceil(10 / 5) / 4 = 0.5.
         assert_eq!(lower_bound_amd(10, 4, 2), 0.5);
         assert_eq!(lower_bound_amd(0, 3, 1), 0.0);
+    }
+
+    #[test]
+    fn paired_interval_matches_a_hand_computation() {
+        // d = a - b = [-1, 1, 0, -3]: mean -0.75; squared deviations
+        // 0.0625 + 3.0625 + 0.5625 + 5.0625 = 8.75, sample variance
+        // 8.75 / 3 = 2.91667, se = sqrt(2.91667 / 4) = 0.85391,
+        // t(0.975, 3) = 3.182 -> half-width 2.71715.
+        let p = Paired::of(&[10.0, 12.0, 9.0, 15.0], &[11.0, 11.0, 9.0, 18.0]);
+        assert_eq!(p.mean, -0.75);
+        assert!((p.ci95 - 2.71715).abs() < 1e-4, "{}", p.ci95);
+        assert_eq!((p.wins, p.ties, p.losses), (2, 1, 1));
+        assert!(!p.lower() && !p.higher());
+        // Every seed 2 lower: the interval is the point -2.
+        let p = Paired::of(&[1.0, 2.0, 3.0], &[3.0, 4.0, 5.0]);
+        assert_eq!((p.mean, p.ci95), (-2.0, 0.0));
+        assert!(p.lower());
     }
 
     #[test]

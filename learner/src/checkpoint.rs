@@ -15,6 +15,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 use cmappo_common::Stage;
+use cmappo_common::frontier::PolicyKind;
 use cmappo_common::nets::{ModelPreset, from_safetensors, to_safetensors};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -67,6 +68,18 @@ pub struct CheckpointState {
     pub width: usize,
     pub config: TrainConfig,
     pub files: BTreeMap<String, FileSum>,
+    /// The policy's kind (DESIGN.md section 10), from its configuration;
+    /// absent in checkpoints written before it was recorded, where
+    /// [`CheckpointState::kind`] derives it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<PolicyKind>,
+}
+
+impl CheckpointState {
+    /// The recorded kind, or the one its configuration implies.
+    pub fn kind(&self) -> PolicyKind {
+        self.kind.unwrap_or_else(|| self.config.kind())
+    }
 }
 
 pub fn checkpoints_dir(run_dir: &Path) -> PathBuf {
@@ -126,6 +139,7 @@ pub fn save(run_dir: &Path, learner: &Learner) -> Result<PathBuf, CheckpointErro
         width: learner.cfg.env.width,
         config: learner.cfg.clone(),
         files,
+        kind: Some(learner.cfg.kind()),
     };
     let json = serde_json::to_vec_pretty(&state).map_err(|e| invalid(e.to_string()))?;
     write_synced(&tmp.join("state.json"), &json)?;
@@ -181,6 +195,7 @@ pub fn export(src: &Path, out: &Path) -> Result<PathBuf, CheckpointError> {
     fs::create_dir_all(&tmp).map_err(io(&tmp))?;
     write_synced(&tmp.join("model.safetensors"), &model)?;
     let mut state = loaded.state.clone();
+    state.kind = Some(state.kind());
     state.files = BTreeMap::from([(
         "model.safetensors".to_string(),
         FileSum {

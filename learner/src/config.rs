@@ -1,6 +1,7 @@
 //! Training configuration: every hyperparameter, with documented defaults,
 //! as serde (JSON) so a run directory records exactly what it ran.
 
+use cmappo_common::frontier::PolicyKind;
 use cmappo_common::nets::ModelPreset;
 use cmappo_common::{EnvConfig, MapKind, Stage};
 use serde::{Deserialize, Serialize};
@@ -228,6 +229,23 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The kind of policy this configuration trains (DESIGN.md section
+    /// 10): `hybrid` when a planner's output reaches the policy (the
+    /// `ego-frontier` / `ego-voronoi` distance planes, the frontier
+    /// shaping, the progress loss towards the planner's moves), `learned`
+    /// otherwise (the five planes in any form, eq. 4 rewards and ICM).
+    pub fn kind(&self) -> PolicyKind {
+        let planner_input = matches!(
+            self.model,
+            ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi
+        );
+        if planner_input || self.ppo.frontier_shaping > 0.0 || self.ppo.progress_loss > 0.0 {
+            PolicyKind::Hybrid
+        } else {
+            PolicyKind::Learned
+        }
+    }
+
     /// A named preset: `default`, `paper` (the paper's network and
     /// hyperparameters), `smoke` (tiny, for tests).
     pub fn preset(name: &str) -> Result<Self, ConfigError> {
@@ -434,6 +452,33 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn kinds_follow_what_reaches_the_policy() {
+        for name in [
+            "table1",
+            "table1-voronoi",
+            "table1-frontier",
+            "table1-no-icm",
+        ] {
+            assert_eq!(
+                TrainConfig::preset(name).unwrap().kind(),
+                PolicyKind::Hybrid,
+                "{name}"
+            );
+        }
+        // The paper's five planes, eq. 4 rewards and ICM only.
+        for name in ["default", "paper", "table1-ego", "smoke"] {
+            assert_eq!(
+                TrainConfig::preset(name).unwrap().kind(),
+                PolicyKind::Learned,
+                "{name}"
+            );
+        }
+        let mut c = TrainConfig::preset("table1-ego").unwrap();
+        c.ppo.frontier_shaping = 0.01;
+        assert_eq!(c.kind(), PolicyKind::Hybrid);
+    }
 
     #[test]
     fn presets_are_valid_and_paper_carries_the_paper_values() {

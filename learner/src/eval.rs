@@ -7,8 +7,10 @@
 
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
 
 use cmappo_common::episode::{EpisodeRecord, run_episode};
+use cmappo_common::frontier::PolicyKind;
 use cmappo_common::metrics::{CellSummary, EpisodeMetrics};
 use cmappo_common::{CommonError, EnvConfig, MapKind, Scenario};
 use serde::Serialize;
@@ -43,10 +45,50 @@ pub enum EvalError {
     },
 }
 
+/// Named seed ranges (DESIGN.md section 10). Episode j of a cell uses seed
+/// base + j. Planner defaults and recipes are chosen on `dev`; the final
+/// tables are computed on `test`, on which nothing is chosen. Both lie far
+/// from the seeds 0.. that earlier recipes were compared on, and below the
+/// training range (2^63 and above).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    /// Seeds 1,000,000,000 and up: where choices are made.
+    Dev,
+    /// Seeds 2,000,000,000 and up: where nothing is chosen.
+    Test,
+}
+
+impl Split {
+    pub const fn base(self) -> u64 {
+        match self {
+            Split::Dev => 1_000_000_000,
+            Split::Test => 2_000_000_000,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Dev => "dev",
+            Split::Test => "test",
+        }
+    }
+    /// What a table on these seeds may claim.
+    pub fn meaning(self) -> &'static str {
+        match self {
+            Split::Dev => "development seeds: defaults and recipes were chosen on them",
+            Split::Test => "test seeds: no choice was made on them",
+        }
+    }
+}
+
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalSpec {
     pub policy: String,
+    /// What kind of method the policy is (DESIGN.md section 10).
+    pub kind: PolicyKind,
+    /// The named seed range `seed` starts, if any.
+    pub split: Option<Split>,
     pub maps: Vec<MapKind>,
     pub agents: Vec<usize>,
     pub episodes: usize,
@@ -70,6 +112,11 @@ pub struct CellResult {
 pub struct EvalReport {
     pub spec: EvalSpec,
     pub cells: Vec<CellResult>,
+    /// Mean wall-clock seconds of one episode on one worker thread
+    /// (planning and simulation; the machine's, not a fixed number: kept
+    /// out of summary.json and the tables, which are the same on every run).
+    #[serde(skip)]
+    pub seconds_per_episode: f64,
     #[serde(skip)]
     pub episodes: Vec<EpisodeRecord>,
 }
@@ -140,6 +187,7 @@ pub fn evaluate(
         .collect();
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<EpisodeRecord>>> = Mutex::new(vec![None; jobs.len()]);
+    let busy_ns = std::sync::atomic::AtomicU64::new(0);
     let first_error: Mutex<Option<EvalError>> = Mutex::new(None);
     std::thread::scope(|s| {
         for _ in 0..threads.max(1) {
@@ -153,8 +201,11 @@ pub fn evaluate(
                     let cfg = spec.cell_config(kind, agents);
                     // The policy's own randomness differs per cell but is fixed by the seed.
                     let policy_seed = seed ^ ((agents as u64) << 48) ^ ((kind as u64) << 56);
+                    let started = Instant::now();
                     let mut policy = factory(policy_seed);
-                    match run_episode(&cfg, seed, &spec.policy, policy.as_mut()) {
+                    let played = run_episode(&cfg, seed, &spec.policy, policy.as_mut());
+                    busy_ns.fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+                    match played {
                         Ok(rec) => {
                             if let Ok(mut r) = results.lock() {
                                 r[i] = Some(rec);
@@ -201,9 +252,11 @@ pub fn evaluate(
             });
         }
     }
+    let seconds_per_episode = busy_ns.into_inner() as f64 * 1e-9 / episodes.len().max(1) as f64;
     Ok(EvalReport {
         spec: spec.clone(),
         cells,
+        seconds_per_episode,
         episodes,
     })
 }
@@ -214,6 +267,17 @@ impl EvalReport {
             .iter()
             .find(|c| c.map_kind == kind && c.agents == agents)
     }
+
+    /// The episodes of one cell in seed order.
+    pub fn cell_episodes(&self, kind: MapKind, agents: usize) -> Vec<&EpisodeRecord> {
+        let mut e: Vec<&EpisodeRecord> = self
+            .episodes
+            .iter()
+            .filter(|e| e.map_kind == kind && e.agents == agents)
+            .collect();
+        e.sort_by_key(|e| e.seed);
+        e
+    }
 }
 
 #[cfg(test)]
@@ -223,6 +287,8 @@ mod tests {
     fn spec(seed: u64, episodes: usize) -> EvalSpec {
         EvalSpec {
             policy: "random".into(),
+            kind: PolicyKind::Planner,
+            split: None,
             maps: vec![MapKind::Office],
             agents: vec![1],
             episodes,

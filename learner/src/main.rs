@@ -10,11 +10,12 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
-use cmappo_common::frontier::TeamPolicy;
+use cmappo_common::frontier::{PlannerParams, TeamPolicy};
 use cmappo_common::nets::ModelPreset;
+use cmappo_common::planning::TieBreak;
 use cmappo_common::{EnvConfig, MapKind, Scenario, Stage};
 use cmappo_learner::config::TrainConfig;
-use cmappo_learner::eval::{EvalSpec, evaluate};
+use cmappo_learner::eval::{EvalSpec, Split, evaluate};
 use cmappo_learner::policy::{ActionMode, PolicySource};
 use cmappo_learner::service::server::ServeOptions;
 use cmappo_learner::train::run::{ServiceOptions, TrainOptions, train};
@@ -234,9 +235,53 @@ struct HealthArgs {
     timeout: f64,
 }
 
+/// Planner parameters: each overrides the default of the planners that
+/// have it (docs/planners.md lists them); learned policies ignore them.
+#[derive(Debug, Args)]
+struct PlannerArgs {
+    /// Path-cost weight: coordinated's beta of eq. 9 (default 0.05), or
+    /// utility's weight of one step against one cell of gain (default 2).
+    #[arg(long)]
+    planner_beta: Option<f64>,
+    /// Range (Chebyshev cells): coordinated's utility discount around an
+    /// assigned target (default 2), or utility's claim range (default 3).
+    #[arg(long)]
+    planner_range: Option<usize>,
+    /// assignment: the largest frontier cluster, in cells (default 2).
+    #[arg(long)]
+    planner_cluster: Option<usize>,
+    /// How every frontier planner picks among equally short moves: order
+    /// (the first shortest path; nearest and coordinated) or gain (the move
+    /// whose scan reveals the most; the -gain variants, minpos, utility,
+    /// assignment).
+    #[arg(long)]
+    planner_tie_break: Option<TieBreak>,
+}
+
+impl PlannerArgs {
+    fn params(&self) -> Result<PlannerParams> {
+        if let Some(b) = self.planner_beta
+            && !(b.is_finite() && b >= 0.0)
+        {
+            bail!("--planner-beta must be a finite number >= 0, got {b}");
+        }
+        if self.planner_cluster == Some(0) {
+            bail!("--planner-cluster must be at least 1 cell");
+        }
+        Ok(PlannerParams {
+            beta: self.planner_beta,
+            range: self.planner_range,
+            cluster: self.planner_cluster,
+            tie_break: self.planner_tie_break,
+        })
+    }
+}
+
 #[derive(Debug, Args)]
 struct EvalArgs {
-    /// coordinated, nearest, random, or a checkpoint / run directory.
+    /// A built-in policy (coordinated, coordinated-gain, nearest,
+    /// nearest-gain, minpos, utility, assignment, random, oracle) or a
+    /// checkpoint / run directory.
     #[arg(long, default_value = "coordinated")]
     policy: String,
     /// Action selection of a learned policy.
@@ -256,19 +301,31 @@ struct EvalArgs {
     /// Episodes per (map kind, team size) cell.
     #[arg(long, default_value_t = 100)]
     episodes: usize,
-    /// Episode j of every cell uses seed SEED + j.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    /// Episode j of every cell uses seed SEED + j (default 0; with --split,
+    /// the split's first seed).
+    #[arg(long, conflicts_with = "split")]
+    seed: Option<u64>,
+    /// A named seed range: dev (seeds 1,000,000,000 + j: where planner
+    /// defaults and recipes are chosen) or test (2,000,000,000 + j: where
+    /// nothing is chosen; the README's Table I).
+    #[arg(long, value_enum)]
+    split: Option<Split>,
     /// Directory for summary.{md,csv,json} and episodes.jsonl (with
-    /// --compare also table1.md, and each compared policy's files in a
-    /// subdirectory named after it).
+    /// --compare also table1.md, compare.csv, compare.json, and each
+    /// compared policy's files in a subdirectory named after it).
     #[arg(long)]
     out: Option<PathBuf>,
     /// More policies evaluated on the same seeds, comma separated (e.g.
-    /// coordinated,nearest): prints one table with a column per policy and
-    /// the paper's Table I beside it.
+    /// nearest,minpos,oracle): prints one table with a column per policy
+    /// and the paper's Table I beside it, then every policy against the
+    /// reference, paired by seed.
     #[arg(long, value_delimiter = ',')]
     compare: Vec<String>,
+    /// The policy the others are paired against (default: --policy).
+    #[arg(long)]
+    reference: Option<String>,
+    #[command(flatten)]
+    planner: PlannerArgs,
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -278,7 +335,7 @@ struct EvalArgs {
 
 #[derive(Debug, Args)]
 struct RenderArgs {
-    /// coordinated, nearest, random, or a checkpoint / run directory.
+    /// A built-in policy (as for eval) or a checkpoint / run directory.
     #[arg(long, default_value = "coordinated")]
     policy: String,
     /// Action selection of a learned policy.
@@ -309,6 +366,8 @@ struct RenderArgs {
     /// Frame delay in hundredths of a second.
     #[arg(long, default_value_t = 8)]
     delay: u16,
+    #[command(flatten)]
+    planner: PlannerArgs,
     #[command(flatten)]
     world: WorldArgs,
 }
@@ -457,42 +516,74 @@ fn eval(a: EvalArgs) -> Result<()> {
             a.temperature
         );
     }
+    let params = a.planner.params()?;
     let open = |name: &str| {
         PolicySource::open(name, a.action, a.world.height, a.world.width)
-            .map(|s| s.with_temperature(a.temperature))
+            .map(|s| s.with_temperature(a.temperature).with_params(params))
+    };
+    let all_names: Vec<&String> = std::iter::once(&a.policy).chain(&a.compare).collect();
+    let reference = match &a.reference {
+        None => 0,
+        Some(r) => all_names.iter().position(|n| *n == r).with_context(|| {
+            format!(
+                "--reference {r}: not among the evaluated policies ({})",
+                all_names
+                    .iter()
+                    .map(|n| n.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        })?,
     };
     let mut sources = vec![open(&a.policy)?];
     for name in &a.compare {
         sources.push(open(name)?);
     }
+    let seed = match a.split {
+        Some(sp) => sp.base(),
+        None => a.seed.unwrap_or(0),
+    };
     let mut reports = Vec::new();
     for source in &sources {
         let spec = EvalSpec {
             policy: source.name(),
+            kind: source.kind(),
+            split: a.split,
             maps: maps.clone(),
             agents: a.agents.clone(),
             episodes: a.episodes,
-            seed: a.seed,
+            seed,
             env: env.clone(),
         };
         spec.validate()?;
         reports.push(eval_one(source, spec, threads)?);
+    }
+    for r in &reports {
+        eprintln!(
+            "time per episode: {:.2} ms ({}, one worker thread)",
+            1e3 * r.seconds_per_episode,
+            r.spec.policy
+        );
     }
     let (first, rest) = reports.split_first().context("no policy evaluated")?;
     let md = report::markdown(first);
     if rest.is_empty() {
         print!("{md}");
     } else {
-        let names: Vec<String> = std::iter::once(&a.policy)
-            .chain(&a.compare)
-            .map(|n| policy_label(n))
-            .collect();
-        let table = report::comparison_markdown(&reports, &names);
+        let names: Vec<String> = all_names.iter().map(|n| policy_label(n)).collect();
+        let table = report::comparison_markdown(&reports, &names, reference);
         print!("{table}");
         if let Some(dir) = &a.out {
             fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-            let p = dir.join("table1.md");
-            fs::write(&p, &table).with_context(|| format!("writing {}", p.display()))?;
+            let cmp = report::compare(&reports, &names, reference);
+            for (file, text) in [
+                ("table1.md", table.clone()),
+                ("compare.csv", report::comparison_csv(&cmp)),
+                ("compare.json", serde_json::to_string_pretty(&cmp)?),
+            ] {
+                let p = dir.join(file);
+                fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
+            }
             for (r, n) in rest.iter().zip(&names[1..]) {
                 write_eval_outputs(&dir.join(n), r, &report::markdown(r))?;
             }
@@ -501,7 +592,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     if let Some(dir) = &a.out {
         write_eval_outputs(dir, first, &md)?;
         info!(dir = %dir.display(), "wrote summary.md, summary.csv, summary.json and episodes.jsonl{}",
-              if rest.is_empty() { "" } else { ", table1.md and one such set per --compare policy" });
+              if rest.is_empty() { "" } else { ", table1.md, compare.csv, compare.json and one such set per --compare policy" });
     }
     Ok(())
 }
@@ -546,9 +637,11 @@ fn eval_one(
     bar.finish_and_clear();
     info!(
         policy = %spec.policy,
+        kind = %spec.kind,
         episodes = report.episodes.len(),
         threads,
         seconds = format!("{:.2}", start.elapsed().as_secs_f64()),
+        ms_per_episode = format!("{:.2}", 1e3 * report.seconds_per_episode),
         "evaluation done"
     );
     Ok(report)
@@ -585,11 +678,13 @@ fn render_cmd(a: RenderArgs) -> Result<()> {
         bail!("--cell must be 1 to 64 pixels");
     }
     let cfg = a.world.config(kind, a.agents)?;
+    let params = a.planner.params()?;
     let play = |name: &str| -> Result<render::Rendered> {
-        let source = PolicySource::open(name, a.action, a.world.height, a.world.width)?;
+        let source =
+            PolicySource::open(name, a.action, a.world.height, a.world.width)?.with_params(params);
         let mut policy = source.build(a.seed);
         let label = match &source {
-            PolicySource::Baseline(b) => format!("{} {}", b.name(), kind),
+            PolicySource::Baseline(b, _) => format!("{} {}", b.name(), kind),
             PolicySource::Learned { version, .. } => format!("cmappo v{version} {kind}"),
         };
         let r = render::play(&cfg, a.seed, policy.as_mut(), &label, a.cell, a.every)?;

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use candle_core::Device;
-use cmappo_common::frontier::{Baseline, TeamPolicy};
+use cmappo_common::frontier::{Baseline, PlannerParams, PolicyKind, TeamPolicy};
 use cmappo_common::nets::{ModelPreset, NetPolicy, PolicyModel};
 use thiserror::Error;
 
@@ -15,7 +15,7 @@ use crate::checkpoint::{self, CheckpointError};
 #[derive(Debug, Error)]
 pub enum PolicyError {
     #[error(
-        "--policy {0}: neither a built-in policy (coordinated, nearest, random) nor a checkpoint or run directory"
+        "--policy {0}: neither a built-in policy (coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, random, oracle) nor a checkpoint or run directory"
     )]
     Unknown(String),
     #[error(transparent)]
@@ -35,7 +35,7 @@ pub enum ActionMode {
 
 /// A ready-to-use policy source.
 pub enum PolicySource {
-    Baseline(Baseline),
+    Baseline(Baseline, PlannerParams),
     Learned {
         model: Arc<PolicyModel>,
         path: PathBuf,
@@ -43,6 +43,7 @@ pub enum PolicySource {
         /// Sampling temperature (1: the policy's own distribution).
         temperature: f32,
         version: u64,
+        kind: PolicyKind,
     },
 }
 
@@ -63,7 +64,7 @@ impl PolicySource {
         width: usize,
     ) -> Result<Self, PolicyError> {
         if let Ok(b) = name.parse::<Baseline>() {
-            return Ok(Self::Baseline(b));
+            return Ok(Self::Baseline(b, PlannerParams::default()));
         }
         let p = Path::new(name);
         if !p.exists() {
@@ -110,7 +111,25 @@ impl PolicySource {
             mode,
             temperature: 1.0,
             version: s.version,
+            kind: s.kind(),
         })
+    }
+
+    /// A built-in planner with `params` overriding its defaults (learned
+    /// policies ignore them).
+    pub fn with_params(mut self, params: PlannerParams) -> Self {
+        if let Self::Baseline(_, p) = &mut self {
+            *p = params;
+        }
+        self
+    }
+
+    /// What kind of method this is (DESIGN.md section 10).
+    pub fn kind(&self) -> PolicyKind {
+        match self {
+            Self::Baseline(b, _) => b.kind(),
+            Self::Learned { kind, .. } => *kind,
+        }
     }
 
     /// A learned policy sampling from softmax(logits / `t`) (a diagnostic:
@@ -124,7 +143,7 @@ impl PolicySource {
 
     pub fn name(&self) -> String {
         match self {
-            Self::Baseline(b) => b.name().to_string(),
+            Self::Baseline(b, _) => b.name().to_string(),
             Self::Learned {
                 path,
                 version,
@@ -145,7 +164,7 @@ impl PolicySource {
     /// A fresh team policy for one episode.
     pub fn build(&self, seed: u64) -> Box<dyn TeamPolicy> {
         match self {
-            Self::Baseline(b) => b.build(seed),
+            Self::Baseline(b, p) => b.build_with(seed, p),
             Self::Learned {
                 model,
                 mode,

@@ -174,6 +174,7 @@ pub fn play(
     let mut painter = Painter::new(&env, cell, label)?;
     let mut frames = vec![painter.frame(&env)];
     let mut actions = vec![Action::Up; env.agents()];
+    policy.begin(&env);
     while !env.is_done() {
         policy.act(env.observation(), &mut actions);
         env.step(&actions)?;

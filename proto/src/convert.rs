@@ -190,6 +190,9 @@ fn episode_from_wire(e: &pb::EpisodeSummary, max_steps: u32) -> Result<EpisodeMe
         overlap: e.overlap,
         lower_bound_amd: e.lower_bound_amd,
         lower_bound_steps: e.lower_bound_steps,
+        // Evaluation diagnostics: not sent by actors.
+        blocked_moves: 0,
+        longest_still: 0,
     })
 }
 

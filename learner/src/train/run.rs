@@ -818,6 +818,8 @@ mod tests {
             overlap: 0.0,
             lower_bound_amd: 2.0,
             lower_bound_steps: 2,
+            blocked_moves: 0,
+            longest_still: 0,
         };
         let notes: Vec<EpisodeNote> = (1..=cfg.agents_max)
             .map(|agents| EpisodeNote {

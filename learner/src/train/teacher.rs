@@ -92,6 +92,8 @@ mod tests {
             overlap: 0.0,
             lower_bound_amd: 0.0,
             lower_bound_steps: 0,
+            blocked_moves: 0,
+            longest_still: 0,
         }
     }
 

@@ -1,0 +1,578 @@
+//! `oracle`: a planner that knows the true map. It is not an online method:
+//! it shows what full knowledge of the map achieves, the headroom above the
+//! online planners (DESIGN.md section 9). It is an achievable value, not a
+//! proof of optimality; the section 8 lower bound is printed beside it.
+//!
+//! Plan (at the episode's start, on the true map):
+//! 1. Targets: the target cells still unknown after the initial scan. A cell
+//!    x is a viewpoint of the targets within Chebyshev distance r of it;
+//!    walking from a to b along a fixed shortest path covers the targets of
+//!    every cell of the path.
+//! 2. Greedy construction: repeatedly give the (agent, cell) pair with the
+//!    shortest path, among cells that see a target not yet covered, to that
+//!    agent (the team's total moves is the objective, as in the AMD).
+//! 3. Local search, first improvement until none is left (or a budget of
+//!    passes): drop a waypoint, move a waypoint to any position of any
+//!    agent's route (or-opt of one), reverse a piece of a route (2-opt); a
+//!    change is kept when it shortens the team's total path and every target
+//!    is still covered.
+//!
+//! Execution, under the simulator's rules: each agent walks its route along
+//! the planned shortest paths, stepping around a team-mate in its way where
+//! an equally short move exists; two agents that stand in each other's way
+//! (head on, or one with nothing left to do) swap their remaining routes,
+//! so each works the side the other came from. A waypoint whose targets are all known
+//! already is skipped. An agent whose route is done, while targets remain
+//! that no remaining waypoint sees, goes to the nearest cell that sees one;
+//! otherwise it follows the idle rule of every planner
+//! ([`crate::planning::idle_move`]). An agent blocked three steps in a row
+//! takes a random free move, so two agents never push against each other
+//! forever.
+
+use std::collections::{HashMap, VecDeque};
+
+use rand::SeedableRng;
+use rand::seq::IndexedRandom;
+use rand_chacha::ChaCha8Rng;
+
+use crate::bfs::{Bfs, UNREACHED};
+use crate::env::{Action, Env};
+use crate::frontier::TeamPolicy;
+use crate::obs::{CELL_UNKNOWN, CompactObs};
+use crate::planning::{idle_move, neighbour};
+
+/// Local-search passes at most (each pass tries every move once).
+const MAX_PASSES: usize = 40;
+/// Blocked steps in a row before an agent gives way with a random move.
+const GIVE_WAY_AFTER: u32 = 3;
+
+type Bits = Vec<u64>;
+
+fn or_into(dst: &mut [u64], src: &[u64]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d |= *s;
+    }
+}
+
+/// The true map, its targets and the path geometry the plan works on.
+#[derive(Debug)]
+struct World {
+    h: usize,
+    w: usize,
+    free: Vec<bool>,
+    /// Per cell: the bitset of unknown targets its scan covers.
+    cover: Vec<Bits>,
+    words: usize,
+    all: Bits,
+    rows: HashMap<usize, Vec<u32>>,
+    segs: HashMap<(usize, usize), Bits>,
+    bfs: Bfs,
+}
+
+impl World {
+    fn new(env: &Env) -> Self {
+        let (h, w) = (env.height(), env.width());
+        let r = env.config().scan_range;
+        let grid = env.grid();
+        let team = env.team_map();
+        let mut index = vec![usize::MAX; h * w];
+        let mut n = 0;
+        for c in 0..h * w {
+            if env.is_target(c) && team[c] == CELL_UNKNOWN {
+                index[c] = n;
+                n += 1;
+            }
+        }
+        let words = n.div_ceil(64).max(1);
+        let mut all = vec![0u64; words];
+        for t in 0..n {
+            all[t / 64] |= 1 << (t % 64);
+        }
+        let cover = (0..h * w)
+            .map(|c| {
+                let mut b = vec![0u64; words];
+                let (row, col) = (c / w, c % w);
+                for rr in row.saturating_sub(r)..=(row + r).min(h - 1) {
+                    for cc in col.saturating_sub(r)..=(col + r).min(w - 1) {
+                        let t = index[rr * w + cc];
+                        if t != usize::MAX {
+                            b[t / 64] |= 1 << (t % 64);
+                        }
+                    }
+                }
+                b
+            })
+            .collect();
+        Self {
+            h,
+            w,
+            free: (0..h * w).map(|c| !grid.is_wall_at(c)).collect(),
+            cover,
+            words,
+            all,
+            rows: HashMap::new(),
+            segs: HashMap::new(),
+            bfs: Bfs::new(h * w),
+        }
+    }
+
+    /// BFS distances from `src` on the true map (cached).
+    fn row(&mut self, src: usize) -> &[u32] {
+        if !self.rows.contains_key(&src) {
+            let free = &self.free;
+            self.bfs
+                .run(self.h, self.w, &[src], |c| free[c], |_, _| false);
+            self.rows.insert(src, self.bfs.dist.clone());
+        }
+        &self.rows[&src]
+    }
+
+    fn dist(&mut self, a: usize, b: usize) -> u32 {
+        self.row(b)[a]
+    }
+
+    /// The next cell from `at` on the fixed shortest path to `to` (the first
+    /// neighbour one step closer, up, down, left, right).
+    fn next_on_path(&mut self, at: usize, to: usize) -> Option<usize> {
+        let (h, w) = (self.h, self.w);
+        let row = self.row(to);
+        let d = row[at];
+        if d == 0 || d == UNREACHED {
+            return None;
+        }
+        Action::ALL
+            .into_iter()
+            .filter_map(|a| neighbour(h, w, at, a))
+            .find(|&n| row[n] == d - 1)
+    }
+
+    /// The targets covered walking the fixed shortest path from `a` to `b`.
+    fn seg(&mut self, a: usize, b: usize) -> Bits {
+        if let Some(s) = self.segs.get(&(a, b)) {
+            return s.clone();
+        }
+        let mut bits = self.cover[a].clone();
+        let mut at = a;
+        while let Some(n) = self.next_on_path(at, b) {
+            or_into(&mut bits, &self.cover[n]);
+            at = n;
+        }
+        self.segs.insert((a, b), bits.clone());
+        bits
+    }
+
+    fn route_cost(&mut self, start: usize, route: &[usize]) -> u64 {
+        let mut prev = start;
+        let mut total = 0u64;
+        for &x in route {
+            total += self.dist(prev, x) as u64;
+            prev = x;
+        }
+        total
+    }
+
+    fn covers_all(&mut self, starts: &[usize], routes: &[Vec<usize>]) -> bool {
+        let mut bits = vec![0u64; self.words];
+        for (i, route) in routes.iter().enumerate() {
+            let mut prev = starts[i];
+            for &x in route {
+                let s = self.seg(prev, x);
+                or_into(&mut bits, &s);
+                prev = x;
+            }
+        }
+        bits == self.all
+    }
+}
+
+/// Builds the team's routes (waypoint cells per agent).
+fn plan(world: &mut World, starts: &[usize]) -> Vec<Vec<usize>> {
+    let k = starts.len();
+    let n = world.h * world.w;
+    let mut routes = vec![Vec::new(); k];
+    let mut pos = starts.to_vec();
+    let mut covered = vec![0u64; world.words];
+    for &s in starts {
+        or_into(&mut covered, &world.cover[s].clone());
+    }
+    // Greedy construction.
+    while covered != world.all {
+        let mut best: Option<(u32, usize, usize)> = None;
+        for (i, &p) in pos.iter().enumerate() {
+            let row = world.row(p).to_vec();
+            for (x, &d) in row.iter().enumerate().take(n) {
+                if d == UNREACHED || best.is_some_and(|(bd, _, _)| d >= bd) {
+                    continue;
+                }
+                if world.cover[x]
+                    .iter()
+                    .zip(&covered)
+                    .any(|(c, k)| c & !k != 0)
+                {
+                    best = Some((d, i, x));
+                }
+            }
+        }
+        let Some((_, i, x)) = best else { break };
+        let s = world.seg(pos[i], x);
+        or_into(&mut covered, &s);
+        routes[i].push(x);
+        pos[i] = x;
+    }
+    improve(world, starts, &mut routes);
+    routes
+}
+
+/// Cost of route `r` of agent with start `s` around position `j` changes;
+/// the local search (drop, relocate, reverse) with first improvement.
+fn improve(world: &mut World, starts: &[usize], routes: &mut [Vec<usize>]) {
+    let k = routes.len();
+    for _ in 0..MAX_PASSES {
+        let mut improved = false;
+        // Drop a waypoint.
+        for i in 0..k {
+            let mut j = 0;
+            while j < routes[i].len() {
+                let before = world.route_cost(starts[i], &routes[i]);
+                let x = routes[i].remove(j);
+                let after = world.route_cost(starts[i], &routes[i]);
+                if after <= before && world.covers_all(starts, routes) {
+                    improved |= after < before;
+                    continue;
+                }
+                routes[i].insert(j, x);
+                j += 1;
+            }
+        }
+        // Relocate a waypoint (to any agent, any position).
+        'relocate: for i in 0..k {
+            for j in 0..routes[i].len() {
+                let base_i = world.route_cost(starts[i], &routes[i]);
+                let x = routes[i].remove(j);
+                let without_i = world.route_cost(starts[i], &routes[i]);
+                for t in 0..k {
+                    let base_t = if t == i {
+                        without_i
+                    } else {
+                        world.route_cost(starts[t], &routes[t])
+                    };
+                    let old = if t == i {
+                        base_i
+                    } else {
+                        base_i + base_t - without_i
+                    };
+                    for p in 0..=routes[t].len() {
+                        if t == i && p == j {
+                            continue;
+                        }
+                        routes[t].insert(p, x);
+                        let new_t = world.route_cost(starts[t], &routes[t]);
+                        let new = if t == i { new_t } else { without_i + new_t };
+                        if new < old && world.covers_all(starts, routes) {
+                            improved = true;
+                            continue 'relocate;
+                        }
+                        routes[t].remove(p);
+                    }
+                }
+                routes[i].insert(j, x);
+            }
+        }
+        // Reverse a piece of one route (2-opt on an open path).
+        for i in 0..k {
+            let len = routes[i].len();
+            for a in 0..len {
+                for b in a + 1..len {
+                    let before = world.route_cost(starts[i], &routes[i]);
+                    routes[i][a..=b].reverse();
+                    let after = world.route_cost(starts[i], &routes[i]);
+                    if after < before && world.covers_all(starts, routes) {
+                        improved = true;
+                    } else {
+                        routes[i][a..=b].reverse();
+                    }
+                }
+            }
+        }
+        if !improved {
+            break;
+        }
+    }
+}
+
+/// The full-knowledge planner (not an online method).
+#[derive(Debug)]
+pub struct Oracle {
+    rng: ChaCha8Rng,
+    world: Option<World>,
+    /// Per agent: its remaining waypoints with the targets each one's
+    /// planned path covers.
+    routes: Vec<VecDeque<(usize, Bits)>>,
+    last: Vec<Option<usize>>,
+    blocked: Vec<u32>,
+    /// Target bit -> cell, to read the team map.
+    target_cells: Vec<usize>,
+}
+
+impl Oracle {
+    pub fn new(seed: u64) -> Self {
+        Self {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            world: None,
+            routes: Vec::new(),
+            last: Vec::new(),
+            blocked: Vec::new(),
+            target_cells: Vec::new(),
+        }
+    }
+
+    /// The planned team total of moves (the sum of the route lengths), for
+    /// the episode begun last.
+    pub fn planned_moves(&mut self, env: &Env) -> u64 {
+        let mut world = World::new(env);
+        let starts: Vec<usize> = env.starts().iter().map(|&p| env.grid().index(p)).collect();
+        let routes = plan(&mut world, &starts);
+        routes
+            .iter()
+            .zip(&starts)
+            .map(|(r, &s)| world.route_cost(s, r))
+            .sum()
+    }
+
+    fn known(&self, obs: &CompactObs<'_>, bits: &[u64]) -> bool {
+        bits.iter().enumerate().all(|(wi, &word)| {
+            let mut m = word;
+            while m != 0 {
+                let b = m.trailing_zeros() as usize;
+                m &= m - 1;
+                if obs.cells[self.target_cells[wi * 64 + b]] == CELL_UNKNOWN {
+                    return false;
+                }
+            }
+            true
+        })
+    }
+}
+
+impl TeamPolicy for Oracle {
+    fn begin(&mut self, env: &Env) {
+        let mut world = World::new(env);
+        let starts: Vec<usize> = env.starts().iter().map(|&p| env.grid().index(p)).collect();
+        let routes = plan(&mut world, &starts);
+        self.target_cells = (0..env.height() * env.width())
+            .filter(|&c| env.is_target(c) && env.team_map()[c] == CELL_UNKNOWN)
+            .collect();
+        self.routes = routes
+            .iter()
+            .zip(&starts)
+            .map(|(route, &s)| {
+                let mut prev = s;
+                route
+                    .iter()
+                    .map(|&x| {
+                        let bits = world.seg(prev, x);
+                        prev = x;
+                        (x, bits)
+                    })
+                    .collect()
+            })
+            .collect();
+        self.last = vec![None; starts.len()];
+        self.blocked = vec![0; starts.len()];
+        self.world = Some(world);
+    }
+
+    fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
+        let Some(mut world) = self.world.take() else {
+            // Not begun on an episode (no true map): the idle rule.
+            for (i, a) in actions.iter_mut().enumerate() {
+                *a = idle_move(&obs, i, &mut self.rng);
+            }
+            return;
+        };
+        let (h, w) = (obs.height, obs.width);
+        let k = obs.agents();
+        let cells: Vec<usize> = obs
+            .positions
+            .iter()
+            .map(|p| p.row() * w + p.col())
+            .collect();
+        #[allow(clippy::needless_range_loop)] // routes, last, blocked and cells share i
+        for i in 0..k {
+            // Blocked last step: the cell did not change after a move.
+            if self.last[i] == Some(cells[i]) {
+                self.blocked[i] += 1;
+            } else {
+                self.blocked[i] = 0;
+            }
+            self.last[i] = None;
+            while let Some((x, bits)) = self.routes[i].front() {
+                if *x == cells[i] || self.known(&obs, bits) {
+                    self.routes[i].pop_front();
+                } else {
+                    break;
+                }
+            }
+            if self.routes[i].is_empty() {
+                // Targets no remaining waypoint will see: go and see one.
+                let mut pending = vec![0u64; world.words];
+                for route in &self.routes {
+                    for (_, b) in route {
+                        or_into(&mut pending, b);
+                    }
+                }
+                let orphan = (0..self.target_cells.len()).find(|&t| {
+                    obs.cells[self.target_cells[t]] == CELL_UNKNOWN
+                        && pending[t / 64] & (1 << (t % 64)) == 0
+                });
+                if let Some(t) = orphan {
+                    let row = world.row(cells[i]).to_vec();
+                    let bit = (t / 64, 1u64 << (t % 64));
+                    let goal = (0..h * w)
+                        .filter(|&x| row[x] != UNREACHED && world.cover[x][bit.0] & bit.1 != 0)
+                        .min_by_key(|&x| row[x]);
+                    if let Some(x) = goal {
+                        let bits = world.cover[x].clone();
+                        self.routes[i].push_back((x, bits));
+                    }
+                }
+            }
+        }
+        // Two agents in each other's way (each one's next cell is the
+        // other's, or the one in the way has nothing left to do) swap their
+        // remaining routes: each turns to work the other's side, and no
+        // move is spent passing.
+        let next: Vec<Option<usize>> = (0..k)
+            .map(|i| {
+                let goal = self.routes[i].front().map(|(g, _)| *g)?;
+                world.next_on_path(cells[i], goal)
+            })
+            .collect();
+        for i in 0..k {
+            for j in 0..k {
+                let head_on = next[i] == Some(cells[j])
+                    && (next[j] == Some(cells[i]) || self.routes[j].is_empty());
+                if i < j && head_on || (i > j && head_on && self.routes[j].is_empty()) {
+                    self.routes.swap(i, j);
+                    self.blocked[i] = 0;
+                    self.blocked[j] = 0;
+                }
+            }
+        }
+        for i in 0..k {
+            let Some(goal) = self.routes[i].front().map(|(g, _)| *g) else {
+                actions[i] = idle_move(&obs, i, &mut self.rng);
+                continue;
+            };
+            if self.blocked[i] >= GIVE_WAY_AFTER {
+                actions[i] = give_way(&obs, i, &mut self.rng);
+                self.blocked[i] = 0;
+                continue;
+            }
+            let occupied = |c: usize| cells.iter().enumerate().any(|(j, &o)| j != i && o == c);
+            let row = world.row(goal).to_vec();
+            let d = row[cells[i]];
+            let closer: Vec<Action> = Action::ALL
+                .into_iter()
+                .filter(|&a| {
+                    neighbour(h, w, cells[i], a).is_some_and(|n| d != UNREACHED && row[n] == d - 1)
+                })
+                .collect();
+            let pick = closer
+                .iter()
+                .copied()
+                .find(|&a| neighbour(h, w, cells[i], a).is_some_and(|n| !occupied(n)))
+                .or(closer.first().copied());
+            actions[i] = match pick {
+                Some(a) => {
+                    self.last[i] = Some(cells[i]);
+                    a
+                }
+                None => idle_move(&obs, i, &mut self.rng),
+            };
+        }
+        self.world = Some(world);
+    }
+}
+
+/// A random move onto a known free cell no team-mate stands on (or any move).
+fn give_way(obs: &CompactObs<'_>, i: usize, rng: &mut ChaCha8Rng) -> Action {
+    let (h, w) = (obs.height, obs.width);
+    let here = obs.positions[i].row() * w + obs.positions[i].col();
+    let open: Vec<Action> = Action::ALL
+        .into_iter()
+        .filter(|&a| {
+            neighbour(h, w, here, a).is_some_and(|n| {
+                obs.cells[n] == crate::obs::CELL_FREE
+                    && !obs.positions.iter().any(|p| p.row() * w + p.col() == n)
+            })
+        })
+        .collect();
+    *open.choose(rng).unwrap_or(&Action::Up)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::EnvConfig;
+    use crate::env::Scenario;
+    use crate::episode::run_episode;
+    use crate::grid::parse_ascii;
+
+    /// A corridor map with the agents' digits (6 rows: the simulator's
+    /// smallest grid), the corridor in row 2.
+    fn corridor(row: &str) -> Env {
+        let wall = "#".repeat(row.len());
+        let text = format!("{wall}\n{wall}\n{row}\n{wall}\n{wall}\n{wall}");
+        let m = parse_ascii(&text).unwrap();
+        let s = Scenario::from_parts(m.grid, None, m.starts).unwrap();
+        Env::from_scenario(EnvConfig::default(), s).unwrap()
+    }
+
+    #[test]
+    fn a_corridor_is_walked_once_to_its_far_end() {
+        // One agent at the left end of a 1 x 8 corridor, scan range 1: the
+        // last target (2, 8) is seen from (2, 7), 6 moves away; nothing
+        // shorter covers it.
+        let env = corridor("#0.......#");
+        assert_eq!(Oracle::new(0).planned_moves(&env), 6);
+    }
+
+    #[test]
+    fn two_agents_split_a_corridor_between_them() {
+        // Agents at both ends of a 1 x 12 corridor: after the initial scans
+        // columns 3 to 10 are unknown, and every move reveals at most one
+        // of them: 8 moves in all, shared between the two.
+        let env = corridor("#0..........1#");
+        let mut o = Oracle::new(0);
+        assert_eq!(o.planned_moves(&env), 8);
+        // Played under the simulator's rules it finishes in those moves.
+        let s = Scenario::from_parts(env.grid().clone(), None, env.starts().to_vec()).unwrap();
+        let mut played = Env::from_scenario(EnvConfig::default(), s).unwrap();
+        o.begin(&played);
+        let mut actions = vec![Action::Up; 2];
+        while !played.is_done() {
+            o.act(played.observation(), &mut actions);
+            played.step(&actions).unwrap();
+        }
+        assert!(played.is_terminated());
+        assert_eq!(played.moves().iter().sum::<u32>(), 8);
+    }
+
+    #[test]
+    fn the_plan_covers_every_target_on_generated_maps() {
+        for (kind, agents) in [(crate::MapKind::Maze, 1), (crate::MapKind::Office, 3)] {
+            for seed in 0..5 {
+                let cfg = EnvConfig {
+                    map_kind: kind,
+                    agents,
+                    ..EnvConfig::default()
+                };
+                let mut o = Oracle::new(seed);
+                let rec = run_episode(&cfg, seed, "oracle", &mut o).unwrap();
+                assert!(rec.metrics.success, "{kind} {agents} seed {seed}");
+                assert!(rec.metrics.amd >= rec.metrics.lower_bound_amd);
+            }
+        }
+    }
+}

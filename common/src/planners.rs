@@ -1,0 +1,565 @@
+//! The stronger online planners of Table I's classical side (DESIGN.md
+//! section 9), on the team map only and under the same rules as every
+//! other policy ([`crate::planning`]):
+//!
+//! * [`MinPos`]: Bautin, Simonin and Charpillet 2012. Every agent goes to
+//!   the frontier cell where the fewest team-mates are closer than it, then
+//!   the nearest of those, then the first in cell order.
+//! * [`Utility`]: cost-utility with information gain (Burgard et al. 2005,
+//!   Simmons et al. 2000). The utility of a frontier cell is the number of
+//!   unknown cells its scan would reveal that no team-mate's target claims;
+//!   agents are assigned one at a time to the pair with the best
+//!   `utility - beta * path length`, and each assignment claims the unknown
+//!   cells within `range` of its target.
+//! * [`Assignment`]: frontier clusters (4-connected components of frontier
+//!   cells, split into pieces of at most `cluster` cells) assigned to agents
+//!   by a minimum-cost assignment ([`crate::hungarian`]) of path lengths,
+//!   with goal commitment: an agent keeps its cluster until it stands on one
+//!   of its cells, none of them is a frontier cell any more, or it can reach
+//!   none of them. Then the team is re-assigned: the Hungarian method over
+//!   every agent and every cluster (re-assigning only the freed agent among
+//!   the clusters nobody holds was 0.3-1.5 moves worse on the development
+//!   seeds, docs/planners.md). Agents left over when there are more agents
+//!   than clusters share the cheapest cluster they can reach.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::bfs::UNREACHED;
+use crate::env::{Action, Env};
+use crate::frontier::TeamPolicy;
+use crate::hungarian;
+use crate::obs::{CELL_UNKNOWN, CompactObs};
+use crate::planning::{Plans, TieBreak, chebyshev, idle_move};
+
+/// The moves for agents whose goal sets are `goals` (`None`: no useful goal,
+/// the idle rule).
+fn act_on_goals(
+    plans: &mut Plans,
+    obs: &CompactObs<'_>,
+    goals: &[Option<Vec<usize>>],
+    tie: TieBreak,
+    r: usize,
+    rng: &mut ChaCha8Rng,
+    actions: &mut [Action],
+) {
+    for (i, action) in actions.iter_mut().enumerate() {
+        let step = goals[i]
+            .as_deref()
+            .and_then(|g| plans.step_towards(obs, i, g, tie, r));
+        *action = match step {
+            Some(a) => a,
+            None => idle_move(obs, i, rng),
+        };
+    }
+}
+
+/// MinPos (Bautin et al. 2012).
+#[derive(Debug)]
+pub struct MinPos {
+    plans: Plans,
+    rng: ChaCha8Rng,
+    tie: TieBreak,
+    scan_range: usize,
+}
+
+impl MinPos {
+    pub fn new(seed: u64, tie: TieBreak) -> Self {
+        Self {
+            plans: Plans::default(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            tie,
+            scan_range: 1,
+        }
+    }
+}
+
+impl TeamPolicy for MinPos {
+    fn begin(&mut self, env: &Env) {
+        self.scan_range = env.config().scan_range;
+    }
+
+    fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
+        self.plans.update(&obs);
+        let k = obs.agents();
+        let p = &self.plans;
+        let goals: Vec<Option<Vec<usize>>> = (0..k)
+            .map(|i| {
+                let mut best: Option<((usize, u32, usize), usize)> = None;
+                for &f in &p.frontier {
+                    let d = p.dist(i, f);
+                    if d == UNREACHED {
+                        continue;
+                    }
+                    let rank = (0..k).filter(|&j| j != i && p.dist(j, f) < d).count();
+                    let key = (rank, d, f);
+                    if best.is_none_or(|(b, _)| key < b) {
+                        best = Some((key, f));
+                    }
+                }
+                best.map(|(_, f)| vec![f])
+            })
+            .collect();
+        act_on_goals(
+            &mut self.plans,
+            &obs,
+            &goals,
+            self.tie,
+            self.scan_range,
+            &mut self.rng,
+            actions,
+        );
+    }
+}
+
+/// Parameters of [`Utility`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UtilityConfig {
+    /// Weight of the path length against the information gain (cells).
+    pub beta: f64,
+    /// An assigned target claims the unknown cells within this Chebyshev
+    /// distance of it: they no longer count in team-mates' utilities.
+    pub range: usize,
+    pub tie: TieBreak,
+}
+
+impl Default for UtilityConfig {
+    fn default() -> Self {
+        // Chosen on the development seeds (docs/planners.md, "Defaults").
+        Self {
+            beta: 2.0,
+            range: 3,
+            tie: TieBreak::Gain,
+        }
+    }
+}
+
+/// Cost-utility with information gain (Burgard et al. 2005 / Simmons et al.
+/// 2000).
+#[derive(Debug)]
+pub struct Utility {
+    cfg: UtilityConfig,
+    plans: Plans,
+    rng: ChaCha8Rng,
+    scan_range: usize,
+    claimed: Vec<bool>,
+}
+
+impl Utility {
+    pub fn new(seed: u64, cfg: UtilityConfig) -> Self {
+        Self {
+            cfg,
+            plans: Plans::default(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            scan_range: 1,
+            claimed: Vec::new(),
+        }
+    }
+
+    /// Unknown cells within the scan range of `cell` that no assigned
+    /// target claims.
+    fn utility(&self, obs: &CompactObs<'_>, cell: usize) -> f64 {
+        let (h, w) = (obs.height, obs.width);
+        let r = self.scan_range;
+        let (row, col) = (cell / w, cell % w);
+        let mut n = 0u32;
+        for rr in row.saturating_sub(r)..=(row + r).min(h - 1) {
+            for cc in col.saturating_sub(r)..=(col + r).min(w - 1) {
+                let c = rr * w + cc;
+                n += (obs.cells[c] == CELL_UNKNOWN && !self.claimed[c]) as u32;
+            }
+        }
+        n as f64
+    }
+}
+
+impl TeamPolicy for Utility {
+    fn begin(&mut self, env: &Env) {
+        self.scan_range = env.config().scan_range;
+    }
+
+    fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
+        self.plans.update(&obs);
+        let (h, w) = (obs.height, obs.width);
+        let k = obs.agents();
+        self.claimed.clear();
+        self.claimed.resize(h * w, false);
+        let mut goals: Vec<Option<Vec<usize>>> = vec![None; k];
+        let mut utility: Vec<f64> = self
+            .plans
+            .frontier
+            .iter()
+            .map(|&f| self.utility(&obs, f))
+            .collect();
+        for _ in 0..k {
+            let mut best: Option<(f64, usize, usize)> = None;
+            for (i, goal) in goals.iter().enumerate() {
+                if goal.is_some() {
+                    continue;
+                }
+                for (t, &f) in self.plans.frontier.iter().enumerate() {
+                    let d = self.plans.dist(i, f);
+                    if d == UNREACHED {
+                        continue;
+                    }
+                    let score = utility[t] - self.cfg.beta * d as f64;
+                    if best.is_none_or(|(s, _, _)| score > s) {
+                        best = Some((score, i, f));
+                    }
+                }
+            }
+            let Some((_, i, target)) = best else { break };
+            goals[i] = Some(vec![target]);
+            let (tr, tc) = (target / w, target % w);
+            let rg = self.cfg.range;
+            for rr in tr.saturating_sub(rg)..=(tr + rg).min(h - 1) {
+                for cc in tc.saturating_sub(rg)..=(tc + rg).min(w - 1) {
+                    self.claimed[rr * w + cc] = true;
+                }
+            }
+            // Only frontier cells whose scan window meets the claimed square
+            // change.
+            let reach = rg + self.scan_range;
+            for (t, &f) in self.plans.frontier.iter().enumerate() {
+                if chebyshev(w, f, target) <= reach {
+                    utility[t] = self.utility(&obs, f);
+                }
+            }
+        }
+        act_on_goals(
+            &mut self.plans,
+            &obs,
+            &goals,
+            self.cfg.tie,
+            self.scan_range,
+            &mut self.rng,
+            actions,
+        );
+    }
+}
+
+/// Parameters of [`Assignment`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AssignmentConfig {
+    /// Largest cluster, in frontier cells (S).
+    pub cluster: usize,
+    pub tie: TieBreak,
+}
+
+impl Default for AssignmentConfig {
+    fn default() -> Self {
+        // Chosen on the development seeds (docs/planners.md, "Defaults").
+        Self {
+            cluster: 2,
+            tie: TieBreak::Gain,
+        }
+    }
+}
+
+/// Minimum-cost assignment of agents to frontier clusters with goal
+/// commitment.
+#[derive(Debug)]
+pub struct Assignment {
+    cfg: AssignmentConfig,
+    plans: Plans,
+    rng: ChaCha8Rng,
+    scan_range: usize,
+    /// Per agent: the cells of its committed cluster.
+    goals: Vec<Option<Vec<usize>>>,
+    cluster_of: Vec<usize>,
+}
+
+/// Frontier clusters: the 4-connected components of `frontier` (sorted
+/// cells), each split in BFS order from its first cell into pieces of at
+/// most `max` cells. `scratch` is a per-cell buffer.
+pub fn frontier_clusters(
+    frontier: &[usize],
+    h: usize,
+    w: usize,
+    max: usize,
+    scratch: &mut Vec<usize>,
+) -> Vec<Vec<usize>> {
+    const NONE: usize = usize::MAX;
+    const FRONTIER: usize = usize::MAX - 1;
+    scratch.clear();
+    scratch.resize(h * w, NONE);
+    for &f in frontier {
+        scratch[f] = FRONTIER;
+    }
+    let max = max.max(1);
+    let mut clusters = Vec::new();
+    let mut queue = Vec::new();
+    for &f in frontier {
+        if scratch[f] != FRONTIER {
+            continue;
+        }
+        queue.clear();
+        queue.push(f);
+        scratch[f] = 0;
+        let mut head = 0;
+        while head < queue.len() {
+            let c = queue[head];
+            head += 1;
+            for a in Action::ALL {
+                if let Some(n) = crate::planning::neighbour(h, w, c, a)
+                    && scratch[n] == FRONTIER
+                {
+                    scratch[n] = 0;
+                    queue.push(n);
+                }
+            }
+        }
+        for piece in queue.chunks(max) {
+            clusters.push(piece.to_vec());
+        }
+    }
+    clusters
+}
+
+impl Assignment {
+    pub fn new(seed: u64, cfg: AssignmentConfig) -> Self {
+        Self {
+            cfg,
+            plans: Plans::default(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            scan_range: 1,
+            goals: Vec::new(),
+            cluster_of: Vec::new(),
+        }
+    }
+}
+
+impl TeamPolicy for Assignment {
+    fn begin(&mut self, env: &Env) {
+        self.scan_range = env.config().scan_range;
+        self.goals.clear();
+    }
+
+    fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
+        self.plans.update(&obs);
+        let (h, w) = (obs.height, obs.width);
+        let k = obs.agents();
+        self.goals.resize(k, None);
+        // Commitment: keep a goal while the agent is not on it, some of its
+        // cells are still frontier cells and it can reach one of them.
+        for i in 0..k {
+            let here = Plans::cell_of(&obs, i);
+            let keep = self.goals[i].as_mut().is_some_and(|g| {
+                g.retain(|&c| obs.is_frontier(c));
+                !g.is_empty()
+                    && !g.contains(&here)
+                    && g.iter().any(|&c| self.plans.dist(i, c) != UNREACHED)
+            });
+            if !keep {
+                self.goals[i] = None;
+            }
+        }
+        // An event (some agent needs a goal) re-optimises the whole team:
+        // every agent is re-assigned, so the assignment stays a minimum-cost
+        // one over all agents; between events every goal is kept.
+        if self.goals.iter().any(Option::is_none) {
+            for g in &mut self.goals {
+                *g = None;
+            }
+        }
+        let free: Vec<usize> = (0..k).filter(|&i| self.goals[i].is_none()).collect();
+        if !free.is_empty() {
+            let all = frontier_clusters(
+                &self.plans.frontier,
+                h,
+                w,
+                self.cfg.cluster,
+                &mut self.cluster_of,
+            );
+            // Every agent is free here (the re-assignment above), so every
+            // cluster is open.
+            let open: Vec<&Vec<usize>> = all.iter().collect();
+            // Path length to a cluster: to its nearest cell.
+            let cost_to = |i: usize, c: &[usize]| {
+                c.iter()
+                    .map(|&x| self.plans.dist(i, x))
+                    .min()
+                    .unwrap_or(UNREACHED)
+            };
+            // Unreachable pairs cost more than any path, so they are taken
+            // only where nothing else is left.
+            let far = (h * w * 4) as f64;
+            let as_cost = |d: u32| if d == UNREACHED { far } else { d as f64 };
+            let mut cost = Vec::with_capacity(free.len() * open.len());
+            for &i in &free {
+                for c in &open {
+                    cost.push(as_cost(cost_to(i, c)));
+                }
+            }
+            let picks = hungarian::assign_any(&cost, free.len(), open.len());
+            for (row, &i) in free.iter().enumerate() {
+                let pick = picks[row].filter(|&c| cost_to(i, open[c]) != UNREACHED);
+                self.goals[i] = match pick {
+                    Some(c) => Some(open[c].clone()),
+                    // Left over (more agents than open clusters) or only
+                    // unreachable ones: the cheapest reachable cluster,
+                    // shared with whoever holds it.
+                    None => all
+                        .iter()
+                        .map(|c| (cost_to(i, c), c))
+                        .filter(|(d, _)| *d != UNREACHED)
+                        .min_by_key(|(d, _)| *d)
+                        .map(|(_, c)| c.clone()),
+                };
+            }
+        }
+        let goals = self.goals.clone();
+        act_on_goals(
+            &mut self.plans,
+            &obs,
+            &goals,
+            self.cfg.tie,
+            self.scan_range,
+            &mut self.rng,
+            actions,
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::planning::test_maps::team_view;
+
+    fn act(policy: &mut dyn TeamPolicy, text: &str) -> Vec<Action> {
+        let (h, w, cells, positions) = team_view(text);
+        let obs = CompactObs {
+            height: h,
+            width: w,
+            cells: &cells,
+            positions: &positions,
+        };
+        let mut actions = vec![Action::Up; positions.len()];
+        policy.act(obs, &mut actions);
+        actions
+    }
+
+    #[test]
+    fn minpos_sends_the_second_agent_away_from_the_first_agents_frontier() {
+        // Agent 0 at (1, 3) is 1 step from the left frontier (1, 2); agent 1
+        // at (1, 4) is 3 steps (around agent 0) from (2, 2) and 5 from the
+        // right frontier (1, 9). Nearest sends agent 1 left too (down, then
+        // left); MinPos counts agent 0 closer to every left frontier cell
+        // (1 and 2 steps) and none closer to the right ones (agent 0 needs
+        // 8 around agent 1), so agent 1 goes right.
+        let map = "
+            ############
+            #?.01.....?#
+            #?........?#
+            ############";
+        let mut m = MinPos::new(0, TieBreak::Order);
+        assert_eq!(act(&mut m, map), vec![Action::Left, Action::Right]);
+        let mut n = crate::frontier::Frontier::nearest(0);
+        assert_eq!(act(&mut n, map), vec![Action::Left, Action::Down]);
+    }
+
+    #[test]
+    fn minpos_ties_go_to_the_nearest_then_the_first_cell() {
+        // One agent: rank 0 everywhere, so it is nearest-frontier; (1, 3),
+        // (2, 2) and (2, 4) are all 1 away, the first in cell order, (1, 3),
+        // wins: up. Then the nearest: (1, 2) at 1 before (1, 5) at 2.
+        let map = "
+            #######
+            ##?.?##
+            #..0..#
+            #######";
+        let mut m = MinPos::new(0, TieBreak::Order);
+        assert_eq!(act(&mut m, map), vec![Action::Up]);
+        let map = "
+            #######
+            #?.0..?
+            #######";
+        assert_eq!(act(&mut m, map), vec![Action::Left]);
+    }
+
+    #[test]
+    fn utility_prefers_the_frontier_cell_that_reveals_more() {
+        // Frontier cells (2, 1) and (2, 7) are both 3 steps from the agent
+        // at (2, 4); (2, 1)'s scan reveals one unknown cell, (1, 1), and
+        // (2, 7)'s three, (1..=3, 8). Nearest takes the first in cell order
+        // (left).
+        let map = "
+            #########
+            #?######?
+            #...0...?
+            ########?
+            #########";
+        let mut u = Utility::new(0, UtilityConfig::default());
+        assert_eq!(act(&mut u, map), vec![Action::Right]);
+        let mut n = crate::frontier::Frontier::nearest(0);
+        assert_eq!(act(&mut n, map), vec![Action::Left]);
+    }
+
+    /// Two rooms: agent 0 stands in the corridor between the left
+    /// frontier F1 (1, 1) and the right frontier F2 (1, 4); agent 1 is in
+    /// the side room below F1. Path lengths: agent 0 is 1 from F1 and 2
+    /// from F2, agent 1 is 2 from F1 and cannot reach F2 past agent 0.
+    /// Greedy pairing (coordinated, eq. 9) gives F1 to agent 0 first and
+    /// then F1 again to agent 1 (F2 is out of its reach): both go to F1 and
+    /// F2 waits. The minimum-cost assignment sends agent 0 to F2 and agent
+    /// 1 to F1: 2 + 2 moves and both frontiers in work.
+    const TWO_ROOMS: &str = "
+        #######
+        ?.0..??
+        #.#####
+        #1#####
+        #######";
+
+    #[test]
+    fn the_assignment_beats_greedy_on_two_rooms() {
+        let mut a = Assignment::new(0, AssignmentConfig::default());
+        assert_eq!(act(&mut a, TWO_ROOMS), vec![Action::Right, Action::Up]);
+        let mut c = crate::frontier::Frontier::coordinated(
+            0,
+            crate::frontier::CoordinatedConfig::default(),
+        );
+        assert_eq!(act(&mut c, TWO_ROOMS), vec![Action::Left, Action::Up]);
+    }
+
+    #[test]
+    fn the_assignment_keeps_its_goal_until_it_is_reached() {
+        // One step later agent 0 (at (1, 3)) is 1 from F2 and 2 from F1,
+        // agent 1 (at (2, 1)) 1 from F1: both keep the goals they hold.
+        let mut a = Assignment::new(0, AssignmentConfig::default());
+        assert_eq!(act(&mut a, TWO_ROOMS), vec![Action::Right, Action::Up]);
+        let w = 7;
+        let first = vec![Some(vec![w + 4]), Some(vec![w + 1])];
+        assert_eq!(a.goals, first);
+        let moved = "
+            #######
+            ?..0.??
+            #1#####
+            #.#####
+            #######";
+        assert_eq!(act(&mut a, moved), vec![Action::Right, Action::Up]);
+        assert_eq!(a.goals, first);
+        // Agent 1 reaches F1 (its own cell is no frontier cell any more once
+        // it has scanned; here F1 stays one, and standing on it counts):
+        // it is re-assigned, agent 0 keeps F2.
+        let reached = "
+            #######
+            ?1.0.??
+            #.#####
+            #.#####
+            #######";
+        act(&mut a, reached);
+        assert_eq!(a.goals[0], first[0]);
+    }
+
+    #[test]
+    fn clusters_are_connected_and_split_to_the_size_limit() {
+        // Frontier: a run of 5 cells in row 1 and an isolated cell (3, 1).
+        let (h, w) = (5, 8);
+        let f: Vec<usize> = vec![9, 10, 11, 12, 13, 25];
+        let mut scratch = Vec::new();
+        let c = frontier_clusters(&f, h, w, 2, &mut scratch);
+        assert_eq!(c, vec![vec![9, 10], vec![11, 12], vec![13], vec![25]]);
+        let c = frontier_clusters(&f, h, w, 10, &mut scratch);
+        assert_eq!(c, vec![vec![9, 10, 11, 12, 13], vec![25]]);
+    }
+}
