@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# The sweep that chose the planners' defaults, on the development split
+# (seeds 1,000,000,000..1,000,000,099; never the test split):
+#   bash scripts/planner_sweep.sh [LEARNER]   (default target/release/learner)
+# Prints one line per setting: AMD per cell (maze/office x 1-4 agents) and
+# the mean over the six multi-agent cells. docs/planners.md has the result.
+set -euo pipefail
+learner=${1:-target/release/learner}
+out=$(mktemp -d)
+trap 'rm -rf "$out"' EXIT
+row() {
+  local tag=$1; shift
+  "$learner" eval --split dev --episodes 100 "$@" --out "$out/$tag" >/dev/null 2>&1
+  python3 - "$out/$tag/summary.csv" "$tag" <<'PY'
+import csv, sys
+rows = list(csv.DictReader(open(sys.argv[1])))
+d = {(r["map_kind"], r["agents"]): float(r["amd_mean"]) for r in rows}
+keys = [(m, a) for a in "1234" for m in ("maze", "office")]
+multi = sum(d[k] for k in keys if k[1] != "1") / 6
+print(f"{sys.argv[2]:<34}" + " ".join(f"{d[k]:6.1f}" for k in keys) + f"   {multi:6.2f}")
+PY
+}
+echo "setting                            maze1 offi1  maze2 offi2  maze3 offi3  maze4 offi4   multi-agent mean"
+for t in gain order; do row "minpos tie=$t" --policy minpos --planner-tie-break "$t"; done
+for t in order gain; do row "nearest tie=$t" --policy nearest --planner-tie-break "$t"; done
+for b in 0.25 1 2 4; do
+  for r in 1 2 3; do
+    for t in gain order; do
+      row "utility beta=$b range=$r tie=$t" --policy utility --planner-beta "$b" --planner-range "$r" --planner-tie-break "$t"
+    done
+  done
+done
+for c in 1 2 4 8 16; do
+  for t in gain order; do
+    row "assignment cluster=$c tie=$t" --policy assignment --planner-cluster "$c" --planner-tie-break "$t"
+  done
+done
