@@ -4,6 +4,8 @@
 //! locally and reports throughput and episode statistics (a smoke test of
 //! an actor machine).
 
+#![forbid(unsafe_code)]
+
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -11,7 +13,8 @@ use anyhow::{Context, Result, bail};
 use clap::Parser;
 use cmappo_actor::client::{self, ClientOptions};
 use cmappo_actor::{EnvPool, PoolConfig};
-use cmappo_common::frontier::{Baseline, TeamPolicy};
+use cmappo_common::frontier::Baseline;
+use cmappo_common::policy::TeamPolicy;
 use cmappo_common::{EnvConfig, MapKind, Stage};
 use tracing::info;
 

@@ -6,10 +6,11 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use cmappo_common::metrics::EpisodeMetrics;
-use cmappo_common::nets::{PolicyModel, encode_input, sample_action};
+use cmappo_common::preset::encode_input;
 pub use cmappo_common::trajectory::RolloutConfig;
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{Action, CommonError, Env, EnvConfig, MapKind, Stage};
+use cmappo_nn::nets::{PolicyModel, sample_action};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use thiserror::Error;
@@ -253,7 +254,8 @@ impl RolloutWorker {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cmappo_common::nets::{ModelPreset, Networks};
+    use cmappo_common::preset::ModelPreset;
+    use cmappo_nn::nets::Networks;
 
     fn cfg() -> RolloutConfig {
         let env = EnvConfig {

@@ -14,12 +14,10 @@ use serde::{Deserialize, Serialize};
 use crate::bfs::{Bfs, UNREACHED};
 use crate::curriculum::{Region, Stage, quadrant_of};
 use crate::error::{CommonError, Result};
-use crate::grid::{Grid, Pos, agent_digit, check_size};
+use crate::grid::{Grid, MAX_AGENTS, Pos, agent_digit, check_size};
 use crate::mapgen::{MapKind, generate};
 use crate::obs::{CELL_FREE, CELL_UNKNOWN, CELL_WALL, CompactObs};
 
-/// Most agents in one team (agents print as digits 0-9 in ASCII).
-pub const MAX_AGENTS: usize = 10;
 /// Largest supported scan range.
 pub const MAX_SCAN_RANGE: usize = 8;
 

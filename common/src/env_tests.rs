@@ -5,8 +5,9 @@ use proptest::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::env::{Action, Env, EnvConfig, MAX_AGENTS, Scenario, random_actions};
+use crate::env::{Action, Env, EnvConfig, Scenario, random_actions};
 use crate::error::CommonError;
+use crate::grid::MAX_AGENTS;
 use crate::grid::{Pos, parse_ascii};
 use crate::mapgen::MapKind;
 use crate::obs::{CELL_FREE, CELL_UNKNOWN, CHANNELS, PAPER_SIDE};

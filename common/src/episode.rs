@@ -5,9 +5,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::env::{Action, Env, EnvConfig, Scenario};
 use crate::error::Result;
-use crate::frontier::TeamPolicy;
 use crate::mapgen::MapKind;
 use crate::metrics::EpisodeMetrics;
+use crate::policy::TeamPolicy;
 
 /// Everything needed to replay and re-check one episode from the map and the
 /// actions alone.

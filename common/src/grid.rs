@@ -6,6 +6,8 @@
 
 use crate::error::{CommonError, Result};
 
+/// Most agents in one team (agents print as digits 0-9 in ASCII).
+pub const MAX_AGENTS: usize = 10;
 /// Smallest and largest supported side length of a grid.
 pub const MIN_SIDE: usize = 6;
 pub const MAX_SIDE: usize = 64;

@@ -1,32 +1,29 @@
 //! What the cmappo actor and learner share: the exploration simulator, map
 //! generators, curriculum stages, observation encoding, the planners (frontier
 //! baselines, MinPos, utility, assignment, the full-map oracle) and
-//! evaluation metrics. No sockets and no files: callers do the IO.
+//! evaluation metrics, the network presets as data and the wire-facing
+//! domain types. No sockets, no files (callers do the IO), no tensors (the
+//! networks are in `cmappo-nn`) and no `unsafe`.
+
+#![forbid(unsafe_code)]
 
 pub mod bfs;
-pub mod conv;
 pub mod crc32c;
 pub mod curriculum;
-pub mod dense;
-pub mod direct;
 pub mod env;
 pub mod episode;
 pub mod error;
 pub mod frontier;
 pub mod grid;
 pub mod hungarian;
-pub mod kernels;
 pub mod mapgen;
-pub mod matmul;
 pub mod metrics;
-pub mod nets;
 pub mod obs;
 pub mod oracle;
-pub mod par;
 pub mod planners;
 pub mod planning;
-#[cfg(test)]
-mod test_util;
+pub mod policy;
+pub mod preset;
 pub mod trajectory;
 
 pub use curriculum::{Region, Stage};

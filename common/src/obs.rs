@@ -95,11 +95,11 @@ impl CompactObs<'_> {
                 self.cells[i]
             )));
         }
-        if self.positions.is_empty() || self.positions.len() > crate::env::MAX_AGENTS {
+        if self.positions.is_empty() || self.positions.len() > crate::grid::MAX_AGENTS {
             return Err(CommonError::Compact(format!(
                 "{} agent positions, expected 1 to {}",
                 self.positions.len(),
-                crate::env::MAX_AGENTS
+                crate::grid::MAX_AGENTS
             )));
         }
         for (i, p) in self.positions.iter().enumerate() {

@@ -37,9 +37,9 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::bfs::{Bfs, UNREACHED};
 use crate::env::{Action, Env};
-use crate::frontier::TeamPolicy;
 use crate::obs::{CELL_UNKNOWN, CompactObs};
 use crate::planning::{idle_move, neighbour};
+use crate::policy::TeamPolicy;
 
 /// Local-search passes at most (each pass tries every move once).
 const MAX_PASSES: usize = 40;

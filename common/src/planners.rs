@@ -27,10 +27,10 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::bfs::UNREACHED;
 use crate::env::{Action, Env};
-use crate::frontier::TeamPolicy;
 use crate::hungarian;
 use crate::obs::{CELL_UNKNOWN, CompactObs};
 use crate::planning::{Plans, TieBreak, chebyshev, idle_move};
+use crate::policy::TeamPolicy;
 
 /// The moves for agents whose goal sets are `goals` (`None`: no useful goal,
 /// the idle rule).

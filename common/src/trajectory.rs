@@ -7,8 +7,8 @@ use crate::error::{CommonError, Result};
 use crate::grid::Pos;
 use crate::mapgen::MapKind;
 use crate::metrics::EpisodeMetrics;
-use crate::nets::ModelPreset;
 use crate::obs::{CELL_WALL, CompactObs};
+use crate::preset::ModelPreset;
 
 /// Consecutive team steps of one episode.
 #[derive(Debug, Clone, PartialEq)]
@@ -115,10 +115,10 @@ impl Segment {
         let bad = |m: String| Err(CommonError::Segment(m));
         let t = self.steps();
         let k = self.agents;
-        if k == 0 || k > crate::env::MAX_AGENTS {
+        if k == 0 || k > crate::grid::MAX_AGENTS {
             return bad(format!(
                 "agents = {k}, expected 1 to {}",
-                crate::env::MAX_AGENTS
+                crate::grid::MAX_AGENTS
             ));
         }
         if t == 0 || t > max_steps {

@@ -104,7 +104,7 @@ fn rate(
 /// gradient clipping at 0.5, Adam), on 30%-ones random input: the same work
 /// as the PyTorch peer.
 pub fn nets_throughput(
-    preset: cmappo_common::nets::ModelPreset,
+    preset: cmappo_common::preset::ModelPreset,
     height: usize,
     width: usize,
     seconds: f64,
@@ -112,7 +112,7 @@ pub fn nets_throughput(
     use crate::train::adam::Adam;
     use crate::train::losses::{policy_terms, value_loss};
     use candle_core::{Device, Module, Tensor};
-    use cmappo_common::nets::{Networks, sample_action};
+    use cmappo_nn::nets::{Networks, sample_action};
     use rand::Rng;
 
     let dev = Device::Cpu;

@@ -15,8 +15,9 @@ use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 use cmappo_common::Stage;
-use cmappo_common::frontier::PolicyKind;
-use cmappo_common::nets::{ModelPreset, from_safetensors, to_safetensors};
+use cmappo_common::policy::PolicyKind;
+use cmappo_common::preset::ModelPreset;
+use cmappo_nn::nets::{from_safetensors, to_safetensors};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -479,7 +480,7 @@ mod tests {
         assert_eq!(TrainConfig::from_json("config.json", &text).unwrap(), cfg);
         assert_eq!(e.state.version, l.version);
         assert_eq!(e.model, l.nets.policy_bytes().unwrap());
-        let m = cmappo_common::nets::PolicyModel::new(
+        let m = cmappo_nn::nets::PolicyModel::new(
             cfg.model,
             cfg.env.height,
             cfg.env.width,

@@ -1,8 +1,8 @@
 //! Training configuration: every hyperparameter, with documented defaults,
 //! as serde (JSON) so a run directory records exactly what it ran.
 
-use cmappo_common::frontier::PolicyKind;
-use cmappo_common::nets::ModelPreset;
+use cmappo_common::policy::PolicyKind;
+use cmappo_common::preset::ModelPreset;
 use cmappo_common::{EnvConfig, MapKind, Stage};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;

@@ -10,8 +10,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use cmappo_common::episode::{EpisodeRecord, run_episode};
-use cmappo_common::frontier::PolicyKind;
 use cmappo_common::metrics::{CellSummary, EpisodeMetrics};
+use cmappo_common::policy::PolicyKind;
 use cmappo_common::{CommonError, EnvConfig, MapKind, Scenario};
 use serde::Serialize;
 use thiserror::Error;
@@ -164,8 +164,7 @@ impl EvalSpec {
 }
 
 /// Builds a fresh team policy for one episode from its seed.
-pub type PolicyFactory<'a> =
-    dyn Fn(u64) -> Box<dyn cmappo_common::frontier::TeamPolicy> + Sync + 'a;
+pub type PolicyFactory<'a> = dyn Fn(u64) -> Box<dyn cmappo_common::policy::TeamPolicy> + Sync + 'a;
 
 /// Runs every episode of `spec` on `threads` threads; `progress` is called
 /// once per finished episode.

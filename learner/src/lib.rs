@@ -3,6 +3,8 @@
 //! logs, evaluation of policies (the paper's Table I), episode rendering and
 //! benchmarks. The `learner` binary is a thin command-line layer over it.
 
+#![forbid(unsafe_code)]
+
 pub mod bench;
 pub mod checkpoint;
 pub mod config;

@@ -3,6 +3,8 @@
 //! evaluation (`eval`), training curves (`plot`), rendering (`render`), map
 //! printing (`map`) and benchmarks (`bench`).
 
+#![forbid(unsafe_code)]
+
 use std::fs;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -10,9 +12,10 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
-use cmappo_common::frontier::{PlannerParams, TeamPolicy};
-use cmappo_common::nets::ModelPreset;
+use cmappo_common::frontier::PlannerParams;
 use cmappo_common::planning::TieBreak;
+use cmappo_common::policy::TeamPolicy;
+use cmappo_common::preset::ModelPreset;
 use cmappo_common::{EnvConfig, MapKind, Scenario, Stage};
 use cmappo_learner::config::TrainConfig;
 use cmappo_learner::eval::{EvalSpec, Split, evaluate};
@@ -478,7 +481,7 @@ fn main() -> Result<()> {
                 if threads == 0 {
                     bail!("--threads must be at least 1");
                 }
-                cmappo_common::par::set_op_threads(threads);
+                cmappo_nn::ops::par::set_op_threads(threads);
                 let peer = torch.map(|python| Peer {
                     python,
                     threads: torch_threads.unwrap_or(threads),
@@ -764,7 +767,7 @@ fn load_config(a: &RunArgs, unlimited: bool) -> Result<TrainConfig> {
     if a.op_threads == 0 {
         bail!("--op-threads must be at least 1");
     }
-    cmappo_common::par::set_op_threads(a.op_threads);
+    cmappo_nn::ops::par::set_op_threads(a.op_threads);
     let mut cfg = match &a.config {
         Some(path) => {
             let text =
@@ -1058,7 +1061,7 @@ fn bench_nets(
         "both" => vec![ModelPreset::Grid, ModelPreset::Paper],
         p => vec![p.parse::<ModelPreset>()?],
     };
-    let threads = cmappo_common::par::op_threads();
+    let threads = cmappo_nn::ops::par::op_threads();
     for p in presets {
         let ours = bench::nets_throughput(p, height, width, seconds)?;
         let theirs = match peer {

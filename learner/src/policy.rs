@@ -6,8 +6,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use candle_core::Device;
-use cmappo_common::frontier::{Baseline, PlannerParams, PolicyKind, TeamPolicy};
-use cmappo_common::nets::{ModelPreset, NetPolicy, PolicyModel};
+use cmappo_common::frontier::{Baseline, PlannerParams};
+use cmappo_common::policy::{PolicyKind, TeamPolicy};
+use cmappo_common::preset::ModelPreset;
+use cmappo_nn::nets::{NetPolicy, PolicyModel};
 use thiserror::Error;
 
 use crate::checkpoint::{self, CheckpointError};

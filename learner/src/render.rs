@@ -5,8 +5,8 @@
 use std::borrow::Cow;
 use std::io::Write;
 
-use cmappo_common::frontier::TeamPolicy;
 use cmappo_common::obs::{CELL_FREE, CELL_UNKNOWN, CELL_WALL};
+use cmappo_common::policy::TeamPolicy;
 use cmappo_common::{Action, CommonError, Env, EnvConfig, Scenario};
 use thiserror::Error;
 

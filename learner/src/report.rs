@@ -4,8 +4,9 @@ use std::fmt::Write as _;
 
 use cmappo_common::MapKind;
 use cmappo_common::episode::EpisodeRecord;
-use cmappo_common::frontier::{Baseline, PolicyKind};
+use cmappo_common::frontier::Baseline;
 use cmappo_common::metrics::{CellSummary, Paired};
+use cmappo_common::policy::PolicyKind;
 use serde::Serialize;
 
 use crate::eval::{EvalReport, EvalSpec};
@@ -467,7 +468,8 @@ pub fn comparison_csv(cmp: &Comparison) -> String {
 mod tests {
     use super::*;
     use crate::eval::{EvalSpec, evaluate};
-    use cmappo_common::frontier::{Baseline, TeamPolicy};
+    use cmappo_common::frontier::Baseline;
+    use cmappo_common::policy::TeamPolicy;
     use cmappo_common::{EnvConfig, MapKind};
 
     #[test]

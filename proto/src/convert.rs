@@ -5,7 +5,7 @@
 
 use cmappo_common::crc32c::crc32c;
 use cmappo_common::metrics::EpisodeMetrics;
-use cmappo_common::nets::ModelPreset;
+use cmappo_common::preset::ModelPreset;
 use cmappo_common::trajectory::{MAX_SEGMENT_STEPS, RolloutConfig, Segment};
 use cmappo_common::{EnvConfig, MapKind, Pos, RewardConfig, Stage};
 use thiserror::Error;

@@ -2,6 +2,8 @@
 //! time with protox (no system protoc), and the one place where wire types
 //! become domain types: every conversion from the wire validates.
 
+#![forbid(unsafe_code)]
+
 pub mod convert;
 
 pub use prost;

@@ -75,7 +75,7 @@ impl Adam {
                 Some(g) => g.flatten_all()?.to_vec1()?,
                 None => vec![0f32; var.as_tensor().elem_count()],
             };
-            sq += cmappo_common::kernels::sum_sq(&g);
+            sq += cmappo_nn::ops::kernels::sum_sq(&g);
             gs.push(g);
         }
         let norm = sq.sqrt() as f32;
@@ -101,7 +101,7 @@ impl Adam {
             let w = var.as_tensor();
             let mut data: Vec<f32> = w.detach().flatten_all()?.to_vec1()?;
             let (m, v) = (&mut self.m[i], &mut self.v[i]);
-            cmappo_common::kernels::adam_update(
+            cmappo_nn::ops::kernels::adam_update(
                 &mut data,
                 &gs[i],
                 m,

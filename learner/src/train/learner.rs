@@ -10,9 +10,10 @@ use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::bfs::{Bfs, UNREACHED};
 use cmappo_common::env::Action;
 use cmappo_common::metrics::EpisodeMetrics;
-use cmappo_common::nets::{FrontierField, ModelPreset, Networks, encode_agent_input};
+use cmappo_common::preset::{FrontierField, ModelPreset, encode_agent_input};
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{CommonError, MapKind, Stage};
+use cmappo_nn::nets::Networks;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -759,7 +760,7 @@ struct PolicyOut {
 /// KL(pi_old || pi_new) for the beta rule.
 fn policy_phase(
     b: &Batch<'_>,
-    net: &cmappo_common::nets::ConvNet,
+    net: &cmappo_nn::nets::ConvNet,
     opt: &mut Adam,
     beta: f32,
     cfg: &TrainConfig,
@@ -849,7 +850,7 @@ struct ValueOut {
 /// E_V epochs of minibatch Adam on the squared error to the returns.
 fn value_phase(
     b: &Batch<'_>,
-    net: &cmappo_common::nets::ConvNet,
+    net: &cmappo_nn::nets::ConvNet,
     opt: &mut Adam,
     cfg: &TrainConfig,
     seed: u64,
@@ -889,7 +890,7 @@ struct IcmOut {
 /// The ICM update: (1 - beta_icm) L_I + beta_icm L_F over minibatches.
 fn icm_phase(
     b: &Batch<'_>,
-    icm: &cmappo_common::nets::Icm,
+    icm: &cmappo_nn::nets::Icm,
     opt: &mut Adam,
     cfg: &TrainConfig,
     seed: u64,

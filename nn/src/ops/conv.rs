@@ -7,12 +7,12 @@
 //! (the bias is its last column, against a column of ones) and walks the
 //! output positions in blocks: it unfolds a block of the input into a
 //! (block rows, patch) matrix in a small buffer that stays in cache and
-//! multiplies it by the kernel matrix ([`crate::matmul`]). The backward
+//! multiplies it by the kernel matrix ([`crate::ops::matmul`]). The backward
 //! ([`ConvGradWeight`], [`ConvGradInput`]) rebuilds the same blocks: the
 //! kernel gradient is the sum over blocks of dY^T x patches, the input
 //! gradient the scatter-add of dY x kernel. For 16- and 32-channel layers
 //! on CPUs with AVX2 or AVX-512, the forward pass and the kernel gradient
-//! take [`crate::direct`]'s loops instead (no patch matrix at all); the
+//! take [`crate::ops::direct`]'s loops instead (no patch matrix at all); the
 //! input gradient always goes this way. The full patch matrix (131 MB
 //! for the `paper` network's first layer at minibatch 256) never exists,
 //! and neither does its gradient, which Candle's autograd would zero and
@@ -23,269 +23,12 @@
 //! Checked against Candle's own `conv2d` (values and all three gradients)
 //! in the tests below.
 
-use std::ops::Range;
-
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, bail};
 
-use crate::matmul::{View, matmul};
-use crate::par;
-
-/// Memory layout of a 4-D activation tensor.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Act {
-    /// (batch, channels, height, width): what the observation encoder writes.
-    Nchw,
-    /// (batch, height, width, channels): what [`conv2d`] returns.
-    Nhwc,
-}
-
-/// The shape arithmetic of one convolution.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Geom {
-    pub batch: usize,
-    pub c: usize,
-    pub h: usize,
-    pub w: usize,
-    pub k: usize,
-    pub stride: usize,
-    pub pad: usize,
-    pub oh: usize,
-    pub ow: usize,
-    pub act: Act,
-    /// The patch matrix has a last column of ones (the bias rides in the
-    /// GEMM: no broadcast add forward, no row sum backward).
-    pub ones: bool,
-}
-
-/// `for_each_run`'s source index for the constant 1 of the ones column.
-const ONES: usize = usize::MAX;
-
-impl Geom {
-    pub fn new(act: Act, dims: &[usize], k: usize, stride: usize, pad: usize) -> Result<Self> {
-        let &[batch, a, b, d] = dims else {
-            bail!("conv2d: expected a 4-D input, got {dims:?}")
-        };
-        let (c, h, w) = match act {
-            Act::Nchw => (a, b, d),
-            Act::Nhwc => (d, a, b),
-        };
-        if k == 0 || stride == 0 || h + 2 * pad < k || w + 2 * pad < k {
-            bail!("conv2d: kernel {k}, stride {stride}, padding {pad} do not fit a {h}x{w} input")
-        }
-        Ok(Self {
-            batch,
-            c,
-            h,
-            w,
-            k,
-            stride,
-            pad,
-            oh: (h + 2 * pad - k) / stride + 1,
-            ow: (w + 2 * pad - k) / stride + 1,
-            act,
-            ones: false,
-        })
-    }
-
-    /// Floats per patch row.
-    pub fn patch(&self) -> usize {
-        self.c * self.k * self.k
-    }
-
-    /// Columns of the patch matrix: the patch, plus the ones column.
-    pub fn width(&self) -> usize {
-        self.patch() + self.ones as usize
-    }
-
-    /// Patch rows (one per output position).
-    pub fn rows(&self) -> usize {
-        self.batch * self.oh * self.ow
-    }
-
-    fn input_len(&self) -> usize {
-        self.batch * self.c * self.h * self.w
-    }
-
-    fn input_shape(&self) -> Shape {
-        match self.act {
-            Act::Nchw => (self.batch, self.c, self.h, self.w).into(),
-            Act::Nhwc => (self.batch, self.h, self.w, self.c).into(),
-        }
-    }
-
-    /// Visits every in-bounds tap of `rows` of the patch matrix in runs, in
-    /// matrix order: `f(offset, input_offset, len)` pairs `len` consecutive
-    /// floats of the block (offset 0 = the first of `rows`) with `len`
-    /// consecutive floats of the input; the ones column comes as
-    /// `f(offset, ONES, 1)` at the end of each row.
-    #[inline(always)]
-    fn for_each_run(&self, rows: Range<usize>, mut f: impl FnMut(usize, usize, usize)) {
-        let (k, s, p) = (self.k, self.stride, self.pad as isize);
-        let (patch, width) = (self.patch(), self.width());
-        let per_sample = self.oh * self.ow;
-        for r in rows.clone() {
-            let (b, pos) = (r / per_sample, r % per_sample);
-            let (oy, ox) = (pos / self.ow, pos % self.ow);
-            let row = (r - rows.start) * width;
-            let y0 = (oy * s) as isize - p;
-            let x0 = (ox * s) as isize - p;
-            // Columns of the patch that fall inside the input.
-            let kx_lo = (-x0).max(0) as usize;
-            let kx_hi = ((self.w as isize - x0).min(k as isize)).max(0) as usize;
-            if kx_lo < kx_hi {
-                let ix = (x0 + kx_lo as isize) as usize;
-                // Runs come in increasing patch offset.
-                match self.act {
-                    // Patch order (c, ky, kx): runs along kx.
-                    Act::Nchw => {
-                        for c in 0..self.c {
-                            for ky in 0..k {
-                                let iy = y0 + ky as isize;
-                                if iy < 0 || iy >= self.h as isize {
-                                    continue;
-                                }
-                                let at = row + (c * k + ky) * k + kx_lo;
-                                let src = ((b * self.c + c) * self.h + iy as usize) * self.w + ix;
-                                f(at, src, kx_hi - kx_lo);
-                            }
-                        }
-                    }
-                    // Patch order (ky, kx, c): one run of (kx, c) per ky.
-                    Act::Nhwc => {
-                        for ky in 0..k {
-                            let iy = y0 + ky as isize;
-                            if iy < 0 || iy >= self.h as isize {
-                                continue;
-                            }
-                            let at = row + (ky * k + kx_lo) * self.c;
-                            let src = ((b * self.h + iy as usize) * self.w + ix) * self.c;
-                            f(at, src, (kx_hi - kx_lo) * self.c);
-                        }
-                    }
-                }
-            }
-            if self.ones {
-                f(row + patch, ONES, 1);
-            }
-        }
-    }
-
-    /// `rows` of the patch matrix of input `x`, into `buf` (resized to
-    /// `rows.len() x width`). The runs come in matrix order: they are
-    /// appended, and only the gaps (padding taps) are zeroed.
-    fn unfold(&self, x: &[f32], rows: Range<usize>, buf: &mut Vec<f32>) {
-        crate::kernels::fast(
-            #[inline(always)]
-            || self.unfold_body(x, rows, buf),
-        )
-    }
-
-    #[inline(always)]
-    fn unfold_body(&self, x: &[f32], rows: Range<usize>, buf: &mut Vec<f32>) {
-        let len = rows.len() * self.width();
-        buf.clear();
-        self.for_each_run(
-            rows,
-            #[inline(always)]
-            |at, src, n| {
-                if buf.len() < at {
-                    buf.resize(at, 0.0);
-                }
-                if src == ONES {
-                    buf.push(1.0);
-                } else {
-                    push_run(buf, &x[src..src + n]);
-                }
-            },
-        );
-        buf.resize(len, 0.0);
-    }
-
-    /// The adjoint of [`Geom::unfold`]: adds `rows` of a patch-matrix
-    /// gradient into the input gradient, summing overlapping taps. `dx`
-    /// holds the input gradient from float `base` on (the samples of
-    /// `rows`).
-    fn fold_add(&self, cols: &[f32], rows: Range<usize>, dx: &mut [f32], base: usize) {
-        crate::kernels::fast(
-            #[inline(always)]
-            || self.fold_add_body(cols, rows, dx, base),
-        )
-    }
-
-    #[inline(always)]
-    fn fold_add_body(&self, cols: &[f32], rows: Range<usize>, dx: &mut [f32], base: usize) {
-        self.for_each_run(
-            rows,
-            #[inline(always)]
-            |at, dst, n| {
-                if dst == ONES {
-                    return;
-                }
-                let dst = dst - base;
-                for (d, c) in dx[dst..dst + n].iter_mut().zip(&cols[at..at + n]) {
-                    *d += c;
-                }
-            },
-        );
-    }
-
-    /// `rows` of the output in blocks of at most `block`.
-    fn blocks(rows: Range<usize>, block: usize) -> impl Iterator<Item = Range<usize>> {
-        let block = block.max(1);
-        rows.clone()
-            .step_by(block)
-            .map(move |start| start..(start + block).min(rows.end))
-    }
-}
-
-pub(crate) fn f32_slice<'a>(
-    op: &str,
-    s: &'a CpuStorage,
-    l: &Layout,
-    want: usize,
-) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        bail!("{op}: expected f32 storage")
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        bail!("{op}: expected a contiguous tensor")
-    };
-    if b - a != want {
-        bail!("{op}: expected {want} elements, got {}", b - a)
-    }
-    Ok(&v[a..b])
-}
-
-/// Appends a run of the input. Runs are short (2-3 floats for the `grid`
-/// network's first layer, 40-128 for the `paper` network's): moved in
-/// fixed-size pieces the compiler inlines as vector moves, not by a call to
-/// `memcpy` each (which had been a fifth of a `paper` update).
-#[inline(always)]
-fn push_run(out: &mut Vec<f32>, run: &[f32]) {
-    match *run {
-        [a] => out.push(a),
-        [a, b] => out.extend_from_slice(&[a, b]),
-        [a, b, c] => out.extend_from_slice(&[a, b, c]),
-        [a, b, c, d] => out.extend_from_slice(&[a, b, c, d]),
-        _ => {
-            let mut pieces = run.chunks_exact(16);
-            for p in &mut pieces {
-                if let Ok(p) = <&[f32; 16]>::try_from(p) {
-                    out.extend_from_slice(p);
-                }
-            }
-            let mut rest = pieces.remainder().chunks_exact(8);
-            for p in &mut rest {
-                if let Ok(p) = <&[f32; 8]>::try_from(p) {
-                    out.extend_from_slice(p);
-                }
-            }
-            for &v in rest.remainder() {
-                out.push(v);
-            }
-        }
-    }
-}
+use crate::ops::geom::{Act, Geom, f32_slice};
+use crate::ops::matmul::{View, matmul, wrap};
+use crate::ops::par;
+use crate::ops::relu::{relu_backward, relu_in_place};
 
 /// Floats of the patch-matrix block built at once (128 KiB): small enough
 /// to stay in a core's L2 cache between the unfolding and the product.
@@ -304,13 +47,9 @@ pub struct Conv {
     /// fewer, forward and backward).
     pub relu: bool,
     /// The forward pass and the kernel gradient may take
-    /// [`crate::direct`]'s loops where they apply (otherwise always im2col;
+    /// [`crate::ops::direct`]'s loops where they apply (otherwise always im2col;
     /// tests compare the two).
     pub direct: bool,
-}
-
-pub(crate) fn wrap(op: &str, e: crate::matmul::MatmulError) -> candle_core::Error {
-    candle_core::Error::Msg(format!("{op}: {e}"))
 }
 
 impl CustomOp2 for Conv {
@@ -331,7 +70,7 @@ impl CustomOp2 for Conv {
         let width = g.width();
         let kernel = View::rows(wm, o, width);
         let mut out = vec![0f32; g.rows() * o];
-        if self.direct && crate::direct::forward(g, o, x, wm, self.relu, &mut out) {
+        if self.direct && crate::ops::direct::forward(g, o, x, wm, self.relu, &mut out) {
             return Ok((CpuStorage::F32(out), (g.rows(), o).into()));
         }
         let min = par::min_items(2 * width * o);
@@ -373,7 +112,7 @@ impl CustomOp2 for Conv {
 }
 
 /// The kernel gradient, (O, width) in `g`'s patch order: where `direct`
-/// and [`crate::direct::grad_weight`] applies, its loop; otherwise the
+/// and [`crate::ops::direct::grad_weight`] applies, its loop; otherwise the
 /// sum over blocks of dY_block^T x patches_block.
 fn grad_weight(
     name: &str,
@@ -384,7 +123,7 @@ fn grad_weight(
     x: &[f32],
     direct: bool,
 ) -> Result<Vec<f32>> {
-    if direct && let Some(dw) = crate::direct::grad_weight(g, o, x, dy) {
+    if direct && let Some(dw) = crate::ops::direct::grad_weight(g, o, x, dy) {
         return Ok(dw);
     }
     let width = g.width();
@@ -556,7 +295,7 @@ pub fn conv2d_blocked(
     if g.c != wc {
         bail!("conv2d: input has {} channels, the kernel {wc}", g.c)
     }
-    if act == Act::Nchw && g.c > 1 && g.k > 1 && !crate::direct::reads_nchw(o, g.k) {
+    if act == Act::Nchw && g.c > 1 && g.k > 1 && !crate::ops::direct::reads_nchw(o, g.k) {
         // A channels-first patch row is C x k runs of at most k floats (15
         // runs of 3 for the grid network's first layer; im2col was a sixth
         // of an update); channels-last it is k runs of k x C. One transpose
@@ -697,111 +436,10 @@ pub fn to_nchw(x: &Tensor) -> Result<Tensor> {
 }
 
 /// ReLU with a one-pass backward. Candle's own `relu` differentiates as
-/// `grad * (x >= 0).to_dtype()`: two zero tensors, a comparison, a cast and
-/// a product, five passes over every activation of the network at every
-/// backward step; [`ReluGrad`] is one.
-#[derive(Debug, Clone, Copy)]
-pub struct Relu;
-
-impl CustomOp1 for Relu {
-    fn name(&self) -> &'static str {
-        "cmappo-relu"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(self.name(), s, l, l.shape().elem_count())?;
-        // Not `max(0.0)`, which turns NaN into 0: a NaN must reach the
-        // loss, where the non-finite guard skips the step.
-        let out = x.iter().map(|&v| if v < 0.0 { 0.0 } else { v }).collect();
-        Ok((CpuStorage::F32(out), l.shape().clone()))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(
-            grad.contiguous()?
-                .apply_op2_no_bwd(arg, &ReluGrad { at_zero: true })?,
-        ))
-    }
-}
-
-/// (grad, r) -> grad where r > 0 (or r >= 0 when `at_zero`), else 0: the
-/// backward of a ReLU, against its input with Candle's convention at 0
-/// ([`Relu`]: `at_zero`) or against its output where it is fused into the
-/// op that made it ([`relu_backward`]).
-#[derive(Debug, Clone, Copy)]
-pub struct ReluGrad {
-    pub at_zero: bool,
-}
-
-impl CustomOp2 for ReluGrad {
-    fn name(&self) -> &'static str {
-        "cmappo-relu-grad"
-    }
-
-    fn cpu_fwd(
-        &self,
-        gs: &CpuStorage,
-        gl: &Layout,
-        rs: &CpuStorage,
-        rl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let n = rl.shape().elem_count();
-        if gl.shape() != rl.shape() {
-            bail!(
-                "{}: gradient {:?}, reference {:?}",
-                self.name(),
-                gl.shape(),
-                rl.shape()
-            )
-        }
-        let g = f32_slice(self.name(), gs, gl, n)?;
-        let r = f32_slice(self.name(), rs, rl, n)?;
-        let at_zero = self.at_zero;
-        let out = g
-            .iter()
-            .zip(r)
-            .map(|(&g, &r)| {
-                if r > 0.0 || (at_zero && r == 0.0) {
-                    g
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        Ok((CpuStorage::F32(out), rl.shape().clone()))
-    }
-}
-
-/// A ReLU in place on an op's output: a select, not a branch (signs are
-/// random, a branch mispredicts), and not `max(0.0)`, which turns NaN into
-/// 0: a NaN must reach the loss, where the non-finite guard skips the step.
-pub(crate) fn relu_in_place(y: &mut [f32]) {
-    for v in y {
-        *v = if *v < 0.0 { 0.0 } else { *v };
-    }
-}
-
-/// The output gradient of an op with a fused ReLU (`relu`) on output
-/// `res`: passed where the output is positive (PyTorch's convention).
-pub(crate) fn relu_backward(grad: &Tensor, res: &Tensor, relu: bool) -> Result<Tensor> {
-    let dy = grad.contiguous()?;
-    if !relu {
-        return Ok(dy);
-    }
-    dy.apply_op2_no_bwd(&res.contiguous()?, &ReluGrad { at_zero: false })
-}
-
-/// `x.relu()` with [`Relu`]'s one-pass backward (f32 only).
-pub fn relu(x: &Tensor) -> Result<Tensor> {
-    if x.dtype() != DType::F32 {
-        bail!("relu: f32 only, got {:?}", x.dtype())
-    }
-    x.contiguous()?.apply_op1(Relu)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ops::relu::relu;
     use crate::test_util::{max_rel, rand_tensor};
     use candle_core::{Device, Var};
     use rand::{Rng, SeedableRng};
@@ -1007,7 +645,7 @@ mod tests {
             ([256, 5, 20, 20], [8, 3, 2, 0]),
         ] {
             let g = Geom::new(Act::Nchw, &[b, c, h, w], k, s, p).unwrap();
-            let sums = if crate::direct::available(o) {
+            let sums = if crate::ops::direct::available(o) {
                 par::sum_parts(b, 1, par::min_items(2 * g.patch() * g.oh * g.ow * o))
             } else {
                 par::sum_parts(g.rows(), 1, par::min_items(2 * (g.patch() + 1) * o))

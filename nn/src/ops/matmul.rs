@@ -1,6 +1,6 @@
 //! A bounds-checked matrix product on slices, over the `gemm` crate (the
 //! kernel Candle's own CPU matmul calls; its AVX-512 kernels are on, see the
-//! workspace manifest). The fused convolution of [`crate::conv`] multiplies
+//! workspace manifest). The fused convolution of [`crate::ops::conv`] multiplies
 //! blocks of a patch matrix it builds in a small buffer, which Candle's
 //! tensor-level `matmul` cannot do without a tensor per block.
 
@@ -119,6 +119,11 @@ pub fn matmul(
         );
     }
     Ok(())
+}
+
+/// A GEMM error as Candle's, named by the op that called it.
+pub(crate) fn wrap(op: &str, e: MatmulError) -> candle_core::Error {
+    candle_core::Error::Msg(format!("{op}: {e}"))
 }
 
 #[cfg(test)]

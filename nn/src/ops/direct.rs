@@ -22,7 +22,7 @@
 //!
 //! The loop is written once, generic over [`Simd`], and compiled into one
 //! `#[target_feature]` entry per set, where everything it calls is inlined.
-//! On other CPUs, and for other widths, [`crate::conv`] keeps its im2col
+//! On other CPUs, and for other widths, [`crate::ops::conv`] keeps its im2col
 //! path.
 //!
 //! The kernel gradient ([`grad_weight`], channels-last input) turns the
@@ -33,14 +33,15 @@
 //! sums for every multiply-add was 3-5x slower than im2col.) The input
 //! gradient stays im2col + GEMM + fold.
 //!
-//! Checked against Candle's `conv2d` through [`crate::conv`]'s tests, and
+//! Checked against Candle's `conv2d` through [`crate::ops::conv`]'s tests, and
 //! against the im2col path in the tests below.
 
 // Off x86-64 only the entry points are left (they answer "not here").
 #![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
-use crate::conv::{Act, Geom, relu_in_place};
-use crate::par;
+use crate::ops::geom::{Act, Geom};
+use crate::ops::par;
+use crate::ops::relu::relu_in_place;
 
 /// The vector instruction sets the direct loops are compiled for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -477,19 +478,23 @@ mod x86 {
         #[inline(always)]
         fn load(self, v: &[f32]) -> __m512 {
             assert!(v.len() >= 16);
+            // SAFETY: AVX-512F is there (a `Self` exists); 16 floats checked above.
             unsafe { _mm512_loadu_ps(v.as_ptr()) }
         }
         #[inline(always)]
         fn splat(self, x: f32) -> __m512 {
+            // SAFETY: AVX-512F is there (a `Self` exists); no memory access.
             unsafe { _mm512_set1_ps(x) }
         }
         #[inline(always)]
         fn fmadd(self, a: __m512, b: __m512, c: __m512) -> __m512 {
+            // SAFETY: AVX-512F is there (a `Self` exists); no memory access.
             unsafe { _mm512_fmadd_ps(a, b, c) }
         }
         #[inline(always)]
         fn store(self, r: __m512, dst: &mut [f32]) {
             assert!(dst.len() >= 16);
+            // SAFETY: AVX-512F is there (a `Self` exists); 16 floats checked above.
             unsafe { _mm512_storeu_ps(dst.as_mut_ptr(), r) }
         }
     }
@@ -502,19 +507,23 @@ mod x86 {
         #[inline(always)]
         fn load(self, v: &[f32]) -> __m256 {
             assert!(v.len() >= 8);
+            // SAFETY: AVX2 is there (a `Self` exists); 8 floats checked above.
             unsafe { _mm256_loadu_ps(v.as_ptr()) }
         }
         #[inline(always)]
         fn splat(self, x: f32) -> __m256 {
+            // SAFETY: AVX2 is there (a `Self` exists); no memory access.
             unsafe { _mm256_set1_ps(x) }
         }
         #[inline(always)]
         fn fmadd(self, a: __m256, b: __m256, c: __m256) -> __m256 {
+            // SAFETY: AVX2 and FMA are there (a `Self` exists); no memory access.
             unsafe { _mm256_fmadd_ps(a, b, c) }
         }
         #[inline(always)]
         fn store(self, r: __m256, dst: &mut [f32]) {
             assert!(dst.len() >= 8);
+            // SAFETY: AVX2 is there (a `Self` exists); 8 floats checked above.
             unsafe { _mm256_storeu_ps(dst.as_mut_ptr(), r) }
         }
     }
@@ -699,7 +708,8 @@ fn tile<S: Simd, const V: usize, const P: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conv::{Act, Conv};
+    use crate::ops::conv::Conv;
+    use crate::ops::geom::Act;
     use crate::test_util::{max_rel, rand_tensor};
     use candle_core::Tensor;
     use rand::SeedableRng;
@@ -713,7 +723,7 @@ mod tests {
     /// every thread count and instruction set).
     #[test]
     fn kernel_gradient_matches_the_im2col_path() {
-        use crate::conv::ConvGradWeight;
+        use crate::ops::conv::ConvGradWeight;
         let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
             .into_iter()
             .filter(|i| i.supported())

@@ -6,7 +6,7 @@
 //! tensor) and, for hidden layers, a separate ReLU: three graph nodes, each
 //! with its own gradient zeroed and added into. [`Dense`] is one node over
 //! the input, the weight and the bias as they are (no copy): the output
-//! rows start at the bias and take one GEMM ([`crate::matmul`]); the
+//! rows start at the bias and take one GEMM ([`crate::ops::matmul`]); the
 //! backward masks dY once and runs one GEMM for the weight gradient, a
 //! column sum for the bias and one GEMM for the input gradient, skipped
 //! when the input needs no gradient. Checked against Candle's `Linear` in
@@ -14,12 +14,13 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail};
 
-use crate::conv::{f32_slice, relu_backward, relu_in_place, wrap};
-use crate::matmul::{View, matmul};
-use crate::par;
+use crate::ops::geom::f32_slice;
+use crate::ops::matmul::{View, matmul, wrap};
+use crate::ops::par;
+use crate::ops::relu::{relu_backward, relu_in_place};
 
 /// Rows per part of a product split over threads, for rows of `a x b`
-/// multiply-adds (see [`crate::par`]).
+/// multiply-adds (see [`crate::ops::par`]).
 fn min_rows(a: usize, b: usize) -> usize {
     par::min_items(2 * a * b)
 }

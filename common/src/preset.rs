@@ -1,0 +1,243 @@
+//! The network presets as data (DESIGN.md section 4): which input a preset
+//! reads, its shapes and its layer sizes, and the encoding of a team step
+//! into that input. No tensors here: the Candle networks built from these
+//! shapes are in the `cmappo-nn` crate.
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::bfs::Bfs;
+use crate::error::CommonError;
+use crate::obs::{CHANNELS, CompactObs, PAPER_SIDE};
+
+/// Which network shapes a run uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelPreset {
+    /// The paper's network on 5 x 84 x 84 upsampled input.
+    Paper,
+    /// A small network on the grid-native 5 x H x W input, sized for CPUs.
+    #[default]
+    Grid,
+    /// The `grid` network on the same 5 x H x W channels centred on the
+    /// agent (a torus, [`CompactObs::encode_agent_centered`]): the same
+    /// cost, and what the agent should do next no longer depends on where
+    /// it stands.
+    Ego,
+    /// The `ego` network with a sixth input channel, the frontier progress
+    /// of every cell relative to the agent's
+    /// ([`CompactObs::encode_agent_window_field`]), centred like the other
+    /// five: the same torso, one more input plane.
+    #[serde(rename = "ego-frontier")]
+    EgoFrontier,
+    /// The `ego-frontier` network whose progress plane counts only the
+    /// frontier cells the agent owns, those no team-mate is nearer
+    /// ([`CompactObs::owned_frontier_distances`]); with one agent it is
+    /// `ego-frontier`.
+    #[serde(rename = "ego-voronoi")]
+    EgoVoronoi,
+}
+
+/// Which frontier-distance field a preset's progress plane reads (and the
+/// learner's frontier shaping, when it is on).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrontierField {
+    /// One field for the team: every frontier cell
+    /// ([`CompactObs::frontier_distances`]).
+    Nearest,
+    /// One field per agent: the frontier cells it owns
+    /// ([`CompactObs::owned_frontier_distances`]).
+    Owned,
+}
+
+impl FrontierField {
+    /// Fills `out` with the step's fields: `H * W` values for `Nearest`,
+    /// `agents * H * W` for `Owned`.
+    pub fn compute(self, obs: &CompactObs<'_>, bfs: &mut Bfs, out: &mut Vec<u32>) {
+        match self {
+            FrontierField::Nearest => {
+                obs.frontier_distances(bfs);
+                out.clear();
+                out.extend_from_slice(&bfs.dist);
+            }
+            FrontierField::Owned => obs.owned_frontier_distances(bfs, out),
+        }
+    }
+
+    /// Agent `agent`'s field among `fields` (as [`Self::compute`] left
+    /// them) for a grid of `cells` cells.
+    pub fn of(self, fields: &[u32], agent: usize, cells: usize) -> &[u32] {
+        match self {
+            FrontierField::Nearest => &fields[..cells],
+            FrontierField::Owned => &fields[agent * cells..(agent + 1) * cells],
+        }
+    }
+
+    /// Fields per team step of `agents` agents.
+    pub fn per_step(self, agents: usize) -> usize {
+        match self {
+            FrontierField::Nearest => 1,
+            FrontierField::Owned => agents,
+        }
+    }
+}
+
+impl ModelPreset {
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelPreset::Paper => "paper",
+            ModelPreset::Grid => "grid",
+            ModelPreset::Ego => "ego",
+            ModelPreset::EgoFrontier => "ego-frontier",
+            ModelPreset::EgoVoronoi => "ego-voronoi",
+        }
+    }
+
+    /// (height, width) of the network input for a grid of `h` x `w`.
+    pub fn input_hw(self, h: usize, w: usize) -> (usize, usize) {
+        match self {
+            ModelPreset::Paper => (PAPER_SIDE, PAPER_SIDE),
+            _ => (h, w),
+        }
+    }
+
+    /// Input planes per agent: the five 0/1 channels of [`crate::obs::Channel`],
+    /// plus the frontier-progress plane for `ego-frontier` and `ego-voronoi`.
+    pub fn channels(self) -> usize {
+        CHANNELS + self.frontier_field().is_some() as usize
+    }
+
+    /// The field the preset's progress plane reads, if it has one.
+    pub fn frontier_field(self) -> Option<FrontierField> {
+        match self {
+            ModelPreset::EgoFrontier => Some(FrontierField::Nearest),
+            ModelPreset::EgoVoronoi => Some(FrontierField::Owned),
+            _ => None,
+        }
+    }
+
+    /// Whether the input is centred on the agent (a torus), so that a larger
+    /// map can be seen through a window of the trained size.
+    pub fn centred(self) -> bool {
+        matches!(
+            self,
+            ModelPreset::Ego | ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi
+        )
+    }
+
+    /// Floats of one agent's input.
+    pub fn input_len(self, h: usize, w: usize) -> usize {
+        let (ih, iw) = self.input_hw(h, w);
+        self.channels() * ih * iw
+    }
+
+    /// Convolutions as (out channels, kernel, stride, padding).
+    pub fn convs(self) -> &'static [(usize, usize, usize, usize)] {
+        match self {
+            ModelPreset::Paper => &[(16, 8, 4, 0), (32, 4, 2, 0), (32, 4, 2, 0)],
+            _ => &[(16, 3, 2, 1), (32, 3, 2, 1)],
+        }
+    }
+
+    /// Hidden fully connected layers.
+    pub fn hidden(self) -> &'static [usize] {
+        match self {
+            ModelPreset::Paper => &[256, 256],
+            _ => &[128],
+        }
+    }
+
+    /// Output side of the conv stack for an input side.
+    pub fn conv_out(self, mut h: usize, mut w: usize) -> (usize, usize) {
+        for &(_, k, s, p) in self.convs() {
+            h = (h + 2 * p - k) / s + 1;
+            w = (w + 2 * p - k) / s + 1;
+        }
+        (h, w)
+    }
+
+    /// Multiply-adds x 2 of one forward pass of a policy (or value) network.
+    pub fn flops_per_sample(self, h: usize, w: usize) -> u64 {
+        let (mut ih, mut iw) = self.input_hw(h, w);
+        let mut c = self.channels();
+        let mut flops = 0u64;
+        for &(oc, k, s, p) in self.convs() {
+            ih = (ih + 2 * p - k) / s + 1;
+            iw = (iw + 2 * p - k) / s + 1;
+            flops += 2 * (ih * iw * oc * c * k * k) as u64;
+            c = oc;
+        }
+        let mut n = c * ih * iw;
+        for &hdn in self.hidden() {
+            flops += 2 * (n * hdn) as u64;
+            n = hdn;
+        }
+        flops + 2 * (n * 4) as u64
+    }
+}
+
+impl fmt::Display for ModelPreset {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for ModelPreset {
+    type Err = CommonError;
+    fn from_str(s: &str) -> Result<Self, CommonError> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "paper" => Ok(ModelPreset::Paper),
+            "grid" => Ok(ModelPreset::Grid),
+            "ego" => Ok(ModelPreset::Ego),
+            "ego-frontier" => Ok(ModelPreset::EgoFrontier),
+            "ego-voronoi" => Ok(ModelPreset::EgoVoronoi),
+            _ => Err(CommonError::Preset(s.to_string())),
+        }
+    }
+}
+
+/// Encodes every agent of a team step as network input, agent after agent,
+/// into `out` (grid-native or upsampled to 84 x 84 by the preset).
+pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) {
+    match preset {
+        ModelPreset::Grid => obs.encode_team(out),
+        ModelPreset::Ego => obs.encode_team_centered(out),
+        ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
+        ModelPreset::EgoVoronoi => obs.encode_team_centered_owned(out),
+        ModelPreset::Paper => obs.encode_team_upsampled(PAPER_SIDE, out),
+    }
+}
+
+/// Encodes agent `agent` of a team step as network input into `out`.
+/// `frontier`: the agent's field of the preset's [`FrontierField`] when the
+/// caller already has it (the learner computes them once per state for all
+/// its passes); `ego-frontier` and `ego-voronoi` compute it otherwise, the
+/// other presets do not read it.
+pub fn encode_agent_input(
+    preset: ModelPreset,
+    obs: &CompactObs<'_>,
+    agent: usize,
+    frontier: Option<&[u32]>,
+    out: &mut [f32],
+) {
+    match preset {
+        ModelPreset::Grid => obs.encode_agent(agent, out),
+        ModelPreset::Ego => obs.encode_agent_centered(agent, out),
+        ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
+            let (h, w) = (obs.height, obs.width);
+            match frontier {
+                Some(dist) => obs.encode_agent_window_field(agent, h, w, dist, out),
+                None => {
+                    let field = preset.frontier_field().unwrap_or(FrontierField::Nearest);
+                    let mut fields = Vec::new();
+                    field.compute(obs, &mut Bfs::default(), &mut fields);
+                    let dist = field.of(&fields, agent, h * w);
+                    obs.encode_agent_window_field(agent, h, w, dist, out);
+                }
+            }
+        }
+        ModelPreset::Paper => obs.encode_agent_upsampled(agent, PAPER_SIDE, out),
+    }
+}
