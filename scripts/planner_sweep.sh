@@ -30,7 +30,7 @@ for b in 0.25 1 2 4; do
     done
   done
 done
-for c in 1 2 4 8 16; do
+for c in 1 2 4 6 8 12 16; do
   for t in gain order; do
     row "assignment cluster=$c tie=$t" --policy assignment --planner-cluster "$c" --planner-tie-break "$t"
   done

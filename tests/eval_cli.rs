@@ -368,4 +368,37 @@ fn planners_are_compared_paired_on_a_named_split() {
     eval(&["--policy", "assignment", "--planner-cluster", "0"])
         .failure_mentioning("--planner-cluster");
     eval(&["--planner-tie-break", "best"]).failure_mentioning("expected order or gain");
+    eval(&["--policy", "utility", "--planner-range", "65"])
+        .failure_mentioning("--planner-range 65");
+    eval(&["--reference", "nearest"]).failure_mentioning("--reference needs --compare");
+    eval(&["--compare", "nearest,nearest"]).failure_mentioning("list each policy once");
+    // Parameters show in the policy's name; one no evaluated policy reads
+    // is warned about.
+    let r = eval(&[
+        "--policy",
+        "utility",
+        "--compare",
+        "minpos",
+        "--planner-beta",
+        "1",
+        "--planner-cluster",
+        "3",
+        "--episodes",
+        "2",
+        "--agents",
+        "2",
+    ])
+    .success();
+    assert!(
+        r.stdout().contains("- `utility` (planner): cost-utility with information gain (Burgard 2005 / Simmons 2000); set here: beta 1"),
+        "{}",
+        r.stdout()
+    );
+    assert!(r.stderr().contains("utility (beta 1)"), "{}", r.stderr());
+    assert!(
+        r.stderr()
+            .contains("--planner-cluster is set but no evaluated policy reads it"),
+        "{}",
+        r.stderr()
+    );
 }

@@ -32,6 +32,8 @@ pub enum CommonError {
         "unknown policy {0:?} (expected coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, random or oracle)"
     )]
     PolicyName(String),
+    #[error("unknown tie-break {0:?} (expected order or gain)")]
+    TieBreak(String),
     #[error("action id {0} is not one of 0 up, 1 down, 2 left, 3 right")]
     Action(u8),
     #[error("expected {expected} actions (one per agent), got {got}")]

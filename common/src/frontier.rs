@@ -95,6 +95,43 @@ impl Baseline {
             Baseline::Oracle => "knows the true map: greedy + local-search tour (not online)",
         }
     }
+    /// Which of the [`PlannerParams`] this policy reads: (beta, range,
+    /// cluster, tie-break).
+    pub fn reads(self) -> (bool, bool, bool, bool) {
+        match self {
+            Baseline::Coordinated | Baseline::CoordinatedGain | Baseline::Utility => {
+                (true, true, false, true)
+            }
+            Baseline::Nearest | Baseline::NearestGain | Baseline::MinPos => {
+                (false, false, false, true)
+            }
+            Baseline::Assignment => (false, false, true, true),
+            Baseline::Random | Baseline::Oracle => (false, false, false, false),
+        }
+    }
+    /// The name, with every parameter of `params` that this policy reads
+    /// and that overrides its default, e.g. `utility (beta 1, range 2)`.
+    pub fn label_with(self, params: &PlannerParams) -> String {
+        let (b, r, c, t) = self.reads();
+        let mut set = Vec::new();
+        if let (true, Some(v)) = (b, params.beta) {
+            set.push(format!("beta {v}"));
+        }
+        if let (true, Some(v)) = (r, params.range) {
+            set.push(format!("range {v}"));
+        }
+        if let (true, Some(v)) = (c, params.cluster) {
+            set.push(format!("cluster {v}"));
+        }
+        if let (true, Some(v)) = (t, params.tie_break) {
+            set.push(format!("tie-break {}", v.name()));
+        }
+        if set.is_empty() {
+            self.name().to_string()
+        } else {
+            format!("{} ({})", self.name(), set.join(", "))
+        }
+    }
     pub fn kind(self) -> PolicyKind {
         match self {
             Baseline::Oracle => PolicyKind::Oracle,

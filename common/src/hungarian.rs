@@ -8,6 +8,10 @@
 pub fn assign(cost: &[f64], rows: usize, cols: usize) -> Vec<usize> {
     assert!(rows <= cols, "assign: {rows} rows > {cols} columns");
     assert_eq!(cost.len(), rows * cols, "assign: cost matrix size");
+    assert!(
+        cost.iter().all(|c| c.is_finite()),
+        "assign: costs must be finite"
+    );
     if rows == 0 {
         return Vec::new();
     }

@@ -136,6 +136,8 @@ impl MeanCi {
 /// steps), equal, or higher.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Paired {
+    /// Pairs (seeds).
+    pub n: usize,
     pub mean: f64,
     pub ci95: f64,
     pub wins: usize,
@@ -144,12 +146,14 @@ pub struct Paired {
 }
 
 impl Paired {
-    /// `a[j]` and `b[j]` are the same episode seed; the lengths must match
-    /// (the shorter one bounds the pairs otherwise).
+    /// `a[j]` and `b[j]` are the same episode seed (the caller pairs them;
+    /// `learner eval` matches them by seed), `a.len() == b.len()`.
     pub fn of(a: &[f64], b: &[f64]) -> Self {
+        debug_assert_eq!(a.len(), b.len(), "Paired::of: unequal lengths");
         let d: Vec<f64> = a.iter().zip(b).map(|(x, y)| x - y).collect();
         let m = MeanCi::of(&d);
         Self {
+            n: d.len(),
             mean: m.mean,
             ci95: m.ci95,
             wins: d.iter().filter(|&&x| x < 0.0).count(),
@@ -157,18 +161,22 @@ impl Paired {
             losses: d.iter().filter(|&&x| x > 0.0).count(),
         }
     }
-    /// The interval lies wholly below 0: A is lower at 95%.
+    /// The interval lies wholly below 0: A is lower at 95% (never from a
+    /// single pair, which has no interval).
     pub fn lower(&self) -> bool {
-        self.mean + self.ci95 < 0.0
+        self.n >= 2 && self.mean + self.ci95 < 0.0
     }
-    /// The interval lies wholly above 0.
+    /// The interval lies wholly above 0 (never from a single pair).
     pub fn higher(&self) -> bool {
-        self.mean - self.ci95 > 0.0
+        self.n >= 2 && self.mean - self.ci95 > 0.0
     }
 }
 
-/// The 97.5% quantile of Student's t with `df` degrees of freedom
-/// (values from scipy.stats.t.ppf(0.975, df), rounded to 3 decimals).
+/// The 97.5% quantile of Student's t with `df` degrees of freedom: up to
+/// 30 from scipy.stats.t.ppf(0.975, df) (3 decimals), above that the
+/// Cornish-Fisher expansion around the normal quantile z (Abramowitz and
+/// Stegun 26.7.5, three terms), within 1e-4 of scipy from df = 31 on
+/// (2.0395 at 31, 1.9842 at 99).
 fn t_975(df: usize) -> f64 {
     const TABLE: [f64; 30] = [
         12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
@@ -178,9 +186,14 @@ fn t_975(df: usize) -> f64 {
     match df {
         0 => f64::NAN,
         1..=30 => TABLE[df - 1],
-        31..=60 => 2.000,
-        61..=120 => 1.980,
-        _ => 1.960,
+        _ => {
+            let z = 1.959_963_984_540_054_f64;
+            let n = df as f64;
+            let (z3, z5, z7) = (z.powi(3), z.powi(5), z.powi(7));
+            z + (z3 + z) / (4.0 * n)
+                + (5.0 * z5 + 16.0 * z3 + 3.0 * z) / (96.0 * n * n)
+                + (3.0 * z7 + 19.0 * z5 + 17.0 * z3 - 15.0 * z) / (384.0 * n.powi(3))
+        }
     }
 }
 
@@ -243,6 +256,25 @@ mod tests {
     }
 
     #[test]
+    fn t_quantiles_match_scipy() {
+        // scipy.stats.t.ppf(0.975, df) for df = 31, 40, 60, 99, 120, 1000.
+        for (df, want) in [
+            (31, 2.039513),
+            (40, 2.021075),
+            (60, 2.000298),
+            (99, 1.984217),
+            (120, 1.979930),
+            (1000, 1.962339),
+        ] {
+            assert!(
+                (t_975(df) - want).abs() < 1e-4,
+                "df {df}: {} vs {want}",
+                t_975(df)
+            );
+        }
+    }
+
+    #[test]
     fn paired_interval_matches_a_hand_computation() {
         // d = a - b = [-1, 1, 0, -3]: mean -0.75; squared deviations
         // 0.0625 + 3.0625 + 0.5625 + 5.0625 = 8.75, sample variance
@@ -257,6 +289,8 @@ mod tests {
         let p = Paired::of(&[1.0, 2.0, 3.0], &[3.0, 4.0, 5.0]);
         assert_eq!((p.mean, p.ci95), (-2.0, 0.0));
         assert!(p.lower());
+        // One pair: no interval, no claim.
+        assert!(!Paired::of(&[1.0], &[5.0]).lower());
     }
 
     #[test]

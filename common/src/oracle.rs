@@ -41,8 +41,12 @@ use crate::obs::{CELL_UNKNOWN, CompactObs};
 use crate::planning::{idle_move, neighbour};
 use crate::policy::TeamPolicy;
 
-/// Local-search passes at most (each pass tries every move once).
+/// Local-search passes at most (a pass tries every drop, relocation and
+/// reversal once, from the routes as the pass left them).
 const MAX_PASSES: usize = 40;
+/// Coverage checks per episode at most: the search's budget (a check walks
+/// every leg of every route).
+const MAX_CHECKS: usize = 20_000;
 /// Blocked steps in a row before an agent gives way with a random move.
 const GIVE_WAY_AFTER: u32 = 3;
 
@@ -64,7 +68,7 @@ struct World {
     cover: Vec<Bits>,
     words: usize,
     all: Bits,
-    rows: HashMap<usize, Vec<u32>>,
+    rows: Vec<Option<Vec<u32>>>,
     segs: HashMap<(usize, usize), Bits>,
     bfs: Bfs,
 }
@@ -110,7 +114,7 @@ impl World {
             cover,
             words,
             all,
-            rows: HashMap::new(),
+            rows: vec![None; h * w],
             segs: HashMap::new(),
             bfs: Bfs::new(h * w),
         }
@@ -118,13 +122,13 @@ impl World {
 
     /// BFS distances from `src` on the true map (cached).
     fn row(&mut self, src: usize) -> &[u32] {
-        if !self.rows.contains_key(&src) {
+        if self.rows[src].is_none() {
             let free = &self.free;
             self.bfs
                 .run(self.h, self.w, &[src], |c| free[c], |_, _| false);
-            self.rows.insert(src, self.bfs.dist.clone());
+            self.rows[src] = Some(self.bfs.dist.clone());
         }
-        &self.rows[&src]
+        self.rows[src].as_deref().unwrap_or(&[])
     }
 
     fn dist(&mut self, a: usize, b: usize) -> u32 {
@@ -223,70 +227,109 @@ fn plan(world: &mut World, starts: &[usize]) -> Vec<Vec<usize>> {
     routes
 }
 
-/// Cost of route `r` of agent with start `s` around position `j` changes;
-/// the local search (drop, relocate, reverse) with first improvement.
+/// The local search on the routes, first improvement: drop a waypoint,
+/// move one to any position of any agent's route, reverse a piece of a
+/// route. Each move's change of the team's total path is computed from the
+/// few legs it touches (path lengths on the true map are symmetric); the
+/// coverage of every target is checked only for a move that shortens the
+/// total, and at most [`MAX_CHECKS`] times per episode, so the search is
+/// bounded on any map.
 fn improve(world: &mut World, starts: &[usize], routes: &mut [Vec<usize>]) {
     let k = routes.len();
+    let mut checks = 0usize;
+    let d = |world: &mut World, a: usize, b: usize| world.dist(a, b) as i64;
     for _ in 0..MAX_PASSES {
         let mut improved = false;
-        // Drop a waypoint.
+        // Drop a waypoint: (prev -> x -> next) becomes (prev -> next).
         for i in 0..k {
             let mut j = 0;
-            while j < routes[i].len() {
-                let before = world.route_cost(starts[i], &routes[i]);
-                let x = routes[i].remove(j);
-                let after = world.route_cost(starts[i], &routes[i]);
-                if after <= before && world.covers_all(starts, routes) {
-                    improved |= after < before;
-                    continue;
+            while j < routes[i].len() && checks < MAX_CHECKS {
+                let prev = if j == 0 { starts[i] } else { routes[i][j - 1] };
+                let x = routes[i][j];
+                let delta = match routes[i].get(j + 1).copied() {
+                    Some(n) => d(world, prev, n) - d(world, prev, x) - d(world, x, n),
+                    None => -d(world, prev, x),
+                };
+                if delta <= 0 {
+                    routes[i].remove(j);
+                    checks += 1;
+                    if world.covers_all(starts, routes) {
+                        improved |= delta < 0;
+                        continue;
+                    }
+                    routes[i].insert(j, x);
                 }
-                routes[i].insert(j, x);
                 j += 1;
             }
         }
         // Relocate a waypoint (to any agent, any position).
-        'relocate: for i in 0..k {
-            for j in 0..routes[i].len() {
-                let base_i = world.route_cost(starts[i], &routes[i]);
-                let x = routes[i].remove(j);
-                let without_i = world.route_cost(starts[i], &routes[i]);
-                for t in 0..k {
-                    let base_t = if t == i {
-                        without_i
-                    } else {
-                        world.route_cost(starts[t], &routes[t])
-                    };
-                    let old = if t == i {
-                        base_i
-                    } else {
-                        base_i + base_t - without_i
-                    };
+        for i in 0..k {
+            let mut j = 0;
+            while j < routes[i].len() && checks < MAX_CHECKS {
+                let prev = if j == 0 { starts[i] } else { routes[i][j - 1] };
+                let x = routes[i][j];
+                let gain = match routes[i].get(j + 1).copied() {
+                    Some(n) => d(world, prev, x) + d(world, x, n) - d(world, prev, n),
+                    None => d(world, prev, x),
+                };
+                routes[i].remove(j);
+                let mut moved = false;
+                'search: for t in 0..k {
                     for p in 0..=routes[t].len() {
                         if t == i && p == j {
                             continue;
                         }
+                        let a = if p == 0 { starts[t] } else { routes[t][p - 1] };
+                        let cost = match routes[t].get(p).copied() {
+                            Some(b) => d(world, a, x) + d(world, x, b) - d(world, a, b),
+                            None => d(world, a, x),
+                        };
+                        if cost >= gain {
+                            continue;
+                        }
                         routes[t].insert(p, x);
-                        let new_t = world.route_cost(starts[t], &routes[t]);
-                        let new = if t == i { new_t } else { without_i + new_t };
-                        if new < old && world.covers_all(starts, routes) {
-                            improved = true;
-                            continue 'relocate;
+                        checks += 1;
+                        if world.covers_all(starts, routes) {
+                            moved = true;
+                            break 'search;
                         }
                         routes[t].remove(p);
+                        if checks >= MAX_CHECKS {
+                            break 'search;
+                        }
                     }
                 }
-                routes[i].insert(j, x);
+                if moved {
+                    improved = true;
+                } else {
+                    routes[i].insert(j, x);
+                    j += 1;
+                }
             }
         }
-        // Reverse a piece of one route (2-opt on an open path).
+        // Reverse a piece a..=b of one route (2-opt on an open path): the
+        // legs into a and out of b change, the inside is walked backwards at
+        // the same length.
         for i in 0..k {
             let len = routes[i].len();
             for a in 0..len {
                 for b in a + 1..len {
-                    let before = world.route_cost(starts[i], &routes[i]);
+                    if checks >= MAX_CHECKS {
+                        break;
+                    }
+                    let r = &routes[i];
+                    let before = if a == 0 { starts[i] } else { r[a - 1] };
+                    let (ra, rb, after) = (r[a], r[b], r.get(b + 1).copied());
+                    let mut delta = d(world, before, rb) - d(world, before, ra);
+                    if let Some(n) = after {
+                        delta += d(world, ra, n) - d(world, rb, n);
+                    }
+                    if delta >= 0 {
+                        continue;
+                    }
                     routes[i][a..=b].reverse();
-                    let after = world.route_cost(starts[i], &routes[i]);
-                    if after < before && world.covers_all(starts, routes) {
+                    checks += 1;
+                    if world.covers_all(starts, routes) {
                         improved = true;
                     } else {
                         routes[i][a..=b].reverse();
@@ -294,7 +337,7 @@ fn improve(world: &mut World, starts: &[usize], routes: &mut [Vec<usize>]) {
                 }
             }
         }
-        if !improved {
+        if !improved || checks >= MAX_CHECKS {
             break;
         }
     }
@@ -383,8 +426,13 @@ impl TeamPolicy for Oracle {
     }
 
     fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
-        let Some(mut world) = self.world.take() else {
-            // Not begun on an episode (no true map): the idle rule.
+        let world = self
+            .world
+            .take()
+            .filter(|_| self.routes.len() == obs.agents());
+        let Some(mut world) = world else {
+            // Not begun on this episode (no true map, or another team):
+            // the idle rule.
             for (i, a) in actions.iter_mut().enumerate() {
                 *a = idle_move(&obs, i, &mut self.rng);
             }
@@ -456,6 +504,12 @@ impl TeamPolicy for Oracle {
                     self.routes.swap(i, j);
                     self.blocked[i] = 0;
                     self.blocked[j] = 0;
+                    // A swapped route may begin where its new owner stands.
+                    for a in [i, j] {
+                        while self.routes[a].front().is_some_and(|(x, _)| *x == cells[a]) {
+                            self.routes[a].pop_front();
+                        }
+                    }
                 }
             }
         }
@@ -472,12 +526,13 @@ impl TeamPolicy for Oracle {
             let occupied = |c: usize| cells.iter().enumerate().any(|(j, &o)| j != i && o == c);
             let row = world.row(goal).to_vec();
             let d = row[cells[i]];
-            let closer: Vec<Action> = Action::ALL
-                .into_iter()
-                .filter(|&a| {
-                    neighbour(h, w, cells[i], a).is_some_and(|n| d != UNREACHED && row[n] == d - 1)
-                })
-                .collect();
+            let closer: Vec<Action> = match d.checked_sub(1) {
+                Some(step) if d != UNREACHED => Action::ALL
+                    .into_iter()
+                    .filter(|&a| neighbour(h, w, cells[i], a).is_some_and(|n| row[n] == step))
+                    .collect(),
+                _ => Vec::new(),
+            };
             let pick = closer
                 .iter()
                 .copied()

@@ -20,7 +20,8 @@
 //!   every agent and every cluster (re-assigning only the freed agent among
 //!   the clusters nobody holds was 0.3-1.5 moves worse on the development
 //!   seeds, docs/planners.md). Agents left over when there are more agents
-//!   than clusters share the cheapest cluster they can reach.
+//!   than clusters (or with only unreachable ones) share the cheapest
+//!   cluster they can reach; an agent that can reach none is idle.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -250,7 +251,7 @@ impl Default for AssignmentConfig {
     fn default() -> Self {
         // Chosen on the development seeds (docs/planners.md, "Defaults").
         Self {
-            cluster: 2,
+            cluster: 8,
             tie: TieBreak::Gain,
         }
     }
@@ -345,10 +346,14 @@ impl TeamPolicy for Assignment {
         for i in 0..k {
             let here = Plans::cell_of(&obs, i);
             let keep = self.goals[i].as_mut().is_some_and(|g| {
+                // Reached: standing on a cell of it (the agent's scan has
+                // just made that cell known on all sides, so test this
+                // before dropping the cells that are no longer frontier).
+                if g.contains(&here) {
+                    return false;
+                }
                 g.retain(|&c| obs.is_frontier(c));
-                !g.is_empty()
-                    && !g.contains(&here)
-                    && g.iter().any(|&c| self.plans.dist(i, c) != UNREACHED)
+                !g.is_empty() && g.iter().any(|&c| self.plans.dist(i, c) != UNREACHED)
             });
             if !keep {
                 self.goals[i] = None;
@@ -381,9 +386,10 @@ impl TeamPolicy for Assignment {
                     .min()
                     .unwrap_or(UNREACHED)
             };
-            // Unreachable pairs cost more than any path, so they are taken
-            // only where nothing else is left.
-            let far = (h * w * 4) as f64;
+            // An unreachable pair costs more than any assignment of
+            // reachable ones (each path is shorter than h * w), so it is
+            // taken only where nothing else is left.
+            let far = (h * w * (free.len() + 1)) as f64;
             let as_cost = |d: u32| if d == UNREACHED { far } else { d as f64 };
             let mut cost = Vec::with_capacity(free.len() * open.len());
             for &i in &free {

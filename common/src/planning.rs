@@ -11,6 +11,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::bfs::{Bfs, UNREACHED};
 use crate::env::Action;
+use crate::error::CommonError;
 use crate::obs::{CELL_FREE, CELL_UNKNOWN, CELL_WALL, CompactObs};
 
 /// How a planner picks among the moves that are equally short towards its
@@ -21,8 +22,10 @@ pub enum TieBreak {
     /// left, right order): the original planners' rule.
     #[default]
     Order,
-    /// Among the moves that bring the agent one step closer, the one whose
-    /// scan would reveal the most unknown cells; then up, down, left, right.
+    /// Among the moves that bring the agent one step closer, the one to the
+    /// cell whose scan would reveal the most unknown cells; then up, down,
+    /// left, right. (For `nearest-gain` the goals are every frontier cell
+    /// at the nearest distance, so this also picks among them.)
     Gain,
 }
 
@@ -36,14 +39,12 @@ impl TieBreak {
 }
 
 impl std::str::FromStr for TieBreak {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = CommonError;
+    fn from_str(s: &str) -> Result<Self, CommonError> {
         match s.trim().to_ascii_lowercase().as_str() {
             "order" => Ok(TieBreak::Order),
             "gain" => Ok(TieBreak::Gain),
-            other => Err(format!(
-                "unknown tie-break {other:?} (expected order or gain)"
-            )),
+            _ => Err(CommonError::TieBreak(s.to_string())),
         }
     }
 }
@@ -245,8 +246,9 @@ impl Plans {
 }
 
 /// The one rule for an agent without a useful goal, the same in every
-/// planner: there is no stay action, so it moves into a known wall next to
-/// it (a step that costs no move), checked up, down, left, right; when a
+/// planner: there is no stay action, so it moves into a known wall (or the
+/// grid's edge) next to it (a step that costs no move), checked up, down,
+/// left, right; when a
 /// team-mate stands next to it, or no wall is there, it instead takes a
 /// random move onto a known free neighbour (a move; it makes room in a
 /// corridor), and plays up when there is none.

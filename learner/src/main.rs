@@ -24,7 +24,7 @@ use cmappo_learner::service::server::ServeOptions;
 use cmappo_learner::train::run::{ServiceOptions, TrainOptions, train};
 use cmappo_learner::{bench, plot, render, report};
 use indicatif::{ProgressBar, ProgressStyle};
-use tracing::info;
+use tracing::{info, warn};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -250,7 +250,7 @@ struct PlannerArgs {
     /// assigned target (default 2), or utility's claim range (default 3).
     #[arg(long)]
     planner_range: Option<usize>,
-    /// assignment: the largest frontier cluster, in cells (default 2).
+    /// assignment: the largest frontier cluster, in cells (default 8).
     #[arg(long)]
     planner_cluster: Option<usize>,
     /// How every frontier planner picks among equally short moves: order
@@ -270,6 +270,14 @@ impl PlannerArgs {
         }
         if self.planner_cluster == Some(0) {
             bail!("--planner-cluster must be at least 1 cell");
+        }
+        if let Some(r) = self.planner_range
+            && r > cmappo_common::grid::MAX_SIDE
+        {
+            bail!(
+                "--planner-range {r}: at most {} cells (the largest grid side)",
+                cmappo_common::grid::MAX_SIDE
+            );
         }
         Ok(PlannerParams {
             beta: self.planner_beta,
@@ -524,6 +532,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         PolicySource::open(name, a.action, a.world.height, a.world.width)
             .map(|s| s.with_temperature(a.temperature).with_params(params))
     };
+    if a.reference.is_some() && a.compare.is_empty() {
+        bail!("--reference needs --compare: there is nothing to pair with");
+    }
     let all_names: Vec<&String> = std::iter::once(&a.policy).chain(&a.compare).collect();
     let reference = match &a.reference {
         None => 0,
@@ -542,6 +553,19 @@ fn eval(a: EvalArgs) -> Result<()> {
     for name in &a.compare {
         sources.push(open(name)?);
     }
+    let labels: Vec<String> = all_names.iter().map(|n| policy_label(n)).collect();
+    if let Some((i, l)) = labels
+        .iter()
+        .enumerate()
+        .find(|(i, l)| labels[..*i].contains(l))
+    {
+        bail!(
+            "--compare: {} and {} would both be labelled {l} (and share its output directory); list each policy once",
+            all_names[labels.iter().position(|x| x == l).unwrap_or(0)],
+            all_names[i]
+        );
+    }
+    warn_unread_params(&params, &sources);
     let seed = match a.split {
         Some(sp) => sp.base(),
         None => a.seed.unwrap_or(0),
@@ -573,7 +597,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     if rest.is_empty() {
         print!("{md}");
     } else {
-        let names: Vec<String> = all_names.iter().map(|n| policy_label(n)).collect();
+        let names = labels;
         let table = report::comparison_markdown(&reports, &names, reference);
         print!("{table}");
         if let Some(dir) = &a.out {
@@ -598,6 +622,43 @@ fn eval(a: EvalArgs) -> Result<()> {
               if rest.is_empty() { "" } else { ", table1.md, compare.csv, compare.json and one such set per --compare policy" });
     }
     Ok(())
+}
+
+/// Warns about a `--planner-*` parameter that no evaluated policy reads.
+fn warn_unread_params(params: &PlannerParams, sources: &[PolicySource]) {
+    let reads: Vec<(bool, bool, bool, bool)> = sources
+        .iter()
+        .filter_map(|s| match s {
+            PolicySource::Baseline(b, _) => Some(b.reads()),
+            PolicySource::Learned { .. } => None,
+        })
+        .collect();
+    for (set, read, flag) in [
+        (
+            params.beta.is_some(),
+            reads.iter().any(|r| r.0),
+            "--planner-beta",
+        ),
+        (
+            params.range.is_some(),
+            reads.iter().any(|r| r.1),
+            "--planner-range",
+        ),
+        (
+            params.cluster.is_some(),
+            reads.iter().any(|r| r.2),
+            "--planner-cluster",
+        ),
+        (
+            params.tie_break.is_some(),
+            reads.iter().any(|r| r.3),
+            "--planner-tie-break",
+        ),
+    ] {
+        if set && !read {
+            warn!("{flag} is set but no evaluated policy reads it");
+        }
+    }
 }
 
 /// A short name for a policy argument: a baseline's name, or a path's last

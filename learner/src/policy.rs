@@ -145,7 +145,7 @@ impl PolicySource {
 
     pub fn name(&self) -> String {
         match self {
-            Self::Baseline(b, _) => b.name().to_string(),
+            Self::Baseline(b, p) => b.label_with(p),
             Self::Learned {
                 path,
                 version,

@@ -155,8 +155,8 @@ pub struct ComparedPolicy {
     pub seconds_per_episode: f64,
 }
 
-/// Pairs every policy's episodes with the reference's (`reports[reference]`)
-/// by seed, cell by cell.
+/// Pairs every policy's episodes with the reference's (`reports[reference]`,
+/// the last report if out of range) by seed, cell by cell.
 pub fn compare(reports: &[EvalReport], labels: &[String], reference: usize) -> Comparison {
     let mut rows = Vec::new();
     let Some(first) = reports.first() else {
@@ -173,8 +173,21 @@ pub fn compare(reports: &[EvalReport], labels: &[String], reference: usize) -> C
     let oracle = reports
         .iter()
         .position(|r| r.spec.kind == PolicyKind::Oracle);
-    let series = |r: &EvalReport, k: MapKind, a: usize, f: fn(&EpisodeRecord) -> f64| -> Vec<f64> {
-        r.cell_episodes(k, a).into_iter().map(f).collect()
+    let reference = reference.min(reports.len() - 1);
+    // Episodes are paired by seed: a seed missing on either side is left
+    // out (within one `learner eval` every policy has every seed).
+    let paired = |r: &EvalReport, k: MapKind, a: usize, f: fn(&EpisodeRecord) -> f64| -> Paired {
+        let base: std::collections::HashMap<u64, f64> = reports[reference]
+            .cell_episodes(k, a)
+            .into_iter()
+            .map(|e| (e.seed, f(e)))
+            .collect();
+        let (mine, theirs): (Vec<f64>, Vec<f64>) = r
+            .cell_episodes(k, a)
+            .into_iter()
+            .filter_map(|e| base.get(&e.seed).map(|&b| (f(e), b)))
+            .unzip();
+        Paired::of(&mine, &theirs)
     };
     let amd = |e: &EpisodeRecord| e.metrics.amd;
     let steps = |e: &EpisodeRecord| e.metrics.steps_to_100 as f64;
@@ -192,17 +205,12 @@ pub fn compare(reports: &[EvalReport], labels: &[String], reference: usize) -> C
                     .map(|c| c.summary.amd.mean)
             };
             let (c_amd, o_amd) = (mean_of(coordinated), mean_of(oracle));
-            let ref_amd = series(&reports[reference], k, a, amd);
-            let ref_steps = series(&reports[reference], k, a, steps);
             for (i, (r, label)) in reports.iter().zip(labels).enumerate() {
                 let Some(c) = r.cell(k, a) else { continue };
                 let (amd_p, steps_p) = if i == reference {
                     (None, None)
                 } else {
-                    (
-                        Some(Paired::of(&series(r, k, a, amd), &ref_amd)),
-                        Some(Paired::of(&series(r, k, a, steps), &ref_steps)),
-                    )
+                    (Some(paired(r, k, a, amd)), Some(paired(r, k, a, steps)))
                 };
                 let gap_closed = match (c_amd, o_amd) {
                     (Some(cm), Some(om)) if (cm - om).abs() > 1e-9 => {
@@ -374,9 +382,15 @@ pub fn comparison_markdown(reports: &[EvalReport], names: &[String], reference: 
 /// The legend's description of a policy: a built-in's one line, or the
 /// checkpoint as named.
 fn describe(policy: &str) -> String {
-    match policy.parse::<Baseline>() {
-        Ok(b) => b.describe().to_string(),
-        Err(_) => policy.to_string(),
+    // A planner's name carries the parameters it was given: "utility (beta 1)".
+    let (base, set) = match policy.split_once(" (") {
+        Some((b, rest)) => (b, Some(rest.trim_end_matches(')'))),
+        None => (policy, None),
+    };
+    match (base.parse::<Baseline>(), set) {
+        (Ok(b), None) => b.describe().to_string(),
+        (Ok(b), Some(set)) => format!("{}; set here: {set}", b.describe()),
+        (Err(_), _) => policy.to_string(),
     }
 }
 

@@ -39,11 +39,20 @@ impl<'a> View<'a> {
         }
     }
 
-    /// Whether every element lies inside `data`.
+    /// Whether every element lies inside `data`, and both strides fit in
+    /// an `isize` (what the GEMM takes). Checked arithmetic: strides whose
+    /// products overflow are refused, never wrapped into a small index.
     fn fits(&self) -> bool {
-        self.rows == 0
-            || self.cols == 0
-            || (self.rows - 1) * self.rs + (self.cols - 1) * self.cs < self.data.len()
+        let strides_ok = isize::try_from(self.rs).is_ok() && isize::try_from(self.cs).is_ok();
+        if self.rows == 0 || self.cols == 0 {
+            return strides_ok;
+        }
+        let last = (self.rows - 1).checked_mul(self.rs).and_then(|r| {
+            (self.cols - 1)
+                .checked_mul(self.cs)
+                .and_then(|c| r.checked_add(c))
+        });
+        strides_ok && last.is_some_and(|l| l < self.data.len())
     }
 }
 
@@ -76,7 +85,8 @@ pub fn matmul(
     if m == 0 || n == 0 {
         return Ok(());
     }
-    if dst_rs < n || (m - 1) * dst_rs + n > dst.len() {
+    let dst_end = (m - 1).checked_mul(dst_rs).and_then(|r| r.checked_add(n));
+    if dst_rs < n || isize::try_from(dst_rs).is_err() || dst_end.is_none_or(|e| e > dst.len()) {
         return Err(MatmulError(format!(
             "destination of {} floats, row stride {dst_rs}, for {m} x {n}",
             dst.len()
@@ -90,10 +100,10 @@ pub fn matmul(
         }
         return Ok(());
     }
-    // SAFETY: every index the product reads or writes was checked above to
-    // lie inside its slice (`fits`, and the destination's extent); the
-    // destination is a unique borrow, so it aliases neither operand; the
-    // strides fit in isize because they index live slices.
+    // SAFETY: every index the product reads or writes was checked above,
+    // with checked arithmetic, to lie inside its slice (`fits`, and the
+    // destination's extent); every stride was checked to fit in an isize;
+    // the destination is a unique borrow, so it aliases neither operand.
     #[allow(unsafe_code)]
     unsafe {
         gemm::gemm(
@@ -129,6 +139,53 @@ pub(crate) fn wrap(op: &str, e: MatmulError) -> candle_core::Error {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Strides whose offsets overflow `usize` are refused, not wrapped: 2 x
+    /// 2^63 wraps to 0, which an unchecked `(rows - 1) * rs` would have let
+    /// through to the GEMM in a release build.
+    #[test]
+    fn overflowing_strides_are_refused() {
+        let data = [0f32; 4];
+        let mut dst = [0f32; 4];
+        let huge = View {
+            data: &data,
+            rows: 3,
+            cols: 1,
+            rs: 1 << 63,
+            cs: 1,
+        };
+        let ok = View::rows(&data, 1, 1);
+        assert!(matmul(&mut dst, 1, huge, ok, false).is_err());
+        // 4 x 2^62 = 2^64 wraps to 0 (the stride itself fits an isize).
+        let wraps = View {
+            rows: 5,
+            rs: 1 << 62,
+            ..huge
+        };
+        assert!(matmul(&mut dst, 1, wraps, ok, false).is_err());
+        let wide = View {
+            data: &data,
+            rows: 1,
+            cols: 2,
+            rs: 1,
+            cs: usize::MAX,
+        };
+        assert!(matmul(&mut dst, 2, ok.t(), wide, false).is_err());
+        // A destination stride that overflows.
+        let a = View::rows(&data, 2, 1);
+        let b = View::rows(&data, 1, 1);
+        assert!(matmul(&mut dst, usize::MAX, a, b, false).is_err());
+        // A stride past isize on a single row (never multiplied) is refused too.
+        let one_row = View {
+            data: &data,
+            rows: 1,
+            cols: 1,
+            rs: usize::MAX,
+            cs: 1,
+        };
+        assert!(matmul(&mut dst, 1, one_row, b, false).is_err());
+        assert!(matmul(&mut dst, 1, b, b, false).is_ok());
+    }
 
     /// Against the textbook triple loop (the independent reference).
     #[test]
