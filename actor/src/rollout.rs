@@ -214,7 +214,7 @@ impl RolloutWorker {
             self.action_ids.clear();
             for j in 0..k {
                 let a = sample_action(
-                    &logits[(row + j) * 4..(row + j + 1) * 4],
+                    &logits[(row + j) * Action::COUNT..(row + j + 1) * Action::COUNT],
                     self.rng.random::<f32>(),
                 );
                 self.actions.push(Action::from_index(a));
@@ -226,7 +226,7 @@ impl RolloutWorker {
             slot.segment.push(
                 &before.view(),
                 &self.action_ids,
-                &logits[row * 4..(row + k) * 4],
+                &logits[row * Action::COUNT..(row + k) * Action::COUNT],
                 slot.env.rewards(),
             );
             row += k;

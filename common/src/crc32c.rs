@@ -1,34 +1,10 @@
 //! CRC-32C (Castagnoli), as TFRecord files, our checkpoints and the weight
 //! updates on the wire use it.
 
-const fn table() -> [u32; 256] {
-    let mut t = [0u32; 256];
-    let mut i = 0;
-    while i < 256 {
-        let mut c = i as u32;
-        let mut k = 0;
-        while k < 8 {
-            c = if c & 1 != 0 {
-                0x82f6_3b78 ^ (c >> 1)
-            } else {
-                c >> 1
-            };
-            k += 1;
-        }
-        t[i] = c;
-        i += 1;
-    }
-    t
-}
-
-static TABLE: [u32; 256] = table();
-
+/// CRC-32C of `data`, by the `crc32c` crate (SSE 4.2 / ARMv8 CRC
+/// instructions where the CPU has them, a table otherwise).
 pub fn crc32c(data: &[u8]) -> u32 {
-    let mut c = !0u32;
-    for &b in data {
-        c = TABLE[((c ^ b as u32) & 0xff) as usize] ^ (c >> 8);
-    }
-    !c
+    ::crc32c::crc32c(data)
 }
 
 /// TFRecord's masked CRC: rotate right by 15 and add a constant.
@@ -47,5 +23,13 @@ mod tests {
     fn standard_check_values() {
         assert_eq!(crc32c(b"123456789"), 0xe306_9283);
         assert_eq!(crc32c(&[0u8; 32]), 0x8a91_36aa);
+    }
+
+    /// TFRecord's masking of the first check value, by hand:
+    /// 0xE3069283 rotated right by 15 is 0x2507C60D; + 0xA282EAD8 =
+    /// 0xC78AB0E5 (mod 2^32).
+    #[test]
+    fn masked_check_value() {
+        assert_eq!(masked(b"123456789"), 0xc78a_b0e5);
     }
 }

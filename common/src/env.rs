@@ -32,13 +32,16 @@ pub enum Action {
 }
 
 impl Action {
-    pub const ALL: [Action; 4] = [Action::Up, Action::Down, Action::Left, Action::Right];
+    /// How many actions there are: the policy's logits per agent.
+    pub const COUNT: usize = 4;
+    pub const ALL: [Action; Action::COUNT] =
+        [Action::Up, Action::Down, Action::Left, Action::Right];
     pub fn id(self) -> u8 {
         self as u8
     }
-    /// The action for an id sampled in `0..4` (ids are reduced mod 4).
+    /// The action for an id sampled in `0..COUNT` (ids are reduced mod COUNT).
     pub fn from_index(i: usize) -> Action {
-        Action::ALL[i & 3]
+        Action::ALL[i % Action::COUNT]
     }
     /// (row, col) displacement.
     pub fn delta(self) -> (isize, isize) {
@@ -620,6 +623,6 @@ impl Env {
 /// Uniformly random actions for every agent (the `random` policy's core).
 pub fn random_actions(rng: &mut impl Rng, out: &mut [Action]) {
     for a in out {
-        *a = Action::from_index(rng.random_range(0..4));
+        *a = Action::from_index(rng.random_range(0..Action::COUNT));
     }
 }

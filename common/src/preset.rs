@@ -174,7 +174,7 @@ impl ModelPreset {
             flops += 2 * (n * hdn) as u64;
             n = hdn;
         }
-        flops + 2 * (n * 4) as u64
+        flops + 2 * (n * crate::env::Action::COUNT) as u64
     }
 }
 

@@ -2,7 +2,7 @@
 //! sections 2 and 6). One segment is up to T consecutive team steps of one
 //! episode, in the compact form, with the behaviour policy's logits.
 
-use crate::env::EnvConfig;
+use crate::env::{Action, EnvConfig};
 use crate::error::{CommonError, Result};
 use crate::grid::Pos;
 use crate::mapgen::MapKind;
@@ -136,7 +136,7 @@ impl Segment {
         expect("actions", self.actions.len(), t * k)?;
         expect("cells", self.cells.len(), t * n)?;
         expect("positions", self.positions.len(), t * k)?;
-        expect("logits", self.logits.len(), t * k * 4)?;
+        expect("logits", self.logits.len(), t * k * Action::COUNT)?;
         expect("rewards", self.rewards.len(), t * k)?;
         if let Some(i) = self.actions.iter().position(|&a| a > 3) {
             return bad(format!(

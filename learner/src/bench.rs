@@ -138,7 +138,7 @@ pub fn nets_throughput(
         let x = input(b)?;
         let r = rate(seconds, b, || {
             let logits = nets.policy.forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
-            for row in logits.chunks(4) {
+            for row in logits.chunks(Action::COUNT) {
                 std::hint::black_box(sample_action(row, srng.random::<f32>()));
             }
             Ok(())
@@ -147,9 +147,9 @@ pub fn nets_throughput(
     }
     let mb = 256;
     let x = input(mb)?;
-    let acts: Vec<u32> = (0..mb).map(|i| (i % 4) as u32).collect();
+    let acts: Vec<u32> = (0..mb).map(|i| (i % Action::COUNT) as u32).collect();
     let acts = Tensor::from_vec(acts, mb, &dev)?;
-    let old = Tensor::randn(0f32, 1.0, (mb, 4), &dev)?;
+    let old = Tensor::randn(0f32, 1.0, (mb, Action::COUNT), &dev)?;
     let adv = Tensor::randn(0f32, 1.0, mb, &dev)?;
     let ret = Tensor::randn(0f32, 1.0, mb, &dev)?;
     let mut popt = Adam::new(nets.vars("policy."), 3e-4, 1e-8)?;

@@ -10,11 +10,11 @@ use std::fmt;
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder, VarMap, conv2d, linear};
-use cmappo_common::CommonError;
 use cmappo_common::bfs::Bfs;
 use cmappo_common::obs::CompactObs;
 use cmappo_common::policy::TeamPolicy;
 use cmappo_common::preset::{ModelPreset, encode_input};
+use cmappo_common::{Action, CommonError};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -127,8 +127,8 @@ impl Icm {
         Ok(Self {
             encoder: ConvNet::new(preset, h, w, None, vb.pp("enc"))?,
             inv1: linear(2 * f, ICM_HIDDEN, vb.pp("inv").pp("f1"))?,
-            inv2: linear(ICM_HIDDEN, 4, vb.pp("inv").pp("head"))?,
-            fwd1: linear(f + 4, ICM_HIDDEN, vb.pp("fwd").pp("f1"))?,
+            inv2: linear(ICM_HIDDEN, Action::COUNT, vb.pp("inv").pp("head"))?,
+            fwd1: linear(f + Action::COUNT, ICM_HIDDEN, vb.pp("fwd").pp("f1"))?,
             fwd2: linear(ICM_HIDDEN, f, vb.pp("fwd").pp("head"))?,
         })
     }
@@ -182,7 +182,7 @@ impl Networks {
     ) -> Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        let policy = ConvNet::new(preset, height, width, Some(4), vb.pp("policy"))?;
+        let policy = ConvNet::new(preset, height, width, Some(Action::COUNT), vb.pp("policy"))?;
         let value = ConvNet::new(preset, height, width, Some(1), vb.pp("value"))?;
         let icm = Icm::new(preset, height, width, vb.pp("icm"))?;
         let nets = Self {
@@ -374,7 +374,7 @@ impl PolicyModel {
     pub fn new(preset: ModelPreset, height: usize, width: usize, device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        let net = ConvNet::new(preset, height, width, Some(4), vb.pp("policy"))?;
+        let net = ConvNet::new(preset, height, width, Some(Action::COUNT), vb.pp("policy"))?;
         Ok(Self {
             preset,
             height,
@@ -482,7 +482,7 @@ impl NetPolicy {
 }
 
 impl TeamPolicy for NetPolicy {
-    fn act(&mut self, obs: CompactObs<'_>, actions: &mut [cmappo_common::env::Action]) {
+    fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
         let k = obs.agents();
         let m = &self.model;
         let per = m.preset.input_len(m.height, m.width);
@@ -516,13 +516,13 @@ impl TeamPolicy for NetPolicy {
             logits.iter_mut().for_each(|l| *l /= self.temperature);
         }
         for (i, a) in actions.iter_mut().enumerate() {
-            let l = logits.get(i * 4..i * 4 + 4);
+            let l = logits.get(i * Action::COUNT..(i + 1) * Action::COUNT);
             let idx = match l {
                 Some(l) if self.greedy => greedy_action(l),
                 Some(l) => sample_action(l, self.rng.random::<f32>()),
-                None => self.rng.random_range(0..4),
+                None => self.rng.random_range(0..Action::COUNT),
             };
-            *a = cmappo_common::env::Action::from_index(idx);
+            *a = Action::from_index(idx);
         }
     }
 }

@@ -7,7 +7,7 @@ use cmappo_common::crc32c::crc32c;
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::preset::ModelPreset;
 use cmappo_common::trajectory::{MAX_SEGMENT_STEPS, RolloutConfig, Segment};
-use cmappo_common::{EnvConfig, MapKind, Pos, RewardConfig, Stage};
+use cmappo_common::{Action, EnvConfig, MapKind, Pos, RewardConfig, Stage};
 use thiserror::Error;
 
 use crate::pb;
@@ -238,7 +238,7 @@ pub fn segment_from_wire(w: pb::Segment, cfg: &RolloutConfig) -> Result<Segment,
     }
     for (name, got, want) in [
         ("segment.actions", w.actions.len(), steps * k),
-        ("segment.logits", w.logits.len(), steps * k * 4),
+        ("segment.logits", w.logits.len(), steps * k * Action::COUNT),
         ("segment.rewards", w.rewards.len(), steps * k),
     ] {
         if got != want {

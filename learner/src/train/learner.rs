@@ -336,7 +336,7 @@ impl Learner {
         let mut cur = Vec::with_capacity(n);
         let mut next = Vec::with_capacity(n);
         let mut actions = Vec::with_capacity(n);
-        let mut old_logits = Vec::with_capacity(n * 4);
+        let mut old_logits = Vec::with_capacity(n * Action::COUNT);
         for (si, s) in segs.iter().enumerate() {
             let k = s.agents;
             for t in 0..s.steps() {
@@ -349,7 +349,7 @@ impl Learner {
             old_logits.extend_from_slice(&s.logits);
         }
         let actions_t = Tensor::from_slice(&actions, n, &self.device)?;
-        let old_logits_t = Tensor::from_slice(&old_logits, (n, 4), &self.device)?;
+        let old_logits_t = Tensor::from_slice(&old_logits, (n, Action::COUNT), &self.device)?;
 
         // Intrinsic reward eta * L_F per sample.
         let intrinsic: Vec<f32> = match &phi {
@@ -424,7 +424,7 @@ impl Learner {
             Some(f) if cfg.ppo.progress_loss > 0.0 => {
                 let (mask, weight) = progress_moves(&segs, f);
                 Some((
-                    Tensor::from_vec(mask, (n, 4), &self.device)?,
+                    Tensor::from_vec(mask, (n, Action::COUNT), &self.device)?,
                     Tensor::from_vec(weight, n, &self.device)?,
                 ))
             }
@@ -937,11 +937,11 @@ fn icm_phase(
 }
 
 fn one_hot(actions: &[u32], device: &Device) -> candle_core::Result<Tensor> {
-    let mut v = vec![0f32; actions.len() * 4];
+    let mut v = vec![0f32; actions.len() * Action::COUNT];
     for (i, &a) in actions.iter().enumerate() {
-        v[i * 4 + (a as usize & 3)] = 1.0;
+        v[i * Action::COUNT + (a as usize % Action::COUNT)] = 1.0;
     }
-    Tensor::from_vec(v, (actions.len(), 4), device)
+    Tensor::from_vec(v, (actions.len(), Action::COUNT), device)
 }
 
 /// 1 - Var(returns - values) / Var(returns) (CleanRL's explained variance).
