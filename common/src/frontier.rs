@@ -17,7 +17,7 @@ use crate::error::CommonError;
 use crate::obs::CompactObs;
 use crate::oracle::Oracle;
 use crate::planners::{Assignment, AssignmentConfig, MinPos, Utility, UtilityConfig};
-use crate::planning::{Plans, TieBreak, idle_move};
+use crate::planning::{Plans, TieBreak, walk};
 use crate::policy::{PolicyKind, TeamPolicy};
 
 /// The built-in policies of `learner eval`.
@@ -352,15 +352,15 @@ impl TeamPolicy for Frontier {
                 cfg.tie
             }
         };
-        for (i, action) in actions.iter_mut().enumerate() {
-            let step = goals[i]
-                .as_deref()
-                .and_then(|g| self.plans.step_towards(&obs, i, g, tie, self.scan_range));
-            *action = match step {
-                Some(a) => a,
-                None => idle_move(&obs, i, &mut self.rng),
-            };
-        }
+        walk(
+            &mut self.plans,
+            &obs,
+            &goals,
+            tie,
+            self.scan_range,
+            &mut self.rng,
+            actions,
+        );
     }
 }
 
@@ -371,21 +371,8 @@ mod tests {
     use crate::episode::run_episode;
     use crate::mapgen::MapKind;
     use crate::planning::first_move;
-    use crate::planning::test_maps::team_view;
+    use crate::planning::test_maps::act;
     use crate::{EnvConfig, Stage};
-
-    fn act(policy: &mut dyn TeamPolicy, text: &str) -> Vec<Action> {
-        let (h, w, cells, positions) = team_view(text);
-        let obs = CompactObs {
-            height: h,
-            width: w,
-            cells: &cells,
-            positions: &positions,
-        };
-        let mut actions = vec![Action::Up; positions.len()];
-        policy.act(obs, &mut actions);
-        actions
-    }
 
     const TWO_FRONTIERS: &str = "
         ############

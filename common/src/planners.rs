@@ -30,30 +30,8 @@ use crate::bfs::UNREACHED;
 use crate::env::{Action, Env};
 use crate::hungarian;
 use crate::obs::{CELL_UNKNOWN, CompactObs};
-use crate::planning::{Plans, TieBreak, chebyshev, idle_move};
+use crate::planning::{Plans, TieBreak, chebyshev, walk};
 use crate::policy::TeamPolicy;
-
-/// The moves for agents whose goal sets are `goals` (`None`: no useful goal,
-/// the idle rule).
-fn act_on_goals(
-    plans: &mut Plans,
-    obs: &CompactObs<'_>,
-    goals: &[Option<Vec<usize>>],
-    tie: TieBreak,
-    r: usize,
-    rng: &mut ChaCha8Rng,
-    actions: &mut [Action],
-) {
-    for (i, action) in actions.iter_mut().enumerate() {
-        let step = goals[i]
-            .as_deref()
-            .and_then(|g| plans.step_towards(obs, i, g, tie, r));
-        *action = match step {
-            Some(a) => a,
-            None => idle_move(obs, i, rng),
-        };
-    }
-}
 
 /// MinPos (Bautin et al. 2012).
 #[derive(Debug)]
@@ -101,7 +79,7 @@ impl TeamPolicy for MinPos {
                 best.map(|(_, f)| vec![f])
             })
             .collect();
-        act_on_goals(
+        walk(
             &mut self.plans,
             &obs,
             &goals,
@@ -227,7 +205,7 @@ impl TeamPolicy for Utility {
                 }
             }
         }
-        act_on_goals(
+        walk(
             &mut self.plans,
             &obs,
             &goals,
@@ -415,7 +393,7 @@ impl TeamPolicy for Assignment {
             }
         }
         let goals = self.goals.clone();
-        act_on_goals(
+        walk(
             &mut self.plans,
             &obs,
             &goals,
@@ -430,20 +408,7 @@ impl TeamPolicy for Assignment {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planning::test_maps::team_view;
-
-    fn act(policy: &mut dyn TeamPolicy, text: &str) -> Vec<Action> {
-        let (h, w, cells, positions) = team_view(text);
-        let obs = CompactObs {
-            height: h,
-            width: w,
-            cells: &cells,
-            positions: &positions,
-        };
-        let mut actions = vec![Action::Up; positions.len()];
-        policy.act(obs, &mut actions);
-        actions
-    }
+    use crate::planning::test_maps::act;
 
     #[test]
     fn minpos_sends_the_second_agent_away_from_the_first_agents_frontier() {

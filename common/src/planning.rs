@@ -282,10 +282,48 @@ pub fn idle_move(obs: &CompactObs<'_>, i: usize, rng: &mut ChaCha8Rng) -> Action
     *open.choose(rng).unwrap_or(&Action::Up)
 }
 
+/// Every agent's move towards its goal set (`goals[i]`; `None`: no useful
+/// goal, so the idle rule), as every planner makes it.
+pub fn walk(
+    plans: &mut Plans,
+    obs: &CompactObs<'_>,
+    goals: &[Option<Vec<usize>>],
+    tie: TieBreak,
+    r: usize,
+    rng: &mut ChaCha8Rng,
+    actions: &mut [Action],
+) {
+    for (i, action) in actions.iter_mut().enumerate() {
+        let step = goals[i]
+            .as_deref()
+            .and_then(|g| plans.step_towards(obs, i, g, tie, r));
+        *action = match step {
+            Some(a) => a,
+            None => idle_move(obs, i, rng),
+        };
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod test_maps {
+    use crate::env::Action;
     use crate::grid::Pos;
-    use crate::obs::{CELL_FREE, CELL_UNKNOWN, CELL_WALL};
+    use crate::obs::{CELL_FREE, CELL_UNKNOWN, CELL_WALL, CompactObs};
+    use crate::policy::TeamPolicy;
+
+    /// The actions `policy` takes on the team map `text` (see [`team_view`]).
+    pub fn act(policy: &mut dyn TeamPolicy, text: &str) -> Vec<Action> {
+        let (h, w, cells, positions) = team_view(text);
+        let obs = CompactObs {
+            height: h,
+            width: w,
+            cells: &cells,
+            positions: &positions,
+        };
+        let mut actions = vec![Action::Up; positions.len()];
+        policy.act(obs, &mut actions);
+        actions
+    }
 
     /// A team map from ASCII: `#` known wall, `.` known free, `?` unknown,
     /// digits agents on known free cells.
