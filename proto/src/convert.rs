@@ -27,10 +27,50 @@ fn err<T>(field: impl Into<String>, msg: impl Into<String>) -> Result<T, WireErr
     })
 }
 
-impl From<WireError> for tonic::Status {
-    fn from(e: WireError) -> Self {
-        tonic::Status::invalid_argument(e.to_string())
+/// Checks an actor identity: 1 to 128 characters of A-Z a-z 0-9 - _ . :
+pub fn check_actor_id(id: &str) -> Result<(), WireError> {
+    if id.is_empty()
+        || id.len() > 128
+        || !id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b"-_.:".contains(&b))
+    {
+        return err(
+            "actor_id",
+            format!("{id:?}: expected 1 to 128 characters of A-Z a-z 0-9 - _ . :"),
+        );
     }
+    Ok(())
+}
+
+/// Most environments one actor may announce.
+pub const MAX_ACTOR_ENVS: u32 = 4096;
+
+/// A `Join` request, checked.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Joining {
+    pub actor_id: String,
+    pub envs: u32,
+    /// At most 128 characters (longer ones are cut, it is only shown).
+    pub hostname: String,
+    pub build: String,
+}
+
+/// Checks a `Join` request like every other message from the wire.
+pub fn join_from_wire(r: pb::JoinRequest) -> Result<Joining, WireError> {
+    check_actor_id(&r.actor_id)?;
+    if r.envs == 0 || r.envs > MAX_ACTOR_ENVS {
+        return err(
+            "envs",
+            format!("{}, expected 1 to {MAX_ACTOR_ENVS}", r.envs),
+        );
+    }
+    Ok(Joining {
+        actor_id: r.actor_id,
+        envs: r.envs,
+        hostname: r.hostname.chars().take(128).collect(),
+        build: r.build.chars().take(128).collect(),
+    })
 }
 
 /// Bytes of one packed team map of `cells` cells (four cells per byte).
@@ -456,6 +496,28 @@ pub fn verify_policy_update(u: &pb::PolicyUpdate, preset: ModelPreset) -> Result
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn join_requests_are_checked_like_the_other_messages() {
+        let req = |id: &str, envs: u32| pb::JoinRequest {
+            actor_id: id.into(),
+            envs,
+            hostname: "h".repeat(300),
+            build: "0.1.0".into(),
+        };
+        let ok = join_from_wire(req("actor-1.a:b_c", 8)).unwrap();
+        assert_eq!((ok.envs, ok.hostname.len()), (8, 128));
+        for (id, envs, field) in [
+            ("", 8, "actor_id"),
+            ("has space", 8, "actor_id"),
+            (&"x".repeat(129)[..], 8, "actor_id"),
+            ("a", 0, "envs"),
+            ("a", MAX_ACTOR_ENVS + 1, "envs"),
+        ] {
+            let e = join_from_wire(req(id, envs)).unwrap_err();
+            assert_eq!(e.field, field, "{e}");
+        }
+    }
     use cmappo_common::obs::{CELL_FREE, CELL_UNKNOWN, CELL_WALL};
     use proptest::prelude::*;
 

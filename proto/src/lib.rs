@@ -21,8 +21,9 @@ pub mod pb {
 }
 
 pub use convert::{
-    WireError, config_hash, pack_cells, policy_update, rollout_from_join, rollout_to_join,
-    segment_from_wire, segment_to_wire, unpack_cells, verify_policy_update,
+    Joining, MAX_ACTOR_ENVS, WireError, check_actor_id, config_hash, join_from_wire, pack_cells,
+    policy_update, rollout_from_join, rollout_to_join, segment_from_wire, segment_to_wire,
+    unpack_cells, verify_policy_update,
 };
 
 /// The service name, as the health service reports it.

@@ -49,6 +49,8 @@ pub struct Stats {
     pub rejected: AtomicU64,
     /// Streams that ended with undecodable or oversized data.
     pub malformed: AtomicU64,
+    /// Streams whose connection broke (an actor killed or cut off mid-stream).
+    pub broken: AtomicU64,
     pub refused_auth: AtomicU64,
     /// Encoded bytes of received chunks.
     pub bytes: AtomicU64,
@@ -279,6 +281,12 @@ impl Hub {
             "counter",
             "Trajectory streams ended by undecodable or oversized data.",
             &one(g(&s.malformed)),
+        );
+        metric(
+            "broken_streams_total",
+            "counter",
+            "Trajectory streams whose connection broke mid-stream.",
+            &one(g(&s.broken)),
         );
         metric(
             "unauthenticated_total",

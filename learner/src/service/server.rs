@@ -14,7 +14,10 @@ use cmappo_proto::pb::{
     JoinReply, JoinRequest, PolicyUpdate, PushAck, TrajectoryChunk, WatchRequest,
 };
 use cmappo_proto::prost::Message as _;
-use cmappo_proto::{MAX_POLICY_BYTES, SERVICE_NAME, rollout_to_join, segment_from_wire};
+use cmappo_proto::{
+    MAX_POLICY_BYTES, SERVICE_NAME, check_actor_id, join_from_wire, rollout_to_join,
+    segment_from_wire,
+};
 use thiserror::Error;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
@@ -39,6 +42,61 @@ pub enum ServiceError {
     },
     #[error("TLS: {0}")]
     Tls(String),
+}
+
+/// Why a call is refused or a stream ended: the one place that decides
+/// each gRPC status code of the handlers.
+#[derive(Debug, Error)]
+pub enum HandlerError {
+    #[error("wrong bearer token")]
+    WrongToken,
+    #[error("missing bearer token: send `authorization: Bearer <token>` (actor --token)")]
+    MissingToken,
+    /// A request that fails validation (`proto::convert`, or the stream's
+    /// own rules below).
+    #[error(transparent)]
+    Wire(#[from] cmappo_proto::WireError),
+    #[error("chunk {seq}: actor_id changed within the stream ({from} -> {to})")]
+    ActorChanged { seq: u64, from: String, to: String },
+    #[error("seq: 0, sequence numbers start at 1")]
+    SeqZero,
+    #[error("chunk {seq}: {source}")]
+    Segment {
+        seq: u64,
+        #[source]
+        source: cmappo_proto::WireError,
+    },
+    #[error("actor {0} has not joined: call Join first")]
+    NotJoined(String),
+    #[error("the learner is shutting down")]
+    ShuttingDown,
+    /// What the transport reported on an inbound stream (undecodable or
+    /// oversized data, or a broken connection): passed on as it came.
+    #[error("{}", .0.message())]
+    Inbound(Status),
+}
+
+impl From<HandlerError> for Status {
+    fn from(e: HandlerError) -> Status {
+        let msg = e.to_string();
+        match e {
+            HandlerError::WrongToken | HandlerError::MissingToken => Status::unauthenticated(msg),
+            HandlerError::Wire(_)
+            | HandlerError::ActorChanged { .. }
+            | HandlerError::SeqZero
+            | HandlerError::Segment { .. } => Status::invalid_argument(msg),
+            HandlerError::NotJoined(_) => Status::failed_precondition(msg),
+            HandlerError::ShuttingDown => Status::unavailable(msg),
+            HandlerError::Inbound(s) => s,
+        }
+    }
+}
+
+/// Whether an inbound stream's error is bad data (undecodable: INTERNAL,
+/// tonic's decode error; oversized: OUT_OF_RANGE) rather than a connection
+/// that broke (an actor killed or cut off: the transport's other codes).
+fn is_bad_data(s: &Status) -> bool {
+    matches!(s.code(), tonic::Code::Internal | tonic::Code::OutOfRange)
 }
 
 /// Where and how to listen.
@@ -105,13 +163,11 @@ impl Interceptor for Auth {
             Some(t) if same(t.as_bytes(), token.as_bytes()) => Ok(req),
             Some(_) => {
                 self.hub.stats.refused_auth.fetch_add(1, Ordering::Relaxed);
-                Err(Status::unauthenticated("wrong bearer token"))
+                Err(HandlerError::WrongToken.into())
             }
             None => {
                 self.hub.stats.refused_auth.fetch_add(1, Ordering::Relaxed);
-                Err(Status::unauthenticated(
-                    "missing bearer token: send `authorization: Bearer <token>` (actor --token)",
-                ))
+                Err(HandlerError::MissingToken.into())
             }
         }
     }
@@ -121,34 +177,13 @@ struct Service {
     hub: Arc<Hub>,
 }
 
-fn check_actor_id(id: &str) -> Result<(), Status> {
-    if id.is_empty()
-        || id.len() > 128
-        || !id
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b"-_.:".contains(&b))
-    {
-        return Err(Status::invalid_argument(format!(
-            "actor_id {id:?}: expected 1 to 128 characters of A-Z a-z 0-9 - _ . :"
-        )));
-    }
-    Ok(())
-}
-
 type Stream<T> = Pin<Box<dyn tokio_stream::Stream<Item = Result<T, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl Learner for Service {
     async fn join(&self, req: Request<JoinRequest>) -> Result<Response<JoinReply>, Status> {
-        let r = req.into_inner();
-        check_actor_id(&r.actor_id)?;
-        if r.envs == 0 || r.envs > 4096 {
-            return Err(Status::invalid_argument(format!(
-                "envs = {}, expected 1 to 4096",
-                r.envs
-            )));
-        }
-        let hostname: String = r.hostname.chars().take(128).collect();
+        let r = join_from_wire(req.into_inner()).map_err(HandlerError::from)?;
+        let hostname = r.hostname;
         let slot = self.hub.join(&r.actor_id, &hostname, r.envs);
         let last_seq = *slot.last_seq.lock().await;
         let joins = self.hub.stats.joins.fetch_add(1, Ordering::Relaxed) + 1;
@@ -172,7 +207,7 @@ impl Learner for Service {
         req: Request<WatchRequest>,
     ) -> Result<Response<Self::WatchPolicyStream>, Status> {
         let actor = req.into_inner().actor_id;
-        check_actor_id(&actor)?;
+        check_actor_id(&actor).map_err(HandlerError::from)?;
         let mut policy = self.hub.policy();
         policy.mark_changed();
         let mut shutdown = self.hub.shutdown.subscribe();
@@ -210,8 +245,8 @@ impl Learner for Service {
         let hub = self.hub.clone();
         tokio::spawn(async move {
             hub.stats.streams_open.fetch_add(1, Ordering::Relaxed);
-            if let Err(status) = pump(&hub, inbound, &tx).await {
-                let _ = tx.send(Err(status)).await;
+            if let Err(e) = pump(&hub, inbound, &tx).await {
+                let _ = tx.send(Err(e.into())).await;
             }
             hub.stats.streams_open.fetch_sub(1, Ordering::Relaxed);
         });
@@ -234,7 +269,7 @@ async fn pump(
     hub: &Hub,
     mut inbound: Streaming<TrajectoryChunk>,
     tx: &mpsc::Sender<Result<PushAck, Status>>,
-) -> Result<(), Status> {
+) -> Result<(), HandlerError> {
     let mut shutdown = hub.shutdown.subscribe();
     let mut actor: Option<(Arc<str>, Arc<super::hub::ActorSlot>)> = None;
     let mut pending_ack: Option<u64> = None;
@@ -247,7 +282,7 @@ async fn pump(
         };
         let msg = tokio::select! {
             biased;
-            _ = shutdown.changed() => return Err(Status::unavailable("the learner is shutting down")),
+            _ = shutdown.changed() => return Err(HandlerError::ShuttingDown),
             permit = tx.reserve(), if pending_ack.is_some() => {
                 let Ok(permit) = permit else { return Ok(()) };
                 if let Some(seq) = pending_ack.take() {
@@ -266,30 +301,33 @@ async fn pump(
                 }
                 return Ok(());
             }
-            Err(status) => {
+            Err(status) if is_bad_data(&status) => {
                 stats.malformed.fetch_add(1, Ordering::Relaxed);
                 warn!(code = ?status.code(), error = %status.message(), "trajectory stream ended by bad data");
-                return Err(status);
+                return Err(HandlerError::Inbound(status));
+            }
+            Err(status) => {
+                stats.broken.fetch_add(1, Ordering::Relaxed);
+                info!(code = ?status.code(), error = %status.message(), "trajectory stream broken (actor gone or cut off)");
+                return Err(HandlerError::Inbound(status));
             }
         };
         let (id, slot) = match &actor {
             Some((id, slot)) => {
                 if chunk.actor_id != **id {
                     stats.rejected.fetch_add(1, Ordering::Relaxed);
-                    return Err(Status::invalid_argument(format!(
-                        "chunk {}: actor_id changed within the stream ({id} -> {})",
-                        chunk.seq, chunk.actor_id
-                    )));
+                    return Err(HandlerError::ActorChanged {
+                        seq: chunk.seq,
+                        from: id.to_string(),
+                        to: chunk.actor_id,
+                    });
                 }
                 (id.clone(), slot.clone())
             }
             None => {
                 check_actor_id(&chunk.actor_id)?;
                 let Some(slot) = hub.slot(&chunk.actor_id) else {
-                    return Err(Status::failed_precondition(format!(
-                        "actor {} has not joined: call Join first",
-                        chunk.actor_id
-                    )));
+                    return Err(HandlerError::NotJoined(chunk.actor_id));
                 };
                 let id: Arc<str> = chunk.actor_id.as_str().into();
                 actor = Some((id.clone(), slot.clone()));
@@ -298,9 +336,7 @@ async fn pump(
         };
         if chunk.seq == 0 {
             stats.rejected.fetch_add(1, Ordering::Relaxed);
-            return Err(Status::invalid_argument(
-                "seq: 0, sequence numbers start at 1",
-            ));
+            return Err(HandlerError::SeqZero);
         }
         let mut last = slot.last_seq.lock().await;
         if chunk.seq <= *last {
@@ -326,10 +362,10 @@ async fn pump(
                 stats.rejected.fetch_add(1, Ordering::Relaxed);
                 hub.with_actor(&id, |i| i.rejected += 1);
                 warn!(actor = %id, seq = chunk.seq, error = %e, "segment rejected");
-                return Err(Status::invalid_argument(format!(
-                    "chunk {}: {e}",
-                    chunk.seq
-                )));
+                return Err(HandlerError::Segment {
+                    seq: chunk.seq,
+                    source: e,
+                });
             }
         };
         let samples = seg.samples() as u64;
@@ -348,9 +384,9 @@ async fn pump(
         };
         tokio::select! {
             r = hub.ingest.send(item) => if r.is_err() {
-                return Err(Status::unavailable("the learner is shutting down"));
+                return Err(HandlerError::ShuttingDown);
             },
-            _ = shutdown.changed() => return Err(Status::unavailable("the learner is shutting down")),
+            _ = shutdown.changed() => return Err(HandlerError::ShuttingDown),
         }
         *last = chunk.seq;
         pending_ack = Some(chunk.seq);
