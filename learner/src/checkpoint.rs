@@ -280,14 +280,22 @@ pub fn read(path: &Path) -> Result<Loaded, CheckpointError> {
     };
     let sp = path.join("state.json");
     let text = fs::read(&sp).map_err(io(&sp))?;
-    let state: CheckpointState = serde_json::from_slice(&text)
-        .map_err(|e| invalid(format!("state.json is not a valid checkpoint state: {e}")))?;
-    if state.format != FORMAT {
+    // The format first, so that a checkpoint from another version of this
+    // program is refused by its version, not by a field this one lacks.
+    #[derive(Deserialize)]
+    struct Format {
+        format: u32,
+    }
+    let format = serde_json::from_slice::<Format>(&text)
+        .map_err(|e| invalid(format!("state.json has no readable format version: {e}")))?
+        .format;
+    if format != FORMAT {
         return Err(invalid(format!(
-            "format {} is not the supported {FORMAT}",
-            state.format
+            "format {format} is not the supported {FORMAT} (written by another version of cmappo)"
         )));
     }
+    let state: CheckpointState = serde_json::from_slice(&text)
+        .map_err(|e| invalid(format!("state.json is not a valid checkpoint state: {e}")))?;
     let read_checked = |file: &str| -> Result<Vec<u8>, CheckpointError> {
         let p = path.join(file);
         let bytes = fs::read(&p).map_err(io(&p))?;
@@ -412,6 +420,31 @@ mod tests {
         let d = std::env::temp_dir().join(format!("cmappo-ckpt-{name}-{}", std::process::id()));
         let _ = fs::remove_dir_all(&d);
         d
+    }
+
+    /// A model directory from another format version (with a field this
+    /// version does not know) is refused by its version; the shipped models
+    /// load with the kind they record.
+    #[test]
+    fn other_format_versions_are_refused_by_their_version() {
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/table1-ego");
+        let l = read(&shipped).unwrap();
+        assert_eq!(l.state.kind(), PolicyKind::Learned);
+        let dir = scratch("format");
+        fs::create_dir_all(&dir).unwrap();
+        for f in ["model.safetensors", "state.json"] {
+            fs::copy(shipped.join(f), dir.join(f)).unwrap();
+        }
+        let text = fs::read_to_string(dir.join("state.json")).unwrap();
+        let newer = text.replacen(
+            "\"format\": 1,",
+            "\"format\": 2,\n  \"added_later\": true,",
+            1,
+        );
+        assert_ne!(newer, text);
+        fs::write(dir.join("state.json"), newer).unwrap();
+        let e = read(&dir).unwrap_err().to_string();
+        assert!(e.contains("format 2 is not the supported 1"), "{e}");
     }
 
     #[test]
