@@ -7,24 +7,20 @@
 use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
-use cmappo_common::bfs::{Bfs, UNREACHED};
 use cmappo_common::env::Action;
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::preset::{FrontierField, ModelPreset, encode_agent_input};
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{CommonError, MapKind, Stage};
 use cmappo_nn::nets::Networks;
-use rand::SeedableRng;
-use rand::seq::SliceRandom;
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::adam::Adam;
 use super::gae::gae;
-use super::losses::{
-    adapt_beta, forward_error, inverse_loss, policy_terms, progress_loss, value_loss,
-};
+use super::losses::adapt_beta;
+use super::phases::{Batch, icm_phase, one_hot, policy_phase, value_phase};
+use super::shaping::{FrontierDists, frontier_potentials, progress_moves};
 use super::teacher::{Promotion, Teacher};
 use crate::config::TrainConfig;
 
@@ -107,10 +103,10 @@ pub struct UpdateStats {
 
 /// One observation row: segment, step (== steps for the final state), agent.
 #[derive(Debug, Clone, Copy)]
-struct Row {
-    seg: u32,
-    t: u32,
-    agent: u8,
+pub(super) struct Row {
+    pub(super) seg: u32,
+    pub(super) t: u32,
+    pub(super) agent: u8,
 }
 
 pub struct Learner {
@@ -532,7 +528,7 @@ impl Learner {
 
 /// The network input of `rows` as a (rows, 5, H, W) tensor, built straight
 /// from the compact segments into one reused buffer.
-fn encode_rows(
+pub(super) fn encode_rows(
     preset: ModelPreset,
     (h, w): (usize, usize),
     segs: &[Segment],
@@ -587,363 +583,6 @@ fn lr_fraction(cfg: &TrainConfig, samples: u64) -> f64 {
     (1.0 - samples as f64 / cfg.max_samples as f64).max(0.0)
 }
 
-/// Every state's frontier-distance fields of one [`FrontierField`] (every
-/// step of every segment, the final state included): computed once per
-/// team step per update, read by every pass and epoch of the progress
-/// plane's encoding and by the shaping.
-struct FrontierDists {
-    field: FrontierField,
-    /// Index into `dist` (in fields) of each segment's state 0.
-    first: Vec<usize>,
-    /// Fields per state of each segment (1, or its team size).
-    per_step: Vec<usize>,
-    cells: usize,
-    dist: Vec<u32>,
-}
-
-impl FrontierDists {
-    fn new(segs: &[Segment], field: FrontierField) -> Self {
-        let cells = segs.first().map_or(0, |s| s.height * s.width);
-        let mut first = Vec::with_capacity(segs.len());
-        let mut per_step = Vec::with_capacity(segs.len());
-        let mut dist = Vec::new();
-        let mut bfs = Bfs::default();
-        let mut fields = Vec::new();
-        for s in segs {
-            first.push(dist.len() / cells.max(1));
-            per_step.push(field.per_step(s.agents));
-            for t in 0..=s.steps() {
-                field.compute(&s.obs(t), &mut bfs, &mut fields);
-                dist.extend_from_slice(&fields);
-            }
-        }
-        Self {
-            field,
-            first,
-            per_step,
-            cells,
-            dist,
-        }
-    }
-
-    /// Agent `agent`'s field in segment `seg`'s state `t`.
-    fn of(&self, seg: usize, t: usize, agent: usize) -> &[u32] {
-        let i = self.first[seg] + t * self.per_step[seg];
-        let state = &self.dist[i * self.cells..(i + self.per_step[seg]) * self.cells];
-        self.field.of(state, agent, self.cells)
-    }
-}
-
-/// Phi(s) = -k d of every row (every state of every segment, agent after
-/// agent, the final state included), d the agent's path length through
-/// known free cells to the nearest frontier cell of its field (the team
-/// map's, or the frontier it owns), 0 when none is reachable.
-fn frontier_potentials(segs: &[Segment], frontier: &FrontierDists, k: f32) -> Vec<f32> {
-    let mut out = Vec::new();
-    for (si, s) in segs.iter().enumerate() {
-        for t in 0..=s.steps() {
-            for (a, p) in s.obs(t).positions.iter().enumerate() {
-                let dist = frontier.of(si, t, a);
-                let d = dist[p.row() * s.width + p.col()];
-                out.push(if d == UNREACHED { 0.0 } else { -k * d as f32 });
-            }
-        }
-    }
-    out
-}
-
-/// Per sample (segment, step, agent, in the order of the batch), a 0/1 mask
-/// of the moves (Up, Down, Left, Right) onto a cell whose distance in the
-/// agent's field is below that of its own cell, and a weight: 1 where some
-/// move is marked, 0 where none is (no frontier reachable).
-fn progress_moves(segs: &[Segment], frontier: &FrontierDists) -> (Vec<f32>, Vec<f32>) {
-    let mut mask = Vec::new();
-    let mut weight = Vec::new();
-    for (si, s) in segs.iter().enumerate() {
-        let (h, w) = (s.height as isize, s.width as isize);
-        for t in 0..s.steps() {
-            for (a, p) in s.obs(t).positions.iter().enumerate() {
-                let dist = frontier.of(si, t, a);
-                let (r, c) = (p.row() as isize, p.col() as isize);
-                let d = dist[(r * w + c) as usize];
-                let mut any = false;
-                for (dr, dc) in Action::ALL.map(Action::delta) {
-                    let (nr, nc) = (r + dr, c + dc);
-                    let closer = d != UNREACHED
-                        && (0..h).contains(&nr)
-                        && (0..w).contains(&nc)
-                        && dist[(nr * w + nc) as usize] < d;
-                    any |= closer;
-                    mask.push(closer as u8 as f32);
-                }
-                weight.push(any as u8 as f32);
-            }
-        }
-    }
-    (mask, weight)
-}
-
-/// Everything the three training phases read, shared between threads.
-struct Batch<'a> {
-    preset: ModelPreset,
-    height: usize,
-    width: usize,
-    device: &'a Device,
-    segs: &'a [Segment],
-    frontier: Option<&'a FrontierDists>,
-    cur: &'a [Row],
-    next: &'a [Row],
-    actions: &'a [u32],
-    actions_t: &'a Tensor,
-    old_logits: &'a Tensor,
-    advantages: &'a Tensor,
-    returns: &'a Tensor,
-    /// Mask (n, 4) and weight (n,) of the progress loss, when it is on.
-    progress: Option<&'a (Tensor, Tensor)>,
-    minibatch: usize,
-}
-
-impl Batch<'_> {
-    fn len(&self) -> usize {
-        self.cur.len()
-    }
-
-    /// The network input of `rows`, built straight from the compact form.
-    fn encode(&self, rows: &[Row], buf: &mut Vec<f32>) -> Result<Tensor, LearnerError> {
-        encode_rows(
-            self.preset,
-            (self.height, self.width),
-            self.segs,
-            self.frontier,
-            rows,
-            buf,
-            self.device,
-        )
-    }
-
-    /// Shuffled minibatches of sample indices, one list per epoch.
-    fn epochs(&self, epochs: usize, seed: u64) -> Vec<Vec<Vec<usize>>> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut order: Vec<usize> = (0..self.len()).collect();
-        (0..epochs)
-            .map(|_| {
-                order.shuffle(&mut rng);
-                order
-                    .chunks(self.minibatch.max(1))
-                    .map(<[usize]>::to_vec)
-                    .collect()
-            })
-            .collect()
-    }
-
-    fn index(&self, chunk: &[usize]) -> candle_core::Result<Tensor> {
-        Tensor::from_iter(chunk.iter().map(|&i| i as u32), self.device)
-    }
-
-    fn rows(rows: &[Row], chunk: &[usize]) -> Vec<Row> {
-        chunk.iter().map(|&i| rows[i]).collect()
-    }
-}
-
-struct PolicyOut {
-    loss: f32,
-    entropy: f32,
-    progress: f32,
-    kl: f32,
-    steps: usize,
-    early_stopped: bool,
-    skipped: u64,
-}
-
-/// E_pi epochs of minibatch Adam on the KL-penalty objective, stopping when a
-/// minibatch's KL exceeds kl_stop x kl_target; then the batch's mean
-/// KL(pi_old || pi_new) for the beta rule.
-fn policy_phase(
-    b: &Batch<'_>,
-    net: &cmappo_nn::nets::ConvNet,
-    opt: &mut Adam,
-    beta: f32,
-    cfg: &TrainConfig,
-    seed: u64,
-) -> Result<PolicyOut, LearnerError> {
-    let mut buf = Vec::new();
-    let (mut loss_sum, mut ent_sum, mut steps, mut skipped) = (0.0f32, 0.0f32, 0usize, 0u64);
-    let mut progress_sum = 0.0f32;
-    let mut early_stopped = false;
-    'epochs: for epoch in b.epochs(cfg.ppo.policy_epochs, seed) {
-        for chunk in epoch {
-            let idx = b.index(&chunk)?;
-            let x = b.encode(&Batch::rows(b.cur, &chunk), &mut buf)?;
-            let logits = net.forward(&x)?;
-            let mut terms = policy_terms(
-                &logits,
-                &b.old_logits.index_select(&idx, 0)?,
-                &b.actions_t.index_select(&idx, 0)?,
-                &b.advantages.index_select(&idx, 0)?,
-                beta,
-                cfg.ppo.entropy,
-                cfg.ppo.clip,
-            )?;
-            let progress = match b.progress {
-                Some((mask, weight)) => {
-                    let l = progress_loss(
-                        &logits,
-                        &mask.index_select(&idx, 0)?,
-                        &weight.index_select(&idx, 0)?,
-                    )?;
-                    terms.loss = (&terms.loss + (&l * cfg.ppo.progress_loss as f64)?)?;
-                    Some(l.to_scalar::<f32>()?)
-                }
-                None => None,
-            };
-            if terms.kl.to_scalar::<f32>()? > cfg.ppo.kl_stop * cfg.ppo.kl_target {
-                early_stopped = true;
-                break 'epochs;
-            }
-            let loss = terms.loss.to_scalar::<f32>()?;
-            if !loss.is_finite()
-                || opt
-                    .step(&terms.loss.backward()?, cfg.ppo.max_grad_norm)?
-                    .skipped
-            {
-                skipped += 1;
-                continue;
-            }
-            loss_sum += loss - progress.map_or(0.0, |p| cfg.ppo.progress_loss * p);
-            ent_sum += terms.entropy.to_scalar::<f32>()?;
-            progress_sum += progress.unwrap_or(f32::NAN);
-            steps += 1;
-        }
-    }
-    let mut kl_sum = 0.0f64;
-    for chunk in b.cur.chunks(512).enumerate() {
-        let (ci, rows) = chunk;
-        let x = b.encode(rows, &mut buf)?;
-        let start = ci * 512;
-        let old = b.old_logits.narrow(0, start, rows.len())?;
-        let kl = super::losses::categorical_kl(&old, &net.forward(&x)?)?;
-        kl_sum += kl.sum_all()?.to_scalar::<f32>()? as f64;
-    }
-    let avg = |s: f32| {
-        if steps > 0 {
-            s / steps as f32
-        } else {
-            f32::NAN
-        }
-    };
-    Ok(PolicyOut {
-        loss: avg(loss_sum),
-        entropy: avg(ent_sum),
-        progress: avg(progress_sum),
-        kl: (kl_sum / b.len().max(1) as f64) as f32,
-        steps,
-        early_stopped,
-        skipped,
-    })
-}
-
-struct ValueOut {
-    loss: f32,
-    skipped: u64,
-}
-
-/// E_V epochs of minibatch Adam on the squared error to the returns.
-fn value_phase(
-    b: &Batch<'_>,
-    net: &cmappo_nn::nets::ConvNet,
-    opt: &mut Adam,
-    cfg: &TrainConfig,
-    seed: u64,
-) -> Result<ValueOut, LearnerError> {
-    let mut buf = Vec::new();
-    let (mut sum, mut steps, mut skipped) = (0.0f32, 0usize, 0u64);
-    for epoch in b.epochs(cfg.ppo.value_epochs, seed) {
-        for chunk in epoch {
-            let idx = b.index(&chunk)?;
-            let x = b.encode(&Batch::rows(b.cur, &chunk), &mut buf)?;
-            let loss = value_loss(&net.forward(&x)?, &b.returns.index_select(&idx, 0)?)?;
-            let l = loss.to_scalar::<f32>()?;
-            if !l.is_finite() || opt.step(&loss.backward()?, cfg.ppo.max_grad_norm)?.skipped {
-                skipped += 1;
-                continue;
-            }
-            sum += l;
-            steps += 1;
-        }
-    }
-    Ok(ValueOut {
-        loss: if steps > 0 {
-            sum / steps as f32
-        } else {
-            f32::NAN
-        },
-        skipped,
-    })
-}
-
-struct IcmOut {
-    inverse: f32,
-    forward: f32,
-    skipped: u64,
-}
-
-/// The ICM update: (1 - beta_icm) L_I + beta_icm L_F over minibatches.
-fn icm_phase(
-    b: &Batch<'_>,
-    icm: &cmappo_nn::nets::Icm,
-    opt: &mut Adam,
-    cfg: &TrainConfig,
-    seed: u64,
-) -> Result<IcmOut, LearnerError> {
-    let (mut buf_a, mut buf_b) = (Vec::new(), Vec::new());
-    let (mut li, mut lf, mut steps, mut skipped) = (0.0f32, 0.0f32, 0usize, 0u64);
-    let w = cfg.icm.beta_icm as f64;
-    for epoch in b.epochs(cfg.icm.epochs, seed) {
-        for chunk in epoch {
-            let a: Vec<u32> = chunk.iter().map(|&i| b.actions[i]).collect();
-            let pa = icm
-                .encoder
-                .forward(&b.encode(&Batch::rows(b.cur, &chunk), &mut buf_a)?)?;
-            let pb = icm
-                .encoder
-                .forward(&b.encode(&Batch::rows(b.next, &chunk), &mut buf_b)?)?;
-            let at = Tensor::from_slice(&a, a.len(), b.device)?;
-            let inv = inverse_loss(&icm.inverse(&pa, &pb)?, &at)?;
-            let fwd = forward_error(&icm.forward_model(&pa, &one_hot(&a, b.device)?)?, &pb)?
-                .mean_all()?;
-            let loss = ((&inv * (1.0 - w))? + (&fwd * w)?)?;
-            let l = loss.to_scalar::<f32>()?;
-            if !l.is_finite() || opt.step(&loss.backward()?, cfg.ppo.max_grad_norm)?.skipped {
-                skipped += 1;
-                continue;
-            }
-            li += inv.to_scalar::<f32>()?;
-            lf += fwd.to_scalar::<f32>()?;
-            steps += 1;
-        }
-    }
-    let avg = |s: f32| {
-        if steps > 0 {
-            s / steps as f32
-        } else {
-            f32::NAN
-        }
-    };
-    Ok(IcmOut {
-        inverse: avg(li),
-        forward: avg(lf),
-        skipped,
-    })
-}
-
-fn one_hot(actions: &[u32], device: &Device) -> candle_core::Result<Tensor> {
-    let mut v = vec![0f32; actions.len() * Action::COUNT];
-    for (i, &a) in actions.iter().enumerate() {
-        v[i * Action::COUNT + (a as usize % Action::COUNT)] = 1.0;
-    }
-    Tensor::from_vec(v, (actions.len(), Action::COUNT), device)
-}
-
 /// 1 - Var(returns - values) / Var(returns) (CleanRL's explained variance).
 pub fn explained_variance(values: &[f32], returns: &[f32]) -> f32 {
     let n = returns.len() as f32;
@@ -967,6 +606,7 @@ pub fn explained_variance(values: &[f32], returns: &[f32]) -> f32 {
 mod tests {
     use super::*;
     use cmappo_common::Pos;
+    use cmappo_common::bfs::UNREACHED;
 
     fn cfg() -> TrainConfig {
         let mut c = TrainConfig::smoke();

@@ -5,5 +5,7 @@ pub mod adam;
 pub mod gae;
 pub mod learner;
 pub mod losses;
+mod phases;
 pub mod run;
+mod shaping;
 pub mod teacher;
