@@ -1,5 +1,7 @@
-//! The cmappo learner as a library: the training loop and learner core
-//! ([`train`]), the gRPC service actors feed ([`service`]), checkpoints and
+//! The cmappo learner as a library: the learner core ([`train`]: batch,
+//! advantages, phases, losses, optimizer, teacher; no sockets), the gRPC
+//! service actors feed ([`service`]), the process wiring of `learner train`
+//! and `serve` that joins them ([`run`]), checkpoints and
 //! logs, evaluation of policies (the paper's Table I), episode rendering and
 //! benchmarks. The `learner` binary is a thin command-line layer over it.
 
@@ -14,6 +16,7 @@ pub mod plot;
 pub mod policy;
 pub mod render;
 pub mod report;
+pub mod run;
 pub mod runlog;
 pub mod service;
 pub mod tb;

@@ -1,7 +1,7 @@
 //! The gRPC server: `cmappo.v1.Learner` behind a bearer-token check, the
 //! standard health service, optional TLS (rustls), and an optional
 //! Prometheus text endpoint. Handlers validate and queue; the training
-//! thread (see `train::run`) does all tensor work.
+//! thread (see `run`) does all tensor work.
 
 use std::net::SocketAddr;
 use std::pin::Pin;

@@ -1,11 +1,11 @@
-//! Training: the learner core and its parts, and the in-process loop of
-//! `learner train`.
+//! The learner core and its parts: segments in, one CMAPPO update out. No
+//! sockets and no threads of its own beyond the update's two phases; the
+//! service and process wiring that feed it are in [`crate::run`].
 
 pub mod adam;
 pub mod gae;
 pub mod learner;
 pub mod losses;
 mod phases;
-pub mod run;
 mod shaping;
 pub mod teacher;

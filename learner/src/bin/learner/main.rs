@@ -18,8 +18,8 @@ use cmappo_common::preset::ModelPreset;
 use cmappo_common::{EnvConfig, MapKind, Scenario, Stage};
 use cmappo_learner::config::TrainConfig;
 use cmappo_learner::plot;
+use cmappo_learner::run::{ServiceOptions, TrainOptions, train};
 use cmappo_learner::service::server::ServeOptions;
-use cmappo_learner::train::run::{ServiceOptions, TrainOptions, train};
 use indicatif::{ProgressBar, ProgressStyle};
 use tracing::info;
 
@@ -562,7 +562,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
     finish_run(&a.run.run_dir, &summary)
 }
 
-fn finish_run(run_dir: &Path, summary: &cmappo_learner::train::run::TrainSummary) -> Result<()> {
+fn finish_run(run_dir: &Path, summary: &cmappo_learner::run::TrainSummary) -> Result<()> {
     let png = run_dir.join("curves.png");
     match plot::training_panels(run_dir) {
         Ok(panels) => {

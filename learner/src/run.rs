@@ -19,12 +19,12 @@ use thiserror::Error;
 use tokio::sync::{mpsc, watch};
 use tracing::{info, warn};
 
-use super::learner::{EpisodeNote, Ingest, Learner, LearnerError, UpdateStats};
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::TrainConfig;
 use crate::runlog::RunLog;
 use crate::service::hub::{ActorInfo, Hub, HubConfig, Incoming};
 use crate::service::server::{self, Running, ServeOptions, ServiceError};
+use crate::train::learner::{EpisodeNote, Ingest, Learner, LearnerError, UpdateStats};
 
 #[derive(Debug, Error)]
 pub enum TrainError {
