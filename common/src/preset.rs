@@ -84,23 +84,91 @@ impl FrontierField {
     }
 }
 
+/// Everything that differs between the network presets, as data: one row of
+/// [`PRESETS`] per [`ModelPreset`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PresetSpec {
+    pub preset: ModelPreset,
+    pub name: &'static str,
+    /// A fixed input side (the `paper` network's 84 x 84 upsampling);
+    /// `None`: the grid's own size.
+    pub side: Option<usize>,
+    /// The input is centred on the agent (a torus), so a larger map can be
+    /// seen through a window of the trained size.
+    pub centred: bool,
+    /// The field of the extra frontier-progress plane, if the preset has one.
+    pub field: Option<FrontierField>,
+    /// Convolutions as (out channels, kernel, stride, padding).
+    pub convs: &'static [(usize, usize, usize, usize)],
+    /// Hidden fully connected layers.
+    pub hidden: &'static [usize],
+}
+
+const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2, 0), (32, 4, 2, 0)];
+const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
+
+/// The presets, in the order of [`ModelPreset`]'s variants.
+pub const PRESETS: [PresetSpec; 5] = [
+    PresetSpec {
+        preset: ModelPreset::Paper,
+        name: "paper",
+        side: Some(PAPER_SIDE),
+        centred: false,
+        field: None,
+        convs: PAPER_CONVS,
+        hidden: &[256, 256],
+    },
+    PresetSpec {
+        preset: ModelPreset::Grid,
+        name: "grid",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+    },
+    PresetSpec {
+        preset: ModelPreset::Ego,
+        name: "ego",
+        side: None,
+        centred: true,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+    },
+    PresetSpec {
+        preset: ModelPreset::EgoFrontier,
+        name: "ego-frontier",
+        side: None,
+        centred: true,
+        field: Some(FrontierField::Nearest),
+        convs: GRID_CONVS,
+        hidden: &[128],
+    },
+    PresetSpec {
+        preset: ModelPreset::EgoVoronoi,
+        name: "ego-voronoi",
+        side: None,
+        centred: true,
+        field: Some(FrontierField::Owned),
+        convs: GRID_CONVS,
+        hidden: &[128],
+    },
+];
+
 impl ModelPreset {
+    /// The preset's row of [`PRESETS`].
+    pub fn spec(self) -> &'static PresetSpec {
+        &PRESETS[self as usize]
+    }
+
     pub fn name(self) -> &'static str {
-        match self {
-            ModelPreset::Paper => "paper",
-            ModelPreset::Grid => "grid",
-            ModelPreset::Ego => "ego",
-            ModelPreset::EgoFrontier => "ego-frontier",
-            ModelPreset::EgoVoronoi => "ego-voronoi",
-        }
+        self.spec().name
     }
 
     /// (height, width) of the network input for a grid of `h` x `w`.
     pub fn input_hw(self, h: usize, w: usize) -> (usize, usize) {
-        match self {
-            ModelPreset::Paper => (PAPER_SIDE, PAPER_SIDE),
-            _ => (h, w),
-        }
+        self.spec().side.map_or((h, w), |s| (s, s))
     }
 
     /// Input planes per agent: the five 0/1 channels of [`crate::obs::Channel`],
@@ -111,20 +179,13 @@ impl ModelPreset {
 
     /// The field the preset's progress plane reads, if it has one.
     pub fn frontier_field(self) -> Option<FrontierField> {
-        match self {
-            ModelPreset::EgoFrontier => Some(FrontierField::Nearest),
-            ModelPreset::EgoVoronoi => Some(FrontierField::Owned),
-            _ => None,
-        }
+        self.spec().field
     }
 
     /// Whether the input is centred on the agent (a torus), so that a larger
     /// map can be seen through a window of the trained size.
     pub fn centred(self) -> bool {
-        matches!(
-            self,
-            ModelPreset::Ego | ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi
-        )
+        self.spec().centred
     }
 
     /// Floats of one agent's input.
@@ -135,18 +196,12 @@ impl ModelPreset {
 
     /// Convolutions as (out channels, kernel, stride, padding).
     pub fn convs(self) -> &'static [(usize, usize, usize, usize)] {
-        match self {
-            ModelPreset::Paper => &[(16, 8, 4, 0), (32, 4, 2, 0), (32, 4, 2, 0)],
-            _ => &[(16, 3, 2, 1), (32, 3, 2, 1)],
-        }
+        self.spec().convs
     }
 
     /// Hidden fully connected layers.
     pub fn hidden(self) -> &'static [usize] {
-        match self {
-            ModelPreset::Paper => &[256, 256],
-            _ => &[128],
-        }
+        self.spec().hidden
     }
 
     /// Output side of the conv stack for an input side.
@@ -187,14 +242,12 @@ impl fmt::Display for ModelPreset {
 impl FromStr for ModelPreset {
     type Err = CommonError;
     fn from_str(s: &str) -> Result<Self, CommonError> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "paper" => Ok(ModelPreset::Paper),
-            "grid" => Ok(ModelPreset::Grid),
-            "ego" => Ok(ModelPreset::Ego),
-            "ego-frontier" => Ok(ModelPreset::EgoFrontier),
-            "ego-voronoi" => Ok(ModelPreset::EgoVoronoi),
-            _ => Err(CommonError::Preset(s.to_string())),
-        }
+        let want = s.trim().to_ascii_lowercase();
+        PRESETS
+            .iter()
+            .find(|p| p.name == want)
+            .map(|p| p.preset)
+            .ok_or_else(|| CommonError::Preset(s.to_string()))
     }
 }
 
@@ -239,5 +292,27 @@ pub fn encode_agent_input(
             }
         }
         ModelPreset::Paper => obs.encode_agent_upsampled(agent, PAPER_SIDE, out),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_table_is_in_variant_order_and_names_round_trip() {
+        for (i, p) in PRESETS.iter().enumerate() {
+            assert_eq!(p.preset as usize, i, "{}", p.name);
+            assert_eq!(p.name.parse::<ModelPreset>().unwrap(), p.preset);
+            assert_eq!(p.preset.to_string(), p.name);
+        }
+        assert!("huge".parse::<ModelPreset>().is_err());
+        // serde (config files, state.json) and the table agree on the names.
+        for p in &PRESETS {
+            assert_eq!(
+                serde_json::to_string(&p.preset).unwrap(),
+                format!("\"{}\"", p.name)
+            );
+        }
     }
 }
