@@ -112,6 +112,24 @@ impl Baseline {
     /// The name, with every parameter of `params` that this policy reads
     /// and that overrides its default, e.g. `utility (beta 1, range 2)`.
     pub fn label_with(self, params: &PlannerParams) -> String {
+        let set = self.overrides(params);
+        if set.is_empty() {
+            self.name().to_string()
+        } else {
+            format!("{} ({})", self.name(), set.join(", "))
+        }
+    }
+    /// [`Self::describe`], with the parameters `params` overrides.
+    pub fn describe_with(self, params: &PlannerParams) -> String {
+        let set = self.overrides(params);
+        if set.is_empty() {
+            self.describe().to_string()
+        } else {
+            format!("{}; set here: {}", self.describe(), set.join(", "))
+        }
+    }
+    /// The parameters of `params` this policy reads, as `beta 1`, ...
+    fn overrides(self, params: &PlannerParams) -> Vec<String> {
         let (b, r, c, t) = self.reads();
         let mut set = Vec::new();
         if let (true, Some(v)) = (b, params.beta) {
@@ -126,11 +144,7 @@ impl Baseline {
         if let (true, Some(v)) = (t, params.tie_break) {
             set.push(format!("tie-break {}", v.name()));
         }
-        if set.is_empty() {
-            self.name().to_string()
-        } else {
-            format!("{} ({})", self.name(), set.join(", "))
-        }
+        set
     }
     pub fn kind(self) -> PolicyKind {
         match self {

@@ -32,13 +32,12 @@
 use std::collections::{HashMap, VecDeque};
 
 use rand::SeedableRng;
-use rand::seq::IndexedRandom;
 use rand_chacha::ChaCha8Rng;
 
 use crate::bfs::{Bfs, UNREACHED};
 use crate::env::{Action, Env};
 use crate::obs::{CELL_UNKNOWN, CompactObs};
-use crate::planning::{idle_move, neighbour};
+use crate::planning::{idle_move, neighbour, random_free_move};
 use crate::policy::TeamPolicy;
 
 /// Local-search passes at most (a pass tries every drop, relocation and
@@ -64,6 +63,8 @@ struct World {
     h: usize,
     w: usize,
     free: Vec<bool>,
+    /// Target bit -> cell: the targets still unknown after the initial scan.
+    target_cells: Vec<usize>,
     /// Per cell: the bitset of unknown targets its scan covers.
     cover: Vec<Bits>,
     words: usize,
@@ -79,13 +80,13 @@ impl World {
         let r = env.config().scan_range;
         let grid = env.grid();
         let team = env.team_map();
+        let target_cells: Vec<usize> = (0..h * w)
+            .filter(|&c| env.is_target(c) && team[c] == CELL_UNKNOWN)
+            .collect();
+        let n = target_cells.len();
         let mut index = vec![usize::MAX; h * w];
-        let mut n = 0;
-        for c in 0..h * w {
-            if env.is_target(c) && team[c] == CELL_UNKNOWN {
-                index[c] = n;
-                n += 1;
-            }
+        for (t, &c) in target_cells.iter().enumerate() {
+            index[c] = t;
         }
         let words = n.div_ceil(64).max(1);
         let mut all = vec![0u64; words];
@@ -111,6 +112,7 @@ impl World {
             h,
             w,
             free: (0..h * w).map(|c| !grid.is_wall_at(c)).collect(),
+            target_cells,
             cover,
             words,
             all,
@@ -163,6 +165,21 @@ impl World {
         }
         self.segs.insert((a, b), bits.clone());
         bits
+    }
+
+    /// Whether every target of `bits` is known on the team map `obs`.
+    fn known(&self, obs: &CompactObs<'_>, bits: &[u64]) -> bool {
+        bits.iter().enumerate().all(|(wi, &word)| {
+            let mut m = word;
+            while m != 0 {
+                let b = m.trailing_zeros() as usize;
+                m &= m - 1;
+                if obs.cells[self.target_cells[wi * 64 + b]] == CELL_UNKNOWN {
+                    return false;
+                }
+            }
+            true
+        })
     }
 
     fn route_cost(&mut self, start: usize, route: &[usize]) -> u64 {
@@ -225,6 +242,15 @@ fn plan(world: &mut World, starts: &[usize]) -> Vec<Vec<usize>> {
     }
     improve(world, starts, &mut routes);
     routes
+}
+
+/// The world, the agents' start cells and the planned routes of `env`'s
+/// episode.
+fn plan_episode(env: &Env) -> (World, Vec<usize>, Vec<Vec<usize>>) {
+    let mut world = World::new(env);
+    let starts: Vec<usize> = env.starts().iter().map(|&p| env.grid().index(p)).collect();
+    let routes = plan(&mut world, &starts);
+    (world, starts, routes)
 }
 
 /// The local search on the routes, first improvement: drop a waypoint,
@@ -353,8 +379,6 @@ pub struct Oracle {
     routes: Vec<VecDeque<(usize, Bits)>>,
     last: Vec<Option<usize>>,
     blocked: Vec<u32>,
-    /// Target bit -> cell, to read the team map.
-    target_cells: Vec<usize>,
 }
 
 impl Oracle {
@@ -365,46 +389,24 @@ impl Oracle {
             routes: Vec::new(),
             last: Vec::new(),
             blocked: Vec::new(),
-            target_cells: Vec::new(),
         }
     }
 
     /// The planned team total of moves (the sum of the route lengths), for
     /// the episode begun last.
     pub fn planned_moves(&mut self, env: &Env) -> u64 {
-        let mut world = World::new(env);
-        let starts: Vec<usize> = env.starts().iter().map(|&p| env.grid().index(p)).collect();
-        let routes = plan(&mut world, &starts);
+        let (mut world, starts, routes) = plan_episode(env);
         routes
             .iter()
             .zip(&starts)
             .map(|(r, &s)| world.route_cost(s, r))
             .sum()
     }
-
-    fn known(&self, obs: &CompactObs<'_>, bits: &[u64]) -> bool {
-        bits.iter().enumerate().all(|(wi, &word)| {
-            let mut m = word;
-            while m != 0 {
-                let b = m.trailing_zeros() as usize;
-                m &= m - 1;
-                if obs.cells[self.target_cells[wi * 64 + b]] == CELL_UNKNOWN {
-                    return false;
-                }
-            }
-            true
-        })
-    }
 }
 
 impl TeamPolicy for Oracle {
     fn begin(&mut self, env: &Env) {
-        let mut world = World::new(env);
-        let starts: Vec<usize> = env.starts().iter().map(|&p| env.grid().index(p)).collect();
-        let routes = plan(&mut world, &starts);
-        self.target_cells = (0..env.height() * env.width())
-            .filter(|&c| env.is_target(c) && env.team_map()[c] == CELL_UNKNOWN)
-            .collect();
+        let (mut world, starts, routes) = plan_episode(env);
         self.routes = routes
             .iter()
             .zip(&starts)
@@ -455,7 +457,7 @@ impl TeamPolicy for Oracle {
             }
             self.last[i] = None;
             while let Some((x, bits)) = self.routes[i].front() {
-                if *x == cells[i] || self.known(&obs, bits) {
+                if *x == cells[i] || world.known(&obs, bits) {
                     self.routes[i].pop_front();
                 } else {
                     break;
@@ -469,8 +471,8 @@ impl TeamPolicy for Oracle {
                         or_into(&mut pending, b);
                     }
                 }
-                let orphan = (0..self.target_cells.len()).find(|&t| {
-                    obs.cells[self.target_cells[t]] == CELL_UNKNOWN
+                let orphan = (0..world.target_cells.len()).find(|&t| {
+                    obs.cells[world.target_cells[t]] == CELL_UNKNOWN
                         && pending[t / 64] & (1 << (t % 64)) == 0
                 });
                 if let Some(t) = orphan {
@@ -519,7 +521,7 @@ impl TeamPolicy for Oracle {
                 continue;
             };
             if self.blocked[i] >= GIVE_WAY_AFTER {
-                actions[i] = give_way(&obs, i, &mut self.rng);
+                actions[i] = random_free_move(&obs, i, &mut self.rng);
                 self.blocked[i] = 0;
                 continue;
             }
@@ -548,22 +550,6 @@ impl TeamPolicy for Oracle {
         }
         self.world = Some(world);
     }
-}
-
-/// A random move onto a known free cell no team-mate stands on (or any move).
-fn give_way(obs: &CompactObs<'_>, i: usize, rng: &mut ChaCha8Rng) -> Action {
-    let (h, w) = (obs.height, obs.width);
-    let here = obs.positions[i].row() * w + obs.positions[i].col();
-    let open: Vec<Action> = Action::ALL
-        .into_iter()
-        .filter(|&a| {
-            neighbour(h, w, here, a).is_some_and(|n| {
-                obs.cells[n] == crate::obs::CELL_FREE
-                    && !obs.positions.iter().any(|p| p.row() * w + p.col() == n)
-            })
-        })
-        .collect();
-    *open.choose(rng).unwrap_or(&Action::Up)
 }
 
 #[cfg(test)]

@@ -30,7 +30,7 @@ use crate::bfs::UNREACHED;
 use crate::env::{Action, Env};
 use crate::hungarian;
 use crate::obs::{CELL_UNKNOWN, CompactObs};
-use crate::planning::{Plans, TieBreak, chebyshev, walk};
+use crate::planning::{Plans, TieBreak, chebyshev, count_window, walk};
 use crate::policy::TeamPolicy;
 
 /// MinPos (Bautin et al. 2012).
@@ -138,17 +138,9 @@ impl Utility {
     /// Unknown cells within the scan range of `cell` that no assigned
     /// target claims.
     fn utility(&self, obs: &CompactObs<'_>, cell: usize) -> f64 {
-        let (h, w) = (obs.height, obs.width);
-        let r = self.scan_range;
-        let (row, col) = (cell / w, cell % w);
-        let mut n = 0u32;
-        for rr in row.saturating_sub(r)..=(row + r).min(h - 1) {
-            for cc in col.saturating_sub(r)..=(col + r).min(w - 1) {
-                let c = rr * w + cc;
-                n += (obs.cells[c] == CELL_UNKNOWN && !self.claimed[c]) as u32;
-            }
-        }
-        n as f64
+        count_window(obs, cell, self.scan_range, |c| {
+            obs.cells[c] == CELL_UNKNOWN && !self.claimed[c]
+        }) as f64
     }
 }
 
@@ -347,16 +339,13 @@ impl TeamPolicy for Assignment {
         }
         let free: Vec<usize> = (0..k).filter(|&i| self.goals[i].is_none()).collect();
         if !free.is_empty() {
-            let all = frontier_clusters(
+            let clusters = frontier_clusters(
                 &self.plans.frontier,
                 h,
                 w,
                 self.cfg.cluster,
                 &mut self.cluster_of,
             );
-            // Every agent is free here (the re-assignment above), so every
-            // cluster is open.
-            let open: Vec<&Vec<usize>> = all.iter().collect();
             // Path length to a cluster: to its nearest cell.
             let cost_to = |i: usize, c: &[usize]| {
                 c.iter()
@@ -369,21 +358,21 @@ impl TeamPolicy for Assignment {
             // taken only where nothing else is left.
             let far = (h * w * (free.len() + 1)) as f64;
             let as_cost = |d: u32| if d == UNREACHED { far } else { d as f64 };
-            let mut cost = Vec::with_capacity(free.len() * open.len());
+            let mut cost = Vec::with_capacity(free.len() * clusters.len());
             for &i in &free {
-                for c in &open {
+                for c in &clusters {
                     cost.push(as_cost(cost_to(i, c)));
                 }
             }
-            let picks = hungarian::assign_any(&cost, free.len(), open.len());
+            let picks = hungarian::assign_any(&cost, free.len(), clusters.len());
             for (row, &i) in free.iter().enumerate() {
-                let pick = picks[row].filter(|&c| cost_to(i, open[c]) != UNREACHED);
+                let pick = picks[row].filter(|&c| cost_to(i, &clusters[c]) != UNREACHED);
                 self.goals[i] = match pick {
-                    Some(c) => Some(open[c].clone()),
-                    // Left over (more agents than open clusters) or only
+                    Some(c) => Some(clusters[c].clone()),
+                    // Left over (more agents than clusters) or only
                     // unreachable ones: the cheapest reachable cluster,
                     // shared with whoever holds it.
-                    None => all
+                    None => clusters
                         .iter()
                         .map(|c| (cost_to(i, c), c))
                         .filter(|(d, _)| *d != UNREACHED)

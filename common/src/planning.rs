@@ -64,12 +64,22 @@ pub fn neighbour(h: usize, w: usize, cell: usize, a: Action) -> Option<usize> {
 /// Unknown cells within Chebyshev distance `r` of `cell`: what a scan from
 /// there would reveal.
 pub fn scan_gain(obs: &CompactObs<'_>, cell: usize, r: usize) -> u32 {
+    count_window(obs, cell, r, |c| obs.cells[c] == CELL_UNKNOWN)
+}
+
+/// Cells within Chebyshev distance `r` of `cell` for which `pred` holds.
+pub fn count_window(
+    obs: &CompactObs<'_>,
+    cell: usize,
+    r: usize,
+    pred: impl Fn(usize) -> bool,
+) -> u32 {
     let (h, w) = (obs.height, obs.width);
     let (row, col) = (cell / w, cell % w);
     let mut n = 0;
     for rr in row.saturating_sub(r)..=(row + r).min(h - 1) {
         for cc in col.saturating_sub(r)..=(col + r).min(w - 1) {
-            n += (obs.cells[rr * w + cc] == CELL_UNKNOWN) as u32;
+            n += pred(rr * w + cc) as u32;
         }
     }
     n
@@ -273,6 +283,15 @@ pub fn idle_move(obs: &CompactObs<'_>, i: usize, rng: &mut ChaCha8Rng) -> Action
             return a;
         }
     }
+    random_free_move(obs, i, rng)
+}
+
+/// A seeded random move onto a known free neighbour no team-mate stands on
+/// (up when there is none).
+pub fn random_free_move(obs: &CompactObs<'_>, i: usize, rng: &mut ChaCha8Rng) -> Action {
+    let (h, w) = (obs.height, obs.width);
+    let here = Plans::cell_of(obs, i);
+    let occupied = |c: usize| obs.positions.iter().any(|p| p.row() * w + p.col() == c);
     let open: Vec<Action> = Action::ALL
         .into_iter()
         .filter(|&a| {

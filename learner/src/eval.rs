@@ -87,6 +87,9 @@ pub struct EvalSpec {
     pub policy: String,
     /// What kind of method the policy is (DESIGN.md section 10).
     pub kind: PolicyKind,
+    /// One line on what the policy is (the comparison's legend).
+    #[serde(skip)]
+    pub description: String,
     /// The named seed range `seed` starts, if any.
     pub split: Option<Split>,
     pub maps: Vec<MapKind>,
@@ -287,6 +290,7 @@ mod tests {
         EvalSpec {
             policy: "random".into(),
             kind: PolicyKind::Planner,
+            description: String::new(),
             split: None,
             maps: vec![MapKind::Office],
             agents: vec![1],

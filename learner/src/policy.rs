@@ -126,6 +126,15 @@ impl PolicySource {
         self
     }
 
+    /// One line on what the policy is (the tables' legend): a planner's rule
+    /// and the parameters set for it, or the checkpoint as named.
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Baseline(b, p) => b.describe_with(p),
+            Self::Learned { .. } => self.name(),
+        }
+    }
+
     /// What kind of method this is (DESIGN.md section 10).
     pub fn kind(&self) -> PolicyKind {
         match self {

@@ -4,7 +4,6 @@ use std::fmt::Write as _;
 
 use cmappo_common::MapKind;
 use cmappo_common::episode::EpisodeRecord;
-use cmappo_common::frontier::Baseline;
 use cmappo_common::metrics::{CellSummary, Paired};
 use cmappo_common::policy::PolicyKind;
 use serde::Serialize;
@@ -152,6 +151,9 @@ pub struct ComparedPolicy {
     pub label: String,
     pub policy: String,
     pub kind: PolicyKind,
+    /// The legend's line (the policy's rule; in the tables, not the JSON).
+    #[serde(skip)]
+    pub description: String,
     pub seconds_per_episode: f64,
 }
 
@@ -243,6 +245,7 @@ pub fn compare(reports: &[EvalReport], labels: &[String], reference: usize) -> C
                 label: l.clone(),
                 policy: r.spec.policy.clone(),
                 kind: r.spec.kind,
+                description: r.spec.description.clone(),
                 seconds_per_episode: r.seconds_per_episode,
             })
             .collect(),
@@ -275,7 +278,7 @@ pub fn comparison_markdown(reports: &[EvalReport], names: &[String], reference: 
         settings(spec)
     );
     for p in &cmp.policies {
-        let _ = writeln!(s, "- `{}` ({}): {}", p.label, p.kind, describe(&p.policy));
+        let _ = writeln!(s, "- `{}` ({}): {}", p.label, p.kind, p.description);
     }
     s.push('\n');
     s.push_str("| agents |");
@@ -377,21 +380,6 @@ pub fn comparison_markdown(reports: &[EvalReport], names: &[String], reference: 
         );
     }
     s
-}
-
-/// The legend's description of a policy: a built-in's one line, or the
-/// checkpoint as named.
-fn describe(policy: &str) -> String {
-    // A planner's name carries the parameters it was given: "utility (beta 1)".
-    let (base, set) = match policy.split_once(" (") {
-        Some((b, rest)) => (b, Some(rest.trim_end_matches(')'))),
-        None => (policy, None),
-    };
-    match (base.parse::<Baseline>(), set) {
-        (Ok(b), None) => b.describe().to_string(),
-        (Ok(b), Some(set)) => format!("{}; set here: {set}", b.describe()),
-        (Err(_), _) => policy.to_string(),
-    }
 }
 
 pub const CSV_HEADER: &str = "policy,kind,map_kind,agents,episodes,amd_mean,amd_ci95,amd_lower_bound,steps_to_100,steps_to_90,steps_lower_bound,success_rate,failures,overlap,blocked_moves,longest_still";
@@ -505,10 +493,11 @@ mod tests {
         assert_eq!(paper_cell(MapKind::Maze, 2, 32, 32), None);
     }
 
-    fn spec(p: &str, kind: PolicyKind, h: usize) -> EvalSpec {
+    fn spec(b: Baseline, h: usize) -> EvalSpec {
         EvalSpec {
-            policy: p.into(),
-            kind,
+            policy: b.name().into(),
+            kind: b.kind(),
+            description: b.describe().into(),
             split: None,
             maps: vec![MapKind::Maze, MapKind::Office],
             agents: vec![1, 5],
@@ -524,7 +513,7 @@ mod tests {
 
     fn run(b: Baseline, h: usize) -> EvalReport {
         let f = |seed: u64| -> Box<dyn TeamPolicy> { b.build(seed) };
-        evaluate(&spec(b.name(), b.kind(), h), &f, 2, &|| {}).unwrap()
+        evaluate(&spec(b, h), &f, 2, &|| {}).unwrap()
     }
 
     #[test]

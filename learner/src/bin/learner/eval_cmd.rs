@@ -230,6 +230,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         let spec = EvalSpec {
             policy: source.name(),
             kind: source.kind(),
+            description: source.describe(),
             split: a.split,
             maps: maps.clone(),
             agents: a.agents.clone(),
