@@ -38,6 +38,16 @@ pub enum ModelPreset {
     /// `ego-frontier`.
     #[serde(rename = "ego-voronoi")]
     EgoVoronoi,
+    /// A value-iteration network (Tamar et al. 2016) on the `grid` input
+    /// (the five planes, the map's own frame): a small convolution turns
+    /// the planes into a reward map, a recurrent 3 x 3 convolution with a
+    /// maximum over channels propagates it through the grid for
+    /// [`VinSpec::iterations`] steps, and the policy reads the result at the
+    /// agent's cell (found by the self plane) and at its four neighbours.
+    /// Nothing in it is a planner's output: the reward map, the
+    /// propagation and the readout are all learned. The value and ICM
+    /// networks are the `grid` network's.
+    Vin,
 }
 
 /// Which frontier-distance field a preset's progress plane reads (and the
@@ -102,13 +112,37 @@ pub struct PresetSpec {
     pub convs: &'static [(usize, usize, usize, usize)],
     /// Hidden fully connected layers.
     pub hidden: &'static [usize],
+    /// The policy is a value-iteration network of these sizes instead of
+    /// `convs` and `hidden` (which the value and ICM networks keep).
+    pub vin: Option<VinSpec>,
+}
+
+/// Sizes of the [`ModelPreset::Vin`] policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct VinSpec {
+    /// Channels of the two 3 x 3 convolutions that read the planes.
+    pub features: usize,
+    /// Channels of the Q map (the maximum is taken over them).
+    pub channels: usize,
+    /// Value-iteration steps: how many cells a reward travels.
+    pub iterations: usize,
+    /// Width of the hidden layer after the readout.
+    pub hidden: usize,
+}
+
+impl VinSpec {
+    /// Readout features per agent: Q at the agent's cell, V at its four
+    /// neighbours, the features at its cell.
+    pub fn readout(&self) -> usize {
+        self.channels + crate::env::Action::COUNT + self.features
+    }
 }
 
 const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2, 0), (32, 4, 2, 0)];
 const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
 
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 5] = [
+pub const PRESETS: [PresetSpec; 6] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -117,6 +151,7 @@ pub const PRESETS: [PresetSpec; 5] = [
         field: None,
         convs: PAPER_CONVS,
         hidden: &[256, 256],
+        vin: None,
     },
     PresetSpec {
         preset: ModelPreset::Grid,
@@ -126,6 +161,7 @@ pub const PRESETS: [PresetSpec; 5] = [
         field: None,
         convs: GRID_CONVS,
         hidden: &[128],
+        vin: None,
     },
     PresetSpec {
         preset: ModelPreset::Ego,
@@ -135,6 +171,7 @@ pub const PRESETS: [PresetSpec; 5] = [
         field: None,
         convs: GRID_CONVS,
         hidden: &[128],
+        vin: None,
     },
     PresetSpec {
         preset: ModelPreset::EgoFrontier,
@@ -144,6 +181,7 @@ pub const PRESETS: [PresetSpec; 5] = [
         field: Some(FrontierField::Nearest),
         convs: GRID_CONVS,
         hidden: &[128],
+        vin: None,
     },
     PresetSpec {
         preset: ModelPreset::EgoVoronoi,
@@ -153,6 +191,22 @@ pub const PRESETS: [PresetSpec; 5] = [
         field: Some(FrontierField::Owned),
         convs: GRID_CONVS,
         hidden: &[128],
+        vin: None,
+    },
+    PresetSpec {
+        preset: ModelPreset::Vin,
+        name: "vin",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: Some(VinSpec {
+            features: 16,
+            channels: 4,
+            iterations: 30,
+            hidden: 64,
+        }),
     },
 ];
 
@@ -213,7 +267,27 @@ impl ModelPreset {
         (h, w)
     }
 
-    /// Multiply-adds x 2 of one forward pass of a policy (or value) network.
+    /// The value-iteration policy's sizes, for [`ModelPreset::Vin`].
+    pub fn vin(self) -> Option<VinSpec> {
+        self.spec().vin
+    }
+
+    /// Multiply-adds x 2 of one forward pass of the policy network.
+    pub fn policy_flops_per_sample(self, h: usize, w: usize) -> u64 {
+        let Some(v) = self.vin() else {
+            return self.flops_per_sample(h, w);
+        };
+        let cells = (h * w) as u64;
+        let (f, c) = (v.features as u64, self.channels() as u64);
+        let convs = 2 * cells * 9 * (c * f + f * f) + 2 * cells * f;
+        let vi = 2 * cells * v.channels as u64 * 9 * (1 + v.iterations as u64);
+        let head = 2 * (v.readout() * v.hidden + v.hidden * crate::env::Action::COUNT) as u64;
+        convs + vi + head
+    }
+
+    /// Multiply-adds x 2 of one forward pass of the conv network of the
+    /// preset's `convs` and `hidden` (the policy, except for `vin`; the
+    /// value network).
     pub fn flops_per_sample(self, h: usize, w: usize) -> u64 {
         let (mut ih, mut iw) = self.input_hw(h, w);
         let mut c = self.channels();
@@ -255,7 +329,7 @@ impl FromStr for ModelPreset {
 /// into `out` (grid-native or upsampled to 84 x 84 by the preset).
 pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) {
     match preset {
-        ModelPreset::Grid => obs.encode_team(out),
+        ModelPreset::Grid | ModelPreset::Vin => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
         ModelPreset::EgoVoronoi => obs.encode_team_centered_owned(out),
@@ -276,7 +350,7 @@ pub fn encode_agent_input(
     out: &mut [f32],
 ) {
     match preset {
-        ModelPreset::Grid => obs.encode_agent(agent, out),
+        ModelPreset::Grid | ModelPreset::Vin => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
             let (h, w) = (obs.height, obs.width);

@@ -18,7 +18,7 @@ pub enum ConfigError {
         source: serde_json::Error,
     },
     #[error(
-        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-voronoi, table1-frontier, table1-ego, table1-no-curriculum, table1-no-icm or table1-no-ci)"
+        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-voronoi, table1-frontier, table1-ego, table1-raw, table1-no-curriculum, table1-no-icm or table1-no-ci)"
     )]
     Preset(String),
 }
@@ -204,6 +204,14 @@ pub struct TrainConfig {
     /// Checkpoints kept in the run directory.
     pub keep_checkpoints: usize,
     pub seed: u64,
+    /// The kind of policy the run promises (DESIGN.md section 10), if it
+    /// promises one: validation refuses a configuration whose features make
+    /// it another kind (a `learned` run that switches on a planner's
+    /// distance plane, the frontier shaping or the progress loss), whether
+    /// they come from the preset, `--config` or `--model`. `null`: the kind
+    /// is whatever the features make it ([`TrainConfig::kind`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub declared_kind: Option<PolicyKind>,
 }
 
 impl Default for TrainConfig {
@@ -224,6 +232,7 @@ impl Default for TrainConfig {
             checkpoint_every: 20,
             keep_checkpoints: 3,
             seed: 0,
+            declared_kind: None,
         }
     }
 }
@@ -235,15 +244,36 @@ impl TrainConfig {
     /// shaping, the progress loss towards the planner's moves), `learned`
     /// otherwise (the five planes in any form, eq. 4 rewards and ICM).
     pub fn kind(&self) -> PolicyKind {
-        let planner_input = matches!(
-            self.model,
-            ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi
-        );
-        if planner_input || self.ppo.frontier_shaping > 0.0 || self.ppo.progress_loss > 0.0 {
-            PolicyKind::Hybrid
-        } else {
+        if self.planner_features().is_empty() {
             PolicyKind::Learned
+        } else {
+            PolicyKind::Hybrid
         }
+    }
+
+    /// The planner features this configuration switches on, each named as
+    /// the configuration spells it: what makes a run `hybrid`.
+    pub fn planner_features(&self) -> Vec<String> {
+        let mut on = Vec::new();
+        if self.model.frontier_field().is_some() {
+            on.push(format!(
+                "model {} (a planner's frontier distances as an input plane)",
+                self.model
+            ));
+        }
+        if self.ppo.frontier_shaping > 0.0 {
+            on.push(format!(
+                "ppo.frontier_shaping {} (reward shaping on frontier distances)",
+                self.ppo.frontier_shaping
+            ));
+        }
+        if self.ppo.progress_loss > 0.0 {
+            on.push(format!(
+                "ppo.progress_loss {} (a loss towards the planner's moves)",
+                self.ppo.progress_loss
+            ));
+        }
+        on
     }
 
     /// A named preset: `default`, `paper` (the paper's network and
@@ -256,6 +286,7 @@ impl TrainConfig {
             "table1" => Ok(Self::table1()),
             "table1-voronoi" => Ok(Self::table1_voronoi()),
             "table1-ego" => Ok(Self::table1_ego()),
+            "table1-raw" => Ok(Self::table1_raw()),
             "table1-frontier" => Ok(Self::table1_frontier()),
             "table1-no-curriculum" => {
                 let mut c = Self::table1();
@@ -347,6 +378,24 @@ impl TrainConfig {
         // every episode to succeed; these ask for 90% success at an AMD a
         // policy that succeeds 90% of the time can reach.
         c.curriculum.promote_amd = [250.0, 350.0, 450.0];
+        c
+    }
+
+    /// The paper's task learned from the five planes alone (kind
+    /// `learned`, declared, so that no planner feature can be switched on):
+    /// the `vin` network (value iteration over a learned reward map, read
+    /// out at the agent's cell), eq. 4 rewards plus ICM, curriculum from
+    /// stage 1 with `table1-ego`'s thresholds, gamma 0.99 (a transit to a
+    /// distant frontier is tens of steps), two policy epochs.
+    pub fn table1_raw() -> Self {
+        let mut c = Self::table1_ego();
+        c.model = ModelPreset::Vin;
+        c.declared_kind = Some(PolicyKind::Learned);
+        c.ppo.gamma = 0.99;
+        // Two policy epochs instead of four: the value iteration makes the
+        // policy's update the learner's slowest phase by far.
+        c.ppo.policy_epochs = 2;
+        c.max_samples = 6_000_000;
         c
     }
 
@@ -444,6 +493,22 @@ impl TrainConfig {
         }
         if self.keep_checkpoints == 0 || self.checkpoint_every == 0 {
             return bad("keep_checkpoints and checkpoint_every must be at least 1");
+        }
+        if let Some(declared) = self.declared_kind
+            && declared != self.kind()
+        {
+            let features = self.planner_features();
+            let why = if features.is_empty() {
+                "no planner feature is on".to_string()
+            } else {
+                format!("it switches on {}", features.join(", "))
+            };
+            return Err(ConfigError::Invalid(format!(
+                "the run declares kind {} (declared_kind) but would train a {} policy: {why}; a {} run may use the five planes, eq. 4 rewards and ICM only",
+                declared.name(),
+                self.kind().name(),
+                declared.name()
+            )));
         }
         Ok(())
     }

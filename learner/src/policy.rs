@@ -79,13 +79,14 @@ impl PolicySource {
             msg,
         };
         // grid: the trained size only; ego, ego-frontier, ego-voronoi: that size or larger (seen
-        // through a window of the trained size); paper: any size.
+        // through a window of the trained size); paper (upsampled) and vin (fully
+        // convolutional up to the readout at the agent's cell): any size.
         let fits = match s.model {
             ModelPreset::Grid => (s.height, s.width) == (height, width),
             ModelPreset::Ego | ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
                 height >= s.height && width >= s.width
             }
-            ModelPreset::Paper => true,
+            ModelPreset::Paper | ModelPreset::Vin => true,
         };
         if !fits {
             return Err(load(format!(
@@ -99,7 +100,7 @@ impl PolicySource {
             )));
         }
         let (mh, mw) = match s.model {
-            ModelPreset::Paper => (height, width),
+            ModelPreset::Paper | ModelPreset::Vin => (height, width),
             _ => (s.height, s.width),
         };
         let model =

@@ -106,6 +106,119 @@ impl Module for ConvNet {
     }
 }
 
+/// The policy of the `vin` preset ([`ModelPreset::Vin`]): two 3 x 3
+/// convolutions over the five planes, a 1 x 1 convolution to a reward map,
+/// [`crate::ops::vi`]'s value iteration, and a readout at the agent's cell
+/// (the self plane, channel 0, used as a one-hot mask): Q there, V at the
+/// four neighbours (up, down, left, right: the order of the actions) and the
+/// convolution features there, then one hidden layer and the logits. Every
+/// part is fully convolutional up to the readout, so the same weights run on
+/// any grid size.
+#[derive(Debug, Clone)]
+pub struct VinNet {
+    h1: Conv2d,
+    h2: Conv2d,
+    reward: Linear,
+    vi_weight: Tensor,
+    vi_bias: Tensor,
+    f1: Linear,
+    head: Linear,
+    iterations: usize,
+}
+
+impl VinNet {
+    pub fn new(preset: ModelPreset, vb: VarBuilder) -> Result<Self> {
+        let Some(spec) = preset.vin() else {
+            candle_core::bail!("the {preset} preset has no value-iteration policy")
+        };
+        let cfg = Conv2dConfig {
+            padding: 1,
+            ..Conv2dConfig::default()
+        };
+        let f = spec.features;
+        let a = spec.channels;
+        let vi = vb.pp("vi");
+        Ok(Self {
+            h1: conv2d(preset.channels(), f, 3, cfg, vb.pp("c1"))?,
+            h2: conv2d(f, f, 3, cfg, vb.pp("c2"))?,
+            reward: linear(f, 1, vb.pp("reward"))?,
+            vi_weight: vi.get((a, 2, 3, 3), "weight")?,
+            vi_bias: vi.get(a, "bias")?,
+            f1: linear(spec.readout(), spec.hidden, vb.pp("f1"))?,
+            head: linear(spec.hidden, Action::COUNT, vb.pp("head"))?,
+            iterations: spec.iterations,
+        })
+    }
+}
+
+impl Module for VinNet {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, _, h, w) = x.dims4()?;
+        let conv = |x: &Tensor, act, c: &Conv2d| {
+            crate::ops::conv::conv2d_relu(x, act, c.weight(), c.bias(), 1, 1)
+        };
+        // (b, h, w, f), channels-last.
+        let feat = conv(&conv(x, Act::Nchw, &self.h1)?, Act::Nhwc, &self.h2)?;
+        let f = feat.dim(3)?;
+        let r = dense(
+            &feat.reshape((b * h * w, f))?,
+            self.reward.weight(),
+            self.reward.bias(),
+            false,
+        )?
+        .reshape((b, h, w))?;
+        let a = self.vi_bias.dim(0)?;
+        let wm = Tensor::cat(
+            &[
+                self.vi_weight.reshape((a, 18))?,
+                self.vi_bias.reshape((a, 1))?,
+            ],
+            1,
+        )?;
+        // The agent's cell: the first 1 of the self plane (channel 0).
+        let pos = x.narrow(1, 0, 1)?.flatten_from(1)?.argmax(1)?;
+        let vi = crate::ops::vi::value_iteration_at(&r, &wm, &pos, self.iterations)?;
+        let cells = (h * w) as u32;
+        let rows: Vec<u32> = pos
+            .to_vec1::<u32>()?
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| i as u32 * cells + p)
+            .collect();
+        let rows = Tensor::new(rows.as_slice(), x.device())?;
+        let feat_here = feat.reshape((b * h * w, f))?.index_select(&rows, 0)?;
+        let z = Tensor::cat(&[vi, feat_here], 1)?;
+        let z = dense(&z, self.f1.weight(), self.f1.bias(), true)?;
+        dense(&z, self.head.weight(), self.head.bias(), false)
+    }
+}
+
+/// The policy network of a preset: the conv network, or for `vin` the
+/// value-iteration network.
+#[derive(Debug, Clone)]
+pub enum PolicyNet {
+    Conv(ConvNet),
+    Vin(VinNet),
+}
+
+impl PolicyNet {
+    pub fn new(preset: ModelPreset, h: usize, w: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(match preset.vin() {
+            Some(_) => Self::Vin(VinNet::new(preset, vb)?),
+            None => Self::Conv(ConvNet::new(preset, h, w, Some(Action::COUNT), vb)?),
+        })
+    }
+}
+
+impl Module for PolicyNet {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Conv(n) => n.forward(x),
+            Self::Vin(n) => n.forward(x),
+        }
+    }
+}
+
 /// The Intrinsic Curiosity Module (Pathak et al. 2017): encoder phi, inverse
 /// model (phi(s), phi(s')) -> action logits, forward model
 /// (phi(s), one-hot a) -> phi_hat(s').
@@ -155,7 +268,7 @@ pub struct Networks {
     pub height: usize,
     pub width: usize,
     pub varmap: VarMap,
-    pub policy: ConvNet,
+    pub policy: PolicyNet,
     pub value: ConvNet,
     pub icm: Icm,
 }
@@ -182,7 +295,7 @@ impl Networks {
     ) -> Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        let policy = ConvNet::new(preset, height, width, Some(Action::COUNT), vb.pp("policy"))?;
+        let policy = PolicyNet::new(preset, height, width, vb.pp("policy"))?;
         let value = ConvNet::new(preset, height, width, Some(1), vb.pp("value"))?;
         let icm = Icm::new(preset, height, width, vb.pp("icm"))?;
         let nets = Self {
@@ -356,7 +469,7 @@ pub struct PolicyModel {
     pub height: usize,
     pub width: usize,
     varmap: VarMap,
-    net: ConvNet,
+    net: PolicyNet,
     device: Device,
 }
 
@@ -374,7 +487,7 @@ impl PolicyModel {
     pub fn new(preset: ModelPreset, height: usize, width: usize, device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        let net = ConvNet::new(preset, height, width, Some(Action::COUNT), vb.pp("policy"))?;
+        let net = PolicyNet::new(preset, height, width, vb.pp("policy"))?;
         Ok(Self {
             preset,
             height,

@@ -149,7 +149,7 @@ pub(super) struct PolicyOut {
 /// KL(pi_old || pi_new) for the beta rule.
 pub(super) fn policy_phase(
     b: &Batch<'_>,
-    net: &cmappo_nn::nets::ConvNet,
+    net: &cmappo_nn::nets::PolicyNet,
     opt: &mut Adam,
     beta: f32,
     cfg: &TrainConfig,

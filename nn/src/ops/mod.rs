@@ -13,3 +13,4 @@ pub mod kernels;
 pub mod matmul;
 pub mod par;
 pub mod relu;
+pub mod vi;

@@ -47,6 +47,7 @@ pub(crate) struct Peer {
     pub(crate) threads: usize,
     pub(crate) grid: PathBuf,
     pub(crate) paper: PathBuf,
+    pub(crate) vin: PathBuf,
 }
 
 impl Peer {
@@ -75,6 +76,14 @@ impl Peer {
             ]),
             // The paper network's input is 84x84 whatever the grid.
             ModelPreset::Paper => cmd.arg(&self.paper),
+            ModelPreset::Vin => cmd.arg(&self.vin).args([
+                "--height",
+                &height.to_string(),
+                "--width",
+                &width.to_string(),
+                "--seconds",
+                &seconds.to_string(),
+            ]),
         };
         cmd.args(["--threads", &self.threads.to_string(), "--json"]);
         let out = cmd

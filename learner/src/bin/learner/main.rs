@@ -126,7 +126,9 @@ struct RunArgs {
     /// Table I run) or its ablations table1-no-curriculum, table1-no-icm,
     /// table1-no-ci (neither); the recipes before it: table1-voronoi (no
     /// progress loss), table1-frontier (the ego-frontier network),
-    /// table1-ego (the paper's five input channels and rewards).
+    /// table1-ego (the paper's five input channels and rewards). table1-raw:
+    /// the task learned from the five planes alone (kind learned, the vin
+    /// network).
     #[arg(long, default_value = "default")]
     preset: String,
     /// A JSON training config (every field optional; see README); replaces --preset.
@@ -295,6 +297,9 @@ enum BenchCommand {
         /// The `paper` preset's peer (shared/peers/torch_paper_net.py).
         #[arg(long, default_value = "../shared/peers/torch_paper_net.py")]
         paper_peer: PathBuf,
+        /// The `vin` preset's peer.
+        #[arg(long, default_value = "bench/torch_vin_net.py")]
+        vin_peer: PathBuf,
     },
 }
 
@@ -337,6 +342,7 @@ fn main() -> Result<()> {
                 torch_threads,
                 grid_peer,
                 paper_peer,
+                vin_peer,
             } => {
                 if threads == 0 {
                     bail!("--threads must be at least 1");
@@ -347,6 +353,7 @@ fn main() -> Result<()> {
                     threads: torch_threads.unwrap_or(threads),
                     grid: grid_peer,
                     paper: paper_peer,
+                    vin: vin_peer,
                 });
                 bench_cmd::bench_nets(&preset, seconds, height, width, json, peer.as_ref())
             }
