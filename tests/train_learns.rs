@@ -93,3 +93,26 @@ fn training_beats_the_random_policy_on_small_offices() {
         100.0 * reduction
     );
 }
+
+/// A run of kind `learned` (table1-raw declares it) refuses a planner's
+/// distance plane from `--model` before anything starts.
+#[test]
+fn a_learned_preset_refuses_a_planner_network() {
+    let dir = scratch("train-refuses-planner");
+    run(
+        LEARNER,
+        &[
+            "train",
+            "--preset",
+            "table1-raw",
+            "--model",
+            "ego-voronoi",
+            "--run-dir",
+            dir.to_str().unwrap(),
+        ],
+    )
+    .failure_mentioning(
+        "declares kind learned but would train a hybrid policy: it switches on model ego-voronoi",
+    );
+    assert!(!dir.join("config.json").exists());
+}

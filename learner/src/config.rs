@@ -533,7 +533,7 @@ mod tests {
             );
         }
         // The paper's five planes, eq. 4 rewards and ICM only.
-        for name in ["default", "paper", "table1-ego", "smoke"] {
+        for name in ["default", "paper", "table1-ego", "table1-raw", "smoke"] {
             assert_eq!(
                 TrainConfig::preset(name).unwrap().kind(),
                 PolicyKind::Learned,
@@ -546,6 +546,46 @@ mod tests {
     }
 
     #[test]
+    fn a_learned_run_refuses_every_planner_feature() {
+        let raw = TrainConfig::preset("table1-raw").unwrap();
+        assert_eq!(raw.declared_kind, Some(PolicyKind::Learned));
+        assert_eq!(raw.kind(), PolicyKind::Learned);
+        raw.validate().unwrap();
+        // The model (as --model sets it), the shaping and the progress loss
+        // (as --config sets them): each refused, named in the error.
+        let mut by_model = raw.clone();
+        by_model.model = ModelPreset::EgoVoronoi;
+        let mut by_shaping = raw.clone();
+        by_shaping.ppo.frontier_shaping = 0.02;
+        let mut by_loss = raw.clone();
+        by_loss.ppo.progress_loss = 0.1;
+        for (c, named) in [
+            (by_model, "model ego-voronoi"),
+            (by_shaping, "ppo.frontier_shaping 0.02"),
+            (by_loss, "ppo.progress_loss 0.1"),
+        ] {
+            let e = c.validate().unwrap_err().to_string();
+            assert!(
+                e.contains("declares kind learned") && e.contains(named),
+                "{e}"
+            );
+        }
+        // From a config file: the same refusal.
+        let text = r#"{"model": "ego-frontier", "declared_kind": "learned"}"#;
+        let e = TrainConfig::from_json("c.json", text)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("model ego-frontier"), "{e}");
+        // The declared kind is written to config.json and read back; a run
+        // that declares none writes none (older configs stay byte-identical).
+        let json = serde_json::to_string(&raw).unwrap();
+        assert!(json.contains(r#""declared_kind":"learned""#));
+        assert_eq!(TrainConfig::from_json("c.json", &json).unwrap(), raw);
+        let plain = serde_json::to_string(&TrainConfig::preset("table1").unwrap()).unwrap();
+        assert!(!plain.contains("declared_kind"));
+    }
+
+    #[test]
     fn presets_are_valid_and_paper_carries_the_paper_values() {
         for name in [
             "default",
@@ -554,6 +594,7 @@ mod tests {
             "table1",
             "table1-voronoi",
             "table1-ego",
+            "table1-raw",
             "table1-frontier",
             "table1-no-curriculum",
             "table1-no-icm",

@@ -1,0 +1,134 @@
+#!/usr/bin/env python3
+"""PyTorch peer of cmappo's `vin` network preset, for `learner bench nets`.
+
+The `vin` policy (nn/src/nets.rs `VinNet`, nn/src/ops/vi.rs): input 5 x H x W
+(the five planes, the map's own frame), conv 16 @ 3x3 padding 1, conv 16 @
+3x3 padding 1 (ReLU after each), a 1 x 1 conv to a reward map R; value
+iteration with A = 4 channels and K = 30 steps: P = conv(R, Wr) + b (3x3,
+padding 1), V = max_a P, then K times Q = P + conv(V, Wv), V = max_a Q (the
+last step keeps Q); the readout at the agent's cell (the first 1 of the self
+plane): Q there (A values), V at its four neighbours (zero beyond the edge),
+the 16 conv features there; one hidden layer of 64 (ReLU) and 4 logits. The
+value network is the `grid` preset's (bench/torch_grid_net.py). This script
+times the same four operations as the Rust benchmark: policy inference at
+batch 1 and 64 (with sampling), one policy minibatch step (PPO-KL surrogate
+with entropy bonus, gradient clipping, Adam) and one value minibatch step at
+minibatch 256.
+
+  python3 -m venv target/venv-torch && target/venv-torch/bin/pip install torch numpy
+  target/venv-torch/bin/python bench/torch_vin_net.py --threads 1 --json
+"""
+import argparse
+import json
+import os
+import sys
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from torch_grid_net import grid_net, samples_per_s  # noqa: E402
+
+
+class VinNet(nn.Module):
+    def __init__(self, channels: int = 5, features: int = 16, actions: int = 4,
+                 iterations: int = 30, hidden: int = 64):
+        super().__init__()
+        self.c1 = nn.Conv2d(channels, features, 3, padding=1)
+        self.c2 = nn.Conv2d(features, features, 3, padding=1)
+        self.reward = nn.Conv2d(features, 1, 1)
+        self.wr = nn.Conv2d(1, actions, 3, padding=1)
+        self.wv = nn.Conv2d(1, actions, 3, padding=1, bias=False)
+        self.f1 = nn.Linear(actions + 4 + features, hidden)
+        self.head = nn.Linear(hidden, 4)
+        self.iterations = iterations
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, _, h, w = x.shape
+        feat = F.relu(self.c2(F.relu(self.c1(x))))
+        r = self.reward(feat)
+        p = self.wr(r)
+        v = p.max(1, keepdim=True).values
+        q = p
+        for k in range(self.iterations):
+            q = p + self.wv(v)
+            if k + 1 < self.iterations:
+                v = q.max(1, keepdim=True).values
+        pos = x[:, 0].flatten(1).argmax(1)
+        rows = torch.arange(b)
+        q_here = q.flatten(2)[rows, :, pos]
+        vpad = F.pad(q.max(1).values, (1, 1, 1, 1))
+        y, xx = pos // w + 1, pos % w + 1
+        around = torch.stack([vpad[rows, y - 1, xx], vpad[rows, y + 1, xx],
+                              vpad[rows, y, xx - 1], vpad[rows, y, xx + 1]], 1)
+        feat_here = feat.flatten(2)[rows, :, pos]
+        z = F.relu(self.f1(torch.cat([q_here, around, feat_here], 1)))
+        return self.head(z)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--height", type=int, default=20)
+    p.add_argument("--width", type=int, default=20)
+    p.add_argument("--seconds", type=float, default=3.0)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(1)
+    policy = VinNet()
+    value = grid_net(a.height, a.width, 1, 5)
+    p_opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    v_opt = torch.optim.Adam(value.parameters(), lr=2e-3)
+
+    def obs(n: int) -> torch.Tensor:
+        return (torch.rand(n, 5, a.height, a.width) < 0.25).float()
+
+    out = {}
+    for b in (1, 64):
+        x = obs(b)
+
+        def infer(x=x):
+            with torch.no_grad():
+                probs = F.softmax(policy(x), dim=-1)
+                torch.multinomial(probs, 1)
+
+        out[f"policy_inference_b{b}"] = samples_per_s(infer, b, a.seconds)
+
+    mb = 256
+    x, actions = obs(mb), torch.randint(0, 4, (mb, 1))
+    behaviour = F.log_softmax(torch.randn(mb, 4), dim=-1)
+    adv, ret = torch.randn(mb), torch.randn(mb)
+
+    def policy_step():
+        logp = F.log_softmax(policy(x), dim=-1)
+        ratio = (logp.gather(1, actions) - behaviour.gather(1, actions)).squeeze(1).exp()
+        kl = (behaviour.exp() * (behaviour - logp)).sum(1)
+        entropy = -(logp.exp() * logp).sum(1)
+        loss = -(ratio * adv).mean() + kl.mean() - 0.003 * entropy.mean()
+        p_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(policy.parameters(), 0.5)
+        p_opt.step()
+
+    def value_step():
+        loss = (value(x).squeeze(1) - ret).pow(2).mean()
+        v_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(value.parameters(), 0.5)
+        v_opt.step()
+
+    out[f"policy_update_mb{mb}"] = samples_per_s(policy_step, mb, a.seconds)
+    out[f"value_update_mb{mb}"] = samples_per_s(value_step, mb, a.seconds)
+    out["threads"] = a.threads
+    out["torch"] = torch.__version__
+    if a.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k}: {v:.0f} samples/s" if isinstance(v, float) else f"{k}: {v}")
+
+
+if __name__ == "__main__":
+    main()
