@@ -384,45 +384,46 @@ pub fn comparison_markdown(reports: &[EvalReport], names: &[String], reference: 
 
 pub const CSV_HEADER: &str = "policy,kind,map_kind,agents,episodes,amd_mean,amd_ci95,amd_lower_bound,steps_to_100,steps_to_90,steps_lower_bound,success_rate,failures,overlap,blocked_moves,longest_still";
 
-/// A CSV field (RFC 4180): quoted, with quotes doubled, when it holds a
-/// comma, a quote or a line break (a checkpoint's label, "models/table1
-/// (v3873, sampled)", does); as it is otherwise.
-fn csv_field(text: &str) -> String {
-    if text.contains([',', '"', '\n', '\r']) {
-        format!("\"{}\"", text.replace('"', "\"\""))
-    } else {
-        text.to_string()
+/// `header` and `rows` as CSV text (RFC 4180 through the `csv` crate: a
+/// field is quoted, with quotes doubled, when it holds a comma, a quote or
+/// a line break, as a checkpoint's label "models/table1 (v3873, sampled)"
+/// does).
+fn to_csv(header: &str, rows: impl IntoIterator<Item = Vec<String>>) -> String {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    // Writing into memory fails only on a record of another length, which
+    // the callers cannot produce; an error leaves the text written so far.
+    let _ = w.write_record(header.split(','));
+    for r in rows {
+        let _ = w.write_record(&r);
     }
+    let bytes = w.into_inner().unwrap_or_default();
+    String::from_utf8(bytes).unwrap_or_default()
 }
 
 pub fn csv(report: &EvalReport) -> String {
-    let mut s = String::from(CSV_HEADER);
-    s.push('\n');
-    let policy = csv_field(&report.spec.policy);
-    for c in &report.cells {
+    let f = |v: f64| format!("{v:.4}");
+    let rows = report.cells.iter().map(|c| {
         let m = &c.summary;
-        let _ = writeln!(
-            s,
-            "{},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{:.4},{:.4},{}",
-            policy,
-            report.spec.kind,
-            c.map_kind,
-            c.agents,
-            m.episodes,
-            m.amd.mean,
-            m.amd.ci95,
-            m.lower_bound_amd,
-            m.steps_to_100,
-            m.steps_to_90,
-            m.lower_bound_steps,
-            m.success_rate,
-            m.failures,
-            m.overlap,
-            m.blocked_moves,
-            m.longest_still
-        );
-    }
-    s
+        vec![
+            report.spec.policy.clone(),
+            report.spec.kind.to_string(),
+            c.map_kind.to_string(),
+            c.agents.to_string(),
+            m.episodes.to_string(),
+            f(m.amd.mean),
+            f(m.amd.ci95),
+            f(m.lower_bound_amd),
+            f(m.steps_to_100),
+            f(m.steps_to_90),
+            f(m.lower_bound_steps),
+            f(m.success_rate),
+            m.failures.to_string(),
+            f(m.overlap),
+            f(m.blocked_moves),
+            m.longest_still.to_string(),
+        ]
+    });
+    to_csv(CSV_HEADER, rows)
 }
 
 pub const COMPARE_CSV_HEADER: &str = "policy,kind,reference,map_kind,agents,episodes,amd_mean,amd_ci95,amd_diff,amd_diff_ci95,steps_diff,steps_diff_ci95,wins,ties,losses,gap_closed,best_online,success_rate,failures,blocked_moves,longest_still";
@@ -430,40 +431,38 @@ pub const COMPARE_CSV_HEADER: &str = "policy,kind,reference,map_kind,agents,epis
 /// The comparison's long table as CSV (empty fields for the reference's
 /// own differences and a gap that is not defined).
 pub fn comparison_csv(cmp: &Comparison) -> String {
-    let mut s = String::from(COMPARE_CSV_HEADER);
-    s.push('\n');
-    let opt = |x: Option<f64>| x.map(|v| format!("{v:.4}")).unwrap_or_default();
-    for r in &cmp.rows {
+    let f = |v: f64| format!("{v:.4}");
+    let opt = |x: Option<f64>| x.map(f).unwrap_or_default();
+    let count = |x: Option<usize>| x.map(|n| n.to_string()).unwrap_or_default();
+    let rows = cmp.rows.iter().map(|r| {
         let m = &r.summary;
         let p = r.amd_vs_reference;
         let q = r.steps_vs_reference;
-        let _ = writeln!(
-            s,
-            "{},{},{},{},{},{},{:.4},{:.4},{},{},{},{},{},{},{},{},{},{:.4},{},{:.4},{}",
-            csv_field(&r.label),
-            r.kind,
-            csv_field(&cmp.reference),
-            r.map_kind,
-            r.agents,
-            m.episodes,
-            m.amd.mean,
-            m.amd.ci95,
+        vec![
+            r.label.clone(),
+            r.kind.to_string(),
+            cmp.reference.clone(),
+            r.map_kind.to_string(),
+            r.agents.to_string(),
+            m.episodes.to_string(),
+            f(m.amd.mean),
+            f(m.amd.ci95),
             opt(p.map(|p| p.mean)),
             opt(p.map(|p| p.ci95)),
             opt(q.map(|p| p.mean)),
             opt(q.map(|p| p.ci95)),
-            p.map(|p| p.wins.to_string()).unwrap_or_default(),
-            p.map(|p| p.ties.to_string()).unwrap_or_default(),
-            p.map(|p| p.losses.to_string()).unwrap_or_default(),
+            count(p.map(|p| p.wins)),
+            count(p.map(|p| p.ties)),
+            count(p.map(|p| p.losses)),
             opt(r.gap_closed),
-            r.best_online,
-            m.success_rate,
-            m.failures,
-            m.blocked_moves,
-            m.longest_still
-        );
-    }
-    s
+            r.best_online.to_string(),
+            f(m.success_rate),
+            m.failures.to_string(),
+            f(m.blocked_moves),
+            m.longest_still.to_string(),
+        ]
+    });
+    to_csv(COMPARE_CSV_HEADER, rows)
 }
 
 #[cfg(test)]
@@ -476,6 +475,11 @@ mod tests {
 
     #[test]
     fn csv_fields_with_commas_or_quotes_are_quoted() {
+        let csv_field = |t: &str| {
+            to_csv("x", [vec![t.to_string()]])[2..]
+                .trim_end()
+                .to_string()
+        };
         assert_eq!(csv_field("coordinated"), "coordinated");
         assert_eq!(
             csv_field("models/table1 (v3873, sampled)"),

@@ -3,7 +3,7 @@
 //! names (`losses/kl`, `charts/amd`, ...).
 
 use std::fs;
-use std::io::{BufWriter, Write};
+
 use std::path::{Path, PathBuf};
 
 use crate::tb::EventWriter;
@@ -64,7 +64,7 @@ pub fn columns(agents_max: usize) -> Vec<String> {
 #[derive(Debug)]
 pub struct RunLog {
     columns: Vec<String>,
-    csv: BufWriter<fs::File>,
+    csv: csv::Writer<fs::File>,
     tb: EventWriter,
     csv_path: PathBuf,
 }
@@ -81,12 +81,12 @@ impl RunLog {
         let columns = if fresh {
             columns(agents_max)
         } else {
-            let mut header = String::new();
-            std::io::BufRead::read_line(
-                &mut std::io::BufReader::new(fs::File::open(&csv_path)?),
-                &mut header,
-            )?;
-            let header: Vec<String> = header.trim_end().split(',').map(str::to_string).collect();
+            let header: Vec<String> = csv::Reader::from_path(&csv_path)
+                .and_then(|mut r| r.headers().cloned())
+                .map_err(|e| csv_error(&csv_path, e))?
+                .iter()
+                .map(str::to_string)
+                .collect();
             if header.first().map(String::as_str) != Some("samples") {
                 return Err(std::io::Error::new(
                     std::io::ErrorKind::InvalidData,
@@ -98,14 +98,14 @@ impl RunLog {
             }
             header
         };
-        let mut csv = BufWriter::new(
-            fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&csv_path)?,
-        );
+        let file = fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&csv_path)?;
+        let mut csv = csv::Writer::from_writer(file);
         if fresh {
-            writeln!(csv, "{}", columns.join(","))?;
+            csv.write_record(&columns)
+                .map_err(|e| csv_error(&csv_path, e))?;
             csv.flush()?;
         }
         Ok(Self {
@@ -135,7 +135,9 @@ impl RunLog {
                 _ => String::new(),
             })
             .collect();
-        writeln!(self.csv, "{}", line.join(","))?;
+        self.csv
+            .write_record(&line)
+            .map_err(|e| csv_error(&self.csv_path, e))?;
         self.csv.flush()?;
         let step = get("samples").unwrap_or(0.0) as i64;
         let scalars: Vec<(&str, f32)> = values
@@ -147,24 +149,39 @@ impl RunLog {
     }
 }
 
-/// Reads `metrics.csv` into (columns, rows) with `NaN` for blanks.
+/// A CSV error as an IO error naming the file.
+fn csv_error(path: &Path, e: csv::Error) -> std::io::Error {
+    std::io::Error::new(
+        std::io::ErrorKind::InvalidData,
+        format!("{}: {e}", path.display()),
+    )
+}
+
+/// Reads `metrics.csv` into (columns, rows) with `NaN` for blanks (and for
+/// anything that is not a number).
 pub fn read_csv(path: &Path) -> std::io::Result<(Vec<String>, Vec<Vec<f64>>)> {
-    let text = fs::read_to_string(path)?;
-    let mut lines = text.lines();
-    let header: Vec<String> = lines
-        .next()
-        .unwrap_or("")
-        .split(',')
+    let mut r = csv::ReaderBuilder::new()
+        .flexible(true)
+        .from_path(path)
+        .map_err(|e| csv_error(path, e))?;
+    let header = r
+        .headers()
+        .map_err(|e| csv_error(path, e))?
+        .iter()
         .map(str::to_string)
         .collect();
-    let rows = lines
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| {
-            l.split(',')
+    let mut rows = Vec::new();
+    for rec in r.records() {
+        let rec = rec.map_err(|e| csv_error(path, e))?;
+        if rec.iter().all(|f| f.trim().is_empty()) {
+            continue;
+        }
+        rows.push(
+            rec.iter()
                 .map(|v| v.parse::<f64>().unwrap_or(f64::NAN))
-                .collect()
-        })
-        .collect();
+                .collect(),
+        );
+    }
     Ok((header, rows))
 }
 

@@ -1,8 +1,9 @@
 //! A TensorBoard event-file writer for scalars: TFRecord framing (length,
 //! masked CRC-32C of the length, the serialized `Event` protobuf, masked
-//! CRC-32C of the data) with `Event { wall_time, step, summary { value {
-//! tag, simple_value } } }` encoded by hand. TensorBoard's own reader
-//! accepts these files (scripts/check_tensorboard.py, run by .ci/run).
+//! CRC-32C of the data) around `Event { wall_time, step, summary { value {
+//! tag, simple_value } } }`, prost-derived messages with TensorFlow's field
+//! numbers. TensorBoard's own reader accepts these files
+//! (scripts/check_tensorboard.py, run by .ci/run).
 
 use std::fs;
 use std::io::{BufWriter, Write};
@@ -23,46 +24,62 @@ fn now() -> f64 {
         .map_or(0.0, |d| d.as_secs_f64())
 }
 
-fn varint(mut v: u64, out: &mut Vec<u8>) {
-    while v >= 0x80 {
-        out.push((v as u8) | 0x80);
-        v >>= 7;
+/// The messages of tensorflow/core/util/event.proto and
+/// tensorflow/core/framework/summary.proto that a scalar needs, with their
+/// field numbers (prost-derived, no `protoc`).
+mod proto {
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Event {
+        #[prost(double, tag = "1")]
+        pub wall_time: f64,
+        #[prost(int64, tag = "2")]
+        pub step: i64,
+        #[prost(string, optional, tag = "3")]
+        pub file_version: Option<String>,
+        #[prost(message, optional, tag = "5")]
+        pub summary: Option<Summary>,
     }
-    out.push(v as u8);
-}
 
-fn bytes_field(tag: u8, data: &[u8], out: &mut Vec<u8>) {
-    out.push(tag);
-    varint(data.len() as u64, out);
-    out.extend_from_slice(data);
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Summary {
+        #[prost(message, repeated, tag = "1")]
+        pub value: Vec<Value>,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Value {
+        #[prost(string, tag = "1")]
+        pub tag: String,
+        #[prost(float, optional, tag = "2")]
+        pub simple_value: Option<f32>,
+    }
 }
 
 /// The protobuf of an `Event` carrying `scalars` at `step`.
 pub fn scalar_event(wall_time: f64, step: i64, scalars: &[(&str, f32)]) -> Vec<u8> {
-    let mut summary = Vec::new();
-    for (tag, value) in scalars {
-        let mut v = Vec::new();
-        bytes_field(0x0a, tag.as_bytes(), &mut v); // Value.tag = 1
-        v.push(0x15); // Value.simple_value = 2 (fixed32)
-        v.extend_from_slice(&value.to_le_bytes());
-        bytes_field(0x0a, &v, &mut summary); // Summary.value = 1
-    }
-    let mut e = Vec::new();
-    e.push(0x09); // Event.wall_time = 1 (double)
-    e.extend_from_slice(&wall_time.to_le_bytes());
-    e.push(0x10); // Event.step = 2 (varint)
-    varint(step as u64, &mut e);
-    bytes_field(0x2a, &summary, &mut e); // Event.summary = 5
-    e
+    let value = scalars
+        .iter()
+        .map(|&(tag, v)| proto::Value {
+            tag: tag.to_string(),
+            simple_value: Some(v),
+        })
+        .collect();
+    prost::Message::encode_to_vec(&proto::Event {
+        wall_time,
+        step,
+        file_version: None,
+        summary: Some(proto::Summary { value }),
+    })
 }
 
 /// The first event of every file: `file_version = "brain.Event:2"`.
 fn version_event(wall_time: f64) -> Vec<u8> {
-    let mut e = Vec::new();
-    e.push(0x09);
-    e.extend_from_slice(&wall_time.to_le_bytes());
-    bytes_field(0x1a, b"brain.Event:2", &mut e); // Event.file_version = 3
-    e
+    prost::Message::encode_to_vec(&proto::Event {
+        wall_time,
+        step: 0,
+        file_version: Some("brain.Event:2".to_string()),
+        summary: None,
+    })
 }
 
 /// One TFRecord.
@@ -139,9 +156,13 @@ mod tests {
         want.extend_from_slice(&[0x10, 3, 0x2a, 11, 0x0a, 9, 0x0a, 2, b'k', b'l', 0x15]);
         want.extend_from_slice(&0.25f32.to_le_bytes());
         assert_eq!(e, want);
-        let mut v = Vec::new();
-        varint(300, &mut v);
-        assert_eq!(v, [0xac, 0x02]);
+        // A step of 300 is the varint ac 02.
+        let e = scalar_event(1.5, 300, &[]);
+        assert_eq!(&e[9..12], &[0x10, 0xac, 0x02]);
+        // The version event: wall_time, then field 3 "brain.Event:2".
+        let v = version_event(1.5);
+        assert_eq!(&v[9..11], &[0x1a, 13]);
+        assert_eq!(&v[11..], b"brain.Event:2");
     }
 
     #[test]
