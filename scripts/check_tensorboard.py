@@ -4,7 +4,7 @@ reader and checks that the training scalars are there, finite and in order.
 
 The scalars to expect are not listed here: they are the columns of the
 run's own metrics.csv (whose header the learner writes from the one list in
-learner/src/runlog.rs) that hold a value in at least --min-points rows, so
+learner/src/metrics.rs) that hold a value in at least --min-points rows, so
 a metric added or renamed in Rust is checked without touching this file.
 
 Usage: check_tensorboard.py RUN_DIR [--min-points N]

@@ -12,6 +12,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod eval;
 pub mod font;
+pub mod metrics;
 pub mod plot;
 pub mod policy;
 pub mod render;

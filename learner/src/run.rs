@@ -21,10 +21,11 @@ use tracing::{info, warn};
 
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::TrainConfig;
+use crate::metrics;
 use crate::runlog::RunLog;
 use crate::service::hub::{ActorInfo, Hub, HubConfig, Incoming};
 use crate::service::server::{self, Running, ServeOptions, ServiceError};
-use crate::train::learner::{EpisodeNote, Ingest, Learner, LearnerError, UpdateStats};
+use crate::train::learner::{Ingest, Learner, LearnerError, UpdateStats};
 
 #[derive(Debug, Error)]
 pub enum TrainError {
@@ -354,7 +355,7 @@ impl Source {
     /// TensorBoard / CSV values of the service.
     fn values(&self) -> Vec<(String, f64)> {
         match self {
-            Source::Service(s) => hub_values(&s.hub),
+            Source::Service(s) => metrics::hub_values(&s.hub),
             Source::Sync { .. } => Vec::new(),
         }
     }
@@ -511,105 +512,6 @@ fn start_service(
     })))
 }
 
-/// The service's counters as TensorBoard / CSV values.
-fn hub_values(hub: &Hub) -> Vec<(String, f64)> {
-    let st = &hub.stats;
-    let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed) as f64;
-    vec![
-        ("service/actors".into(), hub.active_actors(30.0) as f64),
-        ("service/queue_depth".into(), hub.queue_depth() as f64),
-        ("service/segments_accepted".into(), g(&st.accepted)),
-        ("service/segments_stale".into(), g(&st.stale)),
-        (
-            "service/segments_rejected".into(),
-            st.rejected_total() as f64,
-        ),
-        ("service/segments_duplicate".into(), g(&st.duplicates)),
-        (
-            "service/agent_steps_received".into(),
-            g(&st.agent_steps_received),
-        ),
-        (
-            "service/bytes_per_agent_step".into(),
-            g(&st.bytes) / g(&st.agent_steps_received).max(1.0),
-        ),
-    ]
-}
-
-/// Episode means over `notes` (all, and per team size).
-fn episode_values(notes: &[EpisodeNote], agents_max: usize) -> Vec<(String, f64)> {
-    let mut v = Vec::new();
-    let mean = |xs: &[&EpisodeNote], f: &dyn Fn(&EpisodeNote) -> f64| {
-        xs.iter().map(|e| f(e)).sum::<f64>() / xs.len() as f64
-    };
-    let all: Vec<&EpisodeNote> = notes.iter().collect();
-    v.push(("charts/episodes".to_string(), notes.len() as f64));
-    if !all.is_empty() {
-        v.push(("charts/amd".into(), mean(&all, &|e| e.metrics.amd)));
-        v.push((
-            "charts/success_rate".into(),
-            mean(&all, &|e| e.metrics.success as u8 as f64),
-        ));
-        v.push((
-            "charts/episode_length".into(),
-            mean(&all, &|e| e.metrics.team_steps as f64),
-        ));
-    }
-    for k in 1..=agents_max {
-        let of_k: Vec<&EpisodeNote> = notes.iter().filter(|e| e.agents == k).collect();
-        if !of_k.is_empty() {
-            v.push((
-                format!("charts/amd_agents_{k}"),
-                mean(&of_k, &|e| e.metrics.amd),
-            ));
-            v.push((
-                format!("charts/success_agents_{k}"),
-                mean(&of_k, &|e| e.metrics.success as u8 as f64),
-            ));
-            v.push((
-                format!("charts/length_agents_{k}"),
-                mean(&of_k, &|e| e.metrics.team_steps as f64),
-            ));
-        }
-    }
-    v
-}
-
-fn update_values(s: &UpdateStats, l: &Learner, wall: f64, sps: f64) -> Vec<(String, f64)> {
-    let c = &l.counters;
-    vec![
-        ("samples".into(), c.samples_trained as f64),
-        ("updates".into(), c.updates as f64),
-        ("version".into(), l.version as f64),
-        ("wall_s".into(), wall),
-        ("losses/policy_loss".into(), s.policy_loss as f64),
-        ("losses/value_loss".into(), s.value_loss as f64),
-        ("losses/kl".into(), s.kl as f64),
-        ("losses/beta".into(), s.beta as f64),
-        ("losses/entropy".into(), s.entropy as f64),
-        (
-            "losses/explained_variance".into(),
-            s.explained_variance as f64,
-        ),
-        ("losses/icm_inverse".into(), s.icm_inverse_loss as f64),
-        ("losses/icm_forward".into(), s.icm_forward_loss as f64),
-        ("losses/progress".into(), s.progress_loss as f64),
-        ("charts/intrinsic_reward".into(), s.intrinsic_reward as f64),
-        ("charts/extrinsic_reward".into(), s.extrinsic_reward as f64),
-        ("charts/samples_per_s".into(), sps),
-        (
-            "charts/learning_rate".into(),
-            l.cfg.ppo.policy_lr * s.lr_fraction as f64,
-        ),
-        ("charts/policy_lag_min".into(), s.lag_min as f64),
-        ("charts/policy_lag_mean".into(), s.lag_mean as f64),
-        ("charts/policy_lag_max".into(), s.lag_max as f64),
-        ("charts/skipped_steps".into(), s.skipped_steps as f64),
-        ("charts/early_stopped".into(), s.early_stopped as u8 as f64),
-        ("charts/stage".into(), l.stage().get() as f64),
-    ]
-}
-
 /// Trains until `cfg.max_samples` trained agent-steps.
 pub fn train(
     cfg: TrainConfig,
@@ -711,13 +613,14 @@ pub fn train(
             / now.duration_since(last.0).as_secs_f64().max(1e-9);
         last = (now, learner.counters.samples_trained);
         let notes = std::mem::take(&mut learner.episodes);
-        let mut values = update_values(&stats, &learner, start.elapsed().as_secs_f64(), sps);
-        let ep = episode_values(&notes, cfg.agents_max);
+        let mut values =
+            metrics::update_values(&stats, &learner, start.elapsed().as_secs_f64(), sps);
+        let ep = metrics::episode_values(&notes, cfg.agents_max);
         for (n, v) in &ep {
-            if n == "charts/amd" {
+            if n == metrics::AMD {
                 last_amd = *v;
             }
-            if n == "charts/success_rate" {
+            if n == metrics::SUCCESS_RATE {
                 last_success = *v;
             }
         }
@@ -831,8 +734,8 @@ mod tests {
             .collect();
         let mut values = update_values(&UpdateStats::default(), &learner, 1.0, 1.0);
         values.extend(episode_values(&notes, cfg.agents_max));
-        values.extend(hub_values(&hub));
-        let columns = crate::runlog::columns(cfg.agents_max);
+        values.extend(metrics::hub_values(&hub));
+        let columns = crate::metrics::columns(cfg.agents_max);
         for (name, _) in &values {
             assert!(columns.contains(name), "{name} has no metrics.csv column");
         }

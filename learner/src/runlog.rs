@@ -8,59 +8,6 @@ use std::path::{Path, PathBuf};
 
 use crate::tb::EventWriter;
 
-/// Every scalar, in CSV column order; names follow CleanRL's
-/// `losses/*` and `charts/*` convention. Episode numbers are means over the
-/// episodes that finished since the previous row; `_agents_k` columns split
-/// them by team size.
-pub fn columns(agents_max: usize) -> Vec<String> {
-    let mut c: Vec<String> = [
-        "samples",
-        "updates",
-        "version",
-        "wall_s",
-        "losses/policy_loss",
-        "losses/value_loss",
-        "losses/kl",
-        "losses/beta",
-        "losses/entropy",
-        "losses/explained_variance",
-        "losses/icm_inverse",
-        "losses/icm_forward",
-        "losses/progress",
-        "charts/intrinsic_reward",
-        "charts/extrinsic_reward",
-        "charts/samples_per_s",
-        "charts/policy_lag_mean",
-        "charts/policy_lag_max",
-        "charts/skipped_steps",
-        "charts/early_stopped",
-        "charts/stage",
-        "charts/episodes",
-        "charts/amd",
-        "charts/success_rate",
-        "charts/episode_length",
-        "charts/policy_lag_min",
-        "service/actors",
-        "service/queue_depth",
-        "service/segments_accepted",
-        "service/segments_stale",
-        "service/segments_rejected",
-        "service/segments_duplicate",
-        "service/agent_steps_received",
-        "service/bytes_per_agent_step",
-        "charts/learning_rate",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    for k in 1..=agents_max {
-        c.push(format!("charts/amd_agents_{k}"));
-        c.push(format!("charts/success_agents_{k}"));
-        c.push(format!("charts/length_agents_{k}"));
-    }
-    c
-}
-
 #[derive(Debug)]
 pub struct RunLog {
     columns: Vec<String>,
@@ -79,7 +26,7 @@ impl RunLog {
         let csv_path = run_dir.join("metrics.csv");
         let fresh = !csv_path.exists() || fs::metadata(&csv_path)?.len() == 0;
         let columns = if fresh {
-            columns(agents_max)
+            crate::metrics::columns(agents_max)
         } else {
             let header: Vec<String> = csv::Reader::from_path(&csv_path)
                 .and_then(|mut r| r.headers().cloned())
