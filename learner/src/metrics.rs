@@ -208,3 +208,65 @@ pub(crate) fn update_values(
         (STAGE.into(), l.stage().get() as f64),
     ]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::TrainConfig;
+    use crate::service::hub::HubConfig;
+    use cmappo_actor::rollout::RolloutConfig;
+    use cmappo_common::MapKind;
+    use cmappo_common::metrics::EpisodeMetrics;
+
+    /// Every scalar a training row carries has a `metrics.csv` column (a
+    /// name missing there would reach TensorBoard only).
+    #[test]
+    fn every_logged_scalar_has_a_csv_column() {
+        let cfg = TrainConfig::smoke();
+        let learner = Learner::new(cfg.clone()).unwrap();
+        let rollout = RolloutConfig {
+            preset: cfg.model,
+            env: cfg.env.clone(),
+            agents_min: cfg.agents_min,
+            agents_max: cfg.agents_max,
+            maps: cfg.maps.clone(),
+            envs: 1,
+            segment_steps: cfg.segment_steps,
+            seed: 0,
+        };
+        let (hub, _rx) = Hub::new(HubConfig {
+            rollout,
+            token: None,
+            max_chunk_bytes: 1 << 20,
+            queue: 1,
+            ahead_samples: 16,
+        });
+        let metrics = EpisodeMetrics {
+            team_steps: 4,
+            success: true,
+            amd: 3.0,
+            steps_to_90: 3,
+            steps_to_100: 4,
+            overlap: 0.0,
+            lower_bound_amd: 2.0,
+            lower_bound_steps: 2,
+            blocked_moves: 0,
+            longest_still: 0,
+        };
+        let notes: Vec<EpisodeNote> = (1..=cfg.agents_max)
+            .map(|agents| EpisodeNote {
+                map_kind: MapKind::Office,
+                agents,
+                stage: 1,
+                metrics,
+            })
+            .collect();
+        let mut values = update_values(&UpdateStats::default(), &learner, 1.0, 1.0);
+        values.extend(episode_values(&notes, cfg.agents_max));
+        values.extend(hub_values(&hub));
+        let columns = columns(cfg.agents_max);
+        for (name, _) in &values {
+            assert!(columns.contains(name), "{name} has no metrics.csv column");
+        }
+    }
+}

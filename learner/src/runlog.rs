@@ -163,7 +163,7 @@ mod tests {
         log.row(&[("samples", 1.0), ("charts/learning_rate", 0.5)])
             .unwrap();
         let (header, rows) = read_csv(&dir.join("metrics.csv")).unwrap();
-        assert_eq!(header, columns(2));
+        assert_eq!(header, crate::metrics::columns(2));
         let lr = header
             .iter()
             .position(|c| c == "charts/learning_rate")
