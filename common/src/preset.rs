@@ -374,6 +374,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn vin_policy_flops() {
+        // Worked by hand for 20 x 20: convolutions 2 x 400 x 9 x (5 x 16 +
+        // 16 x 16) + the 1 x 1 map 2 x 400 x 16 = 2,432,000; value
+        // iteration 2 x 400 x 4 x 9 x 31 = 892,800; readout FC 2 x (24 x 64
+        // + 64 x 4) = 3,584.
+        assert_eq!(ModelPreset::Vin.policy_flops_per_sample(20, 20), 3_328_384);
+        assert_eq!(
+            ModelPreset::Grid.policy_flops_per_sample(20, 20),
+            ModelPreset::Grid.flops_per_sample(20, 20)
+        );
+    }
+
+    #[test]
     fn the_table_is_in_variant_order_and_names_round_trip() {
         for (i, p) in PRESETS.iter().enumerate() {
             assert_eq!(p.preset as usize, i, "{}", p.name);
