@@ -3,7 +3,7 @@
 //! counters behind the logs, TensorBoard and `/metrics`.
 
 use std::collections::HashMap;
-use std::fmt::Write as _;
+use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
@@ -12,6 +12,12 @@ use cmappo_common::Stage;
 use cmappo_common::trajectory::{RolloutConfig, Segment};
 use cmappo_proto::pb;
 use cmappo_proto::prost::bytes::Bytes;
+use prometheus_client::collector::Collector;
+use prometheus_client::encoding::{DescriptorEncoder, EncodeMetric};
+use prometheus_client::metrics::MetricType;
+use prometheus_client::metrics::counter::ConstCounter;
+use prometheus_client::metrics::gauge::ConstGauge;
+use prometheus_client::registry::Registry;
 use tokio::sync::{mpsc, watch};
 
 /// A validated segment on its way to the training thread.
@@ -216,149 +222,192 @@ impl Hub {
             .count()
     }
 
-    /// The Prometheus text exposition of everything above.
-    pub fn prometheus(&self) -> String {
-        let s = &self.stats;
-        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+    /// The OpenMetrics text exposition of everything above (through
+    /// `prometheus-client`: names prefixed `cmappo_`, counters suffixed
+    /// `_total`, label values escaped by the crate).
+    pub fn prometheus(self: &Arc<Self>) -> String {
+        let mut registry = Registry::with_prefix("cmappo");
+        registry.register_collector(Box::new(HubCollector(self.clone())));
         let mut out = String::new();
-        let mut metric = |name: &str, kind: &str, help: &str, lines: &[(String, f64)]| {
-            let _ = writeln!(out, "# HELP cmappo_{name} {help}");
-            let _ = writeln!(out, "# TYPE cmappo_{name} {kind}");
-            for (labels, v) in lines {
-                let _ = writeln!(out, "cmappo_{name}{labels} {v}");
-            }
-        };
-        let one = |v: u64| vec![(String::new(), v as f64)];
-        metric(
-            "policy_version",
-            "gauge",
-            "Version of the published policy.",
-            &one(g(&s.version)),
-        );
-        metric(
-            "curriculum_stage",
-            "gauge",
-            "Curriculum stage of new episodes.",
-            &one(g(&s.stage)),
-        );
-        metric(
-            "updates_total",
-            "counter",
-            "Policy updates.",
-            &one(g(&s.updates)),
-        );
-        metric(
-            "samples_trained_total",
-            "counter",
-            "Agent-steps that went through an update.",
-            &one(g(&s.samples_trained)),
-        );
-        metric(
-            "agent_steps_received_total",
-            "counter",
-            "Agent-steps in chunks received.",
-            &one(g(&s.agent_steps_received)),
-        );
-        metric(
-            "segments_total",
-            "counter",
-            "Trajectory segments by outcome.",
-            &[
-                ("{outcome=\"accepted\"}".into(), g(&s.accepted) as f64),
-                ("{outcome=\"stale\"}".into(), g(&s.stale) as f64),
-                ("{outcome=\"rejected\"}".into(), s.rejected_total() as f64),
-                ("{outcome=\"duplicate\"}".into(), g(&s.duplicates) as f64),
-            ],
-        );
-        metric(
-            "segments_received_total",
-            "counter",
-            "Chunks with a new sequence number.",
-            &one(g(&s.received)),
-        );
-        metric(
-            "malformed_streams_total",
-            "counter",
-            "Trajectory streams ended by undecodable or oversized data.",
-            &one(g(&s.malformed)),
-        );
-        metric(
-            "broken_streams_total",
-            "counter",
-            "Trajectory streams whose connection broke mid-stream.",
-            &one(g(&s.broken)),
-        );
-        metric(
-            "unauthenticated_total",
-            "counter",
-            "Calls refused for a missing or wrong token.",
-            &one(g(&s.refused_auth)),
-        );
-        metric(
-            "bytes_received_total",
-            "counter",
-            "Encoded bytes of trajectory chunks received.",
-            &one(g(&s.bytes)),
-        );
-        metric(
-            "ingest_queue_depth",
-            "gauge",
-            "Segments waiting for the training thread.",
-            &one(self.queue_depth() as u64),
-        );
-        metric(
-            "trajectory_streams",
-            "gauge",
-            "Open PushTrajectories streams.",
-            &one(g(&s.streams_open)),
-        );
-        metric(
-            "policy_watchers",
-            "gauge",
-            "Open WatchPolicy streams.",
-            &one(g(&s.watchers)),
-        );
-        metric(
-            "policy_lag",
-            "gauge",
-            "Policy lag (versions) of the last update's batch.",
-            &[
-                ("{stat=\"min\"}".into(), g(&s.lag_min) as f64),
-                ("{stat=\"mean\"}".into(), f64::from_bits(g(&s.lag_mean))),
-                ("{stat=\"max\"}".into(), g(&s.lag_max) as f64),
-            ],
-        );
-        let actors = self.actors();
-        let per = |f: &dyn Fn(&ActorInfo) -> u64| -> Vec<(String, f64)> {
-            actors
-                .iter()
-                .map(|(id, i)| (format!("{{actor=\"{}\"}}", escape(id)), f(i) as f64))
-                .collect()
-        };
-        metric(
-            "actor_samples_total",
-            "counter",
-            "Agent-steps received per actor.",
-            &per(&|i| i.samples),
-        );
-        metric(
-            "actor_segments_total",
-            "counter",
-            "Segments received per actor.",
-            &per(&|i| i.segments),
-        );
-        metric(
-            "uptime_seconds",
-            "gauge",
-            "Seconds since the learner started.",
-            &[(String::new(), self.started.elapsed().as_secs_f64())],
-        );
+        // Writing into a String cannot fail.
+        let _ = prometheus_client::encoding::text::encode(&mut out, &registry);
         out
     }
 }
 
-fn escape(s: &str) -> String {
-    s.replace('\\', "\\\\")
-        .replace('"', "\\\"")
-        .replace('\n', "\\n")
+/// Reads the hub's counters at every scrape (they live in atomics the
+/// handlers and the training thread update).
+#[derive(Debug)]
+struct HubCollector(Arc<Hub>);
+
+fn gauge(enc: &mut DescriptorEncoder<'_>, name: &str, help: &str, v: f64) -> fmt::Result {
+    let m = ConstGauge::new(v);
+    m.encode(enc.encode_descriptor(name, help, None, m.metric_type())?)
+}
+
+fn counter(enc: &mut DescriptorEncoder<'_>, name: &str, help: &str, v: u64) -> fmt::Result {
+    let m = ConstCounter::new(v);
+    m.encode(enc.encode_descriptor(name, help, None, m.metric_type())?)
+}
+
+/// One metric with a value per value of `label`.
+fn family<M: EncodeMetric>(
+    enc: &mut DescriptorEncoder<'_>,
+    (name, help, kind): (&str, &str, MetricType),
+    label: &str,
+    values: impl IntoIterator<Item = (String, M)>,
+) -> fmt::Result {
+    let mut fam = enc.encode_descriptor(name, help, None, kind)?;
+    for (l, m) in values {
+        m.encode(fam.encode_family(&[(label, l.as_str())])?)?;
+    }
+    Ok(())
+}
+
+impl Collector for HubCollector {
+    fn encode(&self, mut enc: DescriptorEncoder<'_>) -> fmt::Result {
+        let hub = &self.0;
+        let s = &hub.stats;
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        let e = &mut enc;
+        gauge(
+            e,
+            "policy_version",
+            "Version of the published policy.",
+            g(&s.version) as f64,
+        )?;
+        gauge(
+            e,
+            "curriculum_stage",
+            "Curriculum stage of new episodes.",
+            g(&s.stage) as f64,
+        )?;
+        counter(e, "updates", "Policy updates.", g(&s.updates))?;
+        counter(
+            e,
+            "samples_trained",
+            "Agent-steps that went through an update.",
+            g(&s.samples_trained),
+        )?;
+        counter(
+            e,
+            "agent_steps_received",
+            "Agent-steps in chunks received.",
+            g(&s.agent_steps_received),
+        )?;
+        family(
+            e,
+            (
+                "segments",
+                "Trajectory segments by outcome.",
+                MetricType::Counter,
+            ),
+            "outcome",
+            [
+                ("accepted".to_string(), ConstCounter::new(g(&s.accepted))),
+                ("stale".to_string(), ConstCounter::new(g(&s.stale))),
+                (
+                    "rejected".to_string(),
+                    ConstCounter::new(s.rejected_total()),
+                ),
+                ("duplicate".to_string(), ConstCounter::new(g(&s.duplicates))),
+            ],
+        )?;
+        counter(
+            e,
+            "segments_received",
+            "Chunks with a new sequence number.",
+            g(&s.received),
+        )?;
+        counter(
+            e,
+            "malformed_streams",
+            "Trajectory streams ended by undecodable or oversized data.",
+            g(&s.malformed),
+        )?;
+        counter(
+            e,
+            "broken_streams",
+            "Trajectory streams whose connection broke mid-stream.",
+            g(&s.broken),
+        )?;
+        counter(
+            e,
+            "unauthenticated",
+            "Calls refused for a missing or wrong token.",
+            g(&s.refused_auth),
+        )?;
+        counter(
+            e,
+            "bytes_received",
+            "Encoded bytes of trajectory chunks received.",
+            g(&s.bytes),
+        )?;
+        gauge(
+            e,
+            "ingest_queue_depth",
+            "Segments waiting for the training thread.",
+            hub.queue_depth() as f64,
+        )?;
+        gauge(
+            e,
+            "trajectory_streams",
+            "Open PushTrajectories streams.",
+            g(&s.streams_open) as f64,
+        )?;
+        gauge(
+            e,
+            "policy_watchers",
+            "Open WatchPolicy streams.",
+            g(&s.watchers) as f64,
+        )?;
+        family(
+            e,
+            (
+                "policy_lag",
+                "Policy lag (versions) of the last update's batch.",
+                MetricType::Gauge,
+            ),
+            "stat",
+            [
+                ("min".to_string(), ConstGauge::new(g(&s.lag_min) as f64)),
+                (
+                    "mean".to_string(),
+                    ConstGauge::new(f64::from_bits(g(&s.lag_mean))),
+                ),
+                ("max".to_string(), ConstGauge::new(g(&s.lag_max) as f64)),
+            ],
+        )?;
+        let actors = hub.actors();
+        family(
+            e,
+            (
+                "actor_samples",
+                "Agent-steps received per actor.",
+                MetricType::Counter,
+            ),
+            "actor",
+            actors
+                .iter()
+                .map(|(id, i)| (id.clone(), ConstCounter::new(i.samples))),
+        )?;
+        family(
+            e,
+            (
+                "actor_segments",
+                "Segments received per actor.",
+                MetricType::Counter,
+            ),
+            "actor",
+            actors
+                .iter()
+                .map(|(id, i)| (id.clone(), ConstCounter::new(i.segments))),
+        )?;
+        gauge(
+            e,
+            "uptime_seconds",
+            "Seconds since the learner started.",
+            hub.started.elapsed().as_secs_f64(),
+        )
+    }
 }

@@ -19,7 +19,6 @@ use cmappo_proto::{
     segment_from_wire,
 };
 use thiserror::Error;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
@@ -449,9 +448,10 @@ pub async fn start(hub: Arc<Hub>, opts: &ServeOptions) -> Result<Running, Servic
     })
 }
 
-/// A minimal HTTP/1.1 responder: `GET /metrics` (Prometheus text format
-/// 0.0.4) and `GET /healthz`; everything else 404.
+/// `GET /metrics` (OpenMetrics text from [`Hub::prometheus`]) and `GET
+/// /healthz` on an axum router; everything else 404. Stops with the service.
 async fn serve_metrics(hub: Arc<Hub>, addr: SocketAddr) -> Result<SocketAddr, ServiceError> {
+    use axum::http::header::CONTENT_TYPE;
     let listener = TcpListener::bind(addr)
         .await
         .map_err(|source| ServiceError::Bind { addr, source })?;
@@ -459,52 +459,33 @@ async fn serve_metrics(hub: Arc<Hub>, addr: SocketAddr) -> Result<SocketAddr, Se
         .local_addr()
         .map_err(|source| ServiceError::Bind { addr, source })?;
     let mut stop = hub.shutdown.subscribe();
-    tokio::spawn(async move {
-        loop {
-            let conn = tokio::select! {
-                c = listener.accept() => c,
-                _ = stop.changed() => break,
-            };
-            let Ok((mut sock, _)) = conn else { continue };
-            let hub = hub.clone();
-            tokio::spawn(async move {
-                let mut buf = vec![0u8; 4096];
-                let mut n = 0;
-                let read = tokio::time::timeout(Duration::from_secs(5), async {
-                    while n < buf.len() {
-                        let m = sock.read(&mut buf[n..]).await?;
-                        if m == 0 {
-                            break;
-                        }
-                        n += m;
-                        if buf[..n].windows(4).any(|w| w == b"\r\n\r\n") {
-                            break;
-                        }
-                    }
-                    Ok::<_, std::io::Error>(())
-                })
-                .await;
-                if !matches!(read, Ok(Ok(()))) {
-                    return;
-                }
-                let head = String::from_utf8_lossy(&buf[..n]);
-                let path = head.split_whitespace().nth(1).unwrap_or("");
-                let (status, ctype, body) = match path {
-                    "/metrics" => (
-                        "200 OK",
-                        "text/plain; version=0.0.4; charset=utf-8",
+    let scraped = hub.clone();
+    let app = axum::Router::new()
+        .route(
+            "/metrics",
+            axum::routing::get(move || {
+                let hub = scraped.clone();
+                async move {
+                    (
+                        [(
+                            CONTENT_TYPE,
+                            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+                        )],
                         hub.prometheus(),
-                    ),
-                    "/healthz" => ("200 OK", "text/plain", "ok\n".to_string()),
-                    _ => ("404 Not Found", "text/plain", "not found\n".to_string()),
-                };
-                let resp = format!(
-                    "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-                    body.len()
-                );
-                let _ = sock.write_all(resp.as_bytes()).await;
-                let _ = sock.shutdown().await;
-            });
+                    )
+                }
+            }),
+        )
+        .route("/healthz", axum::routing::get(|| async { "ok\n" }));
+    tokio::spawn(async move {
+        let stopped = async move {
+            let _ = stop.changed().await;
+        };
+        if let Err(e) = axum::serve(listener, app)
+            .with_graceful_shutdown(stopped)
+            .await
+        {
+            warn!(error = %e, "the metrics endpoint stopped");
         }
     });
     info!(addr = %local, "Prometheus metrics at http://{local}/metrics");
