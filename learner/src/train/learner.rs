@@ -280,25 +280,10 @@ impl Learner {
             ..UpdateStats::default()
         };
 
-        // Rows: every state of every segment, the final one included.
-        let mut rows = Vec::new();
-        let mut first_row = Vec::with_capacity(segs.len());
-        for (si, s) in segs.iter().enumerate() {
-            first_row.push(rows.len());
-            for t in 0..=s.steps() {
-                for a in 0..s.agents {
-                    rows.push(Row {
-                        seg: si as u32,
-                        t: t as u32,
-                        agent: a as u8,
-                    });
-                }
-            }
-            let lag = self.version.saturating_sub(s.policy_version);
-            stats.lag_min = stats.lag_min.min(lag);
-            stats.lag_max = stats.lag_max.max(lag);
-            stats.lag_mean += lag as f32 / segs.len() as f32;
-        }
+        // 1. The batch: a row per state, a pair of rows per sample.
+        let rows = BatchRows::new(&segs, self.version, &mut stats);
+        let samples = Samples::new(&segs, &rows.first);
+        let n = samples.cur.len();
         // Every state's frontier distances, once, for the progress plane
         // of every pass and epoch and for the shaping: the model's field,
         // or the nearest-frontier one for shaping a model without a plane.
@@ -307,114 +292,25 @@ impl Learner {
             (field.is_some() || cfg.ppo.frontier_shaping > 0.0 || cfg.ppo.progress_loss > 0.0)
                 .then(|| FrontierDists::new(&segs, field.unwrap_or(FrontierField::Nearest)));
         let frontier = frontier.as_ref();
-        // V(s) and phi(s) of every row, one on each core.
-        let (values, phi) = std::thread::scope(|scope| {
-            let phi = cfg.icm.enabled.then(|| {
-                scope.spawn(|| {
-                    self.map_rows(&segs, frontier, &rows, |n, x| n.icm.encoder.forward(x))
-                })
-            });
-            let values = self.map_rows(&segs, frontier, &rows, |n, x| n.value.forward(x));
-            let phi = phi.map(|h| {
-                h.join().unwrap_or_else(|_| {
-                    Err(LearnerError::Common(CommonError::Weights(
-                        "ICM encoder thread panicked".into(),
-                    )))
-                })
-            });
-            (values, phi)
-        });
-        let values: Vec<f32> = values?.flatten_all()?.to_vec1()?;
-        let phi = phi.transpose()?;
 
-        // Samples: one per agent per step, with the row of s_t and s_t+1.
-        let n: usize = segs.iter().map(Segment::samples).sum();
-        let mut cur = Vec::with_capacity(n);
-        let mut next = Vec::with_capacity(n);
-        let mut actions = Vec::with_capacity(n);
-        let mut old_logits = Vec::with_capacity(n * Action::COUNT);
-        for (si, s) in segs.iter().enumerate() {
-            let k = s.agents;
-            for t in 0..s.steps() {
-                for a in 0..k {
-                    cur.push(first_row[si] + t * k + a);
-                    next.push(first_row[si] + (t + 1) * k + a);
-                    actions.push(s.actions[t * k + a] as u32);
-                }
-            }
-            old_logits.extend_from_slice(&s.logits);
-        }
-        let actions_t = Tensor::from_slice(&actions, n, &self.device)?;
-        let old_logits_t = Tensor::from_slice(&old_logits, (n, Action::COUNT), &self.device)?;
-
-        // Intrinsic reward eta * L_F per sample.
-        let intrinsic: Vec<f32> = match &phi {
-            Some(phi) => {
-                let idx =
-                    |v: &[usize]| Tensor::from_iter(v.iter().map(|&i| i as u32), &self.device);
-                let p = phi.index_select(&idx(&cur)?, 0)?;
-                let pn = phi.index_select(&idx(&next)?, 0)?;
-                let one_hot = one_hot(&actions, &self.device)?;
-                let pred = self.nets.icm.forward_model(&p, &one_hot)?;
-                super::losses::intrinsic_reward(&pred, &pn, cfg.icm.eta)?.to_vec1()?
-            }
-            None => vec![0.0; n],
-        };
-
-        // Potential-based frontier shaping: Phi of every row (0 unless
-        // enabled), gamma Phi(s_t+1) - Phi(s_t) added per sample below.
+        // 2. Values, intrinsic rewards, shaping, advantages.
+        let (values, phi) = self.row_outputs(&segs, frontier, &rows.rows)?;
+        let intrinsic = self.intrinsic_rewards(phi.as_ref(), &samples)?;
         let potentials = match frontier {
             Some(f) if cfg.ppo.frontier_shaping > 0.0 => {
                 frontier_potentials(&segs, f, cfg.ppo.frontier_shaping)
             }
-            _ => vec![0.0; rows.len()],
+            _ => vec![0.0; rows.rows.len()],
         };
-
-        // Truncated GAE per segment and agent.
-        let mut advantages = vec![0.0f32; n];
-        let mut returns = vec![0.0f32; n];
-        let mut v_old = vec![0.0f32; n];
-        let mut offset = 0;
-        let mut ext_sum = 0.0f64;
-        for (si, s) in segs.iter().enumerate() {
-            let (k, t_len) = (s.agents, s.steps());
-            let m = t_len * k;
-            let base = first_row[si];
-            let rewards = segment_rewards(
-                s,
-                &intrinsic[offset..offset + m],
-                &potentials[base..base + m + k],
-                cfg.icm.zeta,
-                cfg.ppo.gamma,
-            );
-            ext_sum += s.rewards.iter().map(|&r| r as f64).sum::<f64>();
-            let vals = &values[base..base + m];
-            let boot = &values[base + m..base + m + k];
-            v_old[offset..offset + m].copy_from_slice(vals);
-            gae(
-                &rewards,
-                vals,
-                (!s.terminated).then_some(boot),
-                k,
-                cfg.ppo.gamma,
-                cfg.ppo.lambda,
-                &mut advantages[offset..offset + m],
-                &mut returns[offset..offset + m],
-            );
-            offset += m;
-        }
-        stats.samples = n;
-        stats.extrinsic_reward = (ext_sum / n as f64) as f32;
-        stats.intrinsic_reward = intrinsic.iter().sum::<f32>() / n as f32;
-        stats.explained_variance = explained_variance(&v_old, &returns);
-        if cfg.ppo.normalize_advantages && n > 1 {
-            let mean = advantages.iter().sum::<f32>() / n as f32;
-            let var = advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32;
-            let sd = var.sqrt() + 1e-8;
-            for a in &mut advantages {
-                *a = (*a - mean) / sd;
-            }
-        }
+        let (advantages, returns) = advantages_and_returns(
+            &cfg,
+            &segs,
+            &rows.first,
+            &values,
+            &intrinsic,
+            &potentials,
+            &mut stats,
+        );
         // The moves towards each sample's frontier, for the progress loss.
         let progress = match frontier {
             Some(f) if cfg.ppo.progress_loss > 0.0 => {
@@ -426,20 +322,26 @@ impl Learner {
             }
             _ => None,
         };
+
+        // 3. The policy phase beside the value and ICM phases.
+        let actions_t = Tensor::from_slice(&samples.actions, n, &self.device)?;
+        let old_logits_t =
+            Tensor::from_slice(&samples.old_logits, (n, Action::COUNT), &self.device)?;
         let adv_t = Tensor::from_slice(&advantages, n, &self.device)?;
         let ret_t = Tensor::from_slice(&returns, n, &self.device)?;
-        let cur_rows: Vec<Row> = cur.iter().map(|&i| rows[i]).collect();
-        let next_rows: Vec<Row> = next.iter().map(|&i| rows[i]).collect();
+        let device = self.device.clone();
+        let cur_rows: Vec<Row> = samples.cur.iter().map(|&i| rows.rows[i]).collect();
+        let next_rows: Vec<Row> = samples.next.iter().map(|&i| rows.rows[i]).collect();
         let batch = Batch {
             preset: cfg.model,
             height: cfg.env.height,
             width: cfg.env.width,
-            device: &self.device,
+            device: &device,
             segs: &segs,
             frontier,
             cur: &cur_rows,
             next: &next_rows,
-            actions: &actions,
+            actions: &samples.actions,
             actions_t: &actions_t,
             old_logits: &old_logits_t,
             advantages: &adv_t,
@@ -447,35 +349,98 @@ impl Learner {
             progress: progress.as_ref(),
             minibatch: cfg.ppo.minibatch.min(n),
         };
-        let seed = cfg.seed ^ self.version.wrapping_mul(0x9e37_79b9_7f4a_7c15);
         let frac = lr_fraction(&cfg, self.counters.samples_trained);
         self.policy_opt.lr = cfg.ppo.policy_lr * frac;
         self.value_opt.lr = cfg.ppo.value_lr * frac;
         stats.lr_fraction = frac as f32;
+        let phases = self.phases(&batch, &cfg)?;
 
-        // The policy phase runs here while the value and ICM phases run on a
-        // second thread: the three networks and optimizers are disjoint.
+        // 4. Beta, counters and the statistics of the update.
+        self.record(phases, &cfg, &mut stats);
+        self.version += 1;
+        self.counters.updates += 1;
+        self.counters.samples_trained += n as u64;
+        stats.seconds = start.elapsed().as_secs_f32();
+        Ok(Some(stats))
+    }
+
+    /// V(s) and, with the ICM on, phi(s) of every row, one on each core.
+    fn row_outputs(
+        &self,
+        segs: &[Segment],
+        frontier: Option<&FrontierDists>,
+        rows: &[Row],
+    ) -> Result<(Vec<f32>, Option<Tensor>), LearnerError> {
+        let (values, phi) = std::thread::scope(|scope| {
+            let phi = self.cfg.icm.enabled.then(|| {
+                scope.spawn(|| self.map_rows(segs, frontier, rows, |n, x| n.icm.encoder.forward(x)))
+            });
+            let values = self.map_rows(segs, frontier, rows, |n, x| n.value.forward(x));
+            let phi = phi.map(|h| {
+                h.join().unwrap_or_else(|_| {
+                    Err(LearnerError::Common(CommonError::Weights(
+                        "ICM encoder thread panicked".into(),
+                    )))
+                })
+            });
+            (values, phi)
+        });
+        Ok((values?.flatten_all()?.to_vec1()?, phi.transpose()?))
+    }
+
+    /// The intrinsic reward eta L_F of every sample (0 without the ICM).
+    fn intrinsic_rewards(
+        &self,
+        phi: Option<&Tensor>,
+        samples: &Samples,
+    ) -> Result<Vec<f32>, LearnerError> {
+        let Some(phi) = phi else {
+            return Ok(vec![0.0; samples.cur.len()]);
+        };
+        let idx = |v: &[usize]| Tensor::from_iter(v.iter().map(|&i| i as u32), &self.device);
+        let p = phi.index_select(&idx(&samples.cur)?, 0)?;
+        let pn = phi.index_select(&idx(&samples.next)?, 0)?;
+        let one_hot = one_hot(&samples.actions, &self.device)?;
+        let pred = self.nets.icm.forward_model(&p, &one_hot)?;
+        Ok(super::losses::intrinsic_reward(&pred, &pn, self.cfg.icm.eta)?.to_vec1()?)
+    }
+
+    /// The policy phase on this thread while the value and ICM phases run
+    /// on a second one: the three networks and optimizers are disjoint.
+    fn phases(&mut self, batch: &Batch<'_>, cfg: &TrainConfig) -> Result<Phases, LearnerError> {
+        let seed = cfg.seed ^ self.version.wrapping_mul(0x9e37_79b9_7f4a_7c15);
         let nets = &self.nets;
         let (popt, vopt, iopt) = (&mut self.policy_opt, &mut self.value_opt, &mut self.icm_opt);
         let beta = self.beta;
-        let (p, v, icm) = std::thread::scope(|scope| {
+        std::thread::scope(|scope| {
             let other = scope.spawn(|| -> Result<_, LearnerError> {
-                let v = value_phase(&batch, &nets.value, vopt, &cfg, seed ^ 1)?;
+                let v = value_phase(batch, &nets.value, vopt, cfg, seed ^ 1)?;
                 let icm = if cfg.icm.enabled {
-                    Some(icm_phase(&batch, &nets.icm, iopt, &cfg, seed ^ 2)?)
+                    Some(icm_phase(batch, &nets.icm, iopt, cfg, seed ^ 2)?)
                 } else {
                     None
                 };
                 Ok((v, icm))
             });
-            let p = policy_phase(&batch, &nets.policy, popt, beta, &cfg, seed);
+            let p = policy_phase(batch, &nets.policy, popt, beta, cfg, seed);
             let joined = other.join().unwrap_or_else(|_| {
                 Err(LearnerError::Common(CommonError::Weights(
                     "value/ICM thread panicked".into(),
                 )))
             });
-            joined.and_then(|(v, icm)| Ok((p?, v, icm)))
-        })?;
+            joined.and_then(|(value, icm)| {
+                Ok(Phases {
+                    policy: p?,
+                    value,
+                    icm,
+                })
+            })
+        })
+    }
+
+    /// The adaptive beta rule and the phases' numbers in `stats`.
+    fn record(&mut self, ph: Phases, cfg: &TrainConfig, stats: &mut UpdateStats) {
+        let p = ph.policy;
         stats.policy_steps = p.steps;
         stats.early_stopped = p.early_stopped;
         stats.policy_loss = p.loss;
@@ -493,21 +458,15 @@ impl Learner {
             );
         }
         stats.beta = self.beta;
-        stats.value_loss = v.loss;
-        let mut skipped = p.skipped + v.skipped;
-        if let Some(i) = icm {
+        stats.value_loss = ph.value.loss;
+        let mut skipped = p.skipped + ph.value.skipped;
+        if let Some(i) = ph.icm {
             stats.icm_inverse_loss = i.inverse;
             stats.icm_forward_loss = i.forward;
             skipped += i.skipped;
         }
         self.counters.skipped_steps += skipped;
-
-        self.version += 1;
-        self.counters.updates += 1;
-        self.counters.samples_trained += n as u64;
         stats.skipped_steps = skipped;
-        stats.seconds = start.elapsed().as_secs_f32();
-        Ok(Some(stats))
     }
 
     /// Checks that no weight of any network is NaN or infinite.
@@ -547,6 +506,138 @@ pub(super) fn encode_rows(
         encode_agent_input(preset, &segs[seg].obs(t), r.agent as usize, dist, out);
     }
     Ok(Tensor::from_slice(buf, (rows.len(), c, ih, iw), device)?)
+}
+
+/// Every state of every segment as a row (the final state included), and
+/// where each segment's rows start.
+struct BatchRows {
+    rows: Vec<Row>,
+    first: Vec<usize>,
+}
+
+impl BatchRows {
+    /// The rows of `segs`; the policy lag of each segment goes into `stats`.
+    fn new(segs: &[Segment], version: u64, stats: &mut UpdateStats) -> Self {
+        let mut rows = Vec::new();
+        let mut first = Vec::with_capacity(segs.len());
+        for (si, s) in segs.iter().enumerate() {
+            first.push(rows.len());
+            for t in 0..=s.steps() {
+                for a in 0..s.agents {
+                    rows.push(Row {
+                        seg: si as u32,
+                        t: t as u32,
+                        agent: a as u8,
+                    });
+                }
+            }
+            let lag = version.saturating_sub(s.policy_version);
+            stats.lag_min = stats.lag_min.min(lag);
+            stats.lag_max = stats.lag_max.max(lag);
+            stats.lag_mean += lag as f32 / segs.len() as f32;
+        }
+        Self { rows, first }
+    }
+}
+
+/// One sample per agent per step: the rows of s_t and s_t+1, the action and
+/// the behaviour logits.
+struct Samples {
+    cur: Vec<usize>,
+    next: Vec<usize>,
+    actions: Vec<u32>,
+    old_logits: Vec<f32>,
+}
+
+impl Samples {
+    fn new(segs: &[Segment], first_row: &[usize]) -> Self {
+        let n: usize = segs.iter().map(Segment::samples).sum();
+        let mut s = Self {
+            cur: Vec::with_capacity(n),
+            next: Vec::with_capacity(n),
+            actions: Vec::with_capacity(n),
+            old_logits: Vec::with_capacity(n * Action::COUNT),
+        };
+        for (si, seg) in segs.iter().enumerate() {
+            let k = seg.agents;
+            for t in 0..seg.steps() {
+                for a in 0..k {
+                    s.cur.push(first_row[si] + t * k + a);
+                    s.next.push(first_row[si] + (t + 1) * k + a);
+                    s.actions.push(seg.actions[t * k + a] as u32);
+                }
+            }
+            s.old_logits.extend_from_slice(&seg.logits);
+        }
+        s
+    }
+}
+
+/// What the three phases of an update return.
+struct Phases {
+    policy: super::phases::PolicyOut,
+    value: super::phases::ValueOut,
+    icm: Option<super::phases::IcmOut>,
+}
+
+/// Truncated GAE per segment and agent on the rewards with the ICM's and
+/// the shaping's terms: (advantages, normalised when configured, returns).
+/// The batch's reward means and explained variance go into `stats`.
+fn advantages_and_returns(
+    cfg: &TrainConfig,
+    segs: &[Segment],
+    first_row: &[usize],
+    values: &[f32],
+    intrinsic: &[f32],
+    potentials: &[f32],
+    stats: &mut UpdateStats,
+) -> (Vec<f32>, Vec<f32>) {
+    let n = intrinsic.len();
+    let mut advantages = vec![0.0f32; n];
+    let mut returns = vec![0.0f32; n];
+    let mut v_old = vec![0.0f32; n];
+    let mut offset = 0;
+    let mut ext_sum = 0.0f64;
+    for (si, s) in segs.iter().enumerate() {
+        let (k, t_len) = (s.agents, s.steps());
+        let m = t_len * k;
+        let base = first_row[si];
+        let rewards = segment_rewards(
+            s,
+            &intrinsic[offset..offset + m],
+            &potentials[base..base + m + k],
+            cfg.icm.zeta,
+            cfg.ppo.gamma,
+        );
+        ext_sum += s.rewards.iter().map(|&r| r as f64).sum::<f64>();
+        let vals = &values[base..base + m];
+        let boot = &values[base + m..base + m + k];
+        v_old[offset..offset + m].copy_from_slice(vals);
+        gae(
+            &rewards,
+            vals,
+            (!s.terminated).then_some(boot),
+            k,
+            cfg.ppo.gamma,
+            cfg.ppo.lambda,
+            &mut advantages[offset..offset + m],
+            &mut returns[offset..offset + m],
+        );
+        offset += m;
+    }
+    stats.samples = n;
+    stats.extrinsic_reward = (ext_sum / n as f64) as f32;
+    stats.intrinsic_reward = intrinsic.iter().sum::<f32>() / n as f32;
+    stats.explained_variance = explained_variance(&v_old, &returns);
+    if cfg.ppo.normalize_advantages && n > 1 {
+        let mean = advantages.iter().sum::<f32>() / n as f32;
+        let var = advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32;
+        let sd = var.sqrt() + 1e-8;
+        for a in &mut advantages {
+            *a = (*a - mean) / sd;
+        }
+    }
+    (advantages, returns)
 }
 
 /// The rewards GAE sees for one segment (agent after agent per step): the
