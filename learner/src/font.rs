@@ -1,96 +1,83 @@
-//! A 3 x 5 pixel font for the counters drawn on rendered frames.
+//! The one font of the figures: DejaVu Sans Mono (assets/, with its
+//! licence), built into the binary so that a bare machine draws the same
+//! text. `learner plot` draws with it through plotters (registered as
+//! [`FAMILY`]); `learner render` writes its frame headers with
+//! [`draw_text`], a coverage-thresholded rasterisation through ab_glyph
+//! (the GIF frames are palette images).
 
-/// Rows top to bottom, 3 bits each (bit 2 = left column).
-fn glyph(ch: char) -> Option<[u8; 5]> {
-    Some(match ch.to_ascii_uppercase() {
-        '0' => [0b111, 0b101, 0b101, 0b101, 0b111],
-        '1' => [0b010, 0b110, 0b010, 0b010, 0b111],
-        '2' => [0b111, 0b001, 0b111, 0b100, 0b111],
-        '3' => [0b111, 0b001, 0b111, 0b001, 0b111],
-        '4' => [0b101, 0b101, 0b111, 0b001, 0b001],
-        '5' => [0b111, 0b100, 0b111, 0b001, 0b111],
-        '6' => [0b111, 0b100, 0b111, 0b101, 0b111],
-        '7' => [0b111, 0b001, 0b010, 0b010, 0b010],
-        '8' => [0b111, 0b101, 0b111, 0b101, 0b111],
-        '9' => [0b111, 0b101, 0b111, 0b001, 0b111],
-        'A' => [0b010, 0b101, 0b111, 0b101, 0b101],
-        'B' => [0b110, 0b101, 0b110, 0b101, 0b110],
-        'C' => [0b111, 0b100, 0b100, 0b100, 0b111],
-        'D' => [0b110, 0b101, 0b101, 0b101, 0b110],
-        'E' => [0b111, 0b100, 0b110, 0b100, 0b111],
-        'F' => [0b111, 0b100, 0b110, 0b100, 0b100],
-        'G' => [0b111, 0b100, 0b101, 0b101, 0b111],
-        'H' => [0b101, 0b101, 0b111, 0b101, 0b101],
-        'I' => [0b111, 0b010, 0b010, 0b010, 0b111],
-        'J' => [0b001, 0b001, 0b001, 0b101, 0b111],
-        'K' => [0b101, 0b101, 0b110, 0b101, 0b101],
-        'L' => [0b100, 0b100, 0b100, 0b100, 0b111],
-        'M' => [0b101, 0b111, 0b111, 0b101, 0b101],
-        'N' => [0b110, 0b101, 0b101, 0b101, 0b101],
-        'O' => [0b111, 0b101, 0b101, 0b101, 0b111],
-        'P' => [0b111, 0b101, 0b111, 0b100, 0b100],
-        'Q' => [0b111, 0b101, 0b101, 0b111, 0b001],
-        'R' => [0b110, 0b101, 0b110, 0b101, 0b101],
-        'S' => [0b111, 0b100, 0b111, 0b001, 0b111],
-        'T' => [0b111, 0b010, 0b010, 0b010, 0b010],
-        'U' => [0b101, 0b101, 0b101, 0b101, 0b111],
-        'V' => [0b101, 0b101, 0b101, 0b101, 0b010],
-        'W' => [0b101, 0b101, 0b111, 0b111, 0b101],
-        'X' => [0b101, 0b101, 0b010, 0b101, 0b101],
-        'Y' => [0b101, 0b101, 0b010, 0b010, 0b010],
-        'Z' => [0b111, 0b001, 0b010, 0b100, 0b111],
-        '(' => [0b010, 0b100, 0b100, 0b100, 0b010],
-        ')' => [0b010, 0b001, 0b001, 0b001, 0b010],
-        '+' => [0b000, 0b010, 0b111, 0b010, 0b000],
-        '_' => [0b000, 0b000, 0b000, 0b000, 0b111],
-        '=' => [0b000, 0b111, 0b000, 0b111, 0b000],
-        ',' => [0b000, 0b000, 0b000, 0b010, 0b100],
-        '%' => [0b101, 0b001, 0b010, 0b100, 0b101],
-        '.' => [0b000, 0b000, 0b000, 0b000, 0b010],
-        ':' => [0b000, 0b010, 0b000, 0b010, 0b000],
-        '/' => [0b001, 0b001, 0b010, 0b100, 0b100],
-        '-' => [0b000, 0b000, 0b111, 0b000, 0b000],
-        ' ' => [0; 5],
-        _ => return None,
-    })
+use ab_glyph::{Font, FontRef, PxScale, ScaleFont};
+
+/// The font file.
+pub const FONT: &[u8] = include_bytes!("../assets/DejaVuSansMono.ttf");
+
+/// The name plotters knows it by.
+pub const FAMILY: &str = "cmappo-mono";
+
+/// Registers the font with plotters once and returns its family name.
+pub fn family() -> &'static str {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // The bytes are a valid TrueType file (tests check it); a failure
+        // would leave plotters on its own fallback, not stop the plot.
+        let _ = plotters::style::register_font(FAMILY, plotters::style::FontStyle::Normal, FONT);
+    });
+    FAMILY
 }
 
-/// Width in pixels of `text` drawn at `scale`.
-pub fn text_width(text: &str, scale: usize) -> usize {
-    text.chars().count() * 4 * scale
+fn font() -> Option<FontRef<'static>> {
+    FontRef::try_from_slice(FONT).ok()
 }
 
-/// Draws `text` into an indexed image of row stride `stride`, top-left at
-/// (x, y), with palette index `color`. Unknown characters draw as blanks;
-/// pixels outside the image are clipped.
+/// Width in pixels of `text` at `px` pixels per em.
+pub fn text_width(text: &str, px: f32) -> usize {
+    let Some(f) = font() else { return 0 };
+    let f = f.as_scaled(PxScale::from(px));
+    text.chars()
+        .map(|c| f.h_advance(f.glyph_id(c)))
+        .sum::<f32>()
+        .ceil() as usize
+}
+
+/// Writes `text` at `px` pixels per em with its top-left corner at (x, y)
+/// into the `width`-wide palette image `img` as colour `colour`: every
+/// pixel a glyph covers by half or more. Pixels outside the image are
+/// skipped.
 pub fn draw_text(
     img: &mut [u8],
-    stride: usize,
+    width: usize,
     x: usize,
     y: usize,
-    scale: usize,
-    color: u8,
+    px: f32,
+    colour: u8,
     text: &str,
 ) {
-    let height = img.len() / stride.max(1);
-    for (n, ch) in text.chars().enumerate() {
-        let Some(rows) = glyph(ch) else { continue };
-        let gx = x + n * 4 * scale;
-        for (ry, bits) in rows.iter().enumerate() {
-            for rx in 0..3 {
-                if bits & (0b100 >> rx) == 0 {
-                    continue;
-                }
-                for dy in 0..scale {
-                    for dx in 0..scale {
-                        let (px, py) = (gx + rx * scale + dx, y + ry * scale + dy);
-                        if px < stride && py < height {
-                            img[py * stride + px] = color;
-                        }
-                    }
-                }
+    let Some(f) = font() else { return };
+    let scaled = f.as_scaled(PxScale::from(px));
+    let height = img.len() / width.max(1);
+    let mut pen = x as f32;
+    let baseline = y as f32 + scaled.ascent();
+    for c in text.chars() {
+        let id = scaled.glyph_id(c);
+        let glyph = id.with_scale_and_position(PxScale::from(px), ab_glyph::point(pen, baseline));
+        pen += scaled.h_advance(id);
+        let Some(outline) = f.outline_glyph(glyph) else {
+            continue;
+        };
+        let bounds = outline.px_bounds();
+        outline.draw(|gx, gy, coverage| {
+            let (px_x, px_y) = (
+                bounds.min.x as i64 + gx as i64,
+                bounds.min.y as i64 + gy as i64,
+            );
+            if coverage >= 0.5
+                && px_x >= 0
+                && px_y >= 0
+                && (px_x as usize) < width
+                && (px_y as usize) < height
+            {
+                img[px_y as usize * width + px_x as usize] = colour;
             }
-        }
+        });
     }
 }
 
@@ -99,13 +86,19 @@ mod tests {
     use super::*;
 
     #[test]
-    fn draws_a_one() {
-        let mut img = vec![0u8; 4 * 5];
-        draw_text(&mut img, 4, 0, 0, 1, 9, "1");
-        let rows: Vec<&[u8]> = img.chunks(4).collect();
-        assert_eq!(rows[0], &[0, 9, 0, 0]);
-        assert_eq!(rows[1], &[9, 9, 0, 0]);
-        assert_eq!(rows[4], &[9, 9, 9, 0]);
-        assert_eq!(text_width("12", 2), 16);
+    fn the_shipped_font_parses_and_draws() {
+        assert!(font().is_some());
+        // A monospaced font: every glyph advances the same.
+        assert_eq!(text_width("iiii", 14.0), text_width("MMMM", 14.0));
+        let w = text_width("STEP 12", 14.0);
+        assert!((40..80).contains(&w), "{w}");
+        let mut img = vec![0u8; 100 * 20];
+        draw_text(&mut img, 100, 2, 2, 14.0, 7, "STEP 12");
+        let lit = img.iter().filter(|&&p| p == 7).count();
+        assert!(lit > 30, "{lit} pixels");
+        // Nothing beyond the text's width.
+        for y in 0..20 {
+            assert!(img[y * 100 + w + 4..(y + 1) * 100].iter().all(|&p| p == 0));
+        }
     }
 }

@@ -1,13 +1,16 @@
 //! `learner plot`: PNG training curves from `metrics.csv` (AMD, success
 //! rate, curriculum stage and extrinsic reward against trained samples),
-//! drawn with the built-in pixel font; no plotting dependency.
+//! drawn with plotters in the font the repository ships ([`crate::font`]).
 
 use std::io::Write;
 use std::path::Path;
 
 use thiserror::Error;
 
-use crate::font::draw_text;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::font;
 use crate::runlog::read_csv;
 
 #[derive(Debug, Error)]
@@ -24,6 +27,8 @@ pub enum PlotError {
     Column(String, String),
     #[error("writing the PNG: {0}")]
     Png(#[from] png::EncodingError),
+    #[error("drawing the figure: {0}")]
+    Draw(String),
 }
 
 /// One curve: a name and (x, y) points; several series share a panel.
@@ -40,47 +45,14 @@ pub struct Panel {
     pub series: Vec<Series>,
 }
 
-const COLOURS: [[u8; 3]; 6] = [
-    [31, 119, 180],
-    [255, 127, 14],
-    [44, 160, 44],
-    [214, 39, 40],
-    [148, 103, 189],
-    [140, 86, 75],
+const COLOURS: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
 ];
-
-/// Palette indices: 0 white, 1 black, 2 grid grey, 3.. series colours.
-struct Canvas {
-    w: usize,
-    h: usize,
-    px: Vec<u8>,
-}
-
-impl Canvas {
-    fn set(&mut self, x: i64, y: i64, c: u8) {
-        if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
-            self.px[y as usize * self.w + x as usize] = c;
-        }
-    }
-    fn line(&mut self, x0: f64, y0: f64, x1: f64, y1: f64, c: u8, thick: bool) {
-        let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
-        for i in 0..=n {
-            let t = i as f64 / n as f64;
-            let (x, y) = (
-                (x0 + (x1 - x0) * t).round() as i64,
-                (y0 + (y1 - y0) * t).round() as i64,
-            );
-            self.set(x, y, c);
-            if thick {
-                self.set(x, y + 1, c);
-                self.set(x + 1, y, c);
-            }
-        }
-    }
-    fn text(&mut self, x: usize, y: usize, c: u8, s: &str) {
-        draw_text(&mut self.px, self.w, x, y, 1, c, s);
-    }
-}
 
 fn fmt_num(v: f64) -> String {
     let a = v.abs();
@@ -97,18 +69,33 @@ fn fmt_num(v: f64) -> String {
     }
 }
 
-fn draw_panel(cv: &mut Canvas, p: &Panel, x0: usize, y0: usize, pw: usize, ph: usize) {
-    let (left, top, right, bottom) = (x0 + 44, y0 + 16, x0 + pw - 8, y0 + ph - 22);
+fn draw_err(e: impl std::fmt::Display) -> PlotError {
+    PlotError::Draw(e.to_string())
+}
+
+/// One panel: the series as lines on shared axes, a legend when there are
+/// several, "no data" when nothing is finite.
+fn draw_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    p: &Panel,
+) -> Result<(), PlotError> {
+    let family = font::family();
     let pts: Vec<(f64, f64)> = p
         .series
         .iter()
         .flat_map(|s| s.points.iter().copied())
         .filter(|(x, y)| x.is_finite() && y.is_finite())
         .collect();
-    cv.text(x0 + 44, y0 + 4, 1, &p.title.to_uppercase());
     if pts.is_empty() {
-        cv.text(left + 10, (top + bottom) / 2, 1, "NO DATA");
-        return;
+        area.titled(&p.title, (family, 15)).map_err(draw_err)?;
+        let (w, h) = area.dim_in_pixel();
+        area.draw_text(
+            "no data",
+            &(family, 13).into_font().color(&BLACK),
+            (w as i32 / 3, h as i32 / 2),
+        )
+        .map_err(draw_err)?;
+        return Ok(());
     }
     let (mut xmin, mut xmax, mut ymin, mut ymax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for (x, y) in &pts {
@@ -125,92 +112,77 @@ fn draw_panel(cv: &mut Canvas, p: &Panel, x0: usize, y0: usize, pw: usize, ph: u
         ymin -= 1.0;
     }
     let pad = (ymax - ymin) * 0.05;
-    let (ymin, ymax) = (ymin - pad, ymax + pad);
-    let sx = |x: f64| left as f64 + (x - xmin) / (xmax - xmin) * (right - left) as f64;
-    let sy = |y: f64| bottom as f64 - (y - ymin) / (ymax - ymin) * (bottom - top) as f64;
-    for i in 0..=4 {
-        let yv = ymin + (ymax - ymin) * i as f64 / 4.0;
-        let y = sy(yv);
-        cv.line(left as f64, y, right as f64, y, 2, false);
-        cv.text(x0 + 2, (y as usize).saturating_sub(2), 1, &fmt_num(yv));
-        let xv = xmin + (xmax - xmin) * i as f64 / 4.0;
-        let x = sx(xv);
-        cv.line(x, top as f64, x, bottom as f64, 2, false);
-        let label = fmt_num(xv);
-        cv.text(
-            (x as usize).saturating_sub(label.len() * 2),
-            bottom + 4,
-            1,
-            &label,
-        );
-    }
-    cv.line(
-        left as f64,
-        bottom as f64,
-        right as f64,
-        bottom as f64,
-        1,
-        false,
-    );
-    cv.line(
-        left as f64,
-        top as f64,
-        left as f64,
-        bottom as f64,
-        1,
-        false,
-    );
+    let mut chart = ChartBuilder::on(area)
+        .caption(&p.title, (family, 15))
+        .margin(8)
+        .x_label_area_size(34)
+        .y_label_area_size(52)
+        .build_cartesian_2d(xmin..xmax, ymin - pad..ymax + pad)
+        .map_err(draw_err)?;
+    chart
+        .configure_mesh()
+        .x_labels(5)
+        .y_labels(5)
+        .x_label_formatter(&|v| fmt_num(*v))
+        .y_label_formatter(&|v| fmt_num(*v))
+        .x_desc("samples")
+        .label_style((family, 12))
+        .axis_desc_style((family, 12))
+        .light_line_style(RGBColor(240, 240, 240))
+        .bold_line_style(RGBColor(220, 220, 220))
+        .draw()
+        .map_err(draw_err)?;
     for (si, s) in p.series.iter().enumerate() {
-        let c = 3 + (si % COLOURS.len()) as u8;
-        let valid: Vec<&(f64, f64)> = s
+        let colour = COLOURS[si % COLOURS.len()];
+        let valid: Vec<(f64, f64)> = s
             .points
             .iter()
+            .copied()
             .filter(|(x, y)| x.is_finite() && y.is_finite())
             .collect();
-        for w in valid.windows(2) {
-            cv.line(sx(w[0].0), sy(w[0].1), sx(w[1].0), sy(w[1].1), c, true);
-        }
-        if valid.len() == 1 {
-            cv.set(sx(valid[0].0) as i64, sy(valid[0].1) as i64, c);
-        }
-        if p.series.len() > 1 {
-            let ly = top + 4 + si * 8;
-            cv.line(
-                (right - 60) as f64,
-                (ly + 2) as f64,
-                (right - 50) as f64,
-                (ly + 2) as f64,
-                c,
-                true,
-            );
-            cv.text(right - 46, ly, 1, &s.label.to_uppercase());
-        }
+        chart
+            .draw_series(LineSeries::new(valid, colour.stroke_width(2)))
+            .map_err(draw_err)?
+            .label(s.label.as_str())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 14, y)], colour.stroke_width(2))
+            });
     }
-    cv.text(right.saturating_sub(60), bottom + 12, 1, "SAMPLES");
+    if p.series.len() > 1 {
+        chart
+            .configure_series_labels()
+            .label_font((family, 12))
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(180, 180, 180))
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(draw_err)?;
+    }
+    Ok(())
 }
 
-/// Draws panels in a grid of `cols` columns and writes a PNG.
+/// Draws panels in a grid of `cols` columns and writes a PNG (plotters on
+/// an RGB buffer, encoded by the png crate).
 pub fn write_figure(out: impl Write, panels: &[Panel], cols: usize) -> Result<(), PlotError> {
-    let (pw, ph) = (360, 220);
+    let (pw, ph) = (480usize, 300usize);
     let cols = cols.max(1);
-    let rows = panels.len().div_ceil(cols);
-    let mut cv = Canvas {
-        w: pw * cols,
-        h: ph * rows.max(1),
-        px: vec![0; pw * cols * ph * rows.max(1)],
-    };
-    for (i, p) in panels.iter().enumerate() {
-        draw_panel(&mut cv, p, (i % cols) * pw, (i / cols) * ph, pw, ph);
+    let rows = panels.len().div_ceil(cols).max(1);
+    let (w, h) = (pw * cols, ph * rows);
+    let mut rgb = vec![255u8; w * h * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w as u32, h as u32)).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        for (p, area) in panels.iter().zip(root.split_evenly((rows, cols))) {
+            draw_panel(&area, p)?;
+        }
+        root.present().map_err(draw_err)?;
     }
-    let mut pal: Vec<[u8; 3]> = vec![[255, 255, 255], [20, 20, 20], [225, 225, 225]];
-    pal.extend_from_slice(&COLOURS);
-    let rgb: Vec<u8> = cv.px.iter().flat_map(|&i| pal[i as usize]).collect();
-    let mut enc = png::Encoder::new(out, cv.w as u32, cv.h as u32);
+    let mut enc = png::Encoder::new(out, w as u32, h as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    let mut w = enc.write_header()?;
-    w.write_image_data(&rgb)?;
-    w.finish()?;
+    let mut writer = enc.write_header()?;
+    writer.write_image_data(&rgb)?;
+    writer.finish()?;
     Ok(())
 }
 

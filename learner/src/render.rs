@@ -12,6 +12,9 @@ use thiserror::Error;
 
 use crate::font::{draw_text, text_width};
 
+/// Size of the header line's text, pixels per em.
+const HEADER_PX: f32 = 14.0;
+
 #[derive(Debug, Error)]
 pub enum RenderError {
     #[error(transparent)]
@@ -78,7 +81,7 @@ pub struct Painter {
 
 impl Painter {
     pub fn new(env: &Env, cell: usize, label: &str) -> Result<Self, RenderError> {
-        let header = 7 * 2 + 6;
+        let header = HEADER_PX as usize + 6;
         let width = env.width() * cell;
         let height = env.height() * cell + header;
         if width > u16::MAX as usize || height > u16::MAX as usize || width * height > 64 << 20 {
@@ -140,12 +143,12 @@ impl Painter {
             env.steps(),
             100.0 * env.coverage()
         );
-        let scale = if text_width(&text, 2) + 6 <= self.width {
-            2
+        let px = if text_width(&text, HEADER_PX) + 6 <= self.width {
+            HEADER_PX
         } else {
-            1
+            HEADER_PX / 2.0
         };
-        draw_text(&mut img, self.width, 3, 3, scale, TEXT, &text);
+        draw_text(&mut img, self.width, 3, 3, px, TEXT, &text);
         img
     }
 }
