@@ -11,6 +11,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::font;
+use crate::metrics;
 use crate::runlog::read_csv;
 
 #[derive(Debug, Error)]
@@ -125,7 +126,7 @@ fn draw_panel<DB: DrawingBackend>(
         .y_labels(5)
         .x_label_formatter(&|v| fmt_num(*v))
         .y_label_formatter(&|v| fmt_num(*v))
-        .x_desc("samples")
+        .x_desc(metrics::SAMPLES)
         .label_style((family, 12))
         .axis_desc_style((family, 12))
         .light_line_style(RGBColor(240, 240, 240))
@@ -195,8 +196,8 @@ pub fn column(path: &Path, name: &str) -> Result<Vec<(f64, f64)>, PlotError> {
     })?;
     let xi = header
         .iter()
-        .position(|c| c == "samples")
-        .ok_or_else(|| PlotError::Column(p.clone(), "samples".into()))?;
+        .position(|c| c == metrics::SAMPLES)
+        .ok_or_else(|| PlotError::Column(p.clone(), metrics::SAMPLES.into()))?;
     let yi = header
         .iter()
         .position(|c| c == name)
@@ -245,10 +246,10 @@ pub fn compare_panels(runs: &[(String, std::path::PathBuf)]) -> Result<Vec<Panel
         })
     };
     Ok(vec![
-        panel("AMD (episode mean)", "charts/amd", 25)?,
-        panel("success rate", "charts/success_rate", 25)?,
-        panel("curriculum stage", "charts/stage", 1)?,
-        panel("entropy", "losses/entropy", 5)?,
+        panel("AMD (episode mean)", metrics::AMD, 25)?,
+        panel("success rate", metrics::SUCCESS_RATE, 25)?,
+        panel("curriculum stage", metrics::STAGE, 1)?,
+        panel("entropy", metrics::ENTROPY, 5)?,
     ])
 }
 
@@ -265,12 +266,12 @@ pub fn training_panels(run_dir: &Path) -> Result<Vec<Panel>, PlotError> {
         })
     };
     let panels = vec![
-        one("AMD (episode mean)", "charts/amd", 5)?,
-        one("success rate", "charts/success_rate", 5)?,
-        one("curriculum stage", "charts/stage", 1)?,
+        one("AMD (episode mean)", metrics::AMD, 5)?,
+        one("success rate", metrics::SUCCESS_RATE, 5)?,
+        one("curriculum stage", metrics::STAGE, 1)?,
         one(
             "extrinsic reward per agent-step",
-            "charts/extrinsic_reward",
+            metrics::EXTRINSIC_REWARD,
             5,
         )?,
     ];
