@@ -402,3 +402,33 @@ fn planners_are_compared_paired_on_a_named_split() {
         r.stderr()
     );
 }
+
+/// `--agreement`: a planner asked on its own trajectory agrees with itself
+/// on every decision; an unknown planner is refused by name.
+#[test]
+fn agreement_with_the_planners() {
+    let dir = scratch("eval_agreement");
+    let out = dir.to_str().unwrap();
+    eval(&[
+        "--policy",
+        "nearest",
+        "--agreement",
+        "nearest,random",
+        "--episodes",
+        "3",
+        "--agents",
+        "2",
+        "--maps",
+        "office",
+        "--out",
+        out,
+    ])
+    .success();
+    let r: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(dir.join("agreement.json")).unwrap()).unwrap();
+    assert!(r["decisions"].as_u64().unwrap() > 0);
+    assert_eq!(r["planners"][0]["planner"], "nearest");
+    assert_eq!(r["planners"][0]["same_action"].as_f64(), Some(1.0));
+    assert!(r["planners"][1]["same_action"].as_f64().unwrap() < 0.6);
+    eval(&["--agreement", "greedy", "--episodes", "1"]).failure_mentioning("--agreement greedy");
+}

@@ -112,7 +112,7 @@ fn a_learned_preset_refuses_a_planner_network() {
         ],
     )
     .failure_mentioning(
-        "declares kind learned but would train a hybrid policy: it switches on model ego-voronoi",
+        "declares kind learned (declared_kind) but would train a hybrid policy: it switches on model ego-voronoi",
     );
     assert!(!dir.join("config.json").exists());
 }

@@ -7,6 +7,7 @@
 
 #![forbid(unsafe_code)]
 
+pub mod agreement;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;

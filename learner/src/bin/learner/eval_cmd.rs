@@ -8,9 +8,10 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use cmappo_common::MapKind;
-use cmappo_common::frontier::PlannerParams;
+use cmappo_common::frontier::{Baseline, PlannerParams};
 use cmappo_common::planning::TieBreak;
 use cmappo_common::policy::TeamPolicy;
+use cmappo_learner::agreement::{Agreement, Tally};
 use cmappo_learner::eval::{EvalSpec, Split, evaluate};
 use cmappo_learner::policy::{ActionMode, PolicySource};
 use cmappo_learner::{render, report};
@@ -116,6 +117,13 @@ pub(crate) struct EvalArgs {
     /// The policy the others are paired against (default: --policy).
     #[arg(long)]
     reference: Option<String>,
+    /// Planners (comma separated) asked, on every state --policy visits,
+    /// what they would do: the share of --policy's decisions equal to each,
+    /// and the share that move one step closer to the nearest frontier
+    /// (stderr, and agreement.json with --out). Measures how much of a
+    /// learned policy is a planner.
+    #[arg(long, value_delimiter = ',')]
+    agreement: Vec<String>,
     #[command(flatten)]
     planner: PlannerArgs,
     /// Worker threads (default: all cores).
@@ -225,8 +233,17 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         Some(sp) => sp.base(),
         None => a.seed.unwrap_or(0),
     };
+    let references: Vec<Baseline> = a
+        .agreement
+        .iter()
+        .map(|n| {
+            n.parse::<Baseline>()
+                .with_context(|| format!("--agreement {n}"))
+        })
+        .collect::<Result<_>>()?;
+    let tally = (!references.is_empty()).then(|| Tally::new(a.agreement.clone()));
     let mut reports = Vec::new();
-    for source in &sources {
+    for (i, source) in sources.iter().enumerate() {
         let spec = EvalSpec {
             policy: source.name(),
             kind: source.kind(),
@@ -239,7 +256,34 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             env: env.clone(),
         };
         spec.validate()?;
-        reports.push(eval_one(source, spec, threads)?);
+        let asked = match (&tally, i) {
+            (Some(t), 0) => Some((references.as_slice(), &params, t.clone())),
+            _ => None,
+        };
+        reports.push(eval_one(source, spec, threads, asked)?);
+    }
+    if let Some(t) = &tally {
+        let r = t.report();
+        for p in &r.planners {
+            eprintln!(
+                "agreement: {:.1}% of {} decisions of {} equal {}'s",
+                100.0 * p.same_action,
+                r.decisions,
+                a.policy,
+                p.planner
+            );
+        }
+        eprintln!(
+            "agreement: {:.1}% of {} decisions with a reachable frontier move one step closer to it",
+            100.0 * r.closer_to_frontier,
+            r.decisions_with_frontier
+        );
+        if let Some(dir) = &a.out {
+            fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            let p = dir.join("agreement.json");
+            fs::write(&p, serde_json::to_string_pretty(&r)?)
+                .with_context(|| format!("writing {}", p.display()))?;
+        }
     }
     for r in &reports {
         eprintln!(
@@ -336,10 +380,15 @@ fn policy_label(name: &str) -> String {
         .collect()
 }
 
+/// Planners to ask on the way ([`Agreement`]), with their parameters and
+/// the tally they add to.
+type Asked<'a> = (&'a [Baseline], &'a PlannerParams, std::sync::Arc<Tally>);
+
 fn eval_one(
     source: &PolicySource,
     spec: EvalSpec,
     threads: usize,
+    asked: Option<Asked<'_>>,
 ) -> Result<cmappo_learner::eval::EvalReport> {
     let total = spec.maps.len() * spec.agents.len() * spec.episodes;
     let bar = ProgressBar::new(total as u64);
@@ -352,7 +401,20 @@ fn eval_one(
     );
     bar.set_message(spec.policy.clone());
     let start = Instant::now();
-    let factory = |seed: u64| -> Box<dyn TeamPolicy> { source.build(seed) };
+    let factory = |seed: u64| -> Box<dyn TeamPolicy> {
+        let inner = source.build(seed);
+        match &asked {
+            Some((planners, params, tally)) => Box::new(Agreement::new(
+                inner,
+                planners
+                    .iter()
+                    .map(|b| b.build_with(seed ^ 0x5eed, params))
+                    .collect(),
+                tally.clone(),
+            )),
+            None => inner,
+        }
+    };
     let report = evaluate(&spec, &factory, threads, &|| bar.inc(1))?;
     bar.finish_and_clear();
     info!(
