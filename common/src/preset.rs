@@ -43,10 +43,12 @@ pub enum ModelPreset {
     /// the planes into a reward map, a recurrent 3 x 3 convolution with a
     /// maximum over channels propagates it through the grid for
     /// [`VinSpec::iterations`] steps, and the policy reads the result at the
-    /// agent's cell (found by the self plane) and at its four neighbours.
-    /// Nothing in it is a planner's output: the reward map, the
-    /// propagation and the readout are all learned. The value and ICM
-    /// networks are the `grid` network's.
+    /// agent's cell (found by the self plane) and at its four neighbours;
+    /// moves into what the planes show as a known wall, a team-mate or the
+    /// grid's edge are masked. Nothing in it is a planner's output: the
+    /// reward map, the propagation and the readout are all learned, and the
+    /// mask reads two planes at the four neighbouring cells. The value and
+    /// ICM networks are the `grid` network's.
     Vin,
 }
 

@@ -111,9 +111,10 @@ impl Module for ConvNet {
 /// [`crate::ops::vi`]'s value iteration, and a readout at the agent's cell
 /// (the self plane, channel 0, used as a one-hot mask): Q there, V at the
 /// four neighbours (up, down, left, right: the order of the actions) and the
-/// convolution features there, then one hidden layer and the logits. Every
-/// part is fully convolutional up to the readout, so the same weights run on
-/// any grid size.
+/// convolution features there, then one hidden layer and the logits, from
+/// which the moves the planes show are blocked (known wall, team-mate, edge)
+/// are masked ([`MASKED_LOGIT`]). Every part is fully convolutional up to
+/// the readout, so the same weights run on any grid size.
 #[derive(Debug, Clone)]
 pub struct VinNet {
     h1: Conv2d,
@@ -189,8 +190,51 @@ impl Module for VinNet {
         let feat_here = feat.reshape((b * h * w, f))?.index_select(&rows, 0)?;
         let z = Tensor::cat(&[vi, feat_here], 1)?;
         let z = dense(&z, self.f1.weight(), self.f1.bias(), true)?;
-        dense(&z, self.head.weight(), self.head.bias(), false)
+        let logits = dense(&z, self.head.weight(), self.head.bias(), false)?;
+        logits.broadcast_add(&blocked_moves(x, &rows, h, w)?)
     }
+}
+
+/// What a masked move's logit is lowered by: its probability becomes about
+/// e^-30 of an open move's (finite, so that every KL and entropy stays a
+/// number; when all four are blocked the four stay equal).
+pub const MASKED_LOGIT: f32 = 30.0;
+
+/// (batch, 4): -[`MASKED_LOGIT`] for every move of the agent at flat cell
+/// `rows[i] - i H W` of sample i that the planes show is blocked (a known
+/// wall, a team-mate, or the grid's edge), 0 for the others. Read from the
+/// planes alone (channels 1 and 2: other agents, known walls): the move mask
+/// that DESIGN.md section 10 allows a learned policy.
+fn blocked_moves(x: &Tensor, rows: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    use cmappo_common::obs::Channel;
+    let b = x.dim(0)?;
+    let cells = h * w;
+    let others = x
+        .narrow(1, Channel::OtherAgents as usize, 1)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let walls = x
+        .narrow(1, Channel::KnownWall as usize, 1)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let rows = rows.to_vec1::<u32>()?;
+    let mut mask = vec![0f32; b * Action::COUNT];
+    for (i, &r) in rows.iter().enumerate() {
+        let c = r as usize - i * cells;
+        let (y, xx) = (c / w, c % w);
+        for (j, a) in Action::ALL.iter().enumerate() {
+            let (dy, dx) = a.delta();
+            let (ny, nx) = (y as isize + dy, xx as isize + dx);
+            let blocked = ny < 0 || nx < 0 || ny as usize >= h || nx as usize >= w || {
+                let n = i * cells + ny as usize * w + nx as usize;
+                others[n] > 0.5 || walls[n] > 0.5
+            };
+            if blocked {
+                mask[i * Action::COUNT + j] = -MASKED_LOGIT;
+            }
+        }
+    }
+    Tensor::from_vec(mask, (b, Action::COUNT), x.device())
 }
 
 /// The policy network of a preset: the conv network, or for `vin` the
@@ -756,6 +800,49 @@ mod tests {
         assert_eq!(distinct(&run(false, 1.0)), 4);
         assert_eq!(distinct(&run(false, 10.0)), 4);
         assert_ne!(run(false, 1.0), run(false, 10.0));
+    }
+
+    #[test]
+    fn the_vin_policy_masks_moves_into_walls_and_team_mates() {
+        let dev = Device::Cpu;
+        let (h, w) = (6, 7);
+        let nets = Networks::new(ModelPreset::Vin, h, w, 3, &dev).unwrap();
+        // Agent at (2, 3); a known wall above it, a team-mate to its left,
+        // free cells below and to the right.
+        let mut x = vec![0f32; 5 * h * w];
+        let at = |c: usize, y: usize, xx: usize| c * h * w + y * w + xx;
+        x[at(0, 2, 3)] = 1.0;
+        x[at(2, 1, 3)] = 1.0;
+        x[at(1, 2, 2)] = 1.0;
+        x[at(4, 3, 3)] = 1.0;
+        x[at(4, 2, 4)] = 1.0;
+        let x = Tensor::from_vec(x, (1, 5, h, w), &dev).unwrap();
+        let l = nets
+            .policy
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // Up and left masked: more than 25 below either open move.
+        let open = l[Action::Down as usize].min(l[Action::Right as usize]);
+        assert!(l[Action::Up as usize] < open - 25.0, "{l:?}");
+        assert!(l[Action::Left as usize] < open - 25.0, "{l:?}");
+        // An agent in a corner of the grid: the two moves off the grid too.
+        let mut y = vec![0f32; 5 * h * w];
+        y[at(0, 0, 0)] = 1.0;
+        let y = Tensor::from_vec(y, (1, 5, h, w), &dev).unwrap();
+        let l = nets
+            .policy
+            .forward(&y)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let open = l[Action::Down as usize].min(l[Action::Right as usize]);
+        assert!(l[Action::Up as usize] < open - 25.0 && l[Action::Left as usize] < open - 25.0);
     }
 
     #[test]
