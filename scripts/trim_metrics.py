@@ -1,39 +1,24 @@
 #!/usr/bin/env python3
-"""Copies the columns of a run's metrics.csv that the README's curves read.
+"""Copies a run's metrics.csv with fewer digits and without the service counters.
 
   python3 scripts/trim_metrics.py runs/table1-no-icm/metrics.csv results/table1-no-icm/metrics.csv
 
-Every column that `learner plot --run-dir DIR` (with or without `--compare`)
-and `scripts/metrics_summary.py` read is kept, with a few more, so a directory
-holding the trimmed file can stand in for the run directory (runs/ is not
-committed): the figures of the README are redrawn from
-`results/*/metrics.csv` on a fresh clone. Values keep 6
-significant digits; a column the source lacks is left out. Standard library
-only.
+The columns come from the file's own header (the learner writes it from
+the one list of metric names, learner/src/metrics.rs): every column is kept
+except the `service/` namespace (connection counters, not training curves)
+and columns with no value in any row, so a directory holding the trimmed
+file can stand in for the run directory (runs/ is not committed) for
+`learner plot --run-dir DIR` (with or without `--compare`) and
+`scripts/metrics_summary.py`: the figures of the README are redrawn from
+`results/*/metrics.csv` on a fresh clone. Values keep 6 significant digits.
+Standard library only.
 """
 import argparse
 import csv
-import re
 import sys
 
-KEEP = [
-    "samples",
-    "updates",
-    "wall_s",
-    "losses/entropy",
-    "losses/kl",
-    "losses/progress",
-    "charts/stage",
-    "charts/episodes",
-    "charts/amd",
-    "charts/success_rate",
-    "charts/episode_length",
-    "charts/samples_per_s",
-    "charts/learning_rate",
-    "charts/extrinsic_reward",
-]
-# Per team size, whatever sizes the run had.
-TEAM = re.compile(r"charts/(amd|success)_agents_\d+$")
+# Not training curves: the service's connection counters.
+DROPPED_NAMESPACE = "service/"
 
 
 def short(v: str) -> str:
@@ -54,9 +39,14 @@ def main() -> None:
         header = next(reader, None)
         if header is None:
             sys.exit(f"{a.src}: empty file, no header")
-        idx = [header.index(c) for c in KEEP if c in header]
-        idx += [i for i, c in enumerate(header) if TEAM.match(c)]
-        rows = [[short(r[i]) if i < len(r) else "" for i in idx] for r in reader if r]
+        rows = [r for r in reader if r]
+        idx = [
+            i
+            for i, c in enumerate(header)
+            if not c.startswith(DROPPED_NAMESPACE)
+            and any(i < len(r) and r[i] != "" for r in rows)
+        ]
+        rows = [[short(r[i]) if i < len(r) else "" for i in idx] for r in rows]
     with open(a.dst, "w", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
         w.writerow([header[i] for i in idx])
