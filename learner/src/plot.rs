@@ -37,6 +37,9 @@ pub enum PlotError {
 pub struct Series {
     pub label: String,
     pub points: Vec<(f64, f64)>,
+    /// A shaded band (x, low, high) drawn under the curve: the spread of
+    /// the runs a mean curve averages.
+    pub band: Vec<(f64, f64, f64)>,
 }
 
 /// One panel of a figure.
@@ -141,6 +144,16 @@ fn draw_panel<DB: DrawingBackend>(
             .copied()
             .filter(|(x, y)| x.is_finite() && y.is_finite())
             .collect();
+        if s.band.len() > 1 {
+            let mut outline: Vec<(f64, f64)> = s.band.iter().map(|&(x, _, hi)| (x, hi)).collect();
+            outline.extend(s.band.iter().rev().map(|&(x, lo, _)| (x, lo)));
+            chart
+                .draw_series(std::iter::once(Polygon::new(
+                    outline,
+                    colour.mix(0.2).filled(),
+                )))
+                .map_err(draw_err)?;
+        }
         chart
             .draw_series(LineSeries::new(valid, colour.stroke_width(2)))
             .map_err(draw_err)?
@@ -226,6 +239,83 @@ pub fn smooth(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// The runs' curves on one grid of `n` points over the samples every run
+/// reached (linear interpolation between logged points): the mean curve
+/// and the band from the lowest to the highest run at each point.
+pub fn mean_band(runs: &[Vec<(f64, f64)>], n: usize) -> (Vec<(f64, f64)>, Vec<(f64, f64, f64)>) {
+    let runs: Vec<&Vec<(f64, f64)>> = runs.iter().filter(|r| !r.is_empty()).collect();
+    if runs.is_empty() || n < 2 {
+        return (Vec::new(), Vec::new());
+    }
+    let lo = runs.iter().map(|r| r[0].0).fold(f64::MIN, f64::max);
+    let hi = runs
+        .iter()
+        .map(|r| r[r.len() - 1].0)
+        .fold(f64::MAX, f64::min);
+    if hi <= lo {
+        return (Vec::new(), Vec::new());
+    }
+    let at = |r: &[(f64, f64)], x: f64| -> f64 {
+        let i = r.partition_point(|p| p.0 < x);
+        if i == 0 {
+            return r[0].1;
+        }
+        if i >= r.len() {
+            return r[r.len() - 1].1;
+        }
+        let ((x0, y0), (x1, y1)) = (r[i - 1], r[i]);
+        if x1 <= x0 {
+            y1
+        } else {
+            y0 + (y1 - y0) * (x - x0) / (x1 - x0)
+        }
+    };
+    let mut mean = Vec::with_capacity(n);
+    let mut band = Vec::with_capacity(n);
+    for k in 0..n {
+        let x = lo + (hi - lo) * k as f64 / (n - 1) as f64;
+        let ys: Vec<f64> = runs.iter().map(|r| at(r, x)).collect();
+        let m = ys.iter().sum::<f64>() / ys.len() as f64;
+        let (a, b) = ys
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), &y| (a.min(y), b.max(y)));
+        mean.push((x, m));
+        band.push((x, a, b));
+    }
+    (mean, band)
+}
+
+/// Runs of one recipe (its training seeds) averaged: the curves of
+/// [`training_panels`] as the mean over `run_dirs` with a band from the
+/// lowest to the highest run.
+pub fn mean_panels(run_dirs: &[std::path::PathBuf]) -> Result<Vec<Panel>, PlotError> {
+    let panel = |title: &str, col: &str, w: usize| -> Result<Panel, PlotError> {
+        let curves = run_dirs
+            .iter()
+            .map(|d| Ok(smooth(&column(&d.join("metrics.csv"), col)?, w)))
+            .collect::<Result<Vec<_>, PlotError>>()?;
+        let (points, band) = mean_band(&curves, 200);
+        Ok(Panel {
+            title: title.to_string(),
+            series: vec![Series {
+                label: format!("mean of {} runs", run_dirs.len()),
+                points,
+                band,
+            }],
+        })
+    };
+    Ok(vec![
+        panel("AMD (episode mean)", metrics::AMD, 25)?,
+        panel("success rate", metrics::SUCCESS_RATE, 25)?,
+        panel("curriculum stage", metrics::STAGE, 1)?,
+        panel(
+            "extrinsic reward per agent-step",
+            metrics::EXTRINSIC_REWARD,
+            5,
+        )?,
+    ])
+}
+
 /// Several runs on shared axes (an ablation): AMD, success rate and
 /// curriculum stage against trained samples, one series per run, labelled
 /// by `runs[i].0`.
@@ -237,6 +327,7 @@ pub fn compare_panels(runs: &[(String, std::path::PathBuf)]) -> Result<Vec<Panel
                 Ok(Series {
                     label: label.clone(),
                     points: smooth(&column(&dir.join("metrics.csv"), col)?, w),
+                    band: Vec::new(),
                 })
             })
             .collect::<Result<Vec<_>, PlotError>>()?;
@@ -262,6 +353,7 @@ pub fn training_panels(run_dir: &Path) -> Result<Vec<Panel>, PlotError> {
             series: vec![Series {
                 label: col.to_string(),
                 points: smooth(&column(&csv, col)?, w),
+                band: Vec::new(),
             }],
         })
     };
@@ -286,7 +378,25 @@ pub fn training_panels(run_dir: &Path) -> Result<Vec<Panel>, PlotError> {
 
 #[cfg(test)]
 mod tests {
-    use super::smooth;
+    use super::{mean_band, smooth};
+
+    #[test]
+    fn the_mean_of_runs_and_its_band() {
+        // Two lines, y = x and y = x + 2, logged at different x: on the
+        // shared range [1, 4] the mean is x + 1 and the band [x, x + 2]
+        // (worked by hand).
+        let a = vec![(0.0, 0.0), (2.0, 2.0), (4.0, 4.0)];
+        let b = vec![(1.0, 3.0), (5.0, 7.0)];
+        let (mean, band) = mean_band(&[a, b], 4);
+        assert_eq!(mean.len(), 4);
+        for ((x, m), (bx, lo, hi)) in mean.iter().zip(&band) {
+            assert_eq!(x, bx);
+            assert!((m - (x + 1.0)).abs() < 1e-12);
+            assert!((lo - x).abs() < 1e-12 && (hi - (x + 2.0)).abs() < 1e-12);
+        }
+        assert_eq!((mean[0].0, mean[3].0), (1.0, 4.0));
+        assert!(mean_band(&[], 4).0.is_empty());
+    }
 
     #[test]
     fn the_smoothing_window_grows_with_the_run() {

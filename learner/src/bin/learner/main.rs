@@ -54,7 +54,12 @@ enum Command {
         /// series is labelled by its directory name.
         #[arg(long, value_delimiter = ',')]
         compare: Vec<PathBuf>,
-        /// Output PNG (default: RUN_DIR/curves.png, or RUN_DIR/compare.png).
+        /// Runs of the same recipe as --run-dir (its other training seeds):
+        /// draws their mean with a band from the lowest to the highest run.
+        #[arg(long, value_delimiter = ',', conflicts_with = "compare")]
+        average: Vec<PathBuf>,
+        /// Output PNG (default: RUN_DIR/curves.png, RUN_DIR/compare.png or
+        /// RUN_DIR/mean.png).
         #[arg(long)]
         out: Option<PathBuf>,
     },
@@ -313,8 +318,9 @@ fn main() -> Result<()> {
         Command::Plot {
             run_dir,
             compare,
+            average,
             out,
-        } => plot_cmd(&run_dir, &compare, out),
+        } => plot_cmd(&run_dir, &compare, &average, out),
         Command::Eval(a) => eval_cmd::eval(a),
         Command::Export { policy, out } => {
             let dir = cmappo_learner::checkpoint::export(&policy, &out)?;
@@ -595,8 +601,18 @@ fn finish_run(run_dir: &Path, summary: &cmappo_learner::run::TrainSummary) -> Re
     Ok(())
 }
 
-fn plot_cmd(run_dir: &Path, compare: &[PathBuf], out: Option<PathBuf>) -> Result<()> {
-    let (panels, default_name) = if compare.is_empty() {
+fn plot_cmd(
+    run_dir: &Path,
+    compare: &[PathBuf],
+    average: &[PathBuf],
+    out: Option<PathBuf>,
+) -> Result<()> {
+    let (panels, default_name) = if !average.is_empty() {
+        let runs: Vec<PathBuf> = std::iter::once(run_dir.to_path_buf())
+            .chain(average.iter().cloned())
+            .collect();
+        (plot::mean_panels(&runs)?, "mean.png")
+    } else if compare.is_empty() {
         (plot::training_panels(run_dir)?, "curves.png")
     } else {
         let label = |p: &Path| {
