@@ -39,7 +39,7 @@ pub struct Series {
     pub points: Vec<(f64, f64)>,
     /// A shaded band (x, low, high) drawn under the curve: the spread of
     /// the runs a mean curve averages.
-    pub band: Vec<(f64, f64, f64)>,
+    pub band: Vec<Band>,
 }
 
 /// One panel of a figure.
@@ -239,10 +239,13 @@ pub fn smooth(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// A band's point: x, low, high.
+pub type Band = (f64, f64, f64);
+
 /// The runs' curves on one grid of `n` points over the samples every run
 /// reached (linear interpolation between logged points): the mean curve
 /// and the band from the lowest to the highest run at each point.
-pub fn mean_band(runs: &[Vec<(f64, f64)>], n: usize) -> (Vec<(f64, f64)>, Vec<(f64, f64, f64)>) {
+pub fn mean_band(runs: &[Vec<(f64, f64)>], n: usize) -> (Vec<(f64, f64)>, Vec<Band>) {
     let runs: Vec<&Vec<(f64, f64)>> = runs.iter().filter(|r| !r.is_empty()).collect();
     if runs.is_empty() || n < 2 {
         return (Vec::new(), Vec::new());
