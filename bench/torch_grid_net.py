@@ -46,24 +46,18 @@ def samples_per_s(step, batch: int, seconds: float) -> float:
     return done / (time.perf_counter() - t0)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--height", type=int, default=20)
-    p.add_argument("--width", type=int, default=20)
-    p.add_argument("--channels", type=int, default=5)
-    p.add_argument("--seconds", type=float, default=3.0)
-    p.add_argument("--json", action="store_true")
-    a = p.parse_args()
-    torch.set_num_threads(a.threads)
-    torch.manual_seed(1)
-    policy = grid_net(a.height, a.width, 4, a.channels)
-    value = grid_net(a.height, a.width, 1, a.channels)
+def obs(n: int, channels: int, h: int, w: int) -> torch.Tensor:
+    """A batch of random 0/1 planes (a quarter of the cells set)."""
+    return (torch.rand(n, channels, h, w) < 0.25).float()
+
+
+def time_ops(policy: nn.Module, value: nn.Module, obs, seconds: float) -> dict:
+    """Samples/s of the four operations `learner bench nets` times: policy
+    inference at batch 1 and 64 (with sampling), one policy minibatch step
+    (PPO-KL surrogate with entropy bonus, gradient clipping, Adam) and one
+    value minibatch step at minibatch 256. `obs(n)` makes a batch."""
     p_opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
     v_opt = torch.optim.Adam(value.parameters(), lr=2e-3)
-
-    def obs(n: int) -> torch.Tensor:
-        return (torch.rand(n, a.channels, a.height, a.width) < 0.25).float()
 
     out = {}
     for b in (1, 64):
@@ -74,7 +68,7 @@ def main() -> None:
                 probs = F.softmax(policy(x), dim=-1)
                 torch.multinomial(probs, 1)
 
-        out[f"policy_inference_b{b}"] = samples_per_s(infer, b, a.seconds)
+        out[f"policy_inference_b{b}"] = samples_per_s(infer, b, seconds)
 
     mb = 256
     x, actions = obs(mb), torch.randint(0, 4, (mb, 1))
@@ -99,15 +93,38 @@ def main() -> None:
         nn.utils.clip_grad_norm_(value.parameters(), 0.5)
         v_opt.step()
 
-    out[f"policy_update_mb{mb}"] = samples_per_s(policy_step, mb, a.seconds)
-    out[f"value_update_mb{mb}"] = samples_per_s(value_step, mb, a.seconds)
-    out["threads"] = a.threads
+    out[f"policy_update_mb{mb}"] = samples_per_s(policy_step, mb, seconds)
+    out[f"value_update_mb{mb}"] = samples_per_s(value_step, mb, seconds)
+    return out
+
+
+def emit(out: dict, threads: int, as_json: bool) -> None:
+    """Prints the numbers, as one JSON line (what `learner bench nets`
+    reads) or one per line."""
+    out["threads"] = threads
     out["torch"] = torch.__version__
-    if a.json:
+    if as_json:
         print(json.dumps(out))
     else:
         for k, v in out.items():
             print(f"{k}: {v:.0f} samples/s" if isinstance(v, float) else f"{k}: {v}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--height", type=int, default=20)
+    p.add_argument("--width", type=int, default=20)
+    p.add_argument("--channels", type=int, default=5)
+    p.add_argument("--seconds", type=float, default=3.0)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(1)
+    policy = grid_net(a.height, a.width, 4, a.channels)
+    value = grid_net(a.height, a.width, 1, a.channels)
+    out = time_ops(policy, value, lambda n: obs(n, a.channels, a.height, a.width), a.seconds)
+    emit(out, a.threads, a.json)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ minibatch 256.
   target/venv-torch/bin/python bench/torch_vin_net.py --threads 1 --json
 """
 import argparse
-import json
 import os
 import sys
 
@@ -28,7 +27,7 @@ from torch import nn
 from torch.nn import functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from torch_grid_net import grid_net, samples_per_s  # noqa: E402
+from torch_grid_net import emit, grid_net, obs, time_ops  # noqa: E402
 
 
 class VinNet(nn.Module):
@@ -79,55 +78,8 @@ def main() -> None:
     torch.manual_seed(1)
     policy = VinNet()
     value = grid_net(a.height, a.width, 1, 5)
-    p_opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
-    v_opt = torch.optim.Adam(value.parameters(), lr=2e-3)
-
-    def obs(n: int) -> torch.Tensor:
-        return (torch.rand(n, 5, a.height, a.width) < 0.25).float()
-
-    out = {}
-    for b in (1, 64):
-        x = obs(b)
-
-        def infer(x=x):
-            with torch.no_grad():
-                probs = F.softmax(policy(x), dim=-1)
-                torch.multinomial(probs, 1)
-
-        out[f"policy_inference_b{b}"] = samples_per_s(infer, b, a.seconds)
-
-    mb = 256
-    x, actions = obs(mb), torch.randint(0, 4, (mb, 1))
-    behaviour = F.log_softmax(torch.randn(mb, 4), dim=-1)
-    adv, ret = torch.randn(mb), torch.randn(mb)
-
-    def policy_step():
-        logp = F.log_softmax(policy(x), dim=-1)
-        ratio = (logp.gather(1, actions) - behaviour.gather(1, actions)).squeeze(1).exp()
-        kl = (behaviour.exp() * (behaviour - logp)).sum(1)
-        entropy = -(logp.exp() * logp).sum(1)
-        loss = -(ratio * adv).mean() + kl.mean() - 0.003 * entropy.mean()
-        p_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(policy.parameters(), 0.5)
-        p_opt.step()
-
-    def value_step():
-        loss = (value(x).squeeze(1) - ret).pow(2).mean()
-        v_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(value.parameters(), 0.5)
-        v_opt.step()
-
-    out[f"policy_update_mb{mb}"] = samples_per_s(policy_step, mb, a.seconds)
-    out[f"value_update_mb{mb}"] = samples_per_s(value_step, mb, a.seconds)
-    out["threads"] = a.threads
-    out["torch"] = torch.__version__
-    if a.json:
-        print(json.dumps(out))
-    else:
-        for k, v in out.items():
-            print(f"{k}: {v:.0f} samples/s" if isinstance(v, float) else f"{k}: {v}")
+    out = time_ops(policy, value, lambda n: obs(n, 5, a.height, a.width), a.seconds)
+    emit(out, a.threads, a.json)
 
 
 if __name__ == "__main__":

@@ -807,42 +807,29 @@ mod tests {
         let dev = Device::Cpu;
         let (h, w) = (6, 7);
         let nets = Networks::new(ModelPreset::Vin, h, w, 3, &dev).unwrap();
+        let at = |c: usize, y: usize, xx: usize| c * h * w + y * w + xx;
+        // Logits for the planes with `set` cells at 1 (channel, row, col).
+        let logits = |set: &[(usize, usize, usize)]| {
+            let mut x = vec![0f32; 5 * h * w];
+            for &(c, y, xx) in set {
+                x[at(c, y, xx)] = 1.0;
+            }
+            let x = Tensor::from_vec(x, (1, 5, h, w), &dev).unwrap();
+            let l = nets.policy.forward(&x).unwrap();
+            l.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
+        // Up and left masked: more than 25 below either open move.
+        let masked_up_left = |l: &[f32]| {
+            let open = l[Action::Down as usize].min(l[Action::Right as usize]);
+            l[Action::Up as usize] < open - 25.0 && l[Action::Left as usize] < open - 25.0
+        };
         // Agent at (2, 3); a known wall above it, a team-mate to its left,
         // free cells below and to the right.
-        let mut x = vec![0f32; 5 * h * w];
-        let at = |c: usize, y: usize, xx: usize| c * h * w + y * w + xx;
-        x[at(0, 2, 3)] = 1.0;
-        x[at(2, 1, 3)] = 1.0;
-        x[at(1, 2, 2)] = 1.0;
-        x[at(4, 3, 3)] = 1.0;
-        x[at(4, 2, 4)] = 1.0;
-        let x = Tensor::from_vec(x, (1, 5, h, w), &dev).unwrap();
-        let l = nets
-            .policy
-            .forward(&x)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        // Up and left masked: more than 25 below either open move.
-        let open = l[Action::Down as usize].min(l[Action::Right as usize]);
-        assert!(l[Action::Up as usize] < open - 25.0, "{l:?}");
-        assert!(l[Action::Left as usize] < open - 25.0, "{l:?}");
-        // An agent in a corner of the grid: the two moves off the grid too.
-        let mut y = vec![0f32; 5 * h * w];
-        y[at(0, 0, 0)] = 1.0;
-        let y = Tensor::from_vec(y, (1, 5, h, w), &dev).unwrap();
-        let l = nets
-            .policy
-            .forward(&y)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let open = l[Action::Down as usize].min(l[Action::Right as usize]);
-        assert!(l[Action::Up as usize] < open - 25.0 && l[Action::Left as usize] < open - 25.0);
+        let l = logits(&[(0, 2, 3), (2, 1, 3), (1, 2, 2), (4, 3, 3), (4, 2, 4)]);
+        assert!(masked_up_left(&l), "{l:?}");
+        // An agent in a corner of the grid: the two moves off the grid.
+        let l = logits(&[(0, 0, 0)]);
+        assert!(masked_up_left(&l), "{l:?}");
     }
 
     #[test]

@@ -11,11 +11,12 @@
 //! V_0     = max_a P_a
 //! Q_k,a   = P_a + conv(V_(k-1), Wv_a)            k = 1 .. K
 //! V_k     = max_a Q_k,a
-//! output  = Q_K                                  (B, A, H, W)
+//! output  = Q_K at one cell per sample, V_K at its four neighbours
 //! ```
 //!
-//! with zero padding at the grid's edge. Written as Candle ops this is 3 K
-//! tensors and 3 K backward nodes per forward pass (K = 30: about 90 of
+//! with zero padding at the grid's edge ([`ValueIterationAt`]: the shapes
+//! and per-sample loops are [`ValueIteration`]). Written as Candle ops this
+//! is 3 K tensors and 3 K backward nodes per forward pass (K = 30: about 90 of
 //! each, each a separate pass over memory); here it is one loop per sample
 //! that keeps the two maps in cache. The backward pass runs the recurrence
 //! again, keeping every `V_k` and the channel that won each cell's maximum,
@@ -28,7 +29,7 @@
 //! recurrence written with Candle's own `conv2d` and `max` (values and all
 //! gradients) in the tests below. No `unsafe` here.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, bail};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
 
 use crate::ops::geom::f32_slice;
 use crate::ops::{kernels, par};
@@ -221,21 +222,6 @@ impl ValueIteration {
         }
     }
 
-    /// One sample's forward pass: Q_K into `out` (A x H x W).
-    #[inline(always)]
-    fn forward_sample(&self, r: &[f32], wm: &[f32], out: &mut [f32]) {
-        let (n, np) = (self.cells(), self.padded());
-        let mut rpad = vec![0f32; np];
-        self.pad_into(r, &mut rpad);
-        let mut p = vec![0f32; self.channels * np];
-        let mut q = vec![0f32; self.channels * np];
-        let mut v = vec![0f32; np];
-        self.forward_padded(&rpad, wm, &mut p, &mut q, &mut v, None);
-        for (qa, oa) in q.chunks_exact(np).zip(out.chunks_exact_mut(n)) {
-            self.unpad_into(qa, oa);
-        }
-    }
-
     /// One sample's backward pass: `grad_q` fills the gradient of Q_K
     /// (padded, zero on the border) from Q_K (padded); dR goes into `dr`
     /// (H x W), the weight gradient is added into `dw` (A x 19).
@@ -329,85 +315,6 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
         }
     }
     acc.iter().sum::<f32>() + tail
-}
-
-impl CustomOp2 for ValueIteration {
-    fn name(&self) -> &'static str {
-        "cmappo-value-iteration"
-    }
-
-    fn cpu_fwd(
-        &self,
-        rs: &CpuStorage,
-        rl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.check(self.name())?;
-        let n = self.cells();
-        let r = f32_slice(self.name(), rs, rl, self.batch * n)?;
-        let wm = f32_slice(self.name(), ws, wl, self.channels * WEIGHT_COLS)?;
-        let per = self.channels * n;
-        let mut out = vec![0f32; self.batch * per];
-        let min = par::min_items(self.flops_per_sample());
-        par::try_for_parts_mut(&mut out, per, self.batch, 1, min, |part, dst| {
-            kernels::fast(|| {
-                for (b, q) in part.zip(dst.chunks_exact_mut(per)) {
-                    self.forward_sample(&r[b * n..(b + 1) * n], wm, q);
-                }
-            });
-            Ok(())
-        })?;
-        let shape = (self.batch, self.channels, self.height, self.width);
-        Ok((CpuStorage::F32(out), shape.into()))
-    }
-
-    fn bwd(
-        &self,
-        r: &Tensor,
-        wm: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (n, np) = (self.cells(), self.padded());
-        let per = self.channels * n;
-        let rv = r.flatten_all()?.to_vec1::<f32>()?;
-        let wv = wm.flatten_all()?.to_vec1::<f32>()?;
-        let gv = grad.flatten_all()?.to_vec1::<f32>()?;
-        if rv.len() != self.batch * n || gv.len() != self.batch * per {
-            bail!("{}: backward got tensors of the wrong size", self.name())
-        }
-        // Fixed parts (not threads) for the weight gradient's sum: the same
-        // floats on any number of threads (see `par`).
-        let min = par::min_items(3 * self.flops_per_sample());
-        let parts = par::sum_parts(self.batch, 1, min);
-        let results = par::map_ranges(parts, |part| {
-            kernels::fast(|| {
-                let mut dr = vec![0f32; part.len() * n];
-                let mut dw = vec![0f32; self.channels * WEIGHT_COLS];
-                for (b, drb) in part.zip(dr.chunks_exact_mut(n)) {
-                    let (rb, gb) = (&rv[b * n..(b + 1) * n], &gv[b * per..(b + 1) * per]);
-                    let pad = |_: &[f32], g: &mut [f32]| {
-                        for (ga, da) in g.chunks_exact_mut(np).zip(gb.chunks_exact(n)) {
-                            self.pad_into(da, ga);
-                        }
-                    };
-                    self.backward_sample(rb, &wv, pad, drb, &mut dw);
-                }
-                (dr, dw)
-            })
-        });
-        let mut dr = Vec::with_capacity(self.batch * n);
-        let mut dws = Vec::with_capacity(results.len());
-        for (d, w) in results {
-            dr.extend(d);
-            dws.push(w);
-        }
-        let dw = par::sum_in_order(dws, self.channels * WEIGHT_COLS);
-        let dr = Tensor::from_vec(dr, r.shape(), r.device())?;
-        let dw = Tensor::from_vec(dw, wm.shape(), wm.device())?;
-        Ok((Some(dr), Some(dw)))
-    }
 }
 
 /// [`ValueIteration`] read out at one cell per sample: Q_K at the cell
@@ -609,28 +516,6 @@ pub fn value_iteration_at(
         .apply_op3(&wm.contiguous()?, &pos.contiguous()?, op)
 }
 
-/// Q_K (batch, A, H, W) of value iteration on the reward maps `r` (batch,
-/// H, W) with the (A, 19) weight matrix `wm`, `iterations` steps.
-pub fn value_iteration(r: &Tensor, wm: &Tensor, iterations: usize) -> Result<Tensor> {
-    let (batch, height, width) = r.dims3()?;
-    let (channels, cols) = wm.dims2()?;
-    if cols != WEIGHT_COLS {
-        bail!(
-            "value_iteration: weights must be (A, {WEIGHT_COLS}), got {:?}",
-            wm.dims()
-        )
-    }
-    let op = ValueIteration {
-        batch,
-        height,
-        width,
-        channels,
-        iterations,
-    };
-    op.check("value_iteration")?;
-    r.contiguous()?.apply_op2(&wm.contiguous()?, op)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -692,65 +577,11 @@ mod tests {
             .unwrap()
     }
 
-    #[test]
-    fn matches_candle_ops_forward_and_backward() {
-        for (b, h, w, a, k) in [(3, 5, 7, 4, 6), (2, 4, 4, 1, 1), (1, 6, 3, 3, 2)] {
-            let (r, wm) = inputs(b as u64 + 10 * k as u64, b, h, w, a);
-            // A fixed random projection of the output as the loss, so that
-            // every output element gets a different gradient.
-            let (_, proj) = inputs(99, 1, 1, 1, 1);
-            let proj = proj
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .narrow(0, 0, 1)
-                .unwrap();
-            let weights = Tensor::arange(0f32, (b * a * h * w) as f32, &Device::Cpu)
-                .unwrap()
-                .reshape((b, a, h, w))
-                .unwrap()
-                .affine(0.37, 0.0)
-                .unwrap()
-                .sin()
-                .unwrap()
-                .broadcast_mul(&proj)
-                .unwrap();
-            let ours = value_iteration(r.as_tensor(), wm.as_tensor(), k).unwrap();
-            let theirs = reference(r.as_tensor(), wm.as_tensor(), k).unwrap();
-            assert_eq!(ours.dims(), &[b, a, h, w]);
-            assert!(
-                max_diff(&ours, &theirs) < 1e-5,
-                "forward {b} {h} {w} {a} {k}"
-            );
-            let g1 = (&ours * &weights)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let g2 = (&theirs * &weights)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            for v in [&r, &wm] {
-                let (x, y) = (g1.get(v).unwrap(), g2.get(v).unwrap());
-                assert!(max_diff(x, y) < 1e-4, "gradient {b} {h} {w} {a} {k}");
-            }
-        }
-    }
-
-    #[test]
-    fn readout_matches_gathering_from_the_full_output() {
-        let (b, h, w, a, k) = (4, 5, 6, 3, 7);
-        let (r, wm) = inputs(21, b, h, w, a);
-        // Corners, an edge and an inner cell.
-        let cells = [0u32, 5, 29, 14];
-        let pos = Tensor::new(&cells, &Device::Cpu).unwrap();
-        let ours = value_iteration_at(r.as_tensor(), wm.as_tensor(), &pos, k).unwrap();
-        // The same readout with Candle ops on the full Q map.
-        let q = reference(r.as_tensor(), wm.as_tensor(), k).unwrap();
+    /// [`reference`]'s Q read out as [`ValueIterationAt`] does, with Candle
+    /// ops: Q at each sample's cell, V = max_a Q at its four neighbours.
+    fn reference_at(r: &Tensor, wm: &Tensor, k: usize, cells: &[u32]) -> Tensor {
+        let (b, h, w) = r.dims3().unwrap();
+        let q = reference(r, wm, k).unwrap();
         let mut onehot = vec![0f32; b * h * w];
         for (i, &c) in cells.iter().enumerate() {
             onehot[i * h * w + c as usize] = 1.0;
@@ -770,39 +601,65 @@ mod tests {
             .unwrap()
             .sum((2, 3))
             .unwrap();
-        let theirs = Tensor::cat(&[here, around], 1).unwrap();
-        assert!(max_diff(&ours, &theirs) < 1e-5);
-        let proj = Tensor::arange(0f32, (b * (a + 4)) as f32, &Device::Cpu)
-            .unwrap()
-            .reshape((b, a + 4))
-            .unwrap()
-            .cos()
-            .unwrap();
-        let g1 = (&ours * &proj)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let g2 = (&theirs * &proj)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        for var in [&r, &wm] {
-            assert!(max_diff(g1.get(var).unwrap(), g2.get(var).unwrap()) < 1e-4);
+        Tensor::cat(&[here, around], 1).unwrap()
+    }
+
+    #[test]
+    fn matches_candle_ops_forward_and_backward() {
+        // Corners, edges and inner cells; one channel and one step too.
+        for (b, h, w, a, k, cells) in [
+            (4, 5, 6, 3, 7, vec![0u32, 5, 29, 14]),
+            (3, 5, 7, 4, 6, vec![34, 17, 7]),
+            (2, 4, 4, 1, 1, vec![15, 6]),
+            (1, 6, 3, 3, 2, vec![9]),
+        ] {
+            let (r, wm) = inputs(b as u64 + 10 * k as u64, b, h, w, a);
+            let pos = Tensor::new(cells.as_slice(), &Device::Cpu).unwrap();
+            let ours = value_iteration_at(r.as_tensor(), wm.as_tensor(), &pos, k).unwrap();
+            let theirs = reference_at(r.as_tensor(), wm.as_tensor(), k, &cells);
+            assert_eq!(ours.dims(), &[b, a + NEIGHBOURS]);
+            assert!(
+                max_diff(&ours, &theirs) < 1e-5,
+                "forward {b} {h} {w} {a} {k}"
+            );
+            // A fixed projection of the output as the loss, so that every
+            // output element gets a different gradient.
+            let proj = Tensor::arange(0f32, (b * (a + 4)) as f32, &Device::Cpu)
+                .unwrap()
+                .reshape((b, a + 4))
+                .unwrap()
+                .cos()
+                .unwrap();
+            let g1 = (&ours * &proj)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let g2 = (&theirs * &proj)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            for var in [&r, &wm] {
+                let (x, y) = (g1.get(var).unwrap(), g2.get(var).unwrap());
+                assert!(max_diff(x, y) < 1e-4, "gradient {b} {h} {w} {a} {k}");
+            }
         }
+        let (r, wm) = inputs(21, 4, 5, 6, 3);
         let bad = Tensor::new(&[0u32, 0, 0, 30], &Device::Cpu).unwrap();
-        assert!(value_iteration_at(r.as_tensor(), wm.as_tensor(), &bad, k).is_err());
+        assert!(value_iteration_at(r.as_tensor(), wm.as_tensor(), &bad, 7).is_err());
     }
 
     #[test]
     fn same_floats_on_any_number_of_threads() {
         let (r, wm) = inputs(3, 64, 8, 8, 4);
+        let cells: Vec<u32> = (0..64).collect();
+        let pos = Tensor::new(cells.as_slice(), &Device::Cpu).unwrap();
         let run = |t| {
             par::with_op_threads(t, || {
-                let q = value_iteration(r.as_tensor(), wm.as_tensor(), 5).unwrap();
+                let q = value_iteration_at(r.as_tensor(), wm.as_tensor(), &pos, 5).unwrap();
                 let g = q.sqr().unwrap().sum_all().unwrap().backward().unwrap();
                 (
                     q.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
@@ -830,28 +687,25 @@ mod tests {
         wm[9 + 5] = 0.9;
         wm[WEIGHT_COLS + 18] = -5.0;
         let wm = Tensor::from_vec(wm, (2, WEIGHT_COLS), &dev).unwrap();
-        let r = Tensor::from_vec(vec![0f32, 0.0, 0.0, 0.0, 0.0, 1.0], (1, 1, 6), &dev).unwrap();
-        let q = value_iteration(&r, &wm, 8).unwrap();
-        let v = q
-            .max(1)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        for (x, got) in v.iter().enumerate() {
+        let row = [0f32, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let r = Tensor::from_vec(row.repeat(6), (6, 1, 6), &dev).unwrap();
+        // Sample x reads cell x: V(x) is the larger of its two Q values.
+        let pos = Tensor::new(&[0u32, 1, 2, 3, 4, 5], &dev).unwrap();
+        let v = |k: usize| -> Vec<f32> {
+            let out = value_iteration_at(&r, &wm, &pos, k).unwrap();
+            out.narrow(1, 0, 2)
+                .unwrap()
+                .max(1)
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        for (x, got) in v(8).iter().enumerate() {
             let want = 0.9f32.powi(5 - x as i32);
             assert!((got - want).abs() < 1e-5, "x={x}: {got} vs {want}");
         }
         // Three steps reach three cells back only.
-        let q = value_iteration(&r, &wm, 3).unwrap();
-        let v = q
-            .max(1)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+        let v = v(3);
         assert_eq!(v[0], 0.0);
         assert_eq!(v[1], 0.0);
         assert!((v[2] - 0.729).abs() < 1e-5);
