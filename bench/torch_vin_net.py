@@ -8,7 +8,9 @@ iteration with A = 4 channels and K = 30 steps: P = conv(R, Wr) + b (3x3,
 padding 1), V = max_a P, then K times Q = P + conv(V, Wv), V = max_a Q (the
 last step keeps Q); the readout at the agent's cell (the first 1 of the self
 plane): Q there (A values), V at its four neighbours (zero beyond the edge),
-the 16 conv features there; one hidden layer of 64 (ReLU) and 4 logits. The
+the 16 conv features there; one hidden layer of 64 (ReLU) and 4 logits.
+`--iterations 60 --discounted` is the `vin-far` preset: the kernel on V of
+channel a is sigmoid(d_a) * softmax(Wv_a) over its nine taps. The
 value network is the `grid` preset's (bench/torch_grid_net.py). This script
 times the same four operations as the Rust benchmark: policy inference at
 batch 1 and 64 (with sampling), one policy minibatch step (PPO-KL surrogate
@@ -32,13 +34,14 @@ from torch_grid_net import emit, grid_net, obs, time_ops  # noqa: E402
 
 class VinNet(nn.Module):
     def __init__(self, channels: int = 5, features: int = 16, actions: int = 4,
-                 iterations: int = 30, hidden: int = 64):
+                 iterations: int = 30, hidden: int = 64, discounted: bool = False):
         super().__init__()
         self.c1 = nn.Conv2d(channels, features, 3, padding=1)
         self.c2 = nn.Conv2d(features, features, 3, padding=1)
         self.reward = nn.Conv2d(features, 1, 1)
         self.wr = nn.Conv2d(1, actions, 3, padding=1)
         self.wv = nn.Conv2d(1, actions, 3, padding=1, bias=False)
+        self.discount = nn.Parameter(torch.full((actions,), 4.0)) if discounted else None
         self.f1 = nn.Linear(actions + 4 + features, hidden)
         self.head = nn.Linear(hidden, 4)
         self.iterations = iterations
@@ -50,8 +53,13 @@ class VinNet(nn.Module):
         p = self.wr(r)
         v = p.max(1, keepdim=True).values
         q = p
+        wv = self.wv.weight
+        if self.discount is not None:
+            a = wv.shape[0]
+            wv = (torch.sigmoid(self.discount)[:, None]
+                  * torch.softmax(wv.reshape(a, 9), 1)).reshape(a, 1, 3, 3)
         for k in range(self.iterations):
-            q = p + self.wv(v)
+            q = p + F.conv2d(v, wv, padding=1)
             if k + 1 < self.iterations:
                 v = q.max(1, keepdim=True).values
         pos = x[:, 0].flatten(1).argmax(1)
@@ -71,12 +79,14 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--height", type=int, default=20)
     p.add_argument("--width", type=int, default=20)
+    p.add_argument("--iterations", type=int, default=30)
+    p.add_argument("--discounted", action="store_true")
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(1)
-    policy = VinNet()
+    policy = VinNet(iterations=a.iterations, discounted=a.discounted)
     value = grid_net(a.height, a.width, 1, 5)
     out = time_ops(policy, value, lambda n: obs(n, 5, a.height, a.width), a.seconds)
     emit(out, a.threads, a.json)

@@ -50,6 +50,13 @@ pub enum ModelPreset {
     /// mask reads two planes at the four neighbouring cells. The value and
     /// ICM networks are the `grid` network's.
     Vin,
+    /// The `vin` network with value that travels far: 60 iterations instead
+    /// of 30, and each channel's 3 x 3 kernel on V constrained to a discount
+    /// in (0, 1) times a softmax over the nine taps ([`VinSpec::discounted`]),
+    /// so that the recurrence can neither amplify V nor let it fade faster
+    /// than its learned discount.
+    #[serde(rename = "vin-far")]
+    VinFar,
 }
 
 /// Which frontier-distance field a preset's progress plane reads (and the
@@ -130,6 +137,9 @@ pub struct VinSpec {
     pub iterations: usize,
     /// Width of the hidden layer after the readout.
     pub hidden: usize,
+    /// The kernel on V is `sigmoid(d_a) * softmax(w_a)` over its nine taps
+    /// (a learned discount `d_a` per channel) instead of free weights.
+    pub discounted: bool,
 }
 
 impl VinSpec {
@@ -144,7 +154,7 @@ const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2,
 const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
 
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 6] = [
+pub const PRESETS: [PresetSpec; 7] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -208,6 +218,23 @@ pub const PRESETS: [PresetSpec; 6] = [
             channels: 4,
             iterations: 30,
             hidden: 64,
+            discounted: false,
+        }),
+    },
+    PresetSpec {
+        preset: ModelPreset::VinFar,
+        name: "vin-far",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: Some(VinSpec {
+            features: 16,
+            channels: 4,
+            iterations: 60,
+            hidden: 64,
+            discounted: true,
         }),
     },
 ];
@@ -331,7 +358,7 @@ impl FromStr for ModelPreset {
 /// into `out` (grid-native or upsampled to 84 x 84 by the preset).
 pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) {
     match preset {
-        ModelPreset::Grid | ModelPreset::Vin => obs.encode_team(out),
+        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
         ModelPreset::EgoVoronoi => obs.encode_team_centered_owned(out),
@@ -352,7 +379,7 @@ pub fn encode_agent_input(
     out: &mut [f32],
 ) {
     match preset {
-        ModelPreset::Grid | ModelPreset::Vin => obs.encode_agent(agent, out),
+        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
             let (h, w) = (obs.height, obs.width);
@@ -382,6 +409,11 @@ mod tests {
         // iteration 2 x 400 x 4 x 9 x 31 = 892,800; readout FC 2 x (24 x 64
         // + 64 x 4) = 3,584.
         assert_eq!(ModelPreset::Vin.policy_flops_per_sample(20, 20), 3_328_384);
+        // vin-far: the same but 2 x 400 x 4 x 9 x 61 = 1,756,800 for 60 steps.
+        assert_eq!(
+            ModelPreset::VinFar.policy_flops_per_sample(20, 20),
+            2_432_000 + 1_756_800 + 3_584
+        );
         assert_eq!(
             ModelPreset::Grid.policy_flops_per_sample(20, 20),
             ModelPreset::Grid.flops_per_sample(20, 20)

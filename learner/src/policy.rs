@@ -86,7 +86,7 @@ impl PolicySource {
             ModelPreset::Ego | ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
                 height >= s.height && width >= s.width
             }
-            ModelPreset::Paper | ModelPreset::Vin => true,
+            ModelPreset::Paper | ModelPreset::Vin | ModelPreset::VinFar => true,
         };
         if !fits {
             return Err(load(format!(
@@ -100,7 +100,7 @@ impl PolicySource {
             )));
         }
         let (mh, mw) = match s.model {
-            ModelPreset::Paper | ModelPreset::Vin => (height, width),
+            ModelPreset::Paper | ModelPreset::Vin | ModelPreset::VinFar => (height, width),
             _ => (s.height, s.width),
         };
         let model =

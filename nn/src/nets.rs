@@ -122,10 +122,16 @@ pub struct VinNet {
     reward: Linear,
     vi_weight: Tensor,
     vi_bias: Tensor,
+    /// `vin-far`: the per-channel discount logits `d_a` of the kernel on V.
+    vi_discount: Option<Tensor>,
     f1: Linear,
     head: Linear,
     iterations: usize,
 }
+
+/// The initial discount logit of `vin-far`: sigmoid(4) = 0.982, so a reward
+/// keeps a third of its value after 60 cells before training shapes it.
+const DISCOUNT_INIT: f64 = 4.0;
 
 impl VinNet {
     pub fn new(preset: ModelPreset, vb: VarBuilder) -> Result<Self> {
@@ -145,10 +151,34 @@ impl VinNet {
             reward: linear(f, 1, vb.pp("reward"))?,
             vi_weight: vi.get((a, 2, 3, 3), "weight")?,
             vi_bias: vi.get(a, "bias")?,
+            vi_discount: if spec.discounted {
+                Some(vi.get_with_hints(a, "discount", candle_nn::Init::Const(DISCOUNT_INIT))?)
+            } else {
+                None
+            },
             f1: linear(spec.readout(), spec.hidden, vb.pp("f1"))?,
             head: linear(spec.hidden, Action::COUNT, vb.pp("head"))?,
             iterations: spec.iterations,
         })
+    }
+}
+
+impl VinNet {
+    /// The value iteration's weights as [`crate::ops::vi`] takes them,
+    /// (A, 19): nine taps on R, nine on V, the bias. For `vin-far` the taps
+    /// on V are `sigmoid(d_a) * softmax(w_a)`; the taps on R stay free.
+    pub fn transition(&self) -> Result<Tensor> {
+        let a = self.vi_bias.dim(0)?;
+        let w = self.vi_weight.reshape((a, 18))?;
+        let w = match &self.vi_discount {
+            None => w,
+            Some(d) => {
+                let gamma = (d.neg()?.exp()? + 1.0)?.recip()?.reshape((a, 1))?;
+                let wv = candle_nn::ops::softmax_last_dim(&w.narrow(1, 9, 9)?.contiguous()?)?;
+                Tensor::cat(&[w.narrow(1, 0, 9)?, wv.broadcast_mul(&gamma)?], 1)?
+            }
+        };
+        Tensor::cat(&[w, self.vi_bias.reshape((a, 1))?], 1)
     }
 }
 
@@ -168,14 +198,7 @@ impl Module for VinNet {
             false,
         )?
         .reshape((b, h, w))?;
-        let a = self.vi_bias.dim(0)?;
-        let wm = Tensor::cat(
-            &[
-                self.vi_weight.reshape((a, 18))?,
-                self.vi_bias.reshape((a, 1))?,
-            ],
-            1,
-        )?;
+        let wm = self.transition()?;
         // The agent's cell: the first 1 of the self plane (channel 0).
         let pos = x.narrow(1, 0, 1)?.flatten_from(1)?.argmax(1)?;
         let vi = crate::ops::vi::value_iteration_at(&r, &wm, &pos, self.iterations)?;
@@ -830,6 +853,52 @@ mod tests {
         // An agent in a corner of the grid: the two moves off the grid.
         let l = logits(&[(0, 0, 0)]);
         assert!(masked_up_left(&l), "{l:?}");
+    }
+
+    #[test]
+    fn vin_far_keeps_value_with_a_learned_discount() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let net = VinNet::new(ModelPreset::VinFar, vb).unwrap();
+        let wm = net.transition().unwrap().to_vec2::<f32>().unwrap();
+        // Each channel's taps on V: positive, summing to sigmoid(4) =
+        // 1 / (1 + e^-4) = 0.98201379 (by hand) at initialisation.
+        for row in &wm {
+            assert!(row[9..18].iter().all(|&t| t > 0.0), "{row:?}");
+            let sum: f32 = row[9..18].iter().sum();
+            assert!((sum - 0.982_013_8).abs() < 1e-5, "{sum}");
+        }
+        // The discount learns: a loss on the logits reaches it.
+        let mut x = vec![0f32; 5 * 8 * 8];
+        x[3 * 8 + 4] = 1.0;
+        for (i, v) in x.iter_mut().enumerate().skip(64 * 3).take(64) {
+            *v = (i % 3 == 0) as u8 as f32;
+        }
+        let x = Tensor::from_vec(x, (1, 5, 8, 8), &dev).unwrap();
+        let loss = net.forward(&x).unwrap().sqr().unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let d = net.vi_discount.as_ref().unwrap();
+        let g = grads.get(d).unwrap().to_vec1::<f32>().unwrap();
+        assert!(
+            g.iter().all(|v| v.is_finite()) && g.iter().any(|&v| v != 0.0),
+            "{g:?}"
+        );
+        // `vin` keeps free taps.
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let plain = VinNet::new(ModelPreset::Vin, vb).unwrap();
+        assert!(plain.vi_discount.is_none());
+        assert!(
+            plain
+                .transition()
+                .unwrap()
+                .min_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                < 0.0
+        );
     }
 
     #[test]

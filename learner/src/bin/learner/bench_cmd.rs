@@ -76,14 +76,23 @@ impl Peer {
             ]),
             // The paper network's input is 84x84 whatever the grid.
             ModelPreset::Paper => cmd.arg(&self.paper),
-            ModelPreset::Vin => cmd.arg(&self.vin).args([
-                "--height",
-                &height.to_string(),
-                "--width",
-                &width.to_string(),
-                "--seconds",
-                &seconds.to_string(),
-            ]),
+            ModelPreset::Vin | ModelPreset::VinFar => {
+                let spec = preset.vin().context("a vin preset without its sizes")?;
+                cmd.arg(&self.vin).args([
+                    "--height",
+                    &height.to_string(),
+                    "--width",
+                    &width.to_string(),
+                    "--iterations",
+                    &spec.iterations.to_string(),
+                    "--seconds",
+                    &seconds.to_string(),
+                ]);
+                if spec.discounted {
+                    cmd.arg("--discounted");
+                }
+                &mut cmd
+            }
         };
         cmd.args(["--threads", &self.threads.to_string(), "--json"]);
         let out = cmd

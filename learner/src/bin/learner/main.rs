@@ -150,7 +150,7 @@ struct RunArgs {
     /// Override the config's seed.
     #[arg(long)]
     seed: Option<u64>,
-    /// Override the model preset (grid, ego, ego-frontier, ego-voronoi or paper).
+    /// Override the model preset (grid, ego, ego-frontier, ego-voronoi, paper, vin or vin-far).
     #[arg(long)]
     model: Option<String>,
     /// Override the config's checkpoint period (updates).
