@@ -36,6 +36,14 @@ pub struct EpisodeRecord {
     pub metrics: EpisodeMetrics,
 }
 
+/// The seed of a policy's own randomness (sampling, random tie-breaks) in
+/// the episode of `seed` with `agents` agents on `kind` maps: it differs per
+/// cell but is fixed by the episode's seed, so `learner eval` and the
+/// Python package play the same episode with the same moves.
+pub fn policy_seed(seed: u64, agents: usize, kind: MapKind) -> u64 {
+    seed ^ ((agents as u64) << 48) ^ ((kind as u64) << 56)
+}
+
 /// Plays one episode of `cfg` with `seed` to the end and returns its record.
 pub fn run_episode(
     cfg: &EnvConfig,

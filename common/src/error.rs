@@ -49,7 +49,9 @@ pub enum CommonError {
         col: usize,
         what: &'static str,
     },
-    #[error("unknown model preset {0:?} (expected paper, grid, ego, ego-frontier or ego-voronoi)")]
+    #[error(
+        "unknown model preset {0:?} (expected paper, grid, ego, ego-frontier, ego-voronoi, vin or vin-far)"
+    )]
     Preset(String),
     #[error("weights: {0}")]
     Weights(String),

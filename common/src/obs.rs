@@ -39,6 +39,30 @@ pub const FRONTIER_SCALE: f32 = 4.0;
 /// Side of the `paper` preset's upsampled input.
 pub const PAPER_SIDE: usize = 84;
 
+/// An element type of the 0/1 planes: `f32` for the networks, `u8` for
+/// the compact arrays handed to Python.
+pub trait Plane: Copy + Send + Sync + 'static {
+    const ZERO: Self;
+    const ONE: Self;
+    fn from_bool(b: bool) -> Self;
+}
+
+impl Plane for f32 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn from_bool(b: bool) -> Self {
+        b as u8 as f32
+    }
+}
+
+impl Plane for u8 {
+    const ZERO: Self = 0;
+    const ONE: Self = 1;
+    fn from_bool(b: bool) -> Self {
+        b as u8
+    }
+}
+
 /// A borrowed compact team step.
 #[derive(Debug, Clone, Copy)]
 pub struct CompactObs<'a> {
@@ -150,14 +174,14 @@ impl CompactObs<'_> {
 
     /// Writes the three team-wide channels (known wall, unknown, known free)
     /// into `out[0..3*h*w]`.
-    fn write_map_channels(&self, out: &mut [f32]) {
+    fn write_map_channels<T: Plane>(&self, out: &mut [T]) {
         let n = self.height * self.width;
         let (wall, rest) = out.split_at_mut(n);
         let (unknown, free) = rest.split_at_mut(n);
         for (i, &c) in self.cells.iter().enumerate() {
-            wall[i] = (c == CELL_WALL) as u8 as f32;
-            unknown[i] = (c == CELL_UNKNOWN) as u8 as f32;
-            free[i] = (c == CELL_FREE) as u8 as f32;
+            wall[i] = T::from_bool(c == CELL_WALL);
+            unknown[i] = T::from_bool(c == CELL_UNKNOWN);
+            free[i] = T::from_bool(c == CELL_FREE);
         }
     }
 
@@ -377,7 +401,7 @@ impl CompactObs<'_> {
 
     /// Writes agent `agent`'s 5 x H x W tensor into `out`
     /// (`out.len() == self.agent_len()`).
-    pub fn encode_agent(&self, agent: usize, out: &mut [f32]) {
+    pub fn encode_agent<T: Plane>(&self, agent: usize, out: &mut [T]) {
         let n = self.height * self.width;
         debug_assert_eq!(out.len(), CHANNELS * n);
         let (agent_planes, map_planes) = out.split_at_mut(2 * n);
@@ -385,20 +409,20 @@ impl CompactObs<'_> {
         self.write_agent_channels(agent, agent_planes);
     }
 
-    fn write_agent_channels(&self, agent: usize, planes: &mut [f32]) {
+    fn write_agent_channels<T: Plane>(&self, agent: usize, planes: &mut [T]) {
         let n = self.height * self.width;
-        planes.fill(0.0);
+        planes.fill(T::ZERO);
         for (j, p) in self.positions.iter().enumerate() {
             let idx = p.row() * self.width + p.col();
             let channel = if j == agent { 0 } else { 1 };
-            planes[channel * n + idx] = 1.0;
+            planes[channel * n + idx] = T::ONE;
         }
     }
 
     /// Writes every agent's tensor, agent after agent, into `out`
     /// (`out.len() == agents * agent_len`). The team-wide channels are
     /// computed once and copied.
-    pub fn encode_team(&self, out: &mut [f32]) {
+    pub fn encode_team<T: Plane>(&self, out: &mut [T]) {
         let n = self.height * self.width;
         let per = CHANNELS * n;
         debug_assert_eq!(out.len(), self.agents() * per);

@@ -201,8 +201,7 @@ pub fn evaluate(
                     };
                     let seed = spec.seed.wrapping_add(j as u64);
                     let cfg = spec.cell_config(kind, agents);
-                    // The policy's own randomness differs per cell but is fixed by the seed.
-                    let policy_seed = seed ^ ((agents as u64) << 48) ^ ((kind as u64) << 56);
+                    let policy_seed = cmappo_common::episode::policy_seed(seed, agents, kind);
                     let started = Instant::now();
                     let mut policy = factory(policy_seed);
                     let played = run_episode(&cfg, seed, &spec.policy, policy.as_mut());

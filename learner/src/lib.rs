@@ -2,8 +2,9 @@
 //! advantages, phases, losses, optimizer, teacher; no sockets), the gRPC
 //! service actors feed ([`service`]), the process wiring of `learner train`
 //! and `serve` that joins them ([`run`]), checkpoints and
-//! logs, evaluation of policies (the paper's Table I), episode rendering and
-//! benchmarks. The `learner` binary is a thin command-line layer over it.
+//! logs, the ONNX export of a policy network ([`onnx`]), evaluation of
+//! policies (the paper's Table I), episode rendering and benchmarks. The
+//! `learner` binary is a thin command-line layer over it.
 
 #![forbid(unsafe_code)]
 
@@ -14,6 +15,7 @@ pub mod config;
 pub mod eval;
 pub mod font;
 pub mod metrics;
+pub mod onnx;
 pub mod plot;
 pub mod policy;
 pub mod render;

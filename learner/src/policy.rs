@@ -26,6 +26,24 @@ pub enum PolicyError {
     Load { path: PathBuf, msg: String },
 }
 
+/// The policy network of a checkpoint, run or model directory on the grid
+/// size it was trained on (what an export writes), with the verified
+/// checkpoint it came from.
+pub fn open_trained(path: &Path) -> Result<(checkpoint::Loaded, PolicyModel), PolicyError> {
+    let loaded = checkpoint::read(path)?;
+    let s = &loaded.state;
+    let load = |msg: String| PolicyError::Load {
+        path: loaded.path.clone(),
+        msg,
+    };
+    let model = PolicyModel::new(s.model, s.height, s.width, &Device::Cpu)
+        .map_err(|e| load(e.to_string()))?;
+    model
+        .load_bytes(&loaded.model)
+        .map_err(|e| load(e.to_string()))?;
+    Ok((loaded, model))
+}
+
 /// How a learned policy picks actions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ActionMode {

@@ -99,7 +99,13 @@ impl Painter {
         Ok(p)
     }
 
-    fn note_positions(&mut self, env: &Env) {
+    /// Pixels per grid cell.
+    pub fn cell(&self) -> usize {
+        self.cell
+    }
+
+    /// Records where the agents are (their trails); [`Self::frame`] does it too.
+    pub fn note_positions(&mut self, env: &Env) {
         for (i, pos) in env.positions().iter().enumerate() {
             self.trail[env.grid().index(*pos)] = i as u8 + 1;
         }
@@ -246,6 +252,16 @@ pub fn write_gif(
     Ok(())
 }
 
+/// One indexed frame as RGB bytes (3 per pixel, row after row).
+pub fn to_rgb(frame: &[u8]) -> Vec<u8> {
+    let pal = palette();
+    let mut rgb = Vec::with_capacity(frame.len() * 3);
+    for &i in frame {
+        rgb.extend_from_slice(&pal[i as usize * 3..i as usize * 3 + 3]);
+    }
+    rgb
+}
+
 /// Writes one indexed frame as an RGB PNG.
 pub fn write_png(
     out: impl Write,
@@ -253,11 +269,7 @@ pub fn write_png(
     width: usize,
     height: usize,
 ) -> Result<(), RenderError> {
-    let pal = palette();
-    let mut rgb = Vec::with_capacity(frame.len() * 3);
-    for &i in frame {
-        rgb.extend_from_slice(&pal[i as usize * 3..i as usize * 3 + 3]);
-    }
+    let rgb = to_rgb(frame);
     let mut enc = png::Encoder::new(out, width as u32, height as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);

@@ -582,6 +582,25 @@ impl PolicyModel {
         )
     }
 
+    /// The network the weights are loaded into (for an export, which reads
+    /// it layer by layer).
+    pub fn net(&self) -> &PolicyNet {
+        &self.net
+    }
+
+    /// The policy's tensors (`policy.*`), sorted by name.
+    pub fn tensors(&self) -> Vec<(String, Tensor)> {
+        let Ok(data) = self.varmap.data().lock() else {
+            return Vec::new();
+        };
+        let mut v: Vec<(String, Tensor)> = data
+            .iter()
+            .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
     /// Logits (rows x 4) for `rows` inputs laid out one after the other.
     pub fn logits(&self, input: &[f32], rows: usize) -> Result<Vec<f32>> {
         let (ih, iw) = self.preset.input_hw(self.height, self.width);
@@ -659,10 +678,11 @@ impl NetPolicy {
         self.temperature = t;
         self
     }
-}
 
-impl TeamPolicy for NetPolicy {
-    fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
+    /// The team's logits, agent after agent (`agents x 4`), with the
+    /// features the model's preset needs computed from `obs` (the centred
+    /// window, the frontier-progress plane).
+    pub fn logits(&mut self, obs: CompactObs<'_>) -> Result<Vec<f32>> {
         let k = obs.agents();
         let m = &self.model;
         let per = m.preset.input_len(m.height, m.width);
@@ -688,10 +708,16 @@ impl TeamPolicy for NetPolicy {
         } else {
             encode_input(m.preset, &obs, &mut self.input);
         }
+        self.model.logits(&self.input, k)
+    }
+}
+
+impl TeamPolicy for NetPolicy {
+    fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
         // A forward pass cannot fail for inputs of the model's own shape; if
         // it ever does, the team falls back to random moves rather than
         // aborting an evaluation.
-        let mut logits = self.model.logits(&self.input, k).unwrap_or_default();
+        let mut logits = self.logits(obs).unwrap_or_default();
         if !self.greedy && self.temperature != 1.0 {
             logits.iter_mut().for_each(|l| *l /= self.temperature);
         }
@@ -869,7 +895,17 @@ mod tests {
             let sum: f32 = row[9..18].iter().sum();
             assert!((sum - 0.982_013_8).abs() < 1e-5, "{sum}");
         }
-        // The discount learns: a loss on the logits reaches it.
+        // The discount learns: a loss on the logits reaches it once V is not
+        // zero everywhere (the value-iteration weights start at zero, so the
+        // first update moves the taps on R; here they are set by hand).
+        let taps: Vec<f32> = (0..4 * 18)
+            .map(|i| ((i * 7) % 5) as f32 * 0.1 - 0.2)
+            .collect();
+        let data = vm.data().lock().unwrap();
+        data["vi.weight"]
+            .set(&Tensor::from_vec(taps, (4, 2, 3, 3), &dev).unwrap())
+            .unwrap();
+        drop(data);
         let mut x = vec![0f32; 5 * 8 * 8];
         x[3 * 8 + 4] = 1.0;
         for (i, v) in x.iter_mut().enumerate().skip(64 * 3).take(64) {
@@ -889,16 +925,15 @@ mod tests {
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let plain = VinNet::new(ModelPreset::Vin, vb).unwrap();
         assert!(plain.vi_discount.is_none());
-        assert!(
-            plain
-                .transition()
-                .unwrap()
-                .min_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                < 0.0
-        );
+        // Its taps are the raw weights (zero at initialisation).
+        let raw = plain
+            .transition()
+            .unwrap()
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        assert_eq!(raw.to_scalar::<f32>().unwrap(), 0.0);
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! The cmappo.v1 gRPC contract (`cmappo/v1/cmappo.proto`), generated at build
 //! time with protox (no system protoc), and the one place where wire types
-//! become domain types: every conversion from the wire validates.
+//! become domain types: every conversion from the wire validates. Also the
+//! ONNX model messages ([`onnx`]) of the policy export.
 
 #![forbid(unsafe_code)]
 
@@ -18,6 +19,19 @@ pub use tonic;
 )]
 pub mod pb {
     tonic::include_proto!("cmappo.v1");
+}
+
+/// The ONNX model messages (`onnx/onnx.proto`: the subset of the official
+/// schema, same names and field numbers, that a policy export writes), for
+/// `learner export --onnx`.
+#[allow(
+    missing_debug_implementations,
+    unused_qualifications,
+    clippy::all,
+    clippy::unwrap_used
+)]
+pub mod onnx {
+    include!(concat!(env!("OUT_DIR"), "/onnx.rs"));
 }
 
 pub use convert::{

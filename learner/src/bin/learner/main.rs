@@ -66,15 +66,9 @@ enum Command {
     /// Evaluate a policy on maze and office maps for several team sizes (Table I).
     Eval(eval_cmd::EvalArgs),
     /// Write the policy of a checkpoint (or a run directory's newest) as a
-    /// small model directory that `eval` and `render` load (as in models/).
-    Export {
-        /// A checkpoint directory or a run directory.
-        #[arg(long)]
-        policy: PathBuf,
-        /// The model directory to write (replaced if it exists).
-        #[arg(long)]
-        out: PathBuf,
-    },
+    /// small model directory that `eval` and `render` load (as in models/),
+    /// or its network as an ONNX graph (docs/export.md).
+    Export(ExportArgs),
     /// Render one episode as an animated GIF plus a PNG of its last frame.
     Render(eval_cmd::RenderArgs),
     /// Print a generated map in ASCII.
@@ -84,6 +78,29 @@ enum Command {
         #[command(subcommand)]
         what: BenchCommand,
     },
+}
+
+/// `learner export`: exactly one of --out and --onnx.
+#[derive(Debug, Args)]
+struct ExportArgs {
+    /// A checkpoint directory, a run directory or a model directory.
+    #[arg(long)]
+    policy: PathBuf,
+    /// The model directory to write (replaced if it exists).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// The ONNX file to write instead (opset 17): the policy network, input
+    /// `planes` (N, C, H, W), output `logits` (N, 4); see docs/export.md.
+    #[arg(long)]
+    onnx: Option<PathBuf>,
+    /// Diagnostic, with --onnx: also write DIR/planes.npy (32 real
+    /// observations of the policy's own task, encoded as `eval` encodes
+    /// them), DIR/logits.npy (Candle's logits on them), and
+    /// DIR/edge_planes.npy, DIR/edge_logits.npy (those rows with the agent
+    /// moved to the edge of the grid), for comparing the graph with the
+    /// network.
+    #[arg(long, value_name = "DIR", requires = "onnx")]
+    check_batch: Option<PathBuf>,
 }
 
 /// World settings shared by the commands.
@@ -322,11 +339,7 @@ fn main() -> Result<()> {
             out,
         } => plot_cmd(&run_dir, &compare, &average, out),
         Command::Eval(a) => eval_cmd::eval(a),
-        Command::Export { policy, out } => {
-            let dir = cmappo_learner::checkpoint::export(&policy, &out)?;
-            info!(from = %policy.display(), to = %dir.display(), "exported the policy");
-            Ok(())
-        }
+        Command::Export(a) => export_cmd(a),
         Command::Render(a) => eval_cmd::render_cmd(a),
         Command::Map(a) => map(a),
         Command::Bench { what } => match what {
@@ -385,6 +398,75 @@ fn map(a: MapArgs) -> Result<()> {
             println!("{line}");
         }
     }
+    Ok(())
+}
+
+fn export_cmd(a: ExportArgs) -> Result<()> {
+    use cmappo_learner::onnx;
+    let onnx_out = match (&a.out, &a.onnx) {
+        (Some(out), None) => {
+            let dir = cmappo_learner::checkpoint::export(&a.policy, out)?;
+            info!(from = %a.policy.display(), to = %dir.display(), "exported the policy");
+            return Ok(());
+        }
+        (None, Some(file)) => file,
+        _ => bail!(
+            "export: give exactly one of --out DIR (a model directory, as in models/) or --onnx FILE (the policy network as an ONNX graph)"
+        ),
+    };
+    let (loaded, model) = cmappo_learner::policy::open_trained(&a.policy)?;
+    let bytes = onnx::policy_onnx(&model)?;
+    write_replacing(onnx_out, &bytes)?;
+    info!(
+        from = %loaded.path.display(),
+        to = %onnx_out.display(),
+        preset = %model.preset,
+        height = model.height,
+        width = model.width,
+        "exported the policy network as ONNX (opset {})",
+        onnx::OPSET
+    );
+    if let Some(dir) = &a.check_batch {
+        let s = &loaded.state;
+        let agents = s
+            .config
+            .agents_max
+            .clamp(1, cmappo_common::grid::MAX_AGENTS);
+        let real = onnx::check_batch(&model, &s.config.env, &s.config.maps, agents, 32, 7)?;
+        let edge = onnx::edge_batch(&model, &real)?;
+        fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        for (name, b) in [("", &real), ("edge_", &edge)] {
+            let rows = b.shape[0];
+            write_replacing(
+                &dir.join(format!("{name}planes.npy")),
+                &onnx::npy_f32(&b.shape, &b.planes),
+            )?;
+            write_replacing(
+                &dir.join(format!("{name}logits.npy")),
+                &onnx::npy_f32(&[rows, cmappo_common::Action::COUNT], &b.logits),
+            )?;
+        }
+        info!(dir = %dir.display(), rows = real.shape[0], "wrote the check batch");
+    }
+    Ok(())
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same directory
+/// renamed into place.
+fn write_replacing(path: &Path, bytes: &[u8]) -> Result<()> {
+    let name = path
+        .file_name()
+        .with_context(|| format!("{}: not a file name", path.display()))?;
+    let tmp = path.with_file_name(format!(
+        ".tmp-{}-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 

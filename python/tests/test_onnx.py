@@ -1,0 +1,150 @@
+"""`learner export --onnx`: the exported policy network, run in onnxruntime
+on real observations, gives Candle's logits (within 1e-4) for every network
+preset and every shipped model.
+
+The learner binary (CMAPPO_LEARNER, default target/debug/learner from the
+repository root) writes the graph and, with --check-batch, a batch of real
+observations of the policy's own task with Candle's logits on them, plus the
+same rows with the agent moved to the grid's edge. Presets without a shipped
+model get a policy from one `--sync` update of the smoke recipe (8 x 8
+offices)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ort = pytest.importorskip("onnxruntime")
+
+ROOT = Path(__file__).resolve().parents[2]
+TOLERANCE = 1e-4
+PRESETS = ["grid", "ego", "ego-frontier", "ego-voronoi", "paper", "vin", "vin-far"]
+SHIPPED = ["table1", "table1-ego", "table1-frontier", "table1-voronoi", "table1-raw"]
+CHANNELS = {"ego-frontier": 6, "ego-voronoi": 6}
+
+
+def learner() -> Path:
+    path = Path(os.environ.get("CMAPPO_LEARNER", ROOT / "target" / "debug" / "learner"))
+    if not path.is_absolute():
+        path = ROOT / path
+    if not path.is_file():
+        pytest.fail(f"{path}: build the learner first (cargo build -p cmappo-learner)")
+    return path
+
+
+def run(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [str(learner()), *map(str, args)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "RUST_BACKTRACE": "0"},
+    )
+
+
+def check(cmd: subprocess.CompletedProcess[str]) -> None:
+    assert cmd.returncode == 0, f"{cmd.args}\nstdout:\n{cmd.stdout}\nstderr:\n{cmd.stderr}"
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A run directory per preset: one update of the smoke recipe."""
+    base = tmp_path_factory.mktemp("fresh")
+    runs = {}
+    for preset in PRESETS:
+        d = base / preset
+        check(
+            run(
+                "train", "--preset", "smoke", "--model", preset, "--max-samples", "1",
+                "--sync", "--run-dir", d,
+            )
+        )
+        runs[preset] = d
+    return runs
+
+
+def export(policy: Path, out: Path) -> tuple[Path, Path]:
+    onnx, batch = out / "policy.onnx", out / "check"
+    check(run("export", "--policy", policy, "--onnx", onnx, "--check-batch", batch))
+    return onnx, batch
+
+
+def compare(onnx: Path, batch: Path, preset: str | None) -> float:
+    """The largest |onnxruntime - Candle| over the real and the edge rows."""
+    sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
+    (inp,), (out,) = sess.get_inputs(), sess.get_outputs()
+    assert inp.name == "planes" and inp.type == "tensor(float)"
+    assert out.name == "logits" and out.shape == ["batch", 4]
+    assert inp.shape[0] == "batch"
+    worst = 0.0
+    for prefix in ["", "edge_"]:
+        planes = np.load(batch / f"{prefix}planes.npy")
+        want = np.load(batch / f"{prefix}logits.npy")
+        assert planes.dtype == np.float32 and want.dtype == np.float32
+        assert list(planes.shape[1:]) == inp.shape[1:]
+        if preset is not None:
+            assert planes.shape[1] == CHANNELS.get(preset, 5)
+        if preset == "paper":
+            assert planes.shape[2:] == (84, 84)
+        assert want.shape == (planes.shape[0], 4)
+        got = sess.run(["logits"], {"planes": planes})[0]
+        assert got.shape == want.shape
+        worst = max(worst, float(np.abs(got - want).max()))
+        # The batch is dynamic: one row at a time gives the same numbers.
+        for i in (0, planes.shape[0] - 1):
+            one = sess.run(["logits"], {"planes": planes[i : i + 1]})[0]
+            assert np.abs(one[0] - want[i]).max() <= TOLERANCE
+    return worst
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_every_preset_matches_candle(
+    preset: str, fresh: dict[str, Path], tmp_path: Path
+) -> None:
+    onnx, batch = export(fresh[preset], tmp_path)
+    real = np.load(batch / "planes.npy")
+    assert real.shape[0] == 32
+    if preset != "paper":
+        # Real rows: one self cell each, the three map planes a partition.
+        assert (real[:, 0].reshape(len(real), -1).sum(axis=1) == 1).all()
+        assert (real[:, 2:5].sum(axis=1) == 1).all()
+    worst = compare(onnx, batch, preset)
+    print(f"{preset}: max |onnx - candle| = {worst:.3g}")
+    assert worst <= TOLERANCE, f"{preset}: {worst}"
+
+
+@pytest.mark.parametrize("model", SHIPPED)
+def test_shipped_models_match_candle(model: str, tmp_path: Path) -> None:
+    src = ROOT / "models" / model
+    if not (src / "state.json").is_file():
+        pytest.skip(f"{src} is not in this checkout")
+    onnx, batch = export(src, tmp_path)
+    worst = compare(onnx, batch, None)
+    print(f"models/{model}: max |onnx - candle| = {worst:.3g}")
+    assert worst <= TOLERANCE, f"{model}: {worst}"
+
+
+def test_vin_masks_moves_off_the_grid_in_the_graph(fresh: dict[str, Path], tmp_path: Path) -> None:
+    onnx, batch = export(fresh["vin"], tmp_path)
+    sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
+    planes = np.load(batch / "edge_planes.npy")
+    got = sess.run(["logits"], {"planes": planes})[0]
+    # Row 0: the agent in the top-left corner; up (0) and left (2) are off
+    # the grid, so at least 25 below the best open move.
+    open_best = max(got[0, 1], got[0, 3])
+    assert got[0, 0] < open_best - 25 and got[0, 2] < open_best - 25, got[0]
+
+
+def test_export_needs_exactly_one_output(tmp_path: Path) -> None:
+    src = ROOT / "models" / "table1-raw"
+    for args in ([], ["--out", tmp_path / "dir", "--onnx", tmp_path / "p.onnx"]):
+        cmd = run("export", "--policy", src, *args)
+        assert cmd.returncode != 0
+        assert "exactly one of --out" in cmd.stderr, cmd.stderr
+    cmd = run("export", "--policy", src, "--out", tmp_path / "d", "--check-batch", tmp_path / "c")
+    assert cmd.returncode != 0 and "--onnx" in cmd.stderr
