@@ -487,6 +487,28 @@ pub fn upsample_nearest(
 mod tests {
     use super::*;
 
+    #[test]
+    fn uint8_and_float_planes_are_the_same_numbers() {
+        // A 3 x 3 team map (unknown, free, wall) and two agents; the u8 and
+        // f32 encodings must agree cell for cell.
+        let cells = [0, 1, 2, 1, 1, 0, 2, 2, 1];
+        let positions = [Pos::new(1, 1), Pos::new(0, 1)];
+        let obs = CompactObs {
+            height: 3,
+            width: 3,
+            cells: &cells,
+            positions: &positions,
+        };
+        let mut f = vec![0f32; 2 * obs.agent_len()];
+        let mut u = vec![9u8; 2 * obs.agent_len()];
+        obs.encode_team(&mut f);
+        obs.encode_team(&mut u);
+        assert!(f.iter().zip(&u).all(|(&a, &b)| a == b as f32));
+        // Agent 1's self plane marks (0, 1); its known-wall plane cells 2, 6, 7.
+        assert_eq!(&u[45..54], &[0, 1, 0, 0, 0, 0, 0, 0, 0]);
+        assert_eq!(&u[45 + 18..45 + 27], &[0, 0, 1, 0, 0, 0, 1, 1, 0]);
+    }
+
     /// Hand-worked centring of a 3 x 4 step (agent 0 at (1, 1), agent 1 at
     /// (1, 3)): rows stay (3/2 - 1 = 0), columns move by 4/2 - 1 = 1, so
     /// row 1 "W F U F" becomes "F W F U" with agent 0 at column 2.
