@@ -1,9 +1,10 @@
 """PPO on cmappo's vector env, CleanRL style, one file (PyTorch).
 
-One robot explores 20 x 20 offices; the curriculum's stage 1 (a small start
-region to explore) keeps the task learnable in minutes on a laptop CPU. The
-episode AMD (moves until the region is explored, ``max_steps`` when the
-robot never finishes) is printed as it falls.
+One robot explores 8 x 8 offices (100-step episodes), small enough to learn
+in minutes on a laptop CPU (the Table I size, 20 x 20, does not move in a
+few minutes with this plain PPO: 0-12% success after 130,000 samples). The episode AMD (moves until
+the map is explored, ``max_steps`` when the robot never finishes) is
+printed as it falls.
 
     pip install torch                      # beside the cmappo wheel
     python python/examples/ppo_vector.py --seconds 300
@@ -49,8 +50,10 @@ def main() -> None:
     p.add_argument("--envs", type=int, default=32)
     p.add_argument("--steps", type=int, default=64, help="rollout length per env")
     p.add_argument("--map", default="office")
-    p.add_argument("--stage", type=int, default=1)
-    p.add_argument("--max-steps", type=int, default=300)
+    p.add_argument("--height", type=int, default=8)
+    p.add_argument("--width", type=int, default=8)
+    p.add_argument("--stage", type=int, default=4)
+    p.add_argument("--max-steps", type=int, default=100)
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--gae-lambda", type=float, default=0.95)
@@ -64,7 +67,10 @@ def main() -> None:
     torch.manual_seed(a.seed)
     torch.set_num_threads(a.threads)
 
-    envs = cmappo.VectorEnv(a.envs, map_kind=a.map, stage=a.stage, max_steps=a.max_steps, seed=a.seed * 1_000_003)
+    envs = cmappo.VectorEnv(
+        a.envs, map_kind=a.map, height=a.height, width=a.width, stage=a.stage,
+        max_steps=a.max_steps, seed=a.seed * 1_000_003,
+    )
     h, w = envs.single_observation_space.shape[1:]
     agent = Agent(h, w)
     opt = torch.optim.Adam(agent.parameters(), lr=a.lr, eps=1e-5)
@@ -120,16 +126,14 @@ def main() -> None:
         b_logp, b_adv, b_ret = logp_buf.reshape(-1), adv.reshape(-1), ret.reshape(-1)
         b_valid = valid_buf.reshape(-1)
         idx = torch.nonzero(b_valid).squeeze(-1)
-        mb = max(1, len(idx) // a.minibatches)
         for _ in range(a.epochs):
             perm = idx[torch.randperm(len(idx))]
-            for k in range(0, len(perm), mb):
-                j = perm[k : k + mb]
+            for j in torch.chunk(perm, a.minibatches):
                 logits, v = agent(b_obs[j])
                 dist = Categorical(logits=logits)
                 ratio = (dist.log_prob(b_act[j]) - b_logp[j]).exp()
                 ad = b_adv[j]
-                ad = (ad - ad.mean()) / (ad.std() + 1e-8)
+                ad = (ad - ad.mean()) / (ad.std(correction=0) + 1e-8)
                 pg = -torch.min(ratio * ad, ratio.clamp(1 - a.clip, 1 + a.clip) * ad).mean()
                 loss = pg + 0.5 * (v - b_ret[j]).pow(2).mean() - a.ent * dist.entropy().mean()
                 opt.zero_grad()
