@@ -57,6 +57,14 @@ pub enum ModelPreset {
     /// than its learned discount.
     #[serde(rename = "vin-far")]
     VinFar,
+    /// The `vin-far` value iteration read out alone: the policy sees Q at
+    /// its cell and V at its four neighbours, not the convolution features
+    /// there ([`VinSpec::local_features`] off), so what it does must come
+    /// through the propagated value; and each channel's kernel on V starts
+    /// as one of the four moves ([`VinSpec::move_prior`]), the grid's
+    /// transition model, while the reward map starts at zero and is learned.
+    #[serde(rename = "vin-pure")]
+    VinPure,
 }
 
 /// Which frontier-distance field a preset's progress plane reads (and the
@@ -140,13 +148,23 @@ pub struct VinSpec {
     /// The kernel on V is `sigmoid(d_a) * softmax(w_a)` over its nine taps
     /// (a learned discount `d_a` per channel) instead of free weights.
     pub discounted: bool,
+    /// The readout holds the convolution features at the agent's cell.
+    pub local_features: bool,
+    /// With `discounted`: channel a's softmax logits on V start with
+    /// [`MOVE_PRIOR`] at the tap of move a (up, down, left, right), so the
+    /// kernels begin as the four one-cell shifts.
+    pub move_prior: bool,
 }
+
+/// The logit added at a channel's move tap by [`VinSpec::move_prior`]:
+/// softmax gives that tap e^4 / (e^4 + 8) = 0.87 of the channel's weight.
+pub const MOVE_PRIOR: f32 = 4.0;
 
 impl VinSpec {
     /// Readout features per agent: Q at the agent's cell, V at its four
     /// neighbours, the features at its cell.
     pub fn readout(&self) -> usize {
-        self.channels + crate::env::Action::COUNT + self.features
+        self.channels + crate::env::Action::COUNT + if self.local_features { self.features } else { 0 }
     }
 }
 
@@ -154,7 +172,7 @@ const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2,
 const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
 
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 7] = [
+pub const PRESETS: [PresetSpec; 8] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -219,6 +237,8 @@ pub const PRESETS: [PresetSpec; 7] = [
             iterations: 30,
             hidden: 64,
             discounted: false,
+            local_features: true,
+            move_prior: false,
         }),
     },
     PresetSpec {
@@ -235,6 +255,26 @@ pub const PRESETS: [PresetSpec; 7] = [
             iterations: 60,
             hidden: 64,
             discounted: true,
+            local_features: true,
+            move_prior: false,
+        }),
+    },
+    PresetSpec {
+        preset: ModelPreset::VinPure,
+        name: "vin-pure",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: Some(VinSpec {
+            features: 16,
+            channels: 4,
+            iterations: 60,
+            hidden: 64,
+            discounted: true,
+            local_features: false,
+            move_prior: true,
         }),
     },
 ];
@@ -358,7 +398,7 @@ impl FromStr for ModelPreset {
 /// into `out` (grid-native or upsampled to 84 x 84 by the preset).
 pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) {
     match preset {
-        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar => obs.encode_team(out),
+        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
         ModelPreset::EgoVoronoi => obs.encode_team_centered_owned(out),
@@ -379,7 +419,7 @@ pub fn encode_agent_input(
     out: &mut [f32],
 ) {
     match preset {
-        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar => obs.encode_agent(agent, out),
+        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
             let (h, w) = (obs.height, obs.width);

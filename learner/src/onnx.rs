@@ -21,7 +21,7 @@
 //!   (a BFS through known free cells to the nearest frontier cell, or to the
 //!   agent's own frontier cells for `ego-voronoi`);
 //! - `paper`: the five planes upsampled to 84 x 84 by nearest neighbour;
-//! - `grid`, `vin`, `vin-far`: the planes in the map's own frame, nothing
+//! - `grid`, `vin`, `vin-far`, `vin-pure`: the planes in the map's own frame, nothing
 //!   more. For `vin` and `vin-far` the whole network is in the graph: the
 //!   value iteration unrolled (`K` recurrent steps), the readout at the
 //!   agent's cell (the first maximum of the self plane), V at its four
@@ -508,11 +508,12 @@ fn vin_graph(g: &mut Builder, h: usize, w: usize, wm: &Tensor) -> Result<(), Onn
     };
     let zero = g.floats("const.zero", &[], &[0.0]);
     let v_around = at_neighbours(g, &v_k, &zero);
-    let z = g.node(
-        "Concat",
-        &[&q_here, &v_around, &feat_here],
-        vec![attr_int("axis", 1)],
-    );
+    let readout: Vec<&str> = if spec.local_features {
+        vec![&q_here, &v_around, &feat_here]
+    } else {
+        vec![&q_here, &v_around]
+    };
+    let z = g.node("Concat", &readout, vec![attr_int("axis", 1)]);
     let z = g.gemm(&z, "policy.f1", (spec.hidden, spec.readout()), None)?;
     let z = g.node("Relu", &[&z], Vec::new());
     let raw = g.gemm(&z, "policy.head", (Action::COUNT, spec.hidden), None)?;

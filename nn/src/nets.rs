@@ -124,6 +124,11 @@ pub struct VinNet {
     vi_bias: Tensor,
     /// `vin-far`: the per-channel discount logits `d_a` of the kernel on V.
     vi_discount: Option<Tensor>,
+    /// `vin-pure`: the constant added to the softmax logits on V
+    /// ([`cmappo_common::preset::MOVE_PRIOR`] at each channel's move tap).
+    move_prior: Option<Tensor>,
+    /// The readout holds the features at the agent's cell.
+    local_features: bool,
     f1: Linear,
     head: Linear,
     iterations: usize,
@@ -156,6 +161,18 @@ impl VinNet {
             } else {
                 None
             },
+            move_prior: if spec.move_prior {
+                // Cross-correlation taps (row-major 3 x 3): the cell above
+                // is tap 1, below 7, left 3, right 5 (Action order).
+                let mut prior = vec![0f32; a * 9];
+                for (ch, tap) in [1usize, 7, 3, 5].into_iter().enumerate().take(a) {
+                    prior[ch * 9 + tap] = cmappo_common::preset::MOVE_PRIOR;
+                }
+                Some(Tensor::from_vec(prior, (a, 9), vb.device())?)
+            } else {
+                None
+            },
+            local_features: spec.local_features,
             f1: linear(spec.readout(), spec.hidden, vb.pp("f1"))?,
             head: linear(spec.hidden, Action::COUNT, vb.pp("head"))?,
             iterations: spec.iterations,
@@ -174,7 +191,11 @@ impl VinNet {
             None => w,
             Some(d) => {
                 let gamma = (d.neg()?.exp()? + 1.0)?.recip()?.reshape((a, 1))?;
-                let wv = candle_nn::ops::softmax_last_dim(&w.narrow(1, 9, 9)?.contiguous()?)?;
+                let mut logits = w.narrow(1, 9, 9)?.contiguous()?;
+                if let Some(p) = &self.move_prior {
+                    logits = (logits + p)?;
+                }
+                let wv = candle_nn::ops::softmax_last_dim(&logits)?;
                 Tensor::cat(&[w.narrow(1, 0, 9)?, wv.broadcast_mul(&gamma)?], 1)?
             }
         };
@@ -211,7 +232,11 @@ impl Module for VinNet {
             .collect();
         let rows = Tensor::new(rows.as_slice(), x.device())?;
         let feat_here = feat.reshape((b * h * w, f))?.index_select(&rows, 0)?;
-        let z = Tensor::cat(&[vi, feat_here], 1)?;
+        let z = if self.local_features {
+            Tensor::cat(&[vi, feat_here], 1)?
+        } else {
+            vi
+        };
         let z = dense(&z, self.f1.weight(), self.f1.bias(), true)?;
         let logits = dense(&z, self.head.weight(), self.head.bias(), false)?;
         logits.broadcast_add(&blocked_moves(x, &rows, h, w)?)

@@ -76,7 +76,7 @@ impl Peer {
             ]),
             // The paper network's input is 84x84 whatever the grid.
             ModelPreset::Paper => cmd.arg(&self.paper),
-            ModelPreset::Vin | ModelPreset::VinFar => {
+            ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
                 let spec = preset.vin().context("a vin preset without its sizes")?;
                 cmd.arg(&self.vin).args([
                     "--height",
