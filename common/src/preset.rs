@@ -164,7 +164,13 @@ impl VinSpec {
     /// Readout features per agent: Q at the agent's cell, V at its four
     /// neighbours, the features at its cell.
     pub fn readout(&self) -> usize {
-        self.channels + crate::env::Action::COUNT + if self.local_features { self.features } else { 0 }
+        self.channels
+            + crate::env::Action::COUNT
+            + if self.local_features {
+                self.features
+            } else {
+                0
+            }
     }
 }
 
@@ -398,7 +404,9 @@ impl FromStr for ModelPreset {
 /// into `out` (grid-native or upsampled to 84 x 84 by the preset).
 pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) {
     match preset {
-        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => obs.encode_team(out),
+        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
+            obs.encode_team(out)
+        }
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
         ModelPreset::EgoVoronoi => obs.encode_team_centered_owned(out),
@@ -419,7 +427,9 @@ pub fn encode_agent_input(
     out: &mut [f32],
 ) {
     match preset {
-        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => obs.encode_agent(agent, out),
+        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
+            obs.encode_agent(agent, out)
+        }
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
             let (h, w) = (obs.height, obs.width);

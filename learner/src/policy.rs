@@ -104,7 +104,9 @@ impl PolicySource {
             ModelPreset::Ego | ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
                 height >= s.height && width >= s.width
             }
-            ModelPreset::Paper | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => true,
+            ModelPreset::Paper | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
+                true
+            }
         };
         if !fits {
             return Err(load(format!(
@@ -118,7 +120,9 @@ impl PolicySource {
             )));
         }
         let (mh, mw) = match s.model {
-            ModelPreset::Paper | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => (height, width),
+            ModelPreset::Paper | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
+                (height, width)
+            }
             _ => (s.height, s.width),
         };
         let model =

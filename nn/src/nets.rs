@@ -945,6 +945,19 @@ mod tests {
             g.iter().all(|v| v.is_finite()) && g.iter().any(|&v| v != 0.0),
             "{g:?}"
         );
+        // `vin-pure`: each channel's kernel starts as its move: tap 1 (up),
+        // 7 (down), 3 (left), 5 (right) holds e^4 / (e^4 + 8) = 0.872 of
+        // the discount 0.982 (by hand: 0.8722 x 0.9820 = 0.8565).
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let pure = VinNet::new(ModelPreset::VinPure, vb).unwrap();
+        let wm = pure.transition().unwrap().to_vec2::<f32>().unwrap();
+        for (row, tap) in wm.iter().zip([1, 7, 3, 5]) {
+            assert!((row[9 + tap] - 0.8565).abs() < 1e-3, "{row:?}");
+        }
+        assert!(!pure.local_features);
+        let l = pure.forward(&x).unwrap();
+        assert_eq!(l.dims(), &[1, 4]);
         // `vin` keeps free taps.
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
