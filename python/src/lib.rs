@@ -348,9 +348,8 @@ pub struct VecEnv {
     actions: Vec<Action>,
 }
 
-/// Mutable views of the step's output arrays.
-struct StepOut<'a, T> {
-    obs: &'a mut [T],
+/// Mutable views of the step's output arrays other than the observations.
+struct StepOut<'a> {
     rewards: &'a mut [f32],
     terminated: &'a mut [bool],
     truncated: &'a mut [bool],
@@ -388,11 +387,16 @@ impl VecEnv {
         Ok(())
     }
 
-    fn run<T: Plane>(&mut self, actions: Option<&[u8]>, out: StepOut<'_, T>) -> Result<(), String> {
+    fn run<T: Plane>(
+        &mut self,
+        actions: Option<&[u8]>,
+        obs: &mut [T],
+        out: StepOut<'_>,
+    ) -> Result<(), String> {
         let k = self.cfg.agents;
         let per = k * CHANNELS * self.cfg.height * self.cfg.width;
         for i in 0..self.envs.len() {
-            let o = &mut out.obs[i * per..(i + 1) * per];
+            let o = &mut obs[i * per..(i + 1) * per];
             let r = &mut out.rewards[i * k..(i + 1) * k];
             let st = &mut out.stats[i * STATS..(i + 1) * STATS];
             st.fill(f64::NAN);
@@ -484,44 +488,40 @@ impl VecEnv {
         let terminated = te.as_slice_mut().map_err(|_| contiguous("terminated"))?;
         let truncated = tr.as_slice_mut().map_err(|_| contiguous("truncated"))?;
         let stats = sw.as_slice_mut().map_err(|_| contiguous("stats"))?;
-        let result = if let Ok(o) = obs.cast::<PyArrayDyn<u8>>() {
-            self.check_shapes(o.shape(), per)?;
-            let mut ow = o.readwrite();
-            let obs = ow.as_slice_mut().map_err(|_| contiguous("obs"))?;
-            py.detach(|| {
-                self.run(
-                    actions,
-                    StepOut {
-                        obs,
-                        rewards,
-                        terminated,
-                        truncated,
-                        stats,
-                    },
-                )
-            })
-        } else if let Ok(o) = obs.cast::<PyArrayDyn<f32>>() {
-            self.check_shapes(o.shape(), per)?;
-            let mut ow = o.readwrite();
-            let obs = ow.as_slice_mut().map_err(|_| contiguous("obs"))?;
-            py.detach(|| {
-                self.run(
-                    actions,
-                    StepOut {
-                        obs,
-                        rewards,
-                        terminated,
-                        truncated,
-                        stats,
-                    },
-                )
-            })
-        } else {
-            return Err(PyValueError::new_err(
-                "obs: expected a uint8 or float32 numpy array",
-            ));
+        let rest = StepOut {
+            rewards,
+            terminated,
+            truncated,
+            stats,
         };
-        result.map_err(PyValueError::new_err)
+        if let Ok(o) = obs.cast::<PyArrayDyn<u8>>() {
+            self.run_into(py, actions, o, per, rest)
+        } else if let Ok(o) = obs.cast::<PyArrayDyn<f32>>() {
+            self.run_into(py, actions, o, per, rest)
+        } else {
+            Err(PyValueError::new_err(
+                "obs: expected a uint8 or float32 numpy array",
+            ))
+        }
+    }
+
+    /// [`Self::run`] with the GIL released, writing the observations into
+    /// `obs` and the rest into `rest`'s slices.
+    fn run_into<T: Plane + numpy::Element>(
+        &mut self,
+        py: Python<'_>,
+        actions: Option<&[u8]>,
+        obs: &Bound<'_, PyArrayDyn<T>>,
+        per: usize,
+        rest: StepOut<'_>,
+    ) -> PyResult<()> {
+        self.check_shapes(obs.shape(), per)?;
+        let mut ow = obs.readwrite();
+        let obs = ow
+            .as_slice_mut()
+            .map_err(|_| PyValueError::new_err("obs: not C-contiguous"))?;
+        py.detach(|| self.run(actions, obs, rest))
+            .map_err(PyValueError::new_err)
     }
 }
 
