@@ -14,6 +14,7 @@ pub mod env;
 pub mod episode;
 pub mod error;
 pub mod frontier;
+pub mod goals;
 pub mod grid;
 pub mod hungarian;
 pub mod mapgen;
