@@ -7,13 +7,20 @@
 //! index has to travel.
 //!
 //! This module is the first part of the goal-level policy: the candidates
-//! and their features. The network that scores them and the training that
-//! uses them are built on it.
+//! and their features, and [`GoalLevel`], which executes a [`GoalChooser`]'s
+//! decisions under the simulator's rules (asynchronous per agent, a
+//! shortest path on the team map to the goal). The network that scores the
+//! candidates and the training that uses them are built on it.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 use crate::bfs::UNREACHED;
+use crate::env::{Action, Env};
 use crate::obs::CompactObs;
 use crate::planners::frontier_clusters;
-use crate::planning::{Plans, chebyshev, scan_gain};
+use crate::planning::{Plans, TieBreak, chebyshev, scan_gain, walk};
+use crate::policy::TeamPolicy;
 
 /// Features per candidate, each in [0, 1], in this order:
 /// 0. the deciding agent's path length to the candidate's anchor cell, over
@@ -150,10 +157,146 @@ pub fn candidates(
     out
 }
 
+/// What picks one of an agent's candidates: a learned network, or a rule.
+pub trait GoalChooser: Send {
+    /// The index (below `cands.len()`, which is at least 1) of the goal
+    /// agent `agent` takes.
+    fn choose(&mut self, obs: &CompactObs<'_>, agent: usize, cands: &Candidates) -> usize;
+}
+
+/// The nearest candidate (the first): nearest-frontier exploration with
+/// goal commitment, the reference rule for a goal-level policy.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NearestGoal;
+
+impl GoalChooser for NearestGoal {
+    fn choose(&mut self, _obs: &CompactObs<'_>, _agent: usize, _cands: &Candidates) -> usize {
+        0
+    }
+}
+
+/// A goal-level team policy: each agent decides on its own when its goal
+/// is reached (it stands on one of the goal's cells), holds no frontier
+/// cell any more, cannot be reached, or has been kept for `decide_every`
+/// team steps; between decisions it walks a shortest path on the team map
+/// to the goal (the planners' [`walk`], with their idle rule when it has
+/// none). Agents decide in index order, so each sees the goals taken
+/// before it in the same step.
+#[derive(Debug)]
+pub struct GoalLevel<C> {
+    chooser: C,
+    cfg: GoalConfig,
+    decide_every: u32,
+    tie: TieBreak,
+    plans: Plans,
+    rng: ChaCha8Rng,
+    scan_range: usize,
+    goals: Vec<Option<Vec<usize>>>,
+    anchors: Vec<Option<usize>>,
+    kept: Vec<u32>,
+    scratch: Vec<usize>,
+    /// Decisions taken in this episode.
+    pub decisions: u64,
+}
+
+impl<C: GoalChooser> GoalLevel<C> {
+    pub fn new(chooser: C, cfg: GoalConfig, decide_every: u32, seed: u64) -> Self {
+        Self {
+            chooser,
+            cfg,
+            decide_every: decide_every.max(1),
+            tie: TieBreak::Gain,
+            plans: Plans::default(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            scan_range: 1,
+            goals: Vec::new(),
+            anchors: Vec::new(),
+            kept: Vec::new(),
+            scratch: Vec::new(),
+            decisions: 0,
+        }
+    }
+
+    /// Whether agent `i` must decide: no goal, reached, no frontier cell
+    /// left in it, unreachable, or kept `decide_every` steps.
+    fn must_decide(&mut self, obs: &CompactObs<'_>, i: usize) -> bool {
+        if self.kept[i] >= self.decide_every {
+            return true;
+        }
+        let here = Plans::cell_of(obs, i);
+        let plans = &self.plans;
+        match self.goals[i].as_mut() {
+            None => true,
+            Some(g) => {
+                if g.contains(&here) {
+                    return true;
+                }
+                g.retain(|&c| obs.is_frontier(c));
+                g.is_empty() || g.iter().all(|&c| plans.dist(i, c) == UNREACHED)
+            }
+        }
+    }
+}
+
+impl<C: GoalChooser> TeamPolicy for GoalLevel<C> {
+    fn begin(&mut self, env: &Env) {
+        self.scan_range = env.config().scan_range;
+        self.goals.clear();
+        self.anchors.clear();
+        self.kept.clear();
+        self.decisions = 0;
+    }
+
+    fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
+        self.plans.update(&obs);
+        let k = obs.agents();
+        self.goals.resize(k, None);
+        self.anchors.resize(k, None);
+        self.kept.resize(k, 0);
+        for i in 0..k {
+            if !self.must_decide(&obs, i) {
+                continue;
+            }
+            let cands = candidates(
+                &obs,
+                &self.plans,
+                i,
+                &self.anchors,
+                self.scan_range,
+                self.cfg,
+                &mut self.scratch,
+            );
+            self.kept[i] = 0;
+            if cands.is_empty() {
+                self.goals[i] = None;
+                self.anchors[i] = None;
+                continue;
+            }
+            let pick = self.chooser.choose(&obs, i, &cands).min(cands.len() - 1);
+            self.decisions += 1;
+            let Candidate { cells, anchor } = cands.list[pick].clone();
+            self.goals[i] = Some(cells);
+            self.anchors[i] = Some(anchor);
+        }
+        walk(
+            &mut self.plans,
+            &obs,
+            &self.goals,
+            self.tie,
+            self.scan_range,
+            &mut self.rng,
+            actions,
+        );
+        for kept in &mut self.kept {
+            *kept += 1;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planning::test_maps::team_view;
+    use crate::planning::test_maps::{act, team_view};
 
     fn build(text: &str, agent: usize, held: &[Option<usize>], cfg: GoalConfig) -> Candidates {
         let (h, w, cells, positions) = team_view(text);
@@ -273,5 +416,61 @@ mod tests {
             GoalConfig::default(),
         );
         assert!(c.is_empty() && c.features.is_empty());
+    }
+
+    /// A chooser that records how many candidates each decision saw and
+    /// takes the farthest.
+    struct Farthest(Vec<usize>);
+
+    impl GoalChooser for Farthest {
+        fn choose(&mut self, _obs: &CompactObs<'_>, _agent: usize, c: &Candidates) -> usize {
+            self.0.push(c.len());
+            c.len() - 1
+        }
+    }
+
+    #[test]
+    fn goal_level_walks_to_the_chosen_goal() {
+        // Nearest: agent 0 to the left cluster (one step left); agent 1 to
+        // the right one, whose cell (2, 9) is one step right of it (the walk
+        // heads for the goal's nearest cell).
+        let mut near = GoalLevel::new(NearestGoal, GoalConfig::default(), 25, 0);
+        assert_eq!(act(&mut near, MAP), vec![Action::Left, Action::Right]);
+        assert_eq!(near.decisions, 2);
+        // The farthest candidate: agent 0 goes right; agent 1 then has the
+        // left cluster as its farthest and goes left.
+        let mut far = GoalLevel::new(Farthest(Vec::new()), GoalConfig::default(), 25, 0);
+        assert_eq!(act(&mut far, MAP), vec![Action::Right, Action::Left]);
+        assert_eq!(far.chooser.0, vec![2, 2]);
+    }
+
+    /// 100 seeds per cell: the nearest-goal rule finishes every episode on
+    /// both map kinds for 1 to 4 agents, re-deciding every 5 steps or only
+    /// at events, and never decides more often than the agents can.
+    #[test]
+    fn the_nearest_goal_rule_finishes_every_episode() {
+        use crate::env::EnvConfig;
+        use crate::episode::run_episode;
+        use crate::mapgen::MapKind;
+        for kind in MapKind::ALL {
+            for agents in 1..=4 {
+                let cfg = EnvConfig {
+                    map_kind: kind,
+                    agents,
+                    ..EnvConfig::default()
+                };
+                for every in [5, 1000] {
+                    for seed in 0..100 {
+                        let mut p = GoalLevel::new(NearestGoal, GoalConfig::default(), every, seed);
+                        let rec = run_episode(&cfg, seed, "nearest-goal", &mut p).unwrap();
+                        assert!(
+                            rec.metrics.success,
+                            "{kind} {agents} agents, every {every}, seed {seed}"
+                        );
+                        assert!(p.decisions <= rec.metrics.team_steps as u64 * agents as u64);
+                    }
+                }
+            }
+        }
     }
 }
