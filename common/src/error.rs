@@ -29,7 +29,7 @@ pub enum CommonError {
     #[error("no map kinds given (expected at least one of maze, office)")]
     NoMapKinds,
     #[error(
-        "unknown policy {0:?} (expected coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, random or oracle)"
+        "unknown policy {0:?} (expected coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, nearest-goal, random or oracle)"
     )]
     PolicyName(String),
     #[error("unknown tie-break {0:?} (expected order or gain)")]

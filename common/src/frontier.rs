@@ -30,6 +30,9 @@ pub enum Baseline {
     MinPos,
     Utility,
     Assignment,
+    /// [`crate::goals::GoalLevel`] with [`crate::goals::NearestGoal`]: the
+    /// reference rule of goal-level policies.
+    NearestGoal,
     Random,
     Oracle,
 }
@@ -51,7 +54,7 @@ pub struct PlannerParams {
 }
 
 impl Baseline {
-    pub const ALL: [Baseline; 9] = [
+    pub const ALL: [Baseline; 10] = [
         Baseline::Coordinated,
         Baseline::CoordinatedGain,
         Baseline::Nearest,
@@ -59,6 +62,7 @@ impl Baseline {
         Baseline::MinPos,
         Baseline::Utility,
         Baseline::Assignment,
+        Baseline::NearestGoal,
         Baseline::Random,
         Baseline::Oracle,
     ];
@@ -71,6 +75,7 @@ impl Baseline {
             Baseline::MinPos => "minpos",
             Baseline::Utility => "utility",
             Baseline::Assignment => "assignment",
+            Baseline::NearestGoal => "nearest-goal",
             Baseline::Random => "random",
             Baseline::Oracle => "oracle",
         }
@@ -91,6 +96,9 @@ impl Baseline {
             Baseline::Assignment => {
                 "Hungarian assignment of agents to frontier clusters, goal commitment"
             }
+            Baseline::NearestGoal => {
+                "goal-level: each agent takes its nearest frontier cluster, kept until reached or emptied"
+            }
             Baseline::Random => "uniformly random moves",
             Baseline::Oracle => "knows the true map: greedy + local-search tour (not online)",
         }
@@ -105,7 +113,7 @@ impl Baseline {
             Baseline::Nearest | Baseline::NearestGain | Baseline::MinPos => {
                 (false, false, false, true)
             }
-            Baseline::Assignment => (false, false, true, true),
+            Baseline::Assignment | Baseline::NearestGoal => (false, false, true, true),
             Baseline::Random | Baseline::Oracle => (false, false, false, false),
         }
     }
@@ -198,6 +206,17 @@ impl Baseline {
                         tie: tie(d.tie),
                     },
                 ))
+            }
+            Baseline::NearestGoal => {
+                let d = crate::goals::GoalConfig::default();
+                let cfg = crate::goals::GoalConfig {
+                    cluster: params.cluster.unwrap_or(d.cluster),
+                    ..d
+                };
+                Box::new(
+                    crate::goals::GoalLevel::new(crate::goals::NearestGoal, cfg, u32::MAX, seed)
+                        .with_tie(tie(TieBreak::Gain)),
+                )
             }
             Baseline::Random => Box::new(RandomPolicy::new(seed)),
             Baseline::Oracle => Box::new(Oracle::new(seed)),

@@ -217,6 +217,13 @@ impl<C: GoalChooser> GoalLevel<C> {
         }
     }
 
+    /// How equally short moves towards a goal are chosen (default: by scan
+    /// gain).
+    pub fn with_tie(mut self, tie: TieBreak) -> Self {
+        self.tie = tie;
+        self
+    }
+
     /// Whether agent `i` must decide: no goal, reached, no frontier cell
     /// left in it, unreachable, or kept `decide_every` steps.
     fn must_decide(&mut self, obs: &CompactObs<'_>, i: usize) -> bool {

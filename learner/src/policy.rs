@@ -17,7 +17,7 @@ use crate::checkpoint::{self, CheckpointError};
 #[derive(Debug, Error)]
 pub enum PolicyError {
     #[error(
-        "--policy {0}: neither a built-in policy (coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, random, oracle) nor a checkpoint or run directory"
+        "--policy {0}: neither a built-in policy (coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, nearest-goal, random, oracle) nor a checkpoint or run directory"
     )]
     Unknown(String),
     #[error(transparent)]

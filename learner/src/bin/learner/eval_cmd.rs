@@ -73,7 +73,7 @@ impl PlannerArgs {
 #[derive(Debug, Args)]
 pub(crate) struct EvalArgs {
     /// A built-in policy (coordinated, coordinated-gain, nearest,
-    /// nearest-gain, minpos, utility, assignment, random, oracle) or a
+    /// nearest-gain, minpos, utility, assignment, nearest-goal, random, oracle) or a
     /// checkpoint / run directory.
     #[arg(long, default_value = "coordinated")]
     policy: String,
