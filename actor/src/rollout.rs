@@ -5,12 +5,14 @@
 use std::sync::Arc;
 
 use candle_core::Device;
+use cmappo_common::goals::GoalLevel;
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::preset::encode_input;
+use cmappo_common::trajectory::GoalTrack;
 pub use cmappo_common::trajectory::RolloutConfig;
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{Action, CommonError, Env, EnvConfig, MapKind, Stage};
-use cmappo_nn::nets::{PolicyModel, sample_action};
+use cmappo_nn::nets::{NetChooser, PolicyModel, goal_policy, sample_action};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use thiserror::Error;
@@ -27,6 +29,9 @@ struct Slot {
     env: Env,
     stage: Stage,
     segment: Segment,
+    /// The goal-level executor of a `goals` preset (its network is the
+    /// worker's model).
+    goals: Option<GoalLevel<NetChooser>>,
 }
 
 /// A finished episode, as the actor saw it.
@@ -102,23 +107,48 @@ impl RolloutWorker {
             ..self.cfg.env.clone()
         };
         let env = Env::new(cfg, cmappo_common::training_seed(self.rng.random()))?;
-        let segment = self.new_segment(&env);
+        let goals = self.cfg.preset.goal_level().then(|| {
+            let mut g = goal_policy(
+                self.model.clone(),
+                self.cfg.goals,
+                false,
+                1.0,
+                self.rng.random(),
+            )
+            .recording(true);
+            cmappo_common::policy::TeamPolicy::begin(&mut g, &env);
+            g
+        });
+        let segment = self.new_segment(&env, goals.as_ref());
         Ok(Slot {
             env,
             stage: self.stage,
             segment,
+            goals,
         })
     }
 
-    fn new_segment(&self, env: &Env) -> Segment {
-        Segment::new(
+    /// An empty segment from the env's current state; for a goal-level
+    /// policy with the goals its agents hold now.
+    fn new_segment(&self, env: &Env, goals: Option<&GoalLevel<NetChooser>>) -> Segment {
+        let mut s = Segment::new(
             env.height(),
             env.width(),
             env.agents(),
             env.config().map_kind,
             env.config().stage.get(),
             self.version,
-        )
+        );
+        s.goals = goals.map(|g| {
+            let a = g.anchors();
+            GoalTrack {
+                held: (0..env.agents())
+                    .map(|i| a.get(i).copied().flatten().map(|c| c as u32))
+                    .collect(),
+                decisions: Vec::new(),
+            }
+        });
+        s
     }
 
     pub fn version(&self) -> u64 {
@@ -172,7 +202,7 @@ impl RolloutWorker {
         truncated: bool,
         episode: Option<EpisodeMetrics>,
     ) -> Segment {
-        let fresh = self.new_segment(&self.slots[i].env);
+        let fresh = self.new_segment(&self.slots[i].env, self.slots[i].goals.as_ref());
         let slot = &mut self.slots[i];
         let mut seg = std::mem::replace(&mut slot.segment, fresh);
         let obs = slot.env.observation();
@@ -184,13 +214,17 @@ impl RolloutWorker {
         seg
     }
 
-    /// One team step in every environment, all agents in one forward pass.
-    /// Full or finished segments go to `out`, finished episodes to `ended`.
+    /// One team step in every environment, all agents in one forward pass
+    /// (a goal-level policy: one forward pass per decision). Full or
+    /// finished segments go to `out`, finished episodes to `ended`.
     pub fn step(
         &mut self,
         out: &mut Vec<Segment>,
         ended: &mut Vec<EpisodeEnd>,
     ) -> Result<(), RolloutError> {
+        if self.cfg.preset.goal_level() {
+            return self.step_goals(out, ended);
+        }
         let preset = self.cfg.preset;
         let (h, w) = (self.cfg.env.height, self.cfg.env.width);
         let per = preset.input_len(h, w);
@@ -231,21 +265,71 @@ impl RolloutWorker {
             );
             row += k;
             self.agent_steps += k as u64;
-            if info.done() {
-                let metrics = EpisodeMetrics::of(&slot.env);
-                ended.push(EpisodeEnd {
-                    map_kind: slot.env.config().map_kind,
-                    agents: k,
-                    stage: slot.stage,
-                    metrics,
-                });
-                let seg = self.cut(i, info.terminated, info.truncated, Some(metrics));
-                out.push(seg);
-                self.slots[i] = self.fresh_slot()?;
-            } else if slot.segment.steps() >= self.cfg.segment_steps {
-                let seg = self.cut(i, false, false, None);
-                out.push(seg);
+            self.after_step(i, info, out, ended)?;
+        }
+        Ok(())
+    }
+
+    /// Ends slot `i`'s segment when its episode ended (then a fresh
+    /// episode) or the segment is full.
+    fn after_step(
+        &mut self,
+        i: usize,
+        info: cmappo_common::env::StepInfo,
+        out: &mut Vec<Segment>,
+        ended: &mut Vec<EpisodeEnd>,
+    ) -> Result<(), RolloutError> {
+        let slot = &self.slots[i];
+        if info.done() {
+            let metrics = EpisodeMetrics::of(&slot.env);
+            ended.push(EpisodeEnd {
+                map_kind: slot.env.config().map_kind,
+                agents: slot.env.agents(),
+                stage: slot.stage,
+                metrics,
+            });
+            let seg = self.cut(i, info.terminated, info.truncated, Some(metrics));
+            out.push(seg);
+            self.slots[i] = self.fresh_slot()?;
+        } else if slot.segment.steps() >= self.cfg.segment_steps {
+            let seg = self.cut(i, false, false, None);
+            out.push(seg);
+        }
+        Ok(())
+    }
+
+    /// One team step of a goal-level policy in every environment: each
+    /// executor decides for the agents that must (recorded in the segment's
+    /// goal track at this step) and walks.
+    fn step_goals(
+        &mut self,
+        out: &mut Vec<Segment>,
+        ended: &mut Vec<EpisodeEnd>,
+    ) -> Result<(), RolloutError> {
+        use cmappo_common::policy::TeamPolicy;
+        for i in 0..self.slots.len() {
+            let slot = &mut self.slots[i];
+            let k = slot.env.agents();
+            let before = slot.env.observation().to_owned_step();
+            self.actions.clear();
+            self.actions.resize(k, Action::Up);
+            let t = slot.segment.steps() as u32;
+            if let Some(g) = slot.goals.as_mut() {
+                g.act(before.view(), &mut self.actions);
+                if let Some(track) = slot.segment.goals.as_mut() {
+                    track.decisions.extend(g.last.drain(..).map(|mut d| {
+                        d.step = t;
+                        d
+                    }));
+                }
             }
+            self.action_ids.clear();
+            self.action_ids.extend(self.actions.iter().map(|&a| a.id()));
+            let info = slot.env.step(&self.actions)?;
+            slot.segment
+                .push(&before.view(), &self.action_ids, &[], slot.env.rewards());
+            self.agent_steps += k as u64;
+            self.after_step(i, info, out, ended)?;
         }
         Ok(())
     }
@@ -273,6 +357,7 @@ mod tests {
             envs: 5,
             segment_steps: 16,
             seed: 3,
+            goals: cmappo_common::goals::GoalConfig::default(),
         }
     }
 
@@ -307,6 +392,73 @@ mod tests {
         );
         w.step(&mut segs, &mut ended).unwrap();
         assert_eq!(w.version(), 8);
+    }
+
+    /// A goal-level worker's segments carry its decisions and no move
+    /// logits; the learner's replay of each from the team maps finds the
+    /// same candidates, and the network on the replayed inputs gives the
+    /// logits the actor recorded (what makes the exact KL exact).
+    #[test]
+    fn goal_segments_replay_to_the_recorded_logits() {
+        use cmappo_common::goals::replay;
+        let mut c = cfg();
+        c.preset = ModelPreset::Goals;
+        c.goals.decide_every = 6;
+        let nets = Networks::new(ModelPreset::Goals, 10, 10, 1, &Device::Cpu).unwrap();
+        let bytes = nets.policy_bytes().unwrap();
+        let mut w = RolloutWorker::new(c.clone(), &bytes, 0, Stage::FULL).unwrap();
+        let (mut segs, mut ended) = (Vec::new(), Vec::new());
+        for _ in 0..60 {
+            w.step(&mut segs, &mut ended).unwrap();
+        }
+        w.flush(&mut segs);
+        let model = PolicyModel::new(ModelPreset::Goals, 10, 10, &Device::Cpu).unwrap();
+        model.load_bytes(&bytes).unwrap();
+        let mut decisions = 0;
+        for s in &segs {
+            c.check_segment(s).unwrap();
+            assert!(s.logits.is_empty());
+            let track = s.goals.as_ref().unwrap();
+            let inputs = replay(s, c.goals, c.env.scan_range).unwrap();
+            assert_eq!(inputs.len(), track.decisions.len());
+            for (d, inp) in track.decisions.iter().zip(&inputs) {
+                let Some(inp) = inp else {
+                    assert!(d.logits.is_empty());
+                    continue;
+                };
+                decisions += 1;
+                assert_eq!(inp.candidate_count(), d.logits.len());
+                let again = model.goal_logits(&inp.candidates, &inp.agents).unwrap();
+                for (a, b) in again.iter().zip(&d.logits) {
+                    assert!((a - b).abs() < 1e-5, "{again:?} {:?}", d.logits);
+                }
+            }
+        }
+        assert!(decisions > 20, "{decisions} decisions");
+        // A segment whose recorded choice is changed to a candidate that
+        // does not exist is refused by the replay.
+        let mut bad = segs
+            .iter()
+            .find(|s| {
+                s.goals
+                    .as_ref()
+                    .unwrap()
+                    .decisions
+                    .iter()
+                    .any(|d| !d.logits.is_empty())
+            })
+            .unwrap()
+            .clone();
+        let d = bad
+            .goals
+            .as_mut()
+            .unwrap()
+            .decisions
+            .iter_mut()
+            .find(|d| !d.logits.is_empty())
+            .unwrap();
+        d.logits.push(0.0);
+        assert!(replay(&bad, c.goals, c.env.scan_range).is_err());
     }
 
     #[test]

@@ -211,10 +211,11 @@ impl Baseline {
                 let d = crate::goals::GoalConfig::default();
                 let cfg = crate::goals::GoalConfig {
                     cluster: params.cluster.unwrap_or(d.cluster),
+                    decide_every: u32::MAX,
                     ..d
                 };
                 Box::new(
-                    crate::goals::GoalLevel::new(crate::goals::NearestGoal, cfg, u32::MAX, seed)
+                    crate::goals::GoalLevel::new(crate::goals::NearestGoal, cfg, seed)
                         .with_tie(tie(TieBreak::Gain)),
                 )
             }

@@ -6,21 +6,26 @@
 //! the learner compute the same candidates and features and only the chosen
 //! index has to travel.
 //!
-//! This module is the first part of the goal-level policy: the candidates
-//! and their features, and [`GoalLevel`], which executes a [`GoalChooser`]'s
-//! decisions under the simulator's rules (asynchronous per agent, a
-//! shortest path on the team map to the goal). The network that scores the
-//! candidates and the training that uses them are built on it.
+//! Here: the candidates and their features, the agents' features (the
+//! other tokens a goal network attends to), [`GoalLevel`], which executes a
+//! [`GoalChooser`]'s decisions under the simulator's rules (asynchronous per
+//! agent, a shortest path on the team map to the goal) and can record them,
+//! and [`replay`], which rebuilds a recorded segment's decision inputs from
+//! its team maps, as the learner does. The network that scores the
+//! candidates is in the `cmappo-nn` crate.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 use crate::bfs::UNREACHED;
 use crate::env::{Action, Env};
+use crate::error::{CommonError, Result};
 use crate::obs::CompactObs;
 use crate::planners::frontier_clusters;
 use crate::planning::{Plans, TieBreak, chebyshev, scan_gain, walk};
 use crate::policy::TeamPolicy;
+use crate::trajectory::{GoalDecision, Segment};
 
 /// Features per candidate, each in [0, 1], in this order:
 /// 0. the deciding agent's path length to the candidate's anchor cell, over
@@ -37,13 +42,33 @@ use crate::policy::TeamPolicy;
 /// 6. and 7. the anchor's row over `H - 1` and column over `W - 1`.
 pub const GOAL_FEATURES: usize = 8;
 
-/// How candidates are built.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Features per agent token, each in [0, 1], for the deciding agent first
+/// and then its team-mates in index order:
+/// 0. 1 for the deciding agent, 0 for a team-mate;
+/// 1. and 2. its row over `H - 1` and column over `W - 1`;
+/// 3. 1 when it holds a goal;
+/// 4. and 5. that goal's anchor row and column, the same scale (its own
+///    cell when it holds none);
+/// 6. the deciding agent's path length to it, over `2 (H + W)` (1 when no
+///    path; 0 for itself);
+/// 7. the share of the map's cells the team knows.
+pub const AGENT_FEATURES: usize = 8;
+
+/// The most candidates any configuration may ask for (bounds a decision's
+/// logits on the wire).
+pub const MAX_CANDIDATES: usize = 64;
+
+/// How candidates are built and when agents decide.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct GoalConfig {
     /// At most this many candidates per decision (the nearest ones).
     pub max_candidates: usize,
     /// Largest cluster, in frontier cells (the `assignment` planner's S).
     pub cluster: usize,
+    /// An agent re-decides after keeping a goal this many team steps (N),
+    /// besides when it is reached, emptied or unreachable.
+    pub decide_every: u32,
 }
 
 impl Default for GoalConfig {
@@ -51,7 +76,29 @@ impl Default for GoalConfig {
         Self {
             max_candidates: 16,
             cluster: 8,
+            decide_every: 20,
         }
+    }
+}
+
+impl GoalConfig {
+    /// Checks the ranges: 1 to [`MAX_CANDIDATES`] candidates, clusters of at
+    /// least one cell, N at least 1.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(CommonError::Config(m));
+        if self.max_candidates == 0 || self.max_candidates > MAX_CANDIDATES {
+            return bad(format!(
+                "goals.max_candidates = {}, expected 1 to {MAX_CANDIDATES}",
+                self.max_candidates
+            ));
+        }
+        if self.cluster == 0 {
+            return bad("goals.cluster = 0, expected at least 1".into());
+        }
+        if self.decide_every == 0 {
+            return bad("goals.decide_every = 0, expected at least 1".into());
+        }
+        Ok(())
     }
 }
 
@@ -157,11 +204,69 @@ pub fn candidates(
     out
 }
 
+/// The agent tokens of agent `agent`'s decision ([`AGENT_FEATURES`] per
+/// agent: itself first, then the team-mates in index order) into `out`
+/// (cleared first). `held[j]` is the anchor of agent j's goal.
+pub fn agent_features(
+    obs: &CompactObs<'_>,
+    plans: &Plans,
+    agent: usize,
+    held: &[Option<usize>],
+    out: &mut Vec<f32>,
+) {
+    let (h, w) = (obs.height, obs.width);
+    let k = obs.agents();
+    let scale = (2 * (h + w)) as f32;
+    let (sr, sc) = ((h - 1).max(1) as f32, (w - 1).max(1) as f32);
+    let known = obs.cells.iter().filter(|&&c| c != 0).count() as f32 / (h * w) as f32;
+    out.clear();
+    for j in std::iter::once(agent).chain((0..k).filter(|&j| j != agent)) {
+        let here = Plans::cell_of(obs, j);
+        let goal = held.get(j).copied().flatten();
+        let g = goal.unwrap_or(here);
+        let d = plans.dist(agent, here);
+        let path = if j == agent {
+            0.0
+        } else if d == UNREACHED {
+            1.0
+        } else {
+            (d as f32 / scale).min(1.0)
+        };
+        out.extend_from_slice(&[
+            (j == agent) as u8 as f32,
+            (here / w) as f32 / sr,
+            (here % w) as f32 / sc,
+            goal.is_some() as u8 as f32,
+            (g / w) as f32 / sr,
+            (g % w) as f32 / sc,
+            path,
+            known,
+        ]);
+    }
+}
+
+/// One decision as a chooser sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct DecisionView<'a> {
+    pub obs: &'a CompactObs<'a>,
+    pub agent: usize,
+    /// At least one candidate.
+    pub cands: &'a Candidates,
+    /// [`AGENT_FEATURES`] per agent, the deciding agent first.
+    pub agents: &'a [f32],
+}
+
 /// What picks one of an agent's candidates: a learned network, or a rule.
 pub trait GoalChooser: Send {
-    /// The index (below `cands.len()`, which is at least 1) of the goal
-    /// agent `agent` takes.
-    fn choose(&mut self, obs: &CompactObs<'_>, agent: usize, cands: &Candidates) -> usize;
+    /// The index (below `view.cands.len()`) of the goal the agent takes.
+    fn choose(&mut self, view: &DecisionView<'_>) -> usize;
+
+    /// The logits over the candidates of the last [`Self::choose`] (what a
+    /// recording executor sends as the behaviour distribution); empty for a
+    /// rule.
+    fn last_logits(&self) -> &[f32] {
+        &[]
+    }
 }
 
 /// The nearest candidate (the first): nearest-frontier exploration with
@@ -170,7 +275,7 @@ pub trait GoalChooser: Send {
 pub struct NearestGoal;
 
 impl GoalChooser for NearestGoal {
-    fn choose(&mut self, _obs: &CompactObs<'_>, _agent: usize, _cands: &Candidates) -> usize {
+    fn choose(&mut self, _view: &DecisionView<'_>) -> usize {
         0
     }
 }
@@ -181,12 +286,13 @@ impl GoalChooser for NearestGoal {
 /// team steps; between decisions it walks a shortest path on the team map
 /// to the goal (the planners' [`walk`], with their idle rule when it has
 /// none). Agents decide in index order, so each sees the goals taken
-/// before it in the same step.
+/// before it in the same step. With [`GoalLevel::recording`] on, every
+/// decision of the last step is kept for a trajectory segment.
 #[derive(Debug)]
 pub struct GoalLevel<C> {
-    chooser: C,
+    /// The chooser (a network's state, a rule).
+    pub chooser: C,
     cfg: GoalConfig,
-    decide_every: u32,
     tie: TieBreak,
     plans: Plans,
     rng: ChaCha8Rng,
@@ -195,16 +301,23 @@ pub struct GoalLevel<C> {
     anchors: Vec<Option<usize>>,
     kept: Vec<u32>,
     scratch: Vec<usize>,
+    agent_buf: Vec<f32>,
+    recording: bool,
+    /// With recording on: the decisions of the last [`TeamPolicy::act`]
+    /// (step 0; the caller knows the segment step).
+    pub last: Vec<GoalDecision>,
     /// Decisions taken in this episode.
     pub decisions: u64,
 }
 
 impl<C: GoalChooser> GoalLevel<C> {
-    pub fn new(chooser: C, cfg: GoalConfig, decide_every: u32, seed: u64) -> Self {
+    pub fn new(chooser: C, cfg: GoalConfig, seed: u64) -> Self {
         Self {
             chooser,
-            cfg,
-            decide_every: decide_every.max(1),
+            cfg: GoalConfig {
+                decide_every: cfg.decide_every.max(1),
+                ..cfg
+            },
             tie: TieBreak::Gain,
             plans: Plans::default(),
             rng: ChaCha8Rng::seed_from_u64(seed),
@@ -213,8 +326,23 @@ impl<C: GoalChooser> GoalLevel<C> {
             anchors: Vec::new(),
             kept: Vec::new(),
             scratch: Vec::new(),
+            agent_buf: Vec::new(),
+            recording: false,
+            last: Vec::new(),
             decisions: 0,
         }
+    }
+
+    /// Keeps every decision of the last step in [`GoalLevel::last`].
+    pub fn recording(mut self, on: bool) -> Self {
+        self.recording = on;
+        self
+    }
+
+    /// The anchor cell of each agent's goal now (what a segment that starts
+    /// here records as its held goals).
+    pub fn anchors(&self) -> &[Option<usize>] {
+        &self.anchors
     }
 
     /// How equally short moves towards a goal are chosen (default: by scan
@@ -227,7 +355,7 @@ impl<C: GoalChooser> GoalLevel<C> {
     /// Whether agent `i` must decide: no goal, reached, no frontier cell
     /// left in it, unreachable, or kept `decide_every` steps.
     fn must_decide(&mut self, obs: &CompactObs<'_>, i: usize) -> bool {
-        if self.kept[i] >= self.decide_every {
+        if self.kept[i] >= self.cfg.decide_every {
             return true;
         }
         let here = Plans::cell_of(obs, i);
@@ -251,6 +379,7 @@ impl<C: GoalChooser> TeamPolicy for GoalLevel<C> {
         self.goals.clear();
         self.anchors.clear();
         self.kept.clear();
+        self.last.clear();
         self.decisions = 0;
     }
 
@@ -260,6 +389,7 @@ impl<C: GoalChooser> TeamPolicy for GoalLevel<C> {
         self.goals.resize(k, None);
         self.anchors.resize(k, None);
         self.kept.resize(k, 0);
+        self.last.clear();
         for i in 0..k {
             if !self.must_decide(&obs, i) {
                 continue;
@@ -277,9 +407,32 @@ impl<C: GoalChooser> TeamPolicy for GoalLevel<C> {
             if cands.is_empty() {
                 self.goals[i] = None;
                 self.anchors[i] = None;
+                if self.recording {
+                    self.last.push(GoalDecision {
+                        step: 0,
+                        agent: i as u8,
+                        choice: 0,
+                        logits: Vec::new(),
+                    });
+                }
                 continue;
             }
-            let pick = self.chooser.choose(&obs, i, &cands).min(cands.len() - 1);
+            agent_features(&obs, &self.plans, i, &self.anchors, &mut self.agent_buf);
+            let view = DecisionView {
+                obs: &obs,
+                agent: i,
+                cands: &cands,
+                agents: &self.agent_buf,
+            };
+            let pick = self.chooser.choose(&view).min(cands.len() - 1);
+            if self.recording {
+                self.last.push(GoalDecision {
+                    step: 0,
+                    agent: i as u8,
+                    choice: pick as u8,
+                    logits: self.chooser.last_logits().to_vec(),
+                });
+            }
             self.decisions += 1;
             let Candidate { cells, anchor } = cands.list[pick].clone();
             self.goals[i] = Some(cells);
@@ -298,6 +451,87 @@ impl<C: GoalChooser> TeamPolicy for GoalLevel<C> {
             *kept += 1;
         }
     }
+}
+
+/// The inputs of one recorded decision, rebuilt from its segment's team
+/// map: what the network scored when the actor decided.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecisionInput {
+    /// The segment step and the deciding agent.
+    pub step: usize,
+    pub agent: usize,
+    /// The candidates' features, [`GOAL_FEATURES`] per candidate, nearest
+    /// first (as many candidates as the decision's logits).
+    pub candidates: Vec<f32>,
+    /// [`AGENT_FEATURES`] per agent, the deciding agent first.
+    pub agents: Vec<f32>,
+}
+
+impl DecisionInput {
+    pub fn candidate_count(&self) -> usize {
+        self.candidates.len() / GOAL_FEATURES
+    }
+}
+
+/// Rebuilds every decision of `seg`'s goal track in order (`None` for a
+/// recorded decision without candidates, which only clears the goal): the
+/// held goals start as the track's and follow the recorded choices, the
+/// candidates are recomputed from each step's team map, and a decision
+/// whose logits do not count exactly the candidates found here, or whose
+/// choice is not one of them, is an error (the actor ran other rules or
+/// another map). `scan_range` is the run's.
+pub fn replay(
+    seg: &Segment,
+    cfg: GoalConfig,
+    scan_range: usize,
+) -> Result<Vec<Option<DecisionInput>>> {
+    let bad = |m: String| Err(CommonError::Segment(m));
+    let Some(track) = &seg.goals else {
+        return bad("no goal decisions in a segment of a goal-level run".into());
+    };
+    let mut held: Vec<Option<usize>> = track.held.iter().map(|h| h.map(|c| c as usize)).collect();
+    let mut plans = Plans::default();
+    let mut scratch = Vec::new();
+    let mut at = None;
+    let mut out = Vec::with_capacity(track.decisions.len());
+    for (n, d) in track.decisions.iter().enumerate() {
+        let (t, i) = (d.step as usize, d.agent as usize);
+        let obs = seg.obs(t);
+        if at != Some(t) {
+            plans.update(&obs);
+            at = Some(t);
+        }
+        let cands = candidates(&obs, &plans, i, &held, scan_range, cfg, &mut scratch);
+        if cands.len() != d.logits.len() {
+            return bad(format!(
+                "goal decision {n} (step {t}, agent {i}) has {} logits, the team map gives {} candidates",
+                d.logits.len(),
+                cands.len()
+            ));
+        }
+        if cands.is_empty() {
+            held[i] = None;
+            out.push(None);
+            continue;
+        }
+        let choice = d.choice as usize;
+        if choice >= cands.len() {
+            return bad(format!(
+                "goal decision {n} chose {choice} of {} candidates",
+                cands.len()
+            ));
+        }
+        let mut agents = Vec::new();
+        agent_features(&obs, &plans, i, &held, &mut agents);
+        held[i] = Some(cands.list[choice].anchor);
+        out.push(Some(DecisionInput {
+            step: t,
+            agent: i,
+            candidates: cands.features,
+            agents,
+        }));
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -380,7 +614,7 @@ mod tests {
             &[None, None],
             GoalConfig {
                 max_candidates: 1,
-                cluster: 8,
+                ..GoalConfig::default()
             },
         );
         assert_eq!(one.len(), 1);
@@ -391,8 +625,8 @@ mod tests {
             1,
             &[None, None],
             GoalConfig {
-                max_candidates: 16,
                 cluster: 1,
+                ..GoalConfig::default()
             },
         );
         assert_eq!(small.len(), 4);
@@ -425,14 +659,21 @@ mod tests {
         assert!(c.is_empty() && c.features.is_empty());
     }
 
+    fn every(n: u32) -> GoalConfig {
+        GoalConfig {
+            decide_every: n,
+            ..GoalConfig::default()
+        }
+    }
+
     /// A chooser that records how many candidates each decision saw and
     /// takes the farthest.
     struct Farthest(Vec<usize>);
 
     impl GoalChooser for Farthest {
-        fn choose(&mut self, _obs: &CompactObs<'_>, _agent: usize, c: &Candidates) -> usize {
-            self.0.push(c.len());
-            c.len() - 1
+        fn choose(&mut self, v: &DecisionView<'_>) -> usize {
+            self.0.push(v.cands.len());
+            v.cands.len() - 1
         }
     }
 
@@ -441,12 +682,12 @@ mod tests {
         // Nearest: agent 0 to the left cluster (one step left); agent 1 to
         // the right one, whose cell (2, 9) is one step right of it (the walk
         // heads for the goal's nearest cell).
-        let mut near = GoalLevel::new(NearestGoal, GoalConfig::default(), 25, 0);
+        let mut near = GoalLevel::new(NearestGoal, every(25), 0);
         assert_eq!(act(&mut near, MAP), vec![Action::Left, Action::Right]);
         assert_eq!(near.decisions, 2);
         // The farthest candidate: agent 0 goes right; agent 1 then has the
         // left cluster as its farthest and goes left.
-        let mut far = GoalLevel::new(Farthest(Vec::new()), GoalConfig::default(), 25, 0);
+        let mut far = GoalLevel::new(Farthest(Vec::new()), every(25), 0);
         assert_eq!(act(&mut far, MAP), vec![Action::Right, Action::Left]);
         assert_eq!(far.chooser.0, vec![2, 2]);
     }
@@ -468,7 +709,7 @@ mod tests {
                 };
                 for every in [5, 1000] {
                     for seed in 0..100 {
-                        let mut p = GoalLevel::new(NearestGoal, GoalConfig::default(), every, seed);
+                        let mut p = GoalLevel::new(NearestGoal, self::every(every), seed);
                         let rec = run_episode(&cfg, seed, "nearest-goal", &mut p).unwrap();
                         assert!(
                             rec.metrics.success,

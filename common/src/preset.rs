@@ -65,6 +65,15 @@ pub enum ModelPreset {
     /// transition model, while the reward map starts at zero and is learned.
     #[serde(rename = "vin-pure")]
     VinPure,
+    /// A goal-level policy (DESIGN.md section 10, kind `goal-level`): each
+    /// decision is a pointer over the agent's candidate goals (frontier
+    /// clusters, [`crate::goals::candidates`]) from a Transformer encoder
+    /// that attends across the candidates and the team's agents
+    /// ([`GoalNetSpec`]); a shortest path on the team map walks to the
+    /// chosen goal. The value network (a centralised critic on the team map
+    /// and every agent's position) and the ICM are the `grid` networks on
+    /// the five planes.
+    Goals,
 }
 
 /// Which frontier-distance field a preset's progress plane reads (and the
@@ -132,6 +141,21 @@ pub struct PresetSpec {
     /// The policy is a value-iteration network of these sizes instead of
     /// `convs` and `hidden` (which the value and ICM networks keep).
     pub vin: Option<VinSpec>,
+    /// The policy is a goal-level pointer network of these sizes.
+    pub goals: Option<GoalNetSpec>,
+}
+
+/// Sizes of the [`ModelPreset::Goals`] policy: tokens (candidates and
+/// agents, [`crate::goals::GOAL_FEATURES`] / [`crate::goals::AGENT_FEATURES`]
+/// each) embedded to `width`, `layers` pre-norm Transformer blocks of
+/// `heads` heads and a `ffn`-wide feed-forward, then a two-layer scorer per
+/// candidate token.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GoalNetSpec {
+    pub width: usize,
+    pub heads: usize,
+    pub layers: usize,
+    pub ffn: usize,
 }
 
 /// Sizes of the [`ModelPreset::Vin`] policy.
@@ -156,6 +180,20 @@ pub struct VinSpec {
     pub move_prior: bool,
 }
 
+impl GoalNetSpec {
+    /// Multiply-adds x 2 of one decision over `cands` candidates and
+    /// `agents` agents: embeddings, per block the q/k/v/out projections,
+    /// the scores and their weighted sum, the feed-forward; the scorer.
+    pub fn flops(&self, cands: usize, agents: usize) -> u64 {
+        let t = (cands + agents) as u64;
+        let (d, f) = (self.width as u64, self.ffn as u64);
+        let embed = 2 * t * 8 * d;
+        let block = 2 * t * 4 * d * d + 2 * 2 * t * t * d + 2 * 2 * t * d * f;
+        let score = 2 * cands as u64 * (d * d + d);
+        embed + self.layers as u64 * block + score
+    }
+}
+
 /// The logit added at a channel's move tap by [`VinSpec::move_prior`]:
 /// softmax gives that tap e^4 / (e^4 + 8) = 0.87 of the channel's weight.
 pub const MOVE_PRIOR: f32 = 4.0;
@@ -178,7 +216,7 @@ const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2,
 const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
 
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 8] = [
+pub const PRESETS: [PresetSpec; 9] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -188,6 +226,7 @@ pub const PRESETS: [PresetSpec; 8] = [
         convs: PAPER_CONVS,
         hidden: &[256, 256],
         vin: None,
+        goals: None,
     },
     PresetSpec {
         preset: ModelPreset::Grid,
@@ -198,6 +237,7 @@ pub const PRESETS: [PresetSpec; 8] = [
         convs: GRID_CONVS,
         hidden: &[128],
         vin: None,
+        goals: None,
     },
     PresetSpec {
         preset: ModelPreset::Ego,
@@ -208,6 +248,7 @@ pub const PRESETS: [PresetSpec; 8] = [
         convs: GRID_CONVS,
         hidden: &[128],
         vin: None,
+        goals: None,
     },
     PresetSpec {
         preset: ModelPreset::EgoFrontier,
@@ -218,6 +259,7 @@ pub const PRESETS: [PresetSpec; 8] = [
         convs: GRID_CONVS,
         hidden: &[128],
         vin: None,
+        goals: None,
     },
     PresetSpec {
         preset: ModelPreset::EgoVoronoi,
@@ -228,6 +270,7 @@ pub const PRESETS: [PresetSpec; 8] = [
         convs: GRID_CONVS,
         hidden: &[128],
         vin: None,
+        goals: None,
     },
     PresetSpec {
         preset: ModelPreset::Vin,
@@ -246,6 +289,7 @@ pub const PRESETS: [PresetSpec; 8] = [
             local_features: true,
             move_prior: false,
         }),
+        goals: None,
     },
     PresetSpec {
         preset: ModelPreset::VinFar,
@@ -264,6 +308,7 @@ pub const PRESETS: [PresetSpec; 8] = [
             local_features: true,
             move_prior: false,
         }),
+        goals: None,
     },
     PresetSpec {
         preset: ModelPreset::VinPure,
@@ -281,6 +326,23 @@ pub const PRESETS: [PresetSpec; 8] = [
             discounted: true,
             local_features: false,
             move_prior: true,
+        }),
+        goals: None,
+    },
+    PresetSpec {
+        preset: ModelPreset::Goals,
+        name: "goals",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: None,
+        goals: Some(GoalNetSpec {
+            width: 32,
+            heads: 2,
+            layers: 2,
+            ffn: 64,
         }),
     },
 ];
@@ -347,8 +409,23 @@ impl ModelPreset {
         self.spec().vin
     }
 
-    /// Multiply-adds x 2 of one forward pass of the policy network.
+    /// The goal-level policy's sizes, for [`ModelPreset::Goals`].
+    pub fn goal_net(self) -> Option<GoalNetSpec> {
+        self.spec().goals
+    }
+
+    /// Whether the policy chooses goals (kind `goal-level`) instead of
+    /// moves.
+    pub fn goal_level(self) -> bool {
+        self.spec().goals.is_some()
+    }
+
+    /// Multiply-adds x 2 of one forward pass of the policy network (for the
+    /// goal-level policy: one decision of 16 candidates and 4 agents).
     pub fn policy_flops_per_sample(self, h: usize, w: usize) -> u64 {
+        if let Some(g) = self.goal_net() {
+            return g.flops(16, 4);
+        }
         let Some(v) = self.vin() else {
             return self.flops_per_sample(h, w);
         };
@@ -404,9 +481,11 @@ impl FromStr for ModelPreset {
 /// into `out` (grid-native or upsampled to 84 x 84 by the preset).
 pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) {
     match preset {
-        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
-            obs.encode_team(out)
-        }
+        ModelPreset::Grid
+        | ModelPreset::Vin
+        | ModelPreset::VinFar
+        | ModelPreset::VinPure
+        | ModelPreset::Goals => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
         ModelPreset::EgoVoronoi => obs.encode_team_centered_owned(out),
@@ -427,9 +506,11 @@ pub fn encode_agent_input(
     out: &mut [f32],
 ) {
     match preset {
-        ModelPreset::Grid | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
-            obs.encode_agent(agent, out)
-        }
+        ModelPreset::Grid
+        | ModelPreset::Vin
+        | ModelPreset::VinFar
+        | ModelPreset::VinPure
+        | ModelPreset::Goals => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
             let (h, w) = (obs.height, obs.width);

@@ -4,11 +4,35 @@
 
 use crate::env::{Action, EnvConfig};
 use crate::error::{CommonError, Result};
+use crate::goals::GoalConfig;
 use crate::grid::Pos;
 use crate::mapgen::MapKind;
 use crate::metrics::EpisodeMetrics;
 use crate::obs::{CELL_WALL, CompactObs};
 use crate::preset::ModelPreset;
+
+/// One goal decision of a goal-level policy (DESIGN.md section 10): at
+/// team step `step` of the segment agent `agent` chose candidate `choice`
+/// among as many as `logits` holds (the behaviour logits over that
+/// decision's candidates, nearest first, for the exact KL). Empty logits:
+/// the agent had no candidate and dropped its goal.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GoalDecision {
+    pub step: u32,
+    pub agent: u8,
+    pub choice: u8,
+    pub logits: Vec<f32>,
+}
+
+/// The goal decisions of a segment: the goals held when it starts (anchor
+/// cells) and every decision in it, in the order taken (step, then agent).
+/// The candidates and their features are not sent: the learner rebuilds
+/// them from the team maps ([`crate::goals::replay`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GoalTrack {
+    pub held: Vec<Option<u32>>,
+    pub decisions: Vec<GoalDecision>,
+}
 
 /// Consecutive team steps of one episode.
 #[derive(Debug, Clone, PartialEq)]
@@ -26,7 +50,8 @@ pub struct Segment {
     pub positions: Vec<Pos>,
     /// Action ids, `steps * agents`.
     pub actions: Vec<u8>,
-    /// Behaviour logits, `steps * agents * 4`.
+    /// Behaviour logits, `steps * agents * 4` (empty for a goal-level
+    /// policy, whose behaviour is in `goals`).
     pub logits: Vec<f32>,
     /// Extrinsic rewards, `steps * agents`.
     pub rewards: Vec<f32>,
@@ -40,6 +65,9 @@ pub struct Segment {
     pub truncated: bool,
     /// Set when the episode ended in this segment.
     pub episode: Option<EpisodeMetrics>,
+    /// A goal-level policy's decisions (the moves in `actions` are its
+    /// executor's).
+    pub goals: Option<GoalTrack>,
 }
 
 impl Segment {
@@ -68,6 +96,7 @@ impl Segment {
             terminated: false,
             truncated: false,
             episode: None,
+            goals: None,
         }
     }
 
@@ -136,7 +165,12 @@ impl Segment {
         expect("actions", self.actions.len(), t * k)?;
         expect("cells", self.cells.len(), t * n)?;
         expect("positions", self.positions.len(), t * k)?;
-        expect("logits", self.logits.len(), t * k * Action::COUNT)?;
+        let per_step_logits = if self.goals.is_some() {
+            0
+        } else {
+            t * k * Action::COUNT
+        };
+        expect("logits", self.logits.len(), per_step_logits)?;
         expect("rewards", self.rewards.len(), t * k)?;
         if let Some(i) = self.actions.iter().position(|&a| a > 3) {
             return bad(format!(
@@ -163,6 +197,9 @@ impl Segment {
         if let Some(i) = self.cells.iter().position(|&c| c > CELL_WALL) {
             return bad(format!("cells[{i}] = {}, expected 0 to 2", self.cells[i]));
         }
+        if let Some(g) = &self.goals {
+            validate_goals(g, t, k, n)?;
+        }
         for step in 0..=t {
             let o = self.obs(step);
             if step == t && (o.cells.len() != n || o.positions.len() != k) {
@@ -177,6 +214,74 @@ impl Segment {
         }
         Ok(())
     }
+}
+
+/// The goal track's invariants: a held goal per agent on a cell of the
+/// grid, decisions in order (steps non-decreasing, agents increasing
+/// within a step) for existing steps and agents, at most
+/// [`crate::goals::MAX_CANDIDATES`] finite logits each, the choice one of
+/// them (0 when there are none).
+fn validate_goals(g: &GoalTrack, steps: usize, agents: usize, cells: usize) -> Result<()> {
+    let bad = |m: String| Err(CommonError::Segment(m));
+    if g.held.len() != agents {
+        return bad(format!(
+            "goal track holds {} goals, expected one per agent ({agents})",
+            g.held.len()
+        ));
+    }
+    if let Some((i, c)) = g
+        .held
+        .iter()
+        .enumerate()
+        .find_map(|(i, c)| c.filter(|&c| c as usize >= cells).map(|c| (i, c)))
+    {
+        return bad(format!(
+            "held goal of agent {i} at cell {c}, the grid has {cells}"
+        ));
+    }
+    let mut prev: Option<(u32, u8)> = None;
+    for (n, d) in g.decisions.iter().enumerate() {
+        if d.step as usize >= steps {
+            return bad(format!(
+                "goal decision {n} at step {}, the segment has {steps}",
+                d.step
+            ));
+        }
+        if d.agent as usize >= agents {
+            return bad(format!(
+                "goal decision {n} by agent {}, the team has {agents}",
+                d.agent
+            ));
+        }
+        if prev.is_some_and(|p| p >= (d.step, d.agent)) {
+            return bad(format!(
+                "goal decision {n} (step {}, agent {}) is out of order",
+                d.step, d.agent
+            ));
+        }
+        prev = Some((d.step, d.agent));
+        if d.logits.len() > crate::goals::MAX_CANDIDATES {
+            return bad(format!(
+                "goal decision {n} has {} logits, at most {} candidates exist",
+                d.logits.len(),
+                crate::goals::MAX_CANDIDATES
+            ));
+        }
+        if let Some(l) = d.logits.iter().find(|l| !l.is_finite() || l.abs() > 1e4) {
+            return bad(format!(
+                "goal decision {n} has logit {l}, not a finite logit"
+            ));
+        }
+        let bound = d.logits.len().max(1);
+        if d.choice as usize >= bound {
+            return bad(format!(
+                "goal decision {n} chose {} of {} candidates",
+                d.choice,
+                d.logits.len()
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Longest segment any run may ask for (team steps); bounds the size of one
@@ -198,6 +303,9 @@ pub struct RolloutConfig {
     /// Team steps per segment at most.
     pub segment_steps: usize,
     pub seed: u64,
+    /// Candidates and decision rule of a goal-level preset (unused by the
+    /// others).
+    pub goals: GoalConfig,
 }
 
 impl RolloutConfig {
@@ -227,7 +335,7 @@ impl RolloutConfig {
                 self.segment_steps
             ));
         }
-        Ok(())
+        self.goals.validate()
     }
 
     /// Checks that `seg` could have been played under this configuration:
@@ -255,6 +363,22 @@ impl RolloutConfig {
         }
         if seg.stage == 0 || seg.stage > 4 {
             return bad(format!("stage = {}, expected 1 to 4", seg.stage));
+        }
+        if seg.goals.is_some() != self.preset.goal_level() {
+            return bad(format!(
+                "a segment {} goal decisions, the {} preset {}",
+                if seg.goals.is_some() {
+                    "with"
+                } else {
+                    "without"
+                },
+                self.preset,
+                if self.preset.goal_level() {
+                    "decides goals"
+                } else {
+                    "chooses moves"
+                }
+            ));
         }
         seg.validate(self.segment_steps)
     }

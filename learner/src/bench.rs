@@ -115,6 +115,9 @@ pub fn nets_throughput(
     use cmappo_nn::nets::{Networks, sample_action};
     use rand::Rng;
 
+    if preset.goal_level() {
+        return goal_nets_throughput(preset, height, width, seconds);
+    }
     let dev = Device::Cpu;
     let nets = Networks::new(preset, height, width, 0, &dev)?;
     let (ih, iw) = preset.input_hw(height, width);
@@ -167,6 +170,109 @@ pub fn nets_throughput(
         Ok(())
     })?;
     push(&format!("policy_update_mb{mb}"), r);
+    let mut vopt = Adam::new(nets.vars("value."), 3e-4, 1e-8)?;
+    let r = rate(seconds, mb, || {
+        let l = value_loss(&nets.value.forward(&x)?, &ret)?;
+        vopt.step(&l.backward()?, 0.5)?;
+        Ok(())
+    })?;
+    push(&format!("value_update_mb{mb}"), r);
+    Ok(out)
+}
+
+/// The goal network's benchmark (the `goals` preset): decision inference at
+/// batch 1 and 64 (with sampling), one PPO-KL policy step at minibatch 256
+/// decisions (forward, backward, clipping at 0.5, Adam), and the critic's
+/// value step at minibatch 256 as for the other presets. Every decision has
+/// 16 candidates and 4 agents of uniform random features, the size
+/// `bench/torch_goal_net.py` uses.
+pub fn goal_nets_throughput(
+    preset: cmappo_common::preset::ModelPreset,
+    height: usize,
+    width: usize,
+    seconds: f64,
+) -> candle_core::Result<Vec<NetBench>> {
+    use crate::train::adam::Adam;
+    use crate::train::losses::{policy_terms, value_loss};
+    use candle_core::{Device, Module, Tensor};
+    use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES};
+    use cmappo_nn::nets::{GoalInputs, Networks, sample_action};
+    use rand::Rng;
+
+    const CANDS: usize = 16;
+    const AGENTS: usize = 4;
+    let dev = Device::Cpu;
+    let nets = Networks::new(preset, height, width, 0, &dev)?;
+    let Some(net) = nets.policy.goal() else {
+        candle_core::bail!("the {preset} preset has no goal network");
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut decisions = |b: usize| -> Vec<(Vec<f32>, Vec<f32>)> {
+        (0..b)
+            .map(|_| {
+                let c = (0..CANDS * GOAL_FEATURES)
+                    .map(|_| rng.random::<f32>())
+                    .collect();
+                let a = (0..AGENTS * AGENT_FEATURES)
+                    .map(|_| rng.random::<f32>())
+                    .collect();
+                (c, a)
+            })
+            .collect()
+    };
+    let mut out = Vec::new();
+    let mut push = |name: &str, v: f64| {
+        out.push(NetBench {
+            preset: preset.name().to_string(),
+            name: name.to_string(),
+            samples_per_s: v,
+        })
+    };
+    let mut srng = ChaCha8Rng::seed_from_u64(1);
+    for b in [1usize, 64] {
+        let d = decisions(b);
+        let r = rate(seconds, b, || {
+            let x = GoalInputs::new(d.iter().map(|(c, a)| (&c[..], &a[..])), &dev)?;
+            let logits = net.forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
+            for row in logits.chunks(CANDS) {
+                std::hint::black_box(sample_action(row, srng.random::<f32>()));
+            }
+            Ok(())
+        })?;
+        push(&format!("policy_inference_b{b}"), r);
+    }
+    // One decision at a time on the plain weights, as actors, eval and
+    // Python run it (no graph).
+    let plain = cmappo_nn::nets::GoalWeights::of(net)?;
+    let d = decisions(64);
+    let mut i = 0;
+    let r = rate(seconds, 1, || {
+        let (c, a) = &d[i % d.len()];
+        i += 1;
+        let logits = plain.logits(c, a);
+        std::hint::black_box(sample_action(&logits, srng.random::<f32>()));
+        Ok(())
+    })?;
+    push("policy_decision_plain", r);
+    let mb = 256;
+    let d = decisions(mb);
+    let acts: Vec<u32> = (0..mb).map(|i| (i % CANDS) as u32).collect();
+    let acts = Tensor::from_vec(acts, mb, &dev)?;
+    let old = Tensor::randn(0f32, 1.0, (mb, CANDS), &dev)?;
+    let adv = Tensor::randn(0f32, 1.0, mb, &dev)?;
+    let ret = Tensor::randn(0f32, 1.0, mb, &dev)?;
+    let mut popt = Adam::new(nets.vars("policy."), 3e-4, 1e-8)?;
+    let r = rate(seconds, mb, || {
+        let x = GoalInputs::new(d.iter().map(|(c, a)| (&c[..], &a[..])), &dev)?;
+        let t = policy_terms(&net.forward(&x)?, &old, &acts, &adv, 1.0, 0.001, None)?;
+        popt.step(&t.loss.backward()?, 0.5)?;
+        Ok(())
+    })?;
+    push(&format!("policy_update_mb{mb}"), r);
+    let planes: Vec<f32> = (0..mb * 5 * height * width)
+        .map(|_| (rng.random::<f32>() < 0.3) as u8 as f32)
+        .collect();
+    let x = Tensor::from_vec(planes, (mb, 5, height, width), &dev)?;
     let mut vopt = Adam::new(nets.vars("value."), 3e-4, 1e-8)?;
     let r = rate(seconds, mb, || {
         let l = value_loss(&nets.value.forward(&x)?, &ret)?;

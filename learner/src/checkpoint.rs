@@ -392,6 +392,7 @@ mod tests {
             envs: 4,
             segment_steps: cfg.segment_steps,
             seed: 1,
+            goals: cfg.goals,
         };
         let mut w = RolloutWorker::new(rc, &l.nets.policy_bytes().unwrap(), 0, l.stage()).unwrap();
         let (mut segs, mut ended) = (Vec::new(), Vec::new());

@@ -1,6 +1,7 @@
 //! Training configuration: every hyperparameter, with documented defaults,
 //! as serde (JSON) so a run directory records exactly what it ran.
 
+use cmappo_common::goals::GoalConfig;
 use cmappo_common::policy::PolicyKind;
 use cmappo_common::preset::ModelPreset;
 use cmappo_common::{EnvConfig, MapKind, Stage};
@@ -18,7 +19,7 @@ pub enum ConfigError {
         source: serde_json::Error,
     },
     #[error(
-        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-voronoi, table1-frontier, table1-ego, table1-raw, table1-no-curriculum, table1-no-icm or table1-no-ci)"
+        "unknown preset {0:?} (expected default, paper, smoke, table1, table1-voronoi, table1-frontier, table1-ego, table1-raw, table1-goals, table1-no-curriculum, table1-no-icm or table1-no-ci)"
     )]
     Preset(String),
 }
@@ -212,6 +213,9 @@ pub struct TrainConfig {
     /// is whatever the features make it ([`TrainConfig::kind`]).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub declared_kind: Option<PolicyKind>,
+    /// Candidates and the decision rule of a goal-level model (`goals`);
+    /// the other models ignore it.
+    pub goals: GoalConfig,
 }
 
 impl Default for TrainConfig {
@@ -233,6 +237,7 @@ impl Default for TrainConfig {
             keep_checkpoints: 3,
             seed: 0,
             declared_kind: None,
+            goals: GoalConfig::default(),
         }
     }
 }
@@ -244,7 +249,9 @@ impl TrainConfig {
     /// shaping, the progress loss towards the planner's moves), `learned`
     /// otherwise (the five planes in any form, eq. 4 rewards and ICM).
     pub fn kind(&self) -> PolicyKind {
-        if self.planner_features().is_empty() {
+        if self.model.goal_level() {
+            PolicyKind::GoalLevel
+        } else if self.planner_features().is_empty() {
             PolicyKind::Learned
         } else {
             PolicyKind::Hybrid
@@ -287,6 +294,7 @@ impl TrainConfig {
             "table1-voronoi" => Ok(Self::table1_voronoi()),
             "table1-ego" => Ok(Self::table1_ego()),
             "table1-raw" => Ok(Self::table1_raw()),
+            "table1-goals" => Ok(Self::table1_goals()),
             "table1-frontier" => Ok(Self::table1_frontier()),
             "table1-no-curriculum" => {
                 let mut c = Self::table1();
@@ -399,6 +407,32 @@ impl TrainConfig {
         c
     }
 
+    /// Goal-level decisions (kind `goal-level`, declared): the `goals`
+    /// network picks one of the agent's 16 nearest frontier clusters (of
+    /// at most 8 cells) when its goal is reached, emptied or unreachable,
+    /// or after 20 team steps, and a shortest path on the team map walks
+    /// there. Eq. 4 rewards summed over the steps between an agent's
+    /// decisions, discounted per step (gamma 0.99), no ICM (its inverse
+    /// model predicts moves, which the policy does not choose), curriculum
+    /// from stage 1 with `table1-ego`'s thresholds; updates of 8192
+    /// agent-steps in minibatches of 256 decisions, two policy epochs.
+    pub fn table1_goals() -> Self {
+        let mut c = Self::table1_ego();
+        c.model = ModelPreset::Goals;
+        c.declared_kind = Some(PolicyKind::GoalLevel);
+        c.icm.enabled = false;
+        c.ppo.gamma = 0.99;
+        c.ppo.batch = 8192;
+        c.ppo.minibatch = 256;
+        c.ppo.policy_lr = 3e-4;
+        c.ppo.value_lr = 1e-3;
+        c.ppo.entropy = 0.01;
+        c.ppo.policy_epochs = 2;
+        c.max_samples = 4_000_000;
+        c.goals = GoalConfig::default();
+        c
+    }
+
     /// A tiny run for tests and smoke checks (about half a minute): 8 x 8
     /// offices at stage 1, one or two agents, 100-step episodes, gamma 0.9,
     /// updates of 512 samples.
@@ -493,6 +527,21 @@ impl TrainConfig {
         }
         if self.keep_checkpoints == 0 || self.checkpoint_every == 0 {
             return bad("keep_checkpoints and checkpoint_every must be at least 1");
+        }
+        if self.model.goal_level() {
+            self.goals
+                .validate()
+                .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+            if self.icm.enabled {
+                return bad(
+                    "icm.enabled: the ICM's inverse model predicts moves, which a goal-level model does not choose; set it to false",
+                );
+            }
+            if p.frontier_shaping > 0.0 || p.progress_loss > 0.0 {
+                return bad(
+                    "ppo.frontier_shaping and ppo.progress_loss act on moves; a goal-level model chooses goals",
+                );
+            }
         }
         if let Some(declared) = self.declared_kind
             && declared != self.kind()

@@ -233,6 +233,7 @@ mod tests {
             envs: 1,
             segment_steps: cfg.segment_steps,
             seed: 0,
+            goals: cfg.goals,
         };
         let (hub, _rx) = Hub::new(HubConfig {
             rollout,

@@ -111,6 +111,12 @@ pub fn policy_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
     match model.net() {
         PolicyNet::Conv(_) => conv_graph(&mut g, ih, iw)?,
         PolicyNet::Vin(net) => vin_graph(&mut g, ih, iw, &net.transition()?)?,
+        PolicyNet::Goal(_) => {
+            return Err(OnnxError::Invalid(format!(
+                "the {preset} preset scores candidate goals, whose features are built outside \
+                 the network; its ONNX export is not written yet"
+            )));
+        }
     }
     let doc = format!(
         "cmappo {preset} policy on a {}x{} grid: input {INPUT} float32 ({BATCH}, {c}, {ih}, {iw}) \

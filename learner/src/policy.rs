@@ -7,9 +7,10 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use cmappo_common::frontier::{Baseline, PlannerParams};
+use cmappo_common::goals::GoalConfig;
 use cmappo_common::policy::{PolicyKind, TeamPolicy};
 use cmappo_common::preset::ModelPreset;
-use cmappo_nn::nets::{NetPolicy, PolicyModel};
+use cmappo_nn::nets::{NetPolicy, PolicyModel, goal_policy};
 use thiserror::Error;
 
 use crate::checkpoint::{self, CheckpointError};
@@ -64,6 +65,8 @@ pub enum PolicySource {
         temperature: f32,
         version: u64,
         kind: PolicyKind,
+        /// The candidates and decision rule of a goal-level model.
+        goals: GoalConfig,
     },
 }
 
@@ -104,9 +107,12 @@ impl PolicySource {
             ModelPreset::Ego | ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
                 height >= s.height && width >= s.width
             }
-            ModelPreset::Paper | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
-                true
-            }
+            // goals: candidates from the team map of any size.
+            ModelPreset::Paper
+            | ModelPreset::Vin
+            | ModelPreset::VinFar
+            | ModelPreset::VinPure
+            | ModelPreset::Goals => true,
         };
         if !fits {
             return Err(load(format!(
@@ -120,9 +126,11 @@ impl PolicySource {
             )));
         }
         let (mh, mw) = match s.model {
-            ModelPreset::Paper | ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
-                (height, width)
-            }
+            ModelPreset::Paper
+            | ModelPreset::Vin
+            | ModelPreset::VinFar
+            | ModelPreset::VinPure
+            | ModelPreset::Goals => (height, width),
             _ => (s.height, s.width),
         };
         let model =
@@ -137,6 +145,7 @@ impl PolicySource {
             temperature: 1.0,
             version: s.version,
             kind: s.kind(),
+            goals: s.config.goals,
         })
     }
 
@@ -199,6 +208,19 @@ impl PolicySource {
     pub fn build(&self, seed: u64) -> Box<dyn TeamPolicy> {
         match self {
             Self::Baseline(b, p) => b.build_with(seed, p),
+            Self::Learned {
+                model,
+                mode,
+                temperature,
+                goals,
+                ..
+            } if model.preset.goal_level() => Box::new(goal_policy(
+                model.clone(),
+                *goals,
+                *mode == ActionMode::Greedy,
+                *temperature,
+                seed,
+            )),
             Self::Learned {
                 model,
                 mode,

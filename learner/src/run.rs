@@ -548,6 +548,7 @@ pub fn train(
         maps: cfg.maps.clone(),
         envs,
         segment_steps: cfg.segment_steps,
+        goals: cfg.goals,
         // Distinct per actor and per resume, fixed by the run seed.
         seed: cfg.seed
             ^ ((index as u64 + 1) << 32)

@@ -7,6 +7,7 @@
 //! `cmappo-common`, which builds without Candle; this crate depends on it,
 //! never the other way.
 
+pub mod goalnet;
 pub mod nets;
 pub mod ops;
 #[cfg(test)]

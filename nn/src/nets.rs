@@ -11,6 +11,7 @@ use std::fmt;
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder, VarMap, conv2d, linear};
 use cmappo_common::bfs::Bfs;
+use cmappo_common::goals::{DecisionView, GoalChooser, GoalConfig, GoalLevel};
 use cmappo_common::obs::CompactObs;
 use cmappo_common::policy::TeamPolicy;
 use cmappo_common::preset::{ModelPreset, encode_input};
@@ -18,8 +19,10 @@ use cmappo_common::{Action, CommonError};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+pub use crate::goalnet::{GoalInputs, GoalNet, GoalWeights};
 use crate::ops::dense::dense;
 use crate::ops::geom::Act;
+use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES};
 
 /// A conv torso plus fully connected layers: the shape of the policy, value
 /// and ICM-encoder networks.
@@ -285,28 +288,45 @@ fn blocked_moves(x: &Tensor, rows: &Tensor, h: usize, w: usize) -> Result<Tensor
     Tensor::from_vec(mask, (b, Action::COUNT), x.device())
 }
 
-/// The policy network of a preset: the conv network, or for `vin` the
-/// value-iteration network.
+/// The policy network of a preset: the conv network, for `vin` the
+/// value-iteration network, for `goals` the goal pointer network.
 #[derive(Debug, Clone)]
 pub enum PolicyNet {
     Conv(ConvNet),
     Vin(VinNet),
+    Goal(GoalNet),
 }
 
 impl PolicyNet {
     pub fn new(preset: ModelPreset, h: usize, w: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(match preset.vin() {
-            Some(_) => Self::Vin(VinNet::new(preset, vb)?),
-            None => Self::Conv(ConvNet::new(preset, h, w, Some(Action::COUNT), vb)?),
+        Ok(if preset.goal_level() {
+            Self::Goal(GoalNet::new(preset, vb)?)
+        } else if preset.vin().is_some() {
+            Self::Vin(VinNet::new(preset, vb)?)
+        } else {
+            Self::Conv(ConvNet::new(preset, h, w, Some(Action::COUNT), vb)?)
         })
+    }
+
+    /// The goal network, for the `goals` preset.
+    pub fn goal(&self) -> Option<&GoalNet> {
+        match self {
+            Self::Goal(n) => Some(n),
+            _ => None,
+        }
     }
 }
 
+/// Move logits from planes; a goal network scores [`GoalInputs`] instead
+/// ([`GoalNet::forward`]) and refuses planes.
 impl Module for PolicyNet {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
             Self::Conv(n) => n.forward(x),
             Self::Vin(n) => n.forward(x),
+            Self::Goal(_) => {
+                candle_core::bail!("the goal-level policy scores candidate goals, not planes")
+            }
         }
     }
 }
@@ -415,6 +435,12 @@ impl Networks {
         for name in names {
             let var = &data[name];
             let dims = var.dims().to_vec();
+            // Layer norms start as the identity (PyTorch's defaults).
+            if name.contains(".norm") {
+                let v: f32 = if name.ends_with(".weight") { 1.0 } else { 0.0 };
+                var.set(&Tensor::full(v, dims.as_slice(), var.device())?)?;
+                continue;
+            }
             // fan_in: in_features for linear (out, in); in * k * k for conv.
             // A bias takes the fan_in of its layer's weight.
             let fan_in = if name.ends_with(".bias") {
@@ -563,6 +589,9 @@ pub struct PolicyModel {
     varmap: VarMap,
     net: PolicyNet,
     device: Device,
+    /// For a goal network: its weights as plain floats, rebuilt by every
+    /// [`PolicyModel::load_bytes`].
+    goal_weights: std::sync::RwLock<Option<std::sync::Arc<GoalWeights>>>,
 }
 
 impl fmt::Debug for PolicyModel {
@@ -587,6 +616,7 @@ impl PolicyModel {
             varmap,
             net,
             device: device.clone(),
+            goal_weights: std::sync::RwLock::new(None),
         })
     }
 
@@ -604,7 +634,16 @@ impl PolicyModel {
             &policy,
             &["policy."],
             (self.preset, self.height, self.width),
-        )
+        )?;
+        if let Some(net) = self.net.goal() {
+            let w = GoalWeights::of(net).map_err(|e| CommonError::Weights(e.to_string()))?;
+            let mut slot = self
+                .goal_weights
+                .write()
+                .map_err(|_| CommonError::Weights("goal weights lock poisoned".into()))?;
+            *slot = Some(std::sync::Arc::new(w));
+        }
+        Ok(())
     }
 
     /// The network the weights are loaded into (for an export, which reads
@@ -624,6 +663,35 @@ impl PolicyModel {
             .collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
+    }
+
+    /// Logits over the candidates of one decision (candidate features,
+    /// `GOAL_FEATURES` each; agent features, `AGENT_FEATURES` each), for the
+    /// `goals` preset.
+    pub fn goal_logits(&self, cands: &[f32], agents: &[f32]) -> Result<Vec<f32>> {
+        let Some(net) = self.net.goal() else {
+            candle_core::bail!("the {} preset does not choose goals", self.preset);
+        };
+        if cands.len() < GOAL_FEATURES || agents.len() < AGENT_FEATURES {
+            candle_core::bail!(
+                "a goal decision needs a candidate and an agent ({} and {} features)",
+                cands.len(),
+                agents.len()
+            );
+        }
+        let cached = self
+            .goal_weights
+            .read()
+            .map_err(|_| candle_core::Error::Msg("goal weights lock poisoned".into()))?
+            .clone();
+        match cached {
+            Some(w) => Ok(w.logits(cands, agents)),
+            // Weights never loaded (a fresh model): the graph.
+            None => {
+                let x = GoalInputs::new([(cands, agents)], &self.device)?;
+                net.forward(&x)?.flatten_all()?.to_vec1::<f32>()
+            }
+        }
     }
 
     /// Logits (rows x 4) for `rows` inputs laid out one after the other.
@@ -659,6 +727,91 @@ pub fn greedy_action(logits: &[f32]) -> usize {
         }
     }
     best
+}
+
+/// A goal network as a [`GoalChooser`]: one forward pass per decision,
+/// greedy or sampled (at a temperature); [`GoalChooser::last_logits`] are
+/// the network's own (temperature 1).
+pub struct NetChooser {
+    model: std::sync::Arc<PolicyModel>,
+    greedy: bool,
+    temperature: f32,
+    rng: ChaCha8Rng,
+    logits: Vec<f32>,
+}
+
+impl fmt::Debug for NetChooser {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("NetChooser")
+            .field("greedy", &self.greedy)
+            .field("temperature", &self.temperature)
+            .finish_non_exhaustive()
+    }
+}
+
+impl NetChooser {
+    pub fn new(model: std::sync::Arc<PolicyModel>, greedy: bool, seed: u64) -> Self {
+        Self {
+            model,
+            greedy,
+            temperature: 1.0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            logits: Vec::new(),
+        }
+    }
+
+    /// Samples from softmax(logits / `t`); greedy ignores it.
+    pub fn with_temperature(mut self, t: f32) -> Self {
+        self.temperature = t;
+        self
+    }
+
+    /// Replaces the weights' source (an actor's new policy version).
+    pub fn set_model(&mut self, model: std::sync::Arc<PolicyModel>) {
+        self.model = model;
+    }
+}
+
+impl GoalChooser for NetChooser {
+    fn choose(&mut self, v: &DecisionView<'_>) -> usize {
+        let n = v.cands.len();
+        // A forward pass cannot fail for well-formed features; if it ever
+        // does, the decision is uniform rather than an aborted episode.
+        self.logits = self
+            .model
+            .goal_logits(&v.cands.features, v.agents)
+            .ok()
+            .filter(|l| l.len() == n && l.iter().all(|x| x.is_finite()))
+            .unwrap_or_else(|| vec![0.0; n]);
+        if self.greedy {
+            return greedy_action(&self.logits);
+        }
+        let u = self.rng.random::<f32>();
+        if self.temperature == 1.0 {
+            sample_action(&self.logits, u)
+        } else {
+            let t = self.temperature;
+            let scaled: Vec<f32> = self.logits.iter().map(|l| l / t).collect();
+            sample_action(&scaled, u)
+        }
+    }
+
+    fn last_logits(&self) -> &[f32] {
+        &self.logits
+    }
+}
+
+/// A learned goal-level policy as a [`TeamPolicy`]: the goal network's
+/// decisions executed by [`GoalLevel`].
+pub fn goal_policy(
+    model: std::sync::Arc<PolicyModel>,
+    cfg: GoalConfig,
+    greedy: bool,
+    temperature: f32,
+    seed: u64,
+) -> GoalLevel<NetChooser> {
+    let chooser = NetChooser::new(model, greedy, seed ^ 0x60a1).with_temperature(temperature);
+    GoalLevel::new(chooser, cfg, seed)
 }
 
 /// A learned policy as a [`TeamPolicy`]: every agent of

@@ -4,9 +4,12 @@
 //! ([`RolloutConfig::check_segment`]).
 
 use cmappo_common::crc32c::crc32c;
+use cmappo_common::goals::{GoalConfig, MAX_CANDIDATES};
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::preset::ModelPreset;
-use cmappo_common::trajectory::{MAX_SEGMENT_STEPS, RolloutConfig, Segment};
+use cmappo_common::trajectory::{
+    GoalDecision, GoalTrack, MAX_SEGMENT_STEPS, RolloutConfig, Segment,
+};
 use cmappo_common::{Action, EnvConfig, MapKind, Pos, RewardConfig, Stage};
 use thiserror::Error;
 
@@ -188,6 +191,7 @@ pub fn segment_to_wire(s: &Segment) -> pb::Segment {
         final_positions,
         terminated: s.terminated,
         truncated: s.truncated,
+        goals: s.goals.as_ref().map(goals_to_wire),
         episode: s.episode.map(|m| pb::EpisodeSummary {
             team_steps: m.team_steps,
             success: m.success,
@@ -199,6 +203,67 @@ pub fn segment_to_wire(s: &Segment) -> pb::Segment {
             lower_bound_steps: m.lower_bound_steps,
         }),
     }
+}
+
+fn goals_to_wire(g: &GoalTrack) -> pb::GoalTrack {
+    pb::GoalTrack {
+        held: g.held.iter().map(|h| h.map_or(0, |c| c + 1)).collect(),
+        steps: g.decisions.iter().map(|d| d.step).collect(),
+        agents: g.decisions.iter().map(|d| d.agent).collect(),
+        choices: g.decisions.iter().map(|d| d.choice).collect(),
+        counts: g.decisions.iter().map(|d| d.logits.len() as u32).collect(),
+        logits: g
+            .decisions
+            .iter()
+            .flat_map(|d| d.logits.iter().copied())
+            .collect(),
+    }
+}
+
+/// A goal track off the wire: the per-decision lists of one length, every
+/// count at most [`MAX_CANDIDATES`] and the logits exactly their sum (the
+/// domain invariants are [`Segment::validate`]'s).
+fn goals_from_wire(g: pb::GoalTrack) -> Result<GoalTrack, WireError> {
+    let f = "segment.goals";
+    let n = g.steps.len();
+    for (name, len) in [
+        ("agents", g.agents.len()),
+        ("choices", g.choices.len()),
+        ("counts", g.counts.len()),
+    ] {
+        if len != n {
+            return err(
+                format!("{f}.{name}"),
+                format!("{len} entries, {n} decisions in steps"),
+            );
+        }
+    }
+    if let Some(c) = g.counts.iter().find(|&&c| c as usize > MAX_CANDIDATES) {
+        return err(
+            format!("{f}.counts"),
+            format!("{c} candidates, at most {MAX_CANDIDATES}"),
+        );
+    }
+    let total: usize = g.counts.iter().map(|&c| c as usize).sum();
+    if g.logits.len() != total {
+        return err(
+            format!("{f}.logits"),
+            format!("{} entries, the counts add up to {total}", g.logits.len()),
+        );
+    }
+    let mut logits = g.logits.into_iter();
+    let decisions = (0..n)
+        .map(|i| GoalDecision {
+            step: g.steps[i],
+            agent: g.agents[i],
+            choice: g.choices[i],
+            logits: logits.by_ref().take(g.counts[i] as usize).collect(),
+        })
+        .collect();
+    Ok(GoalTrack {
+        held: g.held.iter().map(|&h| h.checked_sub(1)).collect(),
+        decisions,
+    })
 }
 
 fn episode_from_wire(e: &pb::EpisodeSummary, max_steps: u32) -> Result<EpisodeMetrics, WireError> {
@@ -276,9 +341,14 @@ pub fn segment_from_wire(w: pb::Segment, cfg: &RolloutConfig) -> Result<Segment,
     if w.stage == 0 || w.stage > 4 {
         return err("segment.stage", format!("{}, expected 1 to 4", w.stage));
     }
+    let per_step_logits = if w.goals.is_some() {
+        0
+    } else {
+        steps * k * Action::COUNT
+    };
     for (name, got, want) in [
         ("segment.actions", w.actions.len(), steps * k),
-        ("segment.logits", w.logits.len(), steps * k * Action::COUNT),
+        ("segment.logits", w.logits.len(), per_step_logits),
         ("segment.rewards", w.rewards.len(), steps * k),
     ] {
         if got != want {
@@ -300,6 +370,7 @@ pub fn segment_from_wire(w: pb::Segment, cfg: &RolloutConfig) -> Result<Segment,
             "must be set exactly when terminated or truncated is",
         );
     }
+    let goals = w.goals.map(goals_from_wire).transpose()?;
     let seg = Segment {
         height: h,
         width: wd,
@@ -317,6 +388,7 @@ pub fn segment_from_wire(w: pb::Segment, cfg: &RolloutConfig) -> Result<Segment,
         terminated: w.terminated,
         truncated: w.truncated,
         episode,
+        goals,
     };
     cfg.check_segment(&seg).or_else(|e| {
         let msg = e.to_string();
@@ -330,8 +402,9 @@ pub fn segment_from_wire(w: pb::Segment, cfg: &RolloutConfig) -> Result<Segment,
 /// canonical text; the seed and the env count are left out).
 pub fn config_hash(cfg: &RolloutConfig) -> u64 {
     let e = &cfg.env;
+    let g = &cfg.goals;
     let text = format!(
-        "{}|{}x{}|r{}|m{}|{:?}|{:?}|{:?}|a{}-{}|{:?}|t{}",
+        "{}|{}x{}|r{}|m{}|{:?}|{:?}|{:?}|a{}-{}|{:?}|t{}|g{}-{}-{}",
         cfg.preset.name(),
         e.height,
         e.width,
@@ -343,7 +416,10 @@ pub fn config_hash(cfg: &RolloutConfig) -> u64 {
         cfg.agents_min,
         cfg.agents_max,
         cfg.maps,
-        cfg.segment_steps
+        cfg.segment_steps,
+        g.max_candidates,
+        g.cluster,
+        g.decide_every
     );
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for b in text.bytes() {
@@ -377,6 +453,11 @@ pub fn rollout_to_join(
         agents_max: cfg.agents_max as u32,
         maps: cfg.maps.iter().map(|m| m.name().to_string()).collect(),
         segment_steps: cfg.segment_steps as u32,
+        goals: cfg.preset.goal_level().then_some(pb::GoalSettings {
+            max_candidates: cfg.goals.max_candidates as u32,
+            cluster: cfg.goals.cluster as u32,
+            decide_every: cfg.goals.decide_every,
+        }),
         seed: cfg.seed,
         config_hash: config_hash(cfg),
         last_seq,
@@ -421,6 +502,17 @@ pub fn rollout_from_join(r: &pb::JoinReply, envs: usize) -> Result<RolloutConfig
         envs,
         segment_steps: r.segment_steps as usize,
         seed: r.seed,
+        goals: match &r.goals {
+            Some(g) => GoalConfig {
+                max_candidates: g.max_candidates as usize,
+                cluster: g.cluster as usize,
+                decide_every: g.decide_every,
+            },
+            None if preset.goal_level() => {
+                return err("join.goals", "missing for a goal-level preset");
+            }
+            None => GoalConfig::default(),
+        },
     };
     cfg.validate().or_else(|e| err("join", e.to_string()))?;
     for (name, v) in [
@@ -536,6 +628,7 @@ mod tests {
             envs: 2,
             segment_steps: 8,
             seed: 1,
+            goals: GoalConfig::default(),
         }
     }
 

@@ -748,6 +748,8 @@ impl Policy {
         let source = PolicySource::open(path, mode, height, width)
             .map_err(|e| PyValueError::new_err(format!("path: {e}")))?;
         let net = match &source {
+            // A goal-level model scores goals, not moves: no move logits.
+            PolicySource::Learned { model, .. } if model.preset.goal_level() => None,
             PolicySource::Learned { model, .. } => {
                 Some(Mutex::new(NetPolicy::new(Arc::clone(model), greedy, 0)))
             }

@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::env::Action;
+use cmappo_common::goals::{DecisionInput, replay};
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::preset::{FrontierField, ModelPreset, encode_agent_input};
 use cmappo_common::trajectory::Segment;
@@ -111,7 +112,7 @@ pub(super) struct Row {
 
 pub struct Learner {
     pub cfg: TrainConfig,
-    device: Device,
+    pub(super) device: Device,
     pub nets: Networks,
     pub policy_opt: Adam,
     pub value_opt: Adam,
@@ -120,8 +121,11 @@ pub struct Learner {
     pub version: u64,
     pub teacher: Teacher,
     pub counters: Counters,
-    pending: Vec<Segment>,
-    pending_samples: usize,
+    pub(super) pending: Vec<Segment>,
+    /// For a goal-level run: each pending segment's decisions as rebuilt
+    /// at ingest ([`cmappo_common::goals::replay`]).
+    pub(super) pending_goals: Vec<Vec<Option<DecisionInput>>>,
+    pub(super) pending_samples: usize,
     /// Episodes and promotions since the last drain (for logging).
     pub episodes: Vec<EpisodeNote>,
     pub promotions: Vec<(u64, Promotion)>,
@@ -159,6 +163,7 @@ impl Learner {
             version: 0,
             counters: Counters::default(),
             pending: Vec::new(),
+            pending_goals: Vec::new(),
             pending_samples: 0,
             episodes: Vec::new(),
             promotions: Vec::new(),
@@ -179,12 +184,24 @@ impl Learner {
         self.pending_samples >= self.cfg.ppo.batch
     }
 
-    /// Checks a segment against the run configuration and queues it.
+    /// Checks a segment against the run configuration and queues it (for a
+    /// goal-level run, with its decisions rebuilt from its team maps: a
+    /// decision that does not match them rejects the segment).
     pub fn ingest(&mut self, seg: Segment) -> Ingest {
-        if let Err(e) = self.check(&seg) {
-            self.counters.rejected += 1;
-            return Ingest::Rejected(e);
-        }
+        let replayed = self.check(&seg).and_then(|()| {
+            self.cfg
+                .model
+                .goal_level()
+                .then(|| replay(&seg, self.cfg.goals, self.cfg.env.scan_range))
+                .transpose()
+        });
+        let replayed = match replayed {
+            Ok(r) => r,
+            Err(e) => {
+                self.counters.rejected += 1;
+                return Ingest::Rejected(e);
+            }
+        };
         if let Some(m) = seg.episode {
             self.counters.episodes += 1;
             self.episodes.push(EpisodeNote {
@@ -219,6 +236,9 @@ impl Learner {
         self.counters.samples_received += seg.samples() as u64;
         self.pending_samples += seg.samples();
         self.pending.push(seg);
+        if let Some(r) = replayed {
+            self.pending_goals.push(r);
+        }
         Ingest::Accepted
     }
 
@@ -236,12 +256,23 @@ impl Learner {
                 seg.agents, self.cfg.agents_min, self.cfg.agents_max
             )));
         }
+        if seg.goals.is_some() != self.cfg.model.goal_level() {
+            return Err(CommonError::Segment(format!(
+                "a segment {} goal decisions for the {} preset",
+                if seg.goals.is_some() {
+                    "with"
+                } else {
+                    "without"
+                },
+                self.cfg.model
+            )));
+        }
         seg.validate(self.cfg.segment_steps)
     }
 
     /// Runs `f` over `rows` in chunks of 512 and concatenates the (n, d)
     /// outputs.
-    fn map_rows(
+    pub(super) fn map_rows(
         &self,
         segs: &[Segment],
         frontier: Option<&FrontierDists>,
@@ -270,6 +301,9 @@ impl Learner {
     pub fn update(&mut self) -> Result<Option<UpdateStats>, LearnerError> {
         if self.pending.is_empty() {
             return Ok(None);
+        }
+        if self.cfg.model.goal_level() {
+            return self.update_goals().map(Some);
         }
         let start = Instant::now();
         let segs = std::mem::take(&mut self.pending);
@@ -439,7 +473,7 @@ impl Learner {
     }
 
     /// The adaptive beta rule and the phases' numbers in `stats`.
-    fn record(&mut self, ph: Phases, cfg: &TrainConfig, stats: &mut UpdateStats) {
+    pub(super) fn record(&mut self, ph: Phases, cfg: &TrainConfig, stats: &mut UpdateStats) {
         let p = ph.policy;
         stats.policy_steps = p.steps;
         stats.early_stopped = p.early_stopped;
@@ -574,10 +608,10 @@ impl Samples {
 }
 
 /// What the three phases of an update return.
-struct Phases {
-    policy: super::phases::PolicyOut,
-    value: super::phases::ValueOut,
-    icm: Option<super::phases::IcmOut>,
+pub(super) struct Phases {
+    pub(super) policy: super::phases::PolicyOut,
+    pub(super) value: super::phases::ValueOut,
+    pub(super) icm: Option<super::phases::IcmOut>,
 }
 
 /// Truncated GAE per segment and agent on the rewards with the ICM's and
@@ -667,7 +701,7 @@ fn segment_rewards(
 /// The factor of the configured learning rates for an update that starts
 /// after `samples` trained samples: 1 without `ppo.anneal_lr` (or without a
 /// budget), else 1 - samples / max_samples, floored at 0.
-fn lr_fraction(cfg: &TrainConfig, samples: u64) -> f64 {
+pub(super) fn lr_fraction(cfg: &TrainConfig, samples: u64) -> f64 {
     if !cfg.ppo.anneal_lr || cfg.max_samples == 0 {
         return 1.0;
     }

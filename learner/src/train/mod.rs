@@ -4,6 +4,7 @@
 
 pub mod adam;
 pub mod gae;
+mod goals;
 pub mod learner;
 pub mod losses;
 mod phases;

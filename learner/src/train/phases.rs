@@ -54,21 +54,6 @@ impl Batch<'_> {
         )
     }
 
-    /// Shuffled minibatches of sample indices, one list per epoch.
-    fn epochs(&self, epochs: usize, seed: u64) -> Vec<Vec<Vec<usize>>> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut order: Vec<usize> = (0..self.len()).collect();
-        (0..epochs)
-            .map(|_| {
-                order.shuffle(&mut rng);
-                order
-                    .chunks(self.minibatch.max(1))
-                    .map(<[usize]>::to_vec)
-                    .collect()
-            })
-            .collect()
-    }
-
     fn index(&self, chunk: &[usize]) -> candle_core::Result<Tensor> {
         Tensor::from_iter(chunk.iter().map(|&i| i as u32), self.device)
     }
@@ -76,6 +61,21 @@ impl Batch<'_> {
     fn rows(rows: &[Row], chunk: &[usize]) -> Vec<Row> {
         chunk.iter().map(|&i| rows[i]).collect()
     }
+}
+
+/// Shuffled minibatches of the indices 0..n, one list per epoch.
+fn shuffled(n: usize, minibatch: usize, epochs: usize, seed: u64) -> Vec<Vec<Vec<usize>>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut order: Vec<usize> = (0..n).collect();
+    (0..epochs)
+        .map(|_| {
+            order.shuffle(&mut rng);
+            order
+                .chunks(minibatch.max(1))
+                .map(<[usize]>::to_vec)
+                .collect()
+        })
+        .collect()
 }
 
 /// What the minibatch-epoch loop of a phase gives back: the mean over the
@@ -98,11 +98,30 @@ pub(super) fn minibatch_epochs<const N: usize>(
     seed: u64,
     opt: &mut Adam,
     max_grad_norm: f32,
+    step: impl FnMut(&[usize]) -> Result<Option<(Tensor, [f32; N])>, LearnerError>,
+) -> Result<EpochsOut<N>, LearnerError> {
+    epochs_over(
+        (b.len(), b.minibatch),
+        epochs,
+        seed,
+        opt,
+        max_grad_norm,
+        step,
+    )
+}
+
+/// [`minibatch_epochs`] over `n` samples in minibatches of `minibatch`.
+pub(super) fn epochs_over<const N: usize>(
+    (n, minibatch): (usize, usize),
+    epochs: usize,
+    seed: u64,
+    opt: &mut Adam,
+    max_grad_norm: f32,
     mut step: impl FnMut(&[usize]) -> Result<Option<(Tensor, [f32; N])>, LearnerError>,
 ) -> Result<EpochsOut<N>, LearnerError> {
     let mut sums = [0.0f32; N];
     let (mut steps, mut skipped, mut early_stopped) = (0usize, 0u64, false);
-    'epochs: for epoch in b.epochs(epochs, seed) {
+    'epochs: for epoch in shuffled(n, minibatch, epochs, seed) {
         for chunk in epoch {
             let Some((loss, logged)) = step(&chunk)? else {
                 early_stopped = true;

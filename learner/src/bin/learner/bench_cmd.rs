@@ -76,6 +76,7 @@ impl Peer {
             ]),
             // The paper network's input is 84x84 whatever the grid.
             ModelPreset::Paper => cmd.arg(&self.paper),
+            ModelPreset::Goals => anyhow::bail!("no PyTorch peer of the goals network yet"),
             ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
                 let spec = preset.vin().context("a vin preset without its sizes")?;
                 cmd.arg(&self.vin).args([

@@ -1,0 +1,525 @@
+//! The update of a goal-level run (`goals` preset, DESIGN.md section 10).
+//!
+//! A sample is a decision, not a move. Agent i's decisions in a segment,
+//! at steps t_0 < t_1 < ... (with those that found no candidate, which only
+//! drop the goal), form a chain; decision j's reward is the agent's eq. 4
+//! rewards from t_j up to the next decision, discounted per elapsed step,
+//! R_j = sum_{s = t_j}^{t_{j+1} - 1} gamma^(s - t_j) r_s, and its next
+//! value is discounted by gamma^(t_{j+1} - t_j) (semi-Markov GAE, with
+//! (gamma lambda)^(t_{j+1} - t_j) between advantages). The last decision of
+//! a chain runs to the segment's end and bootstraps from the value of its
+//! final state, 0 when the episode terminated there. Rewards before an
+//! agent's first decision in a segment belong to its previous segment's
+//! last decision, which bootstrapped over them.
+//!
+//! The critic is the value network on the deciding agent's five planes (the
+//! whole team map and every agent's position: centralised); the policy is
+//! the goal network on the candidates and agents that
+//! [`cmappo_common::goals::replay`] rebuilt from the team maps at ingest,
+//! scored against the behaviour logits that travelled with each decision
+//! (exact KL, DESIGN.md section 5).
+
+use std::time::Instant;
+
+use candle_core::{Module, Tensor};
+use cmappo_common::CommonError;
+use cmappo_common::goals::DecisionInput;
+use cmappo_common::trajectory::Segment;
+use cmappo_nn::nets::{ConvNet, GoalInputs, GoalNet};
+
+use super::adam::Adam;
+use super::learner::{Learner, LearnerError, Phases, Row, UpdateStats, encode_rows, lr_fraction};
+use super::losses::{categorical_kl, policy_terms, value_loss};
+use super::phases::{PolicyOut, ValueOut, epochs_over};
+use crate::config::TrainConfig;
+
+/// Semi-Markov GAE over one agent's decision chain: `rewards[s]` the
+/// agent's reward at segment step s (of T), `events` the steps of its
+/// decisions (increasing, below T), `values` the critic's value at each,
+/// `bootstrap` the value after the segment's last step (`None`: the
+/// episode terminated there). Writes each decision's advantage and return.
+#[allow(clippy::too_many_arguments)]
+pub fn smdp_gae(
+    rewards: &[f32],
+    events: &[usize],
+    values: &[f32],
+    bootstrap: Option<f32>,
+    gamma: f32,
+    lambda: f32,
+    advantages: &mut [f32],
+    returns: &mut [f32],
+) {
+    let end_of = |j: usize| events.get(j + 1).copied().unwrap_or(rewards.len());
+    let mut last = 0.0f32;
+    for j in (0..events.len()).rev() {
+        let (start, end) = (events[j], end_of(j));
+        let mut r = 0.0f32;
+        let mut g = 1.0f32;
+        for &x in &rewards[start..end] {
+            r += g * x;
+            g *= gamma;
+        }
+        let next = if j + 1 < events.len() {
+            values[j + 1]
+        } else {
+            bootstrap.unwrap_or(0.0)
+        };
+        let delta = r + g * next - values[j];
+        last = delta + (gamma * lambda).powi((end - start) as i32) * last;
+        advantages[j] = last;
+        returns[j] = last + values[j];
+    }
+}
+
+/// One decision with candidates: its inputs, choice, behaviour logits and
+/// critic row.
+struct Sample<'a> {
+    input: &'a DecisionInput,
+    choice: u32,
+    old_logits: &'a [f32],
+    row: Row,
+}
+
+impl Learner {
+    /// One CMAPPO update on the queued goal-level segments: values of every
+    /// decision and final state, semi-Markov GAE per agent chain, then the
+    /// policy phase on the decisions beside the value phase.
+    pub(super) fn update_goals(&mut self) -> Result<UpdateStats, LearnerError> {
+        let start = Instant::now();
+        let segs = std::mem::take(&mut self.pending);
+        let replays = std::mem::take(&mut self.pending_goals);
+        self.pending_samples = 0;
+        if replays.len() != segs.len() {
+            return Err(LearnerError::Common(CommonError::Segment(format!(
+                "{} segments queued with {} replayed goal tracks",
+                segs.len(),
+                replays.len()
+            ))));
+        }
+        let cfg = self.cfg.clone();
+        let mut stats = UpdateStats {
+            lag_min: u64::MAX,
+            ..UpdateStats::default()
+        };
+        for s in &segs {
+            let lag = self.version.saturating_sub(s.policy_version);
+            stats.lag_min = stats.lag_min.min(lag);
+            stats.lag_max = stats.lag_max.max(lag);
+            stats.lag_mean += lag as f32 / segs.len() as f32;
+        }
+
+        // 1. Rows: every decision's state, then each segment's final state
+        //    per agent (for the bootstrap).
+        let mut rows = Vec::new();
+        let mut chains = Vec::new();
+        for (si, seg) in segs.iter().enumerate() {
+            let Some(track) = &seg.goals else { continue };
+            for agent in 0..seg.agents {
+                let events: Vec<usize> = track
+                    .decisions
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, d)| d.agent as usize == agent)
+                    .map(|(n, _)| n)
+                    .collect();
+                if events.is_empty() {
+                    continue;
+                }
+                let first = rows.len();
+                for &n in &events {
+                    rows.push(Row {
+                        seg: si as u32,
+                        t: track.decisions[n].step,
+                        agent: agent as u8,
+                    });
+                }
+                chains.push((si, agent, events, first));
+            }
+        }
+        let boot_first = rows.len();
+        let mut boot_at = Vec::with_capacity(segs.len());
+        for (si, seg) in segs.iter().enumerate() {
+            boot_at.push(rows.len());
+            for agent in 0..seg.agents {
+                rows.push(Row {
+                    seg: si as u32,
+                    t: seg.steps() as u32,
+                    agent: agent as u8,
+                });
+            }
+        }
+        let values: Vec<f32> = if rows.is_empty() {
+            Vec::new()
+        } else {
+            self.map_rows(&segs, None, &rows, |n, x| n.value.forward(x))?
+                .flatten_all()?
+                .to_vec1()?
+        };
+        debug_assert!(boot_first <= values.len());
+
+        // 2. Advantages and returns per chain; the decisions with
+        //    candidates are the samples.
+        let mut samples = Vec::new();
+        let (mut advantages, mut returns, mut v_old) = (Vec::new(), Vec::new(), Vec::new());
+        let mut ext_sum = 0.0f64;
+        for s in &segs {
+            ext_sum += s.rewards.iter().map(|&r| r as f64).sum::<f64>();
+        }
+        for (si, agent, events, first) in &chains {
+            let seg = &segs[*si];
+            let Some(track) = &seg.goals else { continue };
+            let k = seg.agents;
+            let rewards: Vec<f32> = (0..seg.steps())
+                .map(|t| seg.rewards[t * k + agent])
+                .collect();
+            let steps: Vec<usize> = events
+                .iter()
+                .map(|&n| track.decisions[n].step as usize)
+                .collect();
+            let vals = &values[*first..*first + events.len()];
+            let boot = (!seg.terminated).then(|| values[boot_at[*si] + agent]);
+            let mut adv = vec![0.0; events.len()];
+            let mut ret = vec![0.0; events.len()];
+            smdp_gae(
+                &rewards,
+                &steps,
+                vals,
+                boot,
+                cfg.ppo.gamma,
+                cfg.ppo.lambda,
+                &mut adv,
+                &mut ret,
+            );
+            // The replayed decision n of segment si is `replays[si][n]`.
+            for (j, &n) in events.iter().enumerate() {
+                let Some(input) = replays[*si][n].as_ref() else {
+                    continue;
+                };
+                let d = &track.decisions[n];
+                samples.push(Sample {
+                    input,
+                    choice: d.choice as u32,
+                    old_logits: &d.logits,
+                    row: rows[first + j],
+                });
+                advantages.push(adv[j]);
+                returns.push(ret[j]);
+                v_old.push(vals[j]);
+            }
+        }
+        let agent_steps: usize = segs.iter().map(Segment::samples).sum();
+        let n = samples.len();
+        stats.samples = agent_steps;
+        stats.extrinsic_reward = (ext_sum / agent_steps.max(1) as f64) as f32;
+        stats.intrinsic_reward = 0.0;
+        stats.icm_inverse_loss = f32::NAN;
+        stats.icm_forward_loss = f32::NAN;
+        stats.progress_loss = f32::NAN;
+        stats.explained_variance = super::learner::explained_variance(&v_old, &returns);
+        if cfg.ppo.normalize_advantages && n > 1 {
+            let mean = advantages.iter().sum::<f32>() / n as f32;
+            let var = advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32;
+            let sd = var.sqrt() + 1e-8;
+            for a in &mut advantages {
+                *a = (*a - mean) / sd;
+            }
+        }
+
+        // 3. The policy phase beside the value phase.
+        let frac = lr_fraction(&cfg, self.counters.samples_trained);
+        self.policy_opt.lr = cfg.ppo.policy_lr * frac;
+        self.value_opt.lr = cfg.ppo.value_lr * frac;
+        stats.lr_fraction = frac as f32;
+        if n > 0 {
+            let seed = cfg.seed ^ self.version.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+            let Some(net) = self.nets.policy.goal() else {
+                return Err(LearnerError::Common(CommonError::Config(
+                    "a goal-level run without a goal network".into(),
+                )));
+            };
+            let data = GoalBatch {
+                samples: &samples,
+                advantages: &advantages,
+                returns: &returns,
+                segs: &segs,
+                device: &self.device,
+            };
+            let value_net = &self.nets.value;
+            let (popt, vopt) = (&mut self.policy_opt, &mut self.value_opt);
+            let beta = self.beta;
+            let phases = std::thread::scope(|scope| {
+                let other = scope.spawn(|| data.value_phase(value_net, vopt, &cfg, seed ^ 1));
+                let policy = data.policy_phase(net, popt, beta, &cfg, seed);
+                let value = other.join().unwrap_or_else(|_| {
+                    Err(LearnerError::Common(CommonError::Weights(
+                        "value thread panicked".into(),
+                    )))
+                });
+                Ok::<_, LearnerError>(Phases {
+                    policy: policy?,
+                    value: value?,
+                    icm: None,
+                })
+            })?;
+            self.record(phases, &cfg, &mut stats);
+        }
+        tracing::debug!(decisions = n, agent_steps, "goal-level update");
+        self.version += 1;
+        self.counters.updates += 1;
+        self.counters.samples_trained += agent_steps as u64;
+        stats.seconds = start.elapsed().as_secs_f32();
+        Ok(stats)
+    }
+}
+
+/// The decisions of one update, shared by the two phases' threads.
+struct GoalBatch<'a> {
+    samples: &'a [Sample<'a>],
+    advantages: &'a [f32],
+    returns: &'a [f32],
+    segs: &'a [Segment],
+    device: &'a candle_core::Device,
+}
+
+impl GoalBatch<'_> {
+    fn inputs(&self, chunk: &[usize]) -> candle_core::Result<GoalInputs> {
+        GoalInputs::new(
+            chunk.iter().map(|&i| {
+                let s = &self.samples[i];
+                (&s.input.candidates[..], &s.input.agents[..])
+            }),
+            self.device,
+        )
+    }
+
+    fn old_logits(&self, x: &GoalInputs, chunk: &[usize]) -> candle_core::Result<Tensor> {
+        let l: Vec<&[f32]> = chunk.iter().map(|&i| self.samples[i].old_logits).collect();
+        x.pad_logits(&l, self.device)
+    }
+
+    /// E_pi epochs on the KL-penalty objective over decisions (early stop
+    /// on KL), then the mean KL(pi_old || pi_new) for the beta rule.
+    fn policy_phase(
+        &self,
+        net: &GoalNet,
+        opt: &mut Adam,
+        beta: f32,
+        cfg: &TrainConfig,
+        seed: u64,
+    ) -> Result<PolicyOut, LearnerError> {
+        let p = &cfg.ppo;
+        let n = self.samples.len();
+        let out = epochs_over(
+            (n, p.minibatch.min(n)),
+            p.policy_epochs,
+            seed,
+            opt,
+            p.max_grad_norm,
+            |chunk| {
+                let x = self.inputs(chunk)?;
+                let logits = net.forward(&x)?;
+                let old = self.old_logits(&x, chunk)?;
+                let acts =
+                    Tensor::from_iter(chunk.iter().map(|&i| self.samples[i].choice), self.device)?;
+                let adv =
+                    Tensor::from_iter(chunk.iter().map(|&i| self.advantages[i]), self.device)?;
+                let terms = policy_terms(&logits, &old, &acts, &adv, beta, p.entropy, p.clip)?;
+                if terms.kl.to_scalar::<f32>()? > p.kl_stop * p.kl_target {
+                    return Ok(None);
+                }
+                let logged = [
+                    terms.loss.to_scalar::<f32>()?,
+                    terms.entropy.to_scalar::<f32>()?,
+                ];
+                Ok(Some((terms.loss, logged)))
+            },
+        )?;
+        let mut kl_sum = 0.0f64;
+        let all: Vec<usize> = (0..n).collect();
+        for chunk in all.chunks(512) {
+            let x = self.inputs(chunk)?;
+            let old = self.old_logits(&x, chunk)?;
+            let kl = categorical_kl(&old, &net.forward(&x)?)?;
+            kl_sum += kl.sum_all()?.to_scalar::<f32>()? as f64;
+        }
+        let [loss, entropy] = out.means;
+        Ok(PolicyOut {
+            loss,
+            entropy,
+            progress: f32::NAN,
+            kl: (kl_sum / n.max(1) as f64) as f32,
+            steps: out.steps,
+            early_stopped: out.early_stopped,
+            skipped: out.skipped,
+        })
+    }
+
+    /// E_V epochs of the critic on the decisions' returns.
+    fn value_phase(
+        &self,
+        net: &ConvNet,
+        opt: &mut Adam,
+        cfg: &TrainConfig,
+        seed: u64,
+    ) -> Result<ValueOut, LearnerError> {
+        let p = &cfg.ppo;
+        let n = self.samples.len();
+        let mut buf = Vec::new();
+        let out = epochs_over(
+            (n, p.minibatch.min(n)),
+            p.value_epochs,
+            seed,
+            opt,
+            p.max_grad_norm,
+            |chunk| {
+                let rows: Vec<Row> = chunk.iter().map(|&i| self.samples[i].row).collect();
+                let x = encode_rows(
+                    cfg.model,
+                    (cfg.env.height, cfg.env.width),
+                    self.segs,
+                    None,
+                    &rows,
+                    &mut buf,
+                    self.device,
+                )?;
+                let ret = Tensor::from_iter(chunk.iter().map(|&i| self.returns[i]), self.device)?;
+                let loss = value_loss(&net.forward(&x)?, &ret)?;
+                let l = loss.to_scalar::<f32>()?;
+                Ok(Some((loss, [l])))
+            },
+        )?;
+        Ok(ValueOut {
+            loss: out.means[0],
+            skipped: out.skipped,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::gae::gae;
+
+    /// With a decision at every step the semi-Markov GAE is the per-step
+    /// GAE (the golden values of `gae`'s own test come from CleanRL's loop).
+    #[test]
+    fn one_decision_per_step_is_plain_gae() {
+        let r = [0.199, -0.001, 0.199, 1.199];
+        let v = [0.5, 0.4, 0.3, 0.2];
+        for boot in [None, Some(0.6)] {
+            let (mut a1, mut r1) = ([0.0; 4], [0.0; 4]);
+            let (mut a2, mut r2) = ([0.0; 4], [0.0; 4]);
+            let b = boot.map(|x| vec![x]);
+            gae(&r, &v, b.as_deref(), 1, 0.7, 0.95, &mut a1, &mut r1);
+            smdp_gae(&r, &[0, 1, 2, 3], &v, boot, 0.7, 0.95, &mut a2, &mut r2);
+            for i in 0..4 {
+                assert!((a1[i] - a2[i]).abs() < 1e-6 && (r1[i] - r2[i]).abs() < 1e-6);
+            }
+        }
+    }
+
+    /// Worked by hand: rewards [1, 2, 3, 4, 5] over 5 steps, decisions at
+    /// steps 1 and 3 (step 0 belongs to an earlier decision), values 10
+    /// and 20, bootstrap 30, gamma 0.5, lambda 0.5.
+    ///   R_0 = 2 + 0.5 * 3 = 3.5, delta_0 = 3.5 + 0.25 * 20 - 10 = -1.5;
+    ///   R_1 = 4 + 0.5 * 5 = 6.5, delta_1 = 6.5 + 0.25 * 30 - 20 = -6;
+    ///   A_1 = -6, A_0 = -1.5 + 0.25^2 * -6 = -1.875; returns A + V.
+    #[test]
+    fn rewards_between_decisions_are_discounted_per_step() {
+        let (mut a, mut r) = ([0.0; 2], [0.0; 2]);
+        smdp_gae(
+            &[1.0, 2.0, 3.0, 4.0, 5.0],
+            &[1, 3],
+            &[10.0, 20.0],
+            Some(30.0),
+            0.5,
+            0.5,
+            &mut a,
+            &mut r,
+        );
+        assert!(
+            (a[1] + 6.0).abs() < 1e-6 && (a[0] + 1.875).abs() < 1e-6,
+            "{a:?}"
+        );
+        assert!((r[0] - 8.125).abs() < 1e-6 && (r[1] - 14.0).abs() < 1e-6);
+        // Terminated: no bootstrap, delta_1 = 6.5 - 20.
+        smdp_gae(
+            &[1.0, 2.0, 3.0, 4.0, 5.0],
+            &[1, 3],
+            &[10.0, 20.0],
+            None,
+            0.5,
+            0.5,
+            &mut a,
+            &mut r,
+        );
+        assert!((a[1] + 13.5).abs() < 1e-6, "{a:?}");
+    }
+
+    /// A small goal-level config on 10 x 10 offices and mazes.
+    fn small() -> TrainConfig {
+        let mut c = TrainConfig::table1_goals();
+        c.env.height = 10;
+        c.env.width = 10;
+        c.env.max_steps = 60;
+        c.ppo.batch = 600;
+        c.ppo.minibatch = 32;
+        c.goals.decide_every = 5;
+        c
+    }
+
+    fn rollout(c: &TrainConfig, l: &Learner, seed: u64) -> Vec<Segment> {
+        use cmappo_actor::rollout::{RolloutConfig, RolloutWorker};
+        let rc = RolloutConfig {
+            preset: c.model,
+            env: c.env.clone(),
+            agents_min: c.agents_min,
+            agents_max: c.agents_max,
+            maps: c.maps.clone(),
+            envs: 4,
+            segment_steps: c.segment_steps,
+            seed,
+            goals: c.goals,
+        };
+        let bytes = l.nets.policy_bytes().unwrap();
+        let mut w = RolloutWorker::new(rc, &bytes, l.version, l.stage()).unwrap();
+        let (mut segs, mut ended) = (Vec::new(), Vec::new());
+        while segs.iter().map(Segment::samples).sum::<usize>() < c.ppo.batch {
+            w.step(&mut segs, &mut ended).unwrap();
+        }
+        segs
+    }
+
+    /// Real goal-level segments go through ingest (replayed) and one
+    /// update: the version moves, the policy's weights change and stay
+    /// finite, the KL and value loss are numbers; a segment of move logits
+    /// is refused by a goal-level learner.
+    #[test]
+    fn an_update_on_goal_segments_trains_the_goal_network() {
+        let c = small();
+        let mut l = Learner::new(c.clone()).unwrap();
+        for s in rollout(&c, &l, 5) {
+            assert!(matches!(
+                l.ingest(s),
+                super::super::learner::Ingest::Accepted
+            ));
+        }
+        assert!(l.ready());
+        let before = l.nets.policy_bytes().unwrap();
+        let st = l.update().unwrap().unwrap();
+        assert_eq!(l.version, 1);
+        assert!(st.policy_steps > 0, "{st:?}");
+        assert!(
+            st.kl.is_finite() && st.value_loss.is_finite() && st.entropy > 0.0,
+            "{st:?}"
+        );
+        assert!(l.weights_finite().unwrap());
+        assert_ne!(before, l.nets.policy_bytes().unwrap());
+        let mut moves = Segment::new(10, 10, 1, cmappo_common::MapKind::Office, 1, 1);
+        moves.goals = None;
+        assert!(matches!(
+            l.ingest(moves),
+            super::super::learner::Ingest::Rejected(e) if e.to_string().contains("without goal decisions")
+        ));
+    }
+}

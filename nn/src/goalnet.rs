@@ -1,0 +1,548 @@
+//! The goal-level policy network ([`ModelPreset::Goals`], DESIGN.md section
+//! 10): a pointer over an agent's candidate goals from a Transformer
+//! encoder that attends across the candidates and the team's agents.
+//!
+//! Tokens: every candidate ([`GOAL_FEATURES`] features) and every agent
+//! ([`AGENT_FEATURES`], the deciding agent first), each kind embedded by its
+//! own dense layer with a ReLU; then `layers` pre-norm blocks (multi-head
+//! self-attention over all tokens, a ReLU feed-forward, residuals); a final
+//! norm; and a two-layer scorer on each candidate token, whose outputs are
+//! the logits. Any number of candidates and agents: a batch is padded to
+//! its largest decision, padding is masked out of the attention's keys and
+//! its logits are [`GOAL_PAD_LOGIT`]. Dense layers, the norms and the
+//! attention are the crate's fused ops ([`dense`], [`crate::ops::attn`]).
+
+use candle_core::{Device, Result, Tensor};
+use candle_nn::{Linear, VarBuilder, linear};
+use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES};
+use cmappo_common::preset::{GoalNetSpec, ModelPreset};
+
+use crate::ops::attn::{NORM_EPS, attention, dot, layer_norm};
+use crate::ops::dense::dense;
+
+/// The logit of a padding candidate: exp of it is 0 in f32, so it takes no
+/// probability, no KL and no entropy.
+pub const GOAL_PAD_LOGIT: f32 = -1e9;
+
+/// Layer norm over the last dimension with a learned scale and shift. Named
+/// `norm*` so that [`crate::nets::Networks`] initializes it to (1, 0).
+#[derive(Debug, Clone)]
+pub struct Norm {
+    pub weight: Tensor,
+    pub bias: Tensor,
+}
+
+impl Norm {
+    fn new(d: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(d, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(d, "bias", candle_nn::Init::Const(0.0))?,
+        })
+    }
+
+    /// (n, d) -> (n, d), one fused op ([`crate::ops::attn::layer_norm`]).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        layer_norm(x, &self.weight, &self.bias)
+    }
+}
+
+/// One pre-norm Transformer block.
+#[derive(Debug, Clone)]
+pub struct Block {
+    pub norm1: Norm,
+    pub qkv: Linear,
+    pub out: Linear,
+    pub norm2: Norm,
+    pub ff1: Linear,
+    pub ff2: Linear,
+}
+
+fn lin(x: &Tensor, l: &Linear, relu: bool) -> Result<Tensor> {
+    dense(x, l.weight(), l.bias(), relu)
+}
+
+/// A batch of decisions as network input: candidates (B, C, GOAL_FEATURES)
+/// and agents (B, A, AGENT_FEATURES), padded, with their masks as additive
+/// biases (0 for a real token, [`GOAL_PAD_LOGIT`] for padding).
+#[derive(Debug, Clone)]
+pub struct GoalInputs {
+    pub cands: Tensor,
+    pub cand_bias: Tensor,
+    pub agents: Tensor,
+    pub agent_bias: Tensor,
+    /// Real candidates per decision.
+    pub counts: Vec<usize>,
+}
+
+impl GoalInputs {
+    /// Pads `decisions` (each: candidate features, `GOAL_FEATURES` per
+    /// candidate, at least one; agent features, `AGENT_FEATURES` per agent,
+    /// at least one) to the batch's largest.
+    pub fn new<'a>(
+        decisions: impl IntoIterator<Item = (&'a [f32], &'a [f32])>,
+        device: &Device,
+    ) -> Result<Self> {
+        let decisions: Vec<(&[f32], &[f32])> = decisions.into_iter().collect();
+        let b = decisions.len();
+        let c = decisions
+            .iter()
+            .map(|d| d.0.len() / GOAL_FEATURES)
+            .max()
+            .unwrap_or(1)
+            .max(1);
+        let a = decisions
+            .iter()
+            .map(|d| d.1.len() / AGENT_FEATURES)
+            .max()
+            .unwrap_or(1)
+            .max(1);
+        let mut cands = vec![0f32; b * c * GOAL_FEATURES];
+        let mut cand_bias = vec![GOAL_PAD_LOGIT; b * c];
+        let mut agents = vec![0f32; b * a * AGENT_FEATURES];
+        let mut agent_bias = vec![GOAL_PAD_LOGIT; b * a];
+        let mut counts = Vec::with_capacity(b);
+        for (i, (cf, af)) in decisions.iter().enumerate() {
+            let (nc, na) = (cf.len() / GOAL_FEATURES, af.len() / AGENT_FEATURES);
+            if nc == 0 || na == 0 {
+                candle_core::bail!("goal decision {i} has {nc} candidates and {na} agents");
+            }
+            let at = i * c * GOAL_FEATURES;
+            cands[at..at + nc * GOAL_FEATURES].copy_from_slice(&cf[..nc * GOAL_FEATURES]);
+            cand_bias[i * c..i * c + nc].fill(0.0);
+            let at = i * a * AGENT_FEATURES;
+            agents[at..at + na * AGENT_FEATURES].copy_from_slice(&af[..na * AGENT_FEATURES]);
+            agent_bias[i * a..i * a + na].fill(0.0);
+            counts.push(nc);
+        }
+        Ok(Self {
+            cands: Tensor::from_vec(cands, (b, c, GOAL_FEATURES), device)?,
+            cand_bias: Tensor::from_vec(cand_bias, (b, c), device)?,
+            agents: Tensor::from_vec(agents, (b, a, AGENT_FEATURES), device)?,
+            agent_bias: Tensor::from_vec(agent_bias, (b, a), device)?,
+            counts,
+        })
+    }
+
+    /// Decisions in the batch.
+    pub fn len(&self) -> usize {
+        self.counts.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.counts.is_empty()
+    }
+
+    /// Candidate slots per decision (the padded count).
+    pub fn width(&self) -> usize {
+        self.cand_bias.dims().get(1).copied().unwrap_or(0)
+    }
+
+    /// Pads `logits` (one list per decision, as many as its candidates) to
+    /// this batch's (B, C) with [`GOAL_PAD_LOGIT`].
+    pub fn pad_logits(&self, logits: &[&[f32]], device: &Device) -> Result<Tensor> {
+        let c = self.width();
+        let mut out = vec![GOAL_PAD_LOGIT; logits.len() * c];
+        for (i, l) in logits.iter().enumerate() {
+            let n = l.len().min(c);
+            out[i * c..i * c + n].copy_from_slice(&l[..n]);
+        }
+        Tensor::from_vec(out, (logits.len(), c), device)
+    }
+}
+
+/// The pointer network of the `goals` preset.
+#[derive(Debug, Clone)]
+pub struct GoalNet {
+    pub spec: GoalNetSpec,
+    pub cand: Linear,
+    pub agent: Linear,
+    pub blocks: Vec<Block>,
+    pub norm: Norm,
+    pub score1: Linear,
+    pub score2: Linear,
+}
+
+impl GoalNet {
+    pub fn new(preset: ModelPreset, vb: VarBuilder) -> Result<Self> {
+        let Some(spec) = preset.goal_net() else {
+            candle_core::bail!("the {preset} preset has no goal network");
+        };
+        let d = spec.width;
+        if spec.heads == 0 || d % spec.heads != 0 {
+            candle_core::bail!(
+                "goal network width {d} is not a multiple of {} heads",
+                spec.heads
+            );
+        }
+        let mut blocks = Vec::with_capacity(spec.layers);
+        for i in 0..spec.layers {
+            let vb = vb.pp(format!("b{i}"));
+            blocks.push(Block {
+                norm1: Norm::new(d, vb.pp("norm1"))?,
+                qkv: linear(d, 3 * d, vb.pp("qkv"))?,
+                out: linear(d, d, vb.pp("out"))?,
+                norm2: Norm::new(d, vb.pp("norm2"))?,
+                ff1: linear(d, spec.ffn, vb.pp("ff1"))?,
+                ff2: linear(spec.ffn, d, vb.pp("ff2"))?,
+            });
+        }
+        Ok(Self {
+            spec,
+            cand: linear(GOAL_FEATURES, d, vb.pp("cand"))?,
+            agent: linear(AGENT_FEATURES, d, vb.pp("agent"))?,
+            blocks,
+            norm: Norm::new(d, vb.pp("norm"))?,
+            score1: linear(d, d, vb.pp("score1"))?,
+            score2: linear(d, 1, vb.pp("score2"))?,
+        })
+    }
+
+    /// Logits (B, C): padding candidates at [`GOAL_PAD_LOGIT`].
+    pub fn forward(&self, x: &GoalInputs) -> Result<Tensor> {
+        let (b, c, _) = x.cands.dims3()?;
+        let a = x.agents.dim(1)?;
+        let (t, d, heads) = (c + a, self.spec.width, self.spec.heads);
+        let ec = lin(&x.cands.reshape((b * c, GOAL_FEATURES))?, &self.cand, true)?;
+        let ea = lin(
+            &x.agents.reshape((b * a, AGENT_FEATURES))?,
+            &self.agent,
+            true,
+        )?;
+        let mut h = Tensor::cat(&[ec.reshape((b, c, d))?, ea.reshape((b, a, d))?], 1)?
+            .reshape((b * t, d))?;
+        // Keys that are padding get the pad bias before the softmax.
+        let key_bias = Tensor::cat(&[&x.cand_bias, &x.agent_bias], 1)?;
+        for blk in &self.blocks {
+            let qkv = lin(&blk.norm1.forward(&h)?, &blk.qkv, false)?;
+            let att = attention(&qkv, &key_bias, heads)?;
+            h = (h + lin(&att, &blk.out, false)?)?;
+            let ff = lin(
+                &lin(&blk.norm2.forward(&h)?, &blk.ff1, true)?,
+                &blk.ff2,
+                false,
+            )?;
+            h = (h + ff)?;
+        }
+        let h = self.norm.forward(&h)?.reshape((b, t, d))?;
+        let hc = h.narrow(1, 0, c)?.contiguous()?.reshape((b * c, d))?;
+        let s = lin(&lin(&hc, &self.score1, true)?, &self.score2, false)?.reshape((b, c))?;
+        // Padding: the score is replaced, not shifted, so no gradient flows
+        // through it and its value cannot grow past the pad logit.
+        let real = x.cand_bias.eq(0.0)?;
+        real.where_cond(&s, &x.cand_bias)
+    }
+}
+
+/// A dense layer's weights as plain floats: (out, in) row-major and out.
+#[derive(Debug, Clone)]
+struct DenseW {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    inp: usize,
+    out: usize,
+}
+
+impl DenseW {
+    fn of(l: &Linear) -> Result<Self> {
+        let (out, inp) = l.weight().dims2()?;
+        let b = match l.bias() {
+            Some(b) => b.to_vec1::<f32>()?,
+            None => vec![0.0; out],
+        };
+        Ok(Self {
+            w: l.weight().flatten_all()?.to_vec1::<f32>()?,
+            b,
+            inp,
+            out,
+        })
+    }
+
+    /// y = W x + b for each of the `x.len() / inp` rows, through a ReLU
+    /// when `relu`; `y` is overwritten.
+    fn apply(&self, x: &[f32], relu: bool, y: &mut Vec<f32>) {
+        let rows = x.len() / self.inp;
+        y.clear();
+        y.resize(rows * self.out, 0.0);
+        for (xr, yr) in x.chunks_exact(self.inp).zip(y.chunks_exact_mut(self.out)) {
+            for (o, (yo, wr)) in yr.iter_mut().zip(self.w.chunks_exact(self.inp)).enumerate() {
+                let v = dot(wr, xr) + self.b[o];
+                *yo = if relu { v.max(0.0) } else { v };
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct NormW {
+    w: Vec<f32>,
+    b: Vec<f32>,
+}
+
+impl NormW {
+    fn of(n: &Norm) -> Result<Self> {
+        Ok(Self {
+            w: n.weight.to_vec1::<f32>()?,
+            b: n.bias.to_vec1::<f32>()?,
+        })
+    }
+
+    fn apply(&self, x: &[f32], y: &mut Vec<f32>) {
+        let d = self.w.len();
+        y.clear();
+        y.resize(x.len(), 0.0);
+        for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+            let mean = xr.iter().sum::<f32>() / d as f32;
+            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            let inv = 1.0 / (var + NORM_EPS).sqrt();
+            for j in 0..d {
+                yr[j] = (xr[j] - mean) * inv * self.w[j] + self.b[j];
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct BlockW {
+    norm1: NormW,
+    qkv: DenseW,
+    out: DenseW,
+    norm2: NormW,
+    ff1: DenseW,
+    ff2: DenseW,
+}
+
+/// The goal network's weights copied out of Candle, for one decision at a
+/// time without a graph: what an actor, `learner eval` and Python run per
+/// decision (Candle's per-op cost dominates a single small decision). The
+/// same arithmetic as [`GoalNet::forward`] (checked in the tests below).
+#[derive(Debug, Clone)]
+pub struct GoalWeights {
+    spec: GoalNetSpec,
+    cand: DenseW,
+    agent: DenseW,
+    blocks: Vec<BlockW>,
+    norm: NormW,
+    score1: DenseW,
+    score2: DenseW,
+}
+
+impl GoalWeights {
+    pub fn of(net: &GoalNet) -> Result<Self> {
+        let blocks = net
+            .blocks
+            .iter()
+            .map(|b| {
+                Ok(BlockW {
+                    norm1: NormW::of(&b.norm1)?,
+                    qkv: DenseW::of(&b.qkv)?,
+                    out: DenseW::of(&b.out)?,
+                    norm2: NormW::of(&b.norm2)?,
+                    ff1: DenseW::of(&b.ff1)?,
+                    ff2: DenseW::of(&b.ff2)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            spec: net.spec,
+            cand: DenseW::of(&net.cand)?,
+            agent: DenseW::of(&net.agent)?,
+            blocks,
+            norm: NormW::of(&net.norm)?,
+            score1: DenseW::of(&net.score1)?,
+            score2: DenseW::of(&net.score2)?,
+        })
+    }
+
+    /// The logits of one decision (candidate features, [`GOAL_FEATURES`]
+    /// each, at least one; agent features, [`AGENT_FEATURES`] each).
+    pub fn logits(&self, cands: &[f32], agents: &[f32]) -> Vec<f32> {
+        let c = cands.len() / GOAL_FEATURES;
+        let a = agents.len() / AGENT_FEATURES;
+        let (d, heads) = (self.spec.width, self.spec.heads);
+        let dh = d / heads;
+        let t = c + a;
+        let (mut x, mut tmp, mut h, mut qkv, mut att) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        self.cand.apply(&cands[..c * GOAL_FEATURES], true, &mut x);
+        self.agent
+            .apply(&agents[..a * AGENT_FEATURES], true, &mut tmp);
+        x.extend_from_slice(&tmp);
+        let scale = 1.0 / (dh as f32).sqrt();
+        let mut p = vec![0f32; t];
+        for blk in &self.blocks {
+            blk.norm1.apply(&x, &mut h);
+            blk.qkv.apply(&h, false, &mut qkv);
+            att.clear();
+            att.resize(t * d, 0.0);
+            for head in 0..heads {
+                let at = |tok: usize, s: usize| tok * 3 * d + s * d + head * dh;
+                for i in 0..t {
+                    let q = &qkv[at(i, 0)..at(i, 0) + dh];
+                    let mut m = f32::NEG_INFINITY;
+                    for (u, pu) in p.iter_mut().enumerate() {
+                        let k = &qkv[at(u, 1)..at(u, 1) + dh];
+                        *pu = dot(q, k) * scale;
+                        m = m.max(*pu);
+                    }
+                    let mut total = 0.0;
+                    for pu in p.iter_mut() {
+                        *pu = (*pu - m).exp();
+                        total += *pu;
+                    }
+                    let o = &mut att[i * d + head * dh..i * d + (head + 1) * dh];
+                    for (u, pu) in p.iter().enumerate() {
+                        let v = &qkv[at(u, 2)..at(u, 2) + dh];
+                        let wgt = pu / total;
+                        for (oj, vj) in o.iter_mut().zip(v) {
+                            *oj += wgt * vj;
+                        }
+                    }
+                }
+            }
+            blk.out.apply(&att, false, &mut tmp);
+            x.iter_mut().zip(&tmp).for_each(|(xi, ti)| *xi += ti);
+            blk.norm2.apply(&x, &mut h);
+            blk.ff1.apply(&h, true, &mut tmp);
+            blk.ff2.apply(&tmp, false, &mut h);
+            x.iter_mut().zip(&h).for_each(|(xi, hi)| *xi += hi);
+        }
+        self.norm.apply(&x[..c * d], &mut h);
+        self.score1.apply(&h, true, &mut tmp);
+        self.score2.apply(&tmp, false, &mut h);
+        h
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nets::Networks;
+    use candle_core::{D, DType};
+    use candle_nn::VarMap;
+
+    fn net() -> (VarMap, GoalNet) {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let n = GoalNet::new(ModelPreset::Goals, vb).unwrap();
+        (varmap, n)
+    }
+
+    fn decision(c: usize, a: usize, seed: f32) -> (Vec<f32>, Vec<f32>) {
+        let f = |n: usize, k: f32| {
+            (0..n)
+                .map(|i| ((i as f32 * 0.37 + k).sin() + 1.0) / 2.0)
+                .collect()
+        };
+        (
+            f(c * GOAL_FEATURES, seed),
+            f(a * AGENT_FEATURES, seed + 5.0),
+        )
+    }
+
+    /// A decision's logits do not depend on the padding around it: alone,
+    /// or batched with a larger decision (more candidates and agents), the
+    /// real logits agree and the padded ones are the pad logit.
+    #[test]
+    fn padding_does_not_change_a_decision() {
+        let (_vm, n) = net();
+        let small = decision(3, 2, 0.1);
+        let big = decision(7, 4, 0.9);
+        let dev = Device::Cpu;
+        let alone = GoalInputs::new([(&small.0[..], &small.1[..])], &dev).unwrap();
+        let la = n.forward(&alone).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(la[0].len(), 3);
+        let both = GoalInputs::new(
+            [(&big.0[..], &big.1[..]), (&small.0[..], &small.1[..])],
+            &dev,
+        )
+        .unwrap();
+        let lb = n.forward(&both).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(lb[1].len(), 7);
+        for j in 0..3 {
+            assert!((la[0][j] - lb[1][j]).abs() < 1e-5, "{la:?} {lb:?}");
+        }
+        assert!(lb[1][3..].iter().all(|&l| l == GOAL_PAD_LOGIT));
+        assert!(lb[0].iter().all(|l| l.is_finite() && *l > GOAL_PAD_LOGIT));
+    }
+
+    /// The graph-free single-decision path gives the Candle graph's
+    /// logits (an independent implementation of the same arithmetic).
+    #[test]
+    fn plain_weights_match_the_graph() {
+        let nets = Networks::new(ModelPreset::Goals, 20, 20, 7, &Device::Cpu).unwrap();
+        let crate::nets::PolicyNet::Goal(n) = &nets.policy else {
+            panic!("goals preset builds a goal network");
+        };
+        let plain = GoalWeights::of(n).unwrap();
+        for (c, a, seed) in [(1usize, 1usize, 0.1f32), (5, 3, 0.4), (16, 4, 0.8)] {
+            let (cf, af) = decision(c, a, seed);
+            let graph = n
+                .forward(&GoalInputs::new([(&cf[..], &af[..])], &Device::Cpu).unwrap())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let fast = plain.logits(&cf, &af);
+            assert_eq!(fast.len(), c);
+            for (x, y) in graph.iter().zip(&fast) {
+                assert!((x - y).abs() < 1e-4, "{graph:?} {fast:?}");
+            }
+        }
+    }
+
+    /// The pointer is equivariant: permuting the candidates permutes the
+    /// logits (no positional encoding), and so a choice follows a
+    /// candidate, not its slot.
+    #[test]
+    fn permuting_candidates_permutes_logits() {
+        let (_vm, n) = net();
+        let (c, a) = decision(4, 3, 0.3);
+        let mut perm = Vec::new();
+        for i in [2usize, 0, 3, 1] {
+            perm.extend_from_slice(&c[i * GOAL_FEATURES..(i + 1) * GOAL_FEATURES]);
+        }
+        let dev = Device::Cpu;
+        let l = |cf: &[f32]| {
+            n.forward(&GoalInputs::new([(cf, &a[..])], &dev).unwrap())
+                .unwrap()
+                .to_vec2::<f32>()
+                .unwrap()
+                .remove(0)
+        };
+        let (x, y) = (l(&c), l(&perm));
+        for (slot, i) in [2usize, 0, 3, 1].into_iter().enumerate() {
+            assert!((y[slot] - x[i]).abs() < 1e-5, "{x:?} {y:?}");
+        }
+    }
+
+    /// Gradients reach every parameter and none of them is NaN when the
+    /// batch holds padding; the norms start at (1, 0).
+    #[test]
+    fn gradients_are_finite_with_padding() {
+        let nets = Networks::new(ModelPreset::Goals, 20, 20, 3, &Device::Cpu).unwrap();
+        let crate::nets::PolicyNet::Goal(n) = &nets.policy else {
+            panic!("goals preset builds a goal network");
+        };
+        let w = n.norm.weight.to_vec1::<f32>().unwrap();
+        assert!(w.iter().all(|&x| x == 1.0));
+        let (s, b) = (decision(2, 1, 0.2), decision(5, 3, 0.6));
+        let x =
+            GoalInputs::new([(&s.0[..], &s.1[..]), (&b.0[..], &b.1[..])], &Device::Cpu).unwrap();
+        let logits = n.forward(&x).unwrap();
+        let loss = candle_nn::ops::log_softmax(&logits, D::Minus1)
+            .unwrap()
+            .narrow(1, 0, 1)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        for (name, var) in nets.vars("policy.") {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name} has no gradient"));
+            let v = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert!(v.iter().all(|x| x.is_finite()), "{name}");
+        }
+    }
+}
