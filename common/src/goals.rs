@@ -267,6 +267,103 @@ pub trait GoalChooser: Send {
     fn last_logits(&self) -> &[f32] {
         &[]
     }
+
+    /// A new episode starts in `env` (called by [`GoalLevel`]'s `begin`).
+    fn begin(&mut self, _env: &Env) {}
+}
+
+/// Goal decisions counted against the planners' goals in the same states.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct GoalCounts {
+    pub decisions: u64,
+    /// The nearest candidate: the `nearest-goal` planner's goal.
+    pub nearest: u64,
+    /// The cluster the `assignment` planner would give the agent if it
+    /// re-assigned the whole team now ([`crate::planners::assign_clusters`]).
+    pub assignment: u64,
+}
+
+/// [`GoalCounts`] per cell (map kind, team size), shared by the episodes of
+/// an evaluation (`learner eval --agreement` of a goal-level policy).
+#[derive(Debug, Default)]
+pub struct GoalAgreement {
+    cells: std::sync::Mutex<std::collections::BTreeMap<(String, usize), GoalCounts>>,
+}
+
+impl GoalAgreement {
+    /// The counts so far, per (map kind, agents), in order.
+    pub fn cells(&self) -> Vec<((String, usize), GoalCounts)> {
+        self.cells
+            .lock()
+            .map(|m| m.iter().map(|(k, v)| (k.clone(), *v)).collect())
+            .unwrap_or_default()
+    }
+
+    fn add(&self, cell: &(String, usize), nearest: bool, assignment: bool) {
+        if let Ok(mut m) = self.cells.lock() {
+            let c = m.entry(cell.clone()).or_default();
+            c.decisions += 1;
+            c.nearest += nearest as u64;
+            c.assignment += assignment as u64;
+        }
+    }
+}
+
+/// A chooser that plays `inner` and counts, for every decision, whether it
+/// took the goal of the `nearest-goal` planner (the first candidate) and of
+/// the `assignment` planner (the cluster it would assign the agent now,
+/// with clusters of `cluster` cells). Measurement only: it never changes a
+/// choice.
+#[derive(Debug)]
+pub struct Measured<C> {
+    pub inner: C,
+    tally: std::sync::Arc<GoalAgreement>,
+    cell: (String, usize),
+    cluster: usize,
+    plans: Plans,
+    scratch: Vec<usize>,
+}
+
+impl<C> Measured<C> {
+    pub fn new(inner: C, tally: std::sync::Arc<GoalAgreement>, cluster: usize) -> Self {
+        Self {
+            inner,
+            tally,
+            cell: (String::new(), 0),
+            cluster,
+            plans: Plans::default(),
+            scratch: Vec::new(),
+        }
+    }
+}
+
+impl<C: GoalChooser> GoalChooser for Measured<C> {
+    fn choose(&mut self, v: &DecisionView<'_>) -> usize {
+        let pick = self.inner.choose(v).min(v.cands.len() - 1);
+        self.plans.update(v.obs);
+        let (h, w) = (v.obs.height, v.obs.width);
+        let clusters =
+            frontier_clusters(&self.plans.frontier, h, w, self.cluster, &mut self.scratch);
+        let agents: Vec<usize> = (0..v.obs.agents()).collect();
+        let assigned = crate::planners::assign_clusters(&self.plans, &agents, &clusters, h * w);
+        let anchor = v.cands.list[pick].anchor;
+        let same = assigned
+            .get(v.agent)
+            .copied()
+            .flatten()
+            .is_some_and(|c| clusters[c].contains(&anchor));
+        self.tally.add(&self.cell, pick == 0, same);
+        pick
+    }
+
+    fn last_logits(&self) -> &[f32] {
+        self.inner.last_logits()
+    }
+
+    fn begin(&mut self, env: &Env) {
+        self.cell = (env.config().map_kind.name().to_string(), env.agents());
+        self.inner.begin(env);
+    }
 }
 
 /// The nearest candidate (the first): nearest-frontier exploration with
@@ -375,6 +472,7 @@ impl<C: GoalChooser> GoalLevel<C> {
 
 impl<C: GoalChooser> TeamPolicy for GoalLevel<C> {
     fn begin(&mut self, env: &Env) {
+        self.chooser.begin(env);
         self.scan_range = env.config().scan_range;
         self.goals.clear();
         self.anchors.clear();

@@ -240,6 +240,57 @@ pub struct Assignment {
     cluster_of: Vec<usize>,
 }
 
+/// The cluster (an index into `clusters`) the `assignment` planner gives
+/// each agent of `agents` when it re-assigns them: a minimum-cost
+/// assignment of agents to clusters (Hungarian method) on the path length to
+/// each cluster's nearest cell; an agent left over (more agents than
+/// clusters) or assigned only unreachable clusters takes its cheapest
+/// reachable one, shared with whoever holds it; `None` when it reaches
+/// none. `cells` is the grid's cell count.
+pub fn assign_clusters(
+    plans: &Plans,
+    agents: &[usize],
+    clusters: &[Vec<usize>],
+    cells: usize,
+) -> Vec<Option<usize>> {
+    // Path length to a cluster: to its nearest cell.
+    let cost_to = |i: usize, c: &[usize]| {
+        c.iter()
+            .map(|&x| plans.dist(i, x))
+            .min()
+            .unwrap_or(UNREACHED)
+    };
+    // An unreachable pair costs more than any assignment of reachable ones
+    // (each path is shorter than the cell count), so it is taken only where
+    // nothing else is left.
+    let far = (cells * (agents.len() + 1)) as f64;
+    let as_cost = |d: u32| if d == UNREACHED { far } else { d as f64 };
+    let mut cost = Vec::with_capacity(agents.len() * clusters.len());
+    for &i in agents {
+        for c in clusters {
+            cost.push(as_cost(cost_to(i, c)));
+        }
+    }
+    let picks = hungarian::assign_any(&cost, agents.len(), clusters.len());
+    agents
+        .iter()
+        .enumerate()
+        .map(|(row, &i)| {
+            picks[row]
+                .filter(|&c| cost_to(i, &clusters[c]) != UNREACHED)
+                .or_else(|| {
+                    clusters
+                        .iter()
+                        .enumerate()
+                        .map(|(ci, c)| (cost_to(i, c), ci))
+                        .filter(|(d, _)| *d != UNREACHED)
+                        .min()
+                        .map(|(_, ci)| ci)
+                })
+        })
+        .collect()
+}
+
 /// Frontier clusters: the 4-connected components of `frontier` (sorted
 /// cells), each split in BFS order from its first cell into pieces of at
 /// most `max` cells. `scratch` is a per-cell buffer.
@@ -346,39 +397,9 @@ impl TeamPolicy for Assignment {
                 self.cfg.cluster,
                 &mut self.cluster_of,
             );
-            // Path length to a cluster: to its nearest cell.
-            let cost_to = |i: usize, c: &[usize]| {
-                c.iter()
-                    .map(|&x| self.plans.dist(i, x))
-                    .min()
-                    .unwrap_or(UNREACHED)
-            };
-            // An unreachable pair costs more than any assignment of
-            // reachable ones (each path is shorter than h * w), so it is
-            // taken only where nothing else is left.
-            let far = (h * w * (free.len() + 1)) as f64;
-            let as_cost = |d: u32| if d == UNREACHED { far } else { d as f64 };
-            let mut cost = Vec::with_capacity(free.len() * clusters.len());
-            for &i in &free {
-                for c in &clusters {
-                    cost.push(as_cost(cost_to(i, c)));
-                }
-            }
-            let picks = hungarian::assign_any(&cost, free.len(), clusters.len());
-            for (row, &i) in free.iter().enumerate() {
-                let pick = picks[row].filter(|&c| cost_to(i, &clusters[c]) != UNREACHED);
-                self.goals[i] = match pick {
-                    Some(c) => Some(clusters[c].clone()),
-                    // Left over (more agents than clusters) or only
-                    // unreachable ones: the cheapest reachable cluster,
-                    // shared with whoever holds it.
-                    None => clusters
-                        .iter()
-                        .map(|c| (cost_to(i, c), c))
-                        .filter(|(d, _)| *d != UNREACHED)
-                        .min_by_key(|(d, _)| *d)
-                        .map(|(_, c)| c.clone()),
-                };
+            let picks = assign_clusters(&self.plans, &free, &clusters, h * w);
+            for (&i, pick) in free.iter().zip(picks) {
+                self.goals[i] = pick.map(|c| clusters[c].clone());
             }
         }
         let goals = self.goals.clone();

@@ -552,6 +552,19 @@ mod tests {
     }
 
     #[test]
+    fn goal_network_flops() {
+        // Worked by hand for 16 candidates and 4 agents (t = 20 tokens),
+        // width 32, feed-forward 64, 2 blocks: embeddings 2 x 20 x 8 x 32 =
+        // 10,240; per block q/k/v/out 2 x 20 x 4 x 32^2 = 163,840, scores
+        // and sums 2 x 2 x 20^2 x 32 = 51,200, feed-forward 2 x 2 x 20 x 32
+        // x 64 = 163,840; scorer 2 x 16 x (32 x 32 + 32) = 33,792.
+        assert_eq!(
+            ModelPreset::Goals.policy_flops_per_sample(20, 20),
+            10_240 + 2 * (163_840 + 51_200 + 163_840) + 33_792
+        );
+    }
+
+    #[test]
     fn the_table_is_in_variant_order_and_names_round_trip() {
         for (i, p) in PRESETS.iter().enumerate() {
             assert_eq!(p.preset as usize, i, "{}", p.name);

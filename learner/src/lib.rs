@@ -16,6 +16,7 @@ pub mod eval;
 pub mod font;
 pub mod metrics;
 pub mod onnx;
+pub mod onnx_goals;
 pub mod plot;
 pub mod policy;
 pub mod render;

@@ -97,6 +97,9 @@ pub fn policy_onnx(model: &PolicyModel) -> Result<Vec<u8>, OnnxError> {
 /// effective weights split into `vi.reward_taps`, `vi.value_taps` and
 /// `vi.bias`.
 pub fn policy_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
+    if model.preset.goal_level() {
+        return crate::onnx_goals::goal_graph(model);
+    }
     let preset = model.preset;
     let (ih, iw) = preset.input_hw(model.height, model.width);
     let c = preset.channels();
@@ -111,12 +114,7 @@ pub fn policy_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
     match model.net() {
         PolicyNet::Conv(_) => conv_graph(&mut g, ih, iw)?,
         PolicyNet::Vin(net) => vin_graph(&mut g, ih, iw, &net.transition()?)?,
-        PolicyNet::Goal(_) => {
-            return Err(OnnxError::Invalid(format!(
-                "the {preset} preset scores candidate goals, whose features are built outside \
-                 the network; its ONNX export is not written yet"
-            )));
-        }
+        PolicyNet::Goal(_) => unreachable!("goal networks take the branch above"),
     }
     let doc = format!(
         "cmappo {preset} policy on a {}x{} grid: input {INPUT} float32 ({BATCH}, {c}, {ih}, {iw}) \
@@ -725,6 +723,17 @@ mod tests {
         "Greater",
         "Or",
         "Cast",
+        // The goal network's.
+        "MatMul",
+        "LayerNormalization",
+        "Transpose",
+        "Gather",
+        "Squeeze",
+        "Unsqueeze",
+        "Softmax",
+        "Shape",
+        "Less",
+        "Where",
     ];
 
     fn model(preset: ModelPreset, h: usize, w: usize) -> PolicyModel {
@@ -759,25 +768,44 @@ mod tests {
             assert_eq!(decoded.opset_import.len(), 1);
             assert_eq!(decoded.opset_import[0].version, Some(OPSET));
             let g = decoded.graph.unwrap();
-            let (ih, iw) = preset.input_hw(h, w);
-            assert_eq!(g.input.len(), 1);
-            assert_eq!(g.input[0].name.as_deref(), Some(INPUT));
-            assert_eq!(
-                dims(&g.input[0]),
-                vec![
-                    DimParam(BATCH.into()),
-                    DimValue(preset.channels() as i64),
-                    DimValue(ih as i64),
-                    DimValue(iw as i64)
-                ],
-                "{preset}"
-            );
-            assert_eq!(g.output.len(), 1);
-            assert_eq!(g.output[0].name.as_deref(), Some(OUTPUT));
-            assert_eq!(
-                dims(&g.output[0]),
-                vec![DimParam(BATCH.into()), DimValue(4)]
-            );
+            if preset.goal_level() {
+                // Three inputs and the per-candidate logits, every size
+                // symbolic but the feature widths.
+                let names: Vec<_> = g.input.iter().map(|i| i.name.clone().unwrap()).collect();
+                assert_eq!(names, ["candidates", "agents", "key_bias"]);
+                assert_eq!(
+                    dims(&g.input[0]),
+                    vec![
+                        DimParam("batch".into()),
+                        DimParam("candidates".into()),
+                        DimValue(8)
+                    ]
+                );
+                assert_eq!(
+                    dims(&g.output[0]),
+                    vec![DimParam("batch".into()), DimParam("candidates".into())]
+                );
+            } else {
+                let (ih, iw) = preset.input_hw(h, w);
+                assert_eq!(g.input.len(), 1);
+                assert_eq!(g.input[0].name.as_deref(), Some(INPUT));
+                assert_eq!(
+                    dims(&g.input[0]),
+                    vec![
+                        DimParam(BATCH.into()),
+                        DimValue(preset.channels() as i64),
+                        DimValue(ih as i64),
+                        DimValue(iw as i64)
+                    ],
+                    "{preset}"
+                );
+                assert_eq!(g.output.len(), 1);
+                assert_eq!(g.output[0].name.as_deref(), Some(OUTPUT));
+                assert_eq!(
+                    dims(&g.output[0]),
+                    vec![DimParam(BATCH.into()), DimValue(4)]
+                );
+            }
             // Initializers: unique names, data of their shape.
             let mut known: HashSet<String> = HashSet::new();
             for t in &g.initializer {
@@ -795,14 +823,21 @@ mod tests {
             // initializer under its own name.
             for (name, _) in m.tensors() {
                 if !name.starts_with("policy.vi.") && name != "policy.reward.weight" {
-                    assert!(known.contains(&name), "{preset}: {name} not exported");
+                    // The goal network's dense weights go in transposed.
+                    let t = format!("{name}_t");
+                    assert!(
+                        known.contains(&name) || known.contains(&t),
+                        "{preset}: {name} not exported"
+                    );
                 }
             }
             // Nodes in topological order: every input is the graph input, an
             // initializer or an earlier node's output; every value is
             // produced once; the last node writes the output.
             let mut used = HashSet::new();
-            known.insert(INPUT.into());
+            for i in &g.input {
+                known.insert(i.name.clone().unwrap());
+            }
             for node in &g.node {
                 let op = node.op_type.as_deref().unwrap();
                 assert!(OPS.contains(&op), "{preset}: operator {op}");

@@ -7,10 +7,10 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use cmappo_common::frontier::{Baseline, PlannerParams};
-use cmappo_common::goals::GoalConfig;
+use cmappo_common::goals::{GoalAgreement, GoalConfig, GoalLevel, Measured};
 use cmappo_common::policy::{PolicyKind, TeamPolicy};
 use cmappo_common::preset::ModelPreset;
-use cmappo_nn::nets::{NetPolicy, PolicyModel, goal_policy};
+use cmappo_nn::nets::{NetPolicy, PolicyModel, goal_chooser, goal_policy};
 use thiserror::Error;
 
 use crate::checkpoint::{self, CheckpointError};
@@ -201,6 +201,31 @@ impl PolicySource {
                 };
                 format!("{} (v{version}, {how})", path.display())
             }
+        }
+    }
+
+    /// For a goal-level policy: the team policy [`Self::build`] gives, with
+    /// every decision counted in `tally` against the goals of the
+    /// `nearest-goal` and `assignment` planners (the same decisions: the
+    /// count draws nothing); `None` for other policies.
+    pub fn build_measured(
+        &self,
+        seed: u64,
+        tally: &Arc<GoalAgreement>,
+    ) -> Option<Box<dyn TeamPolicy>> {
+        match self {
+            Self::Learned {
+                model,
+                mode,
+                temperature,
+                goals,
+                ..
+            } if model.preset.goal_level() => {
+                let chooser = goal_chooser(model, *mode == ActionMode::Greedy, *temperature, seed);
+                let measured = Measured::new(chooser, tally.clone(), goals.cluster);
+                Some(Box::new(GoalLevel::new(measured, *goals, seed)))
+            }
+            _ => None,
         }
     }
 

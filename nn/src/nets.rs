@@ -810,8 +810,17 @@ pub fn goal_policy(
     temperature: f32,
     seed: u64,
 ) -> GoalLevel<NetChooser> {
-    let chooser = NetChooser::new(model, greedy, seed ^ 0x60a1).with_temperature(temperature);
-    GoalLevel::new(chooser, cfg, seed)
+    GoalLevel::new(goal_chooser(&model, greedy, temperature, seed), cfg, seed)
+}
+
+/// The chooser of [`goal_policy`] for an episode of seed `seed`.
+pub fn goal_chooser(
+    model: &std::sync::Arc<PolicyModel>,
+    greedy: bool,
+    temperature: f32,
+    seed: u64,
+) -> NetChooser {
+    NetChooser::new(model.clone(), greedy, seed ^ 0x60a1).with_temperature(temperature)
 }
 
 /// A learned policy as a [`TeamPolicy`]: every agent of

@@ -148,3 +148,28 @@ def test_export_needs_exactly_one_output(tmp_path: Path) -> None:
         assert "exactly one of --out" in cmd.stderr, cmd.stderr
     cmd = run("export", "--policy", src, "--out", tmp_path / "d", "--check-batch", tmp_path / "c")
     assert cmd.returncode != 0 and "--onnx" in cmd.stderr
+
+
+def compare_goals(onnx: Path, batch: Path) -> float:
+    """The largest |onnxruntime - Candle| over the real candidates of a goal
+    check batch; padded candidates must be the key bias exactly."""
+    sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
+    names = [i.name for i in sess.get_inputs()]
+    assert names == ["candidates", "agents", "key_bias"], names
+    feeds = {n: np.load(batch / f"{n}.npy") for n in names}
+    want = np.load(batch / "logits.npy")
+    (got,) = sess.run(None, feeds)
+    assert got.shape == want.shape
+    real = feeds["key_bias"][:, : want.shape[1]] == 0
+    assert real.sum() > want.shape[0], "the batch holds real candidates"
+    assert np.array_equal(got[~real], want[~real])
+    return float(np.abs(got - want)[real].max())
+
+
+def test_the_goal_network_exports(tmp_path: Path) -> None:
+    """The `goals` pointer network after one update of its recipe, on real
+    decisions of its own task (candidates rebuilt as the learner does)."""
+    d = tmp_path / "goals"
+    check(run("train", "--preset", "table1-goals", "--max-samples", "1", "--sync", "--run-dir", d))
+    onnx, batch = export(d, tmp_path)
+    assert compare_goals(onnx, batch) < TOLERANCE

@@ -48,6 +48,7 @@ pub(crate) struct Peer {
     pub(crate) grid: PathBuf,
     pub(crate) paper: PathBuf,
     pub(crate) vin: PathBuf,
+    pub(crate) goals: PathBuf,
 }
 
 impl Peer {
@@ -76,7 +77,15 @@ impl Peer {
             ]),
             // The paper network's input is 84x84 whatever the grid.
             ModelPreset::Paper => cmd.arg(&self.paper),
-            ModelPreset::Goals => anyhow::bail!("no PyTorch peer of the goals network yet"),
+            // 16 candidates and 4 agents per decision; the critic on the grid.
+            ModelPreset::Goals => cmd.arg(&self.goals).args([
+                "--height",
+                &height.to_string(),
+                "--width",
+                &width.to_string(),
+                "--seconds",
+                &seconds.to_string(),
+            ]),
             ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
                 let spec = preset.vin().context("a vin preset without its sizes")?;
                 cmd.arg(&self.vin).args([

@@ -9,8 +9,9 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use cmappo_common::MapKind;
 use cmappo_common::frontier::{Baseline, PlannerParams};
+use cmappo_common::goals::GoalAgreement;
 use cmappo_common::planning::TieBreak;
-use cmappo_common::policy::TeamPolicy;
+use cmappo_common::policy::{PolicyKind, TeamPolicy};
 use cmappo_learner::agreement::{Agreement, Tally};
 use cmappo_learner::eval::{EvalSpec, Split, evaluate};
 use cmappo_learner::policy::{ActionMode, PolicySource};
@@ -242,6 +243,10 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         })
         .collect::<Result<_>>()?;
     let tally = (!references.is_empty()).then(|| Tally::new(a.agreement.clone()));
+    // A goal-level policy's decisions are also counted against the
+    // planners' goals.
+    let goal_tally = (tally.is_some() && sources[0].kind() == PolicyKind::GoalLevel)
+        .then(|| std::sync::Arc::new(GoalAgreement::default()));
     let mut reports = Vec::new();
     for (i, source) in sources.iter().enumerate() {
         let spec = EvalSpec {
@@ -260,7 +265,8 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             (Some(t), 0) => Some((references.as_slice(), &params, t.clone())),
             _ => None,
         };
-        reports.push(eval_one(source, spec, threads, asked)?);
+        let goals = goal_tally.as_ref().filter(|_| i == 0);
+        reports.push(eval_one(source, spec, threads, asked, goals)?);
     }
     if let Some(t) = &tally {
         let r = t.report();
@@ -278,10 +284,35 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             100.0 * r.closer_to_frontier,
             r.decisions_with_frontier
         );
+        let goal_cells = goal_tally.as_ref().map(|g| g.cells()).unwrap_or_default();
+        for ((map, agents), c) in &goal_cells {
+            let share = |k: u64| 100.0 * k as f64 / c.decisions.max(1) as f64;
+            eprintln!(
+                "goal agreement, {map}, {agents} agents: of {} decisions {:.1}% take the nearest-goal planner's goal, {:.1}% the assignment planner's",
+                c.decisions,
+                share(c.nearest),
+                share(c.assignment)
+            );
+        }
         if let Some(dir) = &a.out {
             fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
             let p = dir.join("agreement.json");
-            fs::write(&p, serde_json::to_string_pretty(&r)?)
+            let mut json = serde_json::to_value(&r)?;
+            if !goal_cells.is_empty() {
+                json["goal_decisions"] = goal_cells
+                    .iter()
+                    .map(|((map, agents), c)| {
+                        serde_json::json!({
+                            "map": map,
+                            "agents": agents,
+                            "decisions": c.decisions,
+                            "nearest_goal": c.nearest as f64 / c.decisions.max(1) as f64,
+                            "assignment": c.assignment as f64 / c.decisions.max(1) as f64,
+                        })
+                    })
+                    .collect();
+            }
+            fs::write(&p, serde_json::to_string_pretty(&json)?)
                 .with_context(|| format!("writing {}", p.display()))?;
         }
     }
@@ -389,6 +420,7 @@ fn eval_one(
     spec: EvalSpec,
     threads: usize,
     asked: Option<Asked<'_>>,
+    goals: Option<&std::sync::Arc<GoalAgreement>>,
 ) -> Result<cmappo_learner::eval::EvalReport> {
     let total = spec.maps.len() * spec.agents.len() * spec.episodes;
     let bar = ProgressBar::new(total as u64);
@@ -402,7 +434,9 @@ fn eval_one(
     bar.set_message(spec.policy.clone());
     let start = Instant::now();
     let factory = |seed: u64| -> Box<dyn TeamPolicy> {
-        let inner = source.build(seed);
+        let inner = goals
+            .and_then(|g| source.build_measured(seed, g))
+            .unwrap_or_else(|| source.build(seed));
         match &asked {
             Some((planners, params, tally)) => Box::new(Agreement::new(
                 inner,

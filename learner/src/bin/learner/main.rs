@@ -322,6 +322,9 @@ enum BenchCommand {
         /// The `vin` preset's peer.
         #[arg(long, default_value = "bench/torch_vin_net.py")]
         vin_peer: PathBuf,
+        /// The `goals` preset's peer.
+        #[arg(long, default_value = "bench/torch_goal_net.py")]
+        goal_peer: PathBuf,
     },
 }
 
@@ -362,6 +365,7 @@ fn main() -> Result<()> {
                 grid_peer,
                 paper_peer,
                 vin_peer,
+                goal_peer,
             } => {
                 if threads == 0 {
                     bail!("--threads must be at least 1");
@@ -373,6 +377,7 @@ fn main() -> Result<()> {
                     grid: grid_peer,
                     paper: paper_peer,
                     vin: vin_peer,
+                    goals: goal_peer,
                 });
                 bench_cmd::bench_nets(&preset, seconds, height, width, json, peer.as_ref())
             }
@@ -426,7 +431,36 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
         "exported the policy network as ONNX (opset {})",
         onnx::OPSET
     );
-    if let Some(dir) = &a.check_batch {
+    if let Some(dir) = &a.check_batch
+        && model.preset.goal_level()
+    {
+        let s = &loaded.state;
+        let rollout = cmappo_actor::rollout::RolloutConfig {
+            preset: s.model,
+            env: s.config.env.clone(),
+            agents_min: s.config.agents_min,
+            agents_max: s.config.agents_max,
+            maps: s.config.maps.clone(),
+            envs: 4,
+            segment_steps: s.config.segment_steps,
+            seed: 7,
+            goals: s.config.goals,
+        };
+        let b = cmappo_learner::onnx_goals::goal_check_batch(&model, &loaded.model, rollout, 32)?;
+        fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        for (name, (shape, data)) in [
+            ("candidates", &b.candidates),
+            ("agents", &b.agents),
+            ("key_bias", &b.key_bias),
+            ("logits", &b.logits),
+        ] {
+            write_replacing(
+                &dir.join(format!("{name}.npy")),
+                &onnx::npy_f32(shape, data),
+            )?;
+        }
+        info!(dir = %dir.display(), rows = b.logits.0[0], "wrote the goal check batch");
+    } else if let Some(dir) = &a.check_batch {
         let s = &loaded.state;
         let agents = s
             .config

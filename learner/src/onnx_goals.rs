@@ -1,0 +1,386 @@
+//! ONNX export of the goal-level policy network (`goals` preset): the
+//! pointer network of [`cmappo_nn::goalnet::GoalNet`] as a graph of
+//! standard opset-17 operators, and a check batch of real decisions.
+//!
+//! Inputs (float32): [`CANDIDATES`] (N, C, 8), the candidates' features
+//! ([`cmappo_common::goals::GOAL_FEATURES`]), [`AGENTS`] (N, A, 8), the agent
+//! tokens ([`cmappo_common::goals::AGENT_FEATURES`], the deciding agent
+//! first), and [`KEY_BIAS`] (N, C + A), 0 for a real token and -1e9 for
+//! padding (candidates first, then agents). Output [`OUTPUT`] (N, C): one
+//! logit per candidate, exactly the key bias where it is padding. N, C and A
+//! are symbolic. The candidates and their features are computed outside
+//! the graph from the team map (`cmappo_common::goals::candidates`,
+//! `agent_features`), as actors and `learner eval` compute them.
+
+use std::collections::HashMap;
+
+use candle_core::Tensor;
+use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES, replay};
+use cmappo_nn::nets::{GoalInputs, PolicyModel};
+use cmappo_proto::onnx::tensor_proto::DataType;
+use cmappo_proto::onnx::tensor_shape_proto::{Dimension, dimension};
+use cmappo_proto::onnx::type_proto;
+use cmappo_proto::onnx::{
+    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto,
+    TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
+};
+
+use crate::onnx::{IR_VERSION, OPSET, OUTPUT, OnnxError};
+
+/// Input names of the goal graph.
+pub const CANDIDATES: &str = "candidates";
+pub const AGENTS: &str = "agents";
+pub const KEY_BIAS: &str = "key_bias";
+
+struct G {
+    tensors: HashMap<String, Tensor>,
+    nodes: Vec<NodeProto>,
+    inits: Vec<TensorProto>,
+    next: usize,
+}
+
+fn attr_int(name: &str, v: i64) -> AttributeProto {
+    AttributeProto {
+        name: Some(name.into()),
+        r#type: Some(cmappo_proto::onnx::attribute_proto::AttributeType::Int as i32),
+        i: Some(v),
+        ..AttributeProto::default()
+    }
+}
+
+fn attr_float(name: &str, v: f32) -> AttributeProto {
+    AttributeProto {
+        name: Some(name.into()),
+        r#type: Some(cmappo_proto::onnx::attribute_proto::AttributeType::Float as i32),
+        f: Some(v),
+        ..AttributeProto::default()
+    }
+}
+
+fn attr_ints(name: &str, v: &[i64]) -> AttributeProto {
+    AttributeProto {
+        name: Some(name.into()),
+        r#type: Some(cmappo_proto::onnx::attribute_proto::AttributeType::Ints as i32),
+        ints: v.to_vec(),
+        ..AttributeProto::default()
+    }
+}
+
+impl G {
+    fn init(&mut self, name: &str, dims: &[usize], ty: DataType, raw: Vec<u8>) -> String {
+        if !self.inits.iter().any(|t| t.name.as_deref() == Some(name)) {
+            self.inits.push(TensorProto {
+                dims: dims.iter().map(|&d| d as i64).collect(),
+                data_type: Some(ty as i32),
+                name: Some(name.into()),
+                raw_data: Some(raw),
+                ..TensorProto::default()
+            });
+        }
+        name.into()
+    }
+
+    fn floats(&mut self, name: &str, dims: &[usize], data: &[f32]) -> String {
+        let raw = data.iter().flat_map(|x| x.to_le_bytes()).collect();
+        self.init(name, dims, DataType::Float, raw)
+    }
+
+    fn ints(&mut self, name: &str, data: &[i64]) -> String {
+        let raw = data.iter().flat_map(|x| x.to_le_bytes()).collect();
+        self.init(name, &[data.len()], DataType::Int64, raw)
+    }
+
+    fn tensor(&self, name: &str, want: &[usize]) -> Result<Vec<f32>, OnnxError> {
+        let t = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| OnnxError::Missing(name.into()))?;
+        if t.dims() != want {
+            return Err(OnnxError::Shape {
+                name: name.into(),
+                preset: cmappo_common::preset::ModelPreset::Goals,
+                got: t.dims().to_vec(),
+                want: want.to_vec(),
+            });
+        }
+        Ok(t.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    fn node(&mut self, op: &str, inputs: &[&str], attrs: Vec<AttributeProto>) -> String {
+        self.next += 1;
+        let out = format!("{}_{}", op.to_ascii_lowercase(), self.next);
+        self.node_to(op, inputs, attrs, &out)
+    }
+
+    fn node_to(
+        &mut self,
+        op: &str,
+        inputs: &[&str],
+        attrs: Vec<AttributeProto>,
+        out: &str,
+    ) -> String {
+        self.nodes.push(NodeProto {
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: vec![out.into()],
+            name: Some(format!("{op}_{}", self.nodes.len())),
+            op_type: Some(op.into()),
+            domain: None,
+            attribute: attrs,
+            doc_string: None,
+        });
+        out.into()
+    }
+
+    /// `x W^T + b` over the last axis of `x` for the checkpoint's
+    /// `{layer}.weight` (o, i) (stored transposed as `{layer}.weight_t`)
+    /// and `{layer}.bias`; through a ReLU when `relu`.
+    fn linear(
+        &mut self,
+        x: &str,
+        layer: &str,
+        (o, i): (usize, usize),
+        relu: bool,
+    ) -> Result<String, OnnxError> {
+        let w = self.tensor(&format!("{layer}.weight"), &[o, i])?;
+        let mut wt = vec![0f32; o * i];
+        for r in 0..o {
+            for c in 0..i {
+                wt[c * o + r] = w[r * i + c];
+            }
+        }
+        let wt = self.floats(&format!("{layer}.weight_t"), &[i, o], &wt);
+        let b = self.tensor(&format!("{layer}.bias"), &[o])?;
+        let b = self.floats(&format!("{layer}.bias"), &[o], &b);
+        let y = self.node("MatMul", &[x, &wt], Vec::new());
+        let y = self.node("Add", &[&y, &b], Vec::new());
+        Ok(if relu {
+            self.node("Relu", &[&y], Vec::new())
+        } else {
+            y
+        })
+    }
+
+    fn norm(&mut self, x: &str, layer: &str, d: usize) -> Result<String, OnnxError> {
+        let w = self.tensor(&format!("{layer}.weight"), &[d])?;
+        let w = self.floats(&format!("{layer}.weight"), &[d], &w);
+        let b = self.tensor(&format!("{layer}.bias"), &[d])?;
+        let b = self.floats(&format!("{layer}.bias"), &[d], &b);
+        Ok(self.node(
+            "LayerNormalization",
+            &[x, &w, &b],
+            vec![
+                attr_int("axis", -1),
+                attr_float("epsilon", cmappo_nn::ops::attn::NORM_EPS),
+            ],
+        ))
+    }
+}
+
+fn value_info(name: &str, dims: &[&str], fixed: Option<usize>) -> ValueInfoProto {
+    let mut dim: Vec<Dimension> = dims
+        .iter()
+        .map(|d| Dimension {
+            denotation: None,
+            value: Some(dimension::Value::DimParam((*d).into())),
+        })
+        .collect();
+    if let Some(n) = fixed {
+        dim.push(Dimension {
+            denotation: None,
+            value: Some(dimension::Value::DimValue(n as i64)),
+        });
+    }
+    ValueInfoProto {
+        name: Some(name.into()),
+        r#type: Some(TypeProto {
+            denotation: None,
+            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
+                elem_type: Some(DataType::Float as i32),
+                shape: Some(TensorShapeProto { dim }),
+            })),
+        }),
+        doc_string: None,
+    }
+}
+
+/// The ONNX model of a `goals` policy (see the module docs).
+pub fn goal_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
+    let Some(net) = model.net().goal() else {
+        return Err(OnnxError::Invalid(format!(
+            "the {} preset has no goal network",
+            model.preset
+        )));
+    };
+    let spec = net.spec;
+    let (d, heads, f) = (spec.width, spec.heads, spec.ffn);
+    let dh = d / heads;
+    let mut g = G {
+        tensors: model.tensors().into_iter().collect(),
+        nodes: Vec::new(),
+        inits: Vec::new(),
+        next: 0,
+    };
+    let ec = g.linear(CANDIDATES, "policy.cand", (d, GOAL_FEATURES), true)?;
+    let ea = g.linear(AGENTS, "policy.agent", (d, AGENT_FEATURES), true)?;
+    let mut x = g.node("Concat", &[&ec, &ea], vec![attr_int("axis", 1)]);
+    let qkv_shape = g.ints("const.qkv_shape", &[0, 0, 3, heads as i64, dh as i64]);
+    let tok_shape = g.ints("const.token_shape", &[0, 0, d as i64]);
+    let axes12 = g.ints("const.axes_1_2", &[1, 2]);
+    let bias = g.node("Unsqueeze", &[KEY_BIAS, &axes12], Vec::new());
+    let scale = g.floats("const.attention_scale", &[], &[1.0 / (dh as f32).sqrt()]);
+    for i in 0..spec.layers {
+        let p = format!("policy.b{i}");
+        let h = g.norm(&x, &format!("{p}.norm1"), d)?;
+        let qkv = g.linear(&h, &format!("{p}.qkv"), (3 * d, d), false)?;
+        let qkv = g.node("Reshape", &[&qkv, &qkv_shape], Vec::new());
+        // (N, T, 3, H, dh) -> (3, N, H, T, dh).
+        let qkv = g.node(
+            "Transpose",
+            &[&qkv],
+            vec![attr_ints("perm", &[2, 0, 3, 1, 4])],
+        );
+        let part = |g: &mut G, k: i64| {
+            let idx = g.ints(&format!("const.index_{k}"), &[k]);
+            let t = g.node("Gather", &[&qkv, &idx], vec![attr_int("axis", 0)]);
+            let axis0 = g.ints("const.axes_0", &[0]);
+            g.node("Squeeze", &[&t, &axis0], Vec::new())
+        };
+        let (q, k, v) = (part(&mut g, 0), part(&mut g, 1), part(&mut g, 2));
+        let kt = g.node("Transpose", &[&k], vec![attr_ints("perm", &[0, 1, 3, 2])]);
+        let s = g.node("MatMul", &[&q, &kt], Vec::new());
+        let s = g.node("Mul", &[&s, &scale], Vec::new());
+        let s = g.node("Add", &[&s, &bias], Vec::new());
+        let pr = g.node("Softmax", &[&s], vec![attr_int("axis", -1)]);
+        let o = g.node("MatMul", &[&pr, &v], Vec::new());
+        let o = g.node("Transpose", &[&o], vec![attr_ints("perm", &[0, 2, 1, 3])]);
+        let o = g.node("Reshape", &[&o, &tok_shape], Vec::new());
+        let o = g.linear(&o, &format!("{p}.out"), (d, d), false)?;
+        x = g.node("Add", &[&x, &o], Vec::new());
+        let h = g.norm(&x, &format!("{p}.norm2"), d)?;
+        let h = g.linear(&h, &format!("{p}.ff1"), (f, d), true)?;
+        let h = g.linear(&h, &format!("{p}.ff2"), (d, f), false)?;
+        x = g.node("Add", &[&x, &h], Vec::new());
+    }
+    // The candidate tokens: the first C of the T.
+    let shape = g.node("Shape", &[CANDIDATES], Vec::new());
+    let one = g.ints("const.index_1", &[1]);
+    let two = g.ints("const.index_2", &[2]);
+    let zero = g.ints("const.zero", &[0]);
+    let c = g.node("Slice", &[&shape, &one, &two], Vec::new());
+    let x = g.node("Slice", &[&x, &zero, &c, &one], Vec::new());
+    let h = g.norm(&x, "policy.norm", d)?;
+    let h = g.linear(&h, "policy.score1", (d, d), true)?;
+    let s = g.linear(&h, "policy.score2", (1, d), false)?;
+    let s = g.node("Squeeze", &[&s, &two], Vec::new());
+    let cbias = g.node("Slice", &[KEY_BIAS, &zero, &c, &one], Vec::new());
+    let real = g.floats("const.real_below", &[], &[-1.0]);
+    let pad = g.node("Less", &[&cbias, &real], Vec::new());
+    g.node_to("Where", &[&pad, &cbias, &s], Vec::new(), OUTPUT);
+    let doc = format!(
+        "cmappo goals policy (a pointer over candidate goals): inputs {CANDIDATES} float32 \
+         (batch, candidates, {GOAL_FEATURES}), {AGENTS} float32 (batch, agents, {AGENT_FEATURES}), \
+         {KEY_BIAS} float32 (batch, candidates + agents), 0 or -1e9 for padding; output {OUTPUT} \
+         float32 (batch, candidates). See docs/export.md."
+    );
+    let graph = GraphProto {
+        node: g.nodes,
+        name: Some("cmappo_goals_policy".into()),
+        initializer: g.inits,
+        doc_string: Some(doc.clone()),
+        input: vec![
+            value_info(CANDIDATES, &["batch", "candidates"], Some(GOAL_FEATURES)),
+            value_info(AGENTS, &["batch", "agents"], Some(AGENT_FEATURES)),
+            value_info(KEY_BIAS, &["batch", "tokens"], None),
+        ],
+        output: vec![value_info(OUTPUT, &["batch", "candidates"], None)],
+        value_info: Vec::new(),
+    };
+    let meta = |k: &str, v: String| StringStringEntryProto {
+        key: Some(k.into()),
+        value: Some(v),
+    };
+    Ok(ModelProto {
+        ir_version: Some(IR_VERSION),
+        opset_import: vec![OperatorSetIdProto {
+            domain: Some(String::new()),
+            version: Some(OPSET),
+        }],
+        producer_name: Some("cmappo".into()),
+        producer_version: Some(env!("CARGO_PKG_VERSION").into()),
+        domain: None,
+        model_version: None,
+        doc_string: Some(doc),
+        graph: Some(graph),
+        metadata_props: vec![meta("preset", model.preset.name().into())],
+    })
+}
+
+/// Real decisions of the model's own task and Candle's logits on them:
+/// what `learner export --onnx --check-batch` writes for a `goals` policy.
+#[derive(Debug, Clone)]
+pub struct GoalCheckBatch {
+    /// (N, C, 8), (N, A, 8), (N, C + A), (N, C).
+    pub candidates: (Vec<usize>, Vec<f32>),
+    pub agents: (Vec<usize>, Vec<f32>),
+    pub key_bias: (Vec<usize>, Vec<f32>),
+    pub logits: (Vec<usize>, Vec<f32>),
+}
+
+/// `rows` decisions (at least 1) from the model playing its own run
+/// configuration (`rollout`, a few environments), rebuilt as the learner
+/// rebuilds them, padded to the batch's largest, with Candle's logits.
+pub fn goal_check_batch(
+    model: &PolicyModel,
+    weights: &[u8],
+    rollout: cmappo_actor::rollout::RolloutConfig,
+    rows: usize,
+) -> Result<GoalCheckBatch, OnnxError> {
+    use cmappo_actor::rollout::RolloutWorker;
+    let err = |e: String| OnnxError::Invalid(e);
+    let (cfg, scan) = (rollout.goals, rollout.env.scan_range);
+    let mut w = RolloutWorker::new(rollout, weights, 0, cmappo_common::Stage::FULL)
+        .map_err(|e| err(e.to_string()))?;
+    let (mut segs, mut ended) = (Vec::new(), Vec::new());
+    let mut inputs = Vec::new();
+    let mut steps = 0;
+    while inputs.len() < rows {
+        w.step(&mut segs, &mut ended)
+            .map_err(|e| err(e.to_string()))?;
+        steps += 1;
+        if steps % 32 == 0 {
+            w.flush(&mut segs);
+        }
+        for s in segs.drain(..) {
+            for d in replay(&s, cfg, scan)?.into_iter().flatten() {
+                inputs.push(d);
+            }
+        }
+        if steps > 100_000 {
+            return Err(err(format!(
+                "only {} decisions in {steps} steps",
+                inputs.len()
+            )));
+        }
+    }
+    // Every fourth, for variety, then the first ones to fill the batch.
+    let mut picked: Vec<_> = inputs.iter().step_by(4).take(rows).collect();
+    picked.extend(inputs.iter().take(rows - picked.len()));
+    let x = GoalInputs::new(
+        picked.iter().map(|d| (&d.candidates[..], &d.agents[..])),
+        &candle_core::Device::Cpu,
+    )?;
+    let net = model
+        .net()
+        .goal()
+        .ok_or_else(|| err("not a goal network".into()))?;
+    let logits = net.forward(&x)?;
+    let dims = |t: &Tensor| t.dims().to_vec();
+    let flat = |t: &Tensor| t.flatten_all().and_then(|x| x.to_vec1::<f32>());
+    let key_bias = Tensor::cat(&[&x.cand_bias, &x.agent_bias], 1)?;
+    Ok(GoalCheckBatch {
+        candidates: (dims(&x.cands), flat(&x.cands)?),
+        agents: (dims(&x.agents), flat(&x.agents)?),
+        key_bias: (dims(&key_bias), flat(&key_bias)?),
+        logits: (dims(&logits), flat(&logits)?),
+    })
+}
