@@ -18,7 +18,7 @@ use cmappo_common::episode::policy_seed;
 use cmappo_common::frontier::{Baseline, PlannerParams};
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::obs::{CHANNELS, Plane};
-use cmappo_common::policy::TeamPolicy;
+use cmappo_common::policy::{PolicyKind, TeamPolicy};
 use cmappo_common::{Action, CommonError, Env, EnvConfig, MapKind, RewardConfig, Stage};
 use cmappo_learner::checkpoint;
 use cmappo_learner::policy::{ActionMode, PolicySource};
@@ -792,8 +792,12 @@ impl Policy {
     /// its preset needs computed from the team map.
     fn logits<'py>(&self, py: Python<'py>, team: &Team) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let Some(net) = &self.net else {
+            let what = match self.source.kind() {
+                PolicyKind::GoalLevel => "a goal-level policy: it scores goals, not moves, and",
+                _ => "a planner: it",
+            };
             return Err(PyValueError::new_err(format!(
-                "{} is a planner: it has no logits",
+                "{} is {what} has no move logits",
                 self.name
             )));
         };

@@ -173,3 +173,8 @@ def test_the_goal_network_exports(tmp_path: Path) -> None:
     check(run("train", "--preset", "table1-goals", "--max-samples", "1", "--sync", "--run-dir", d))
     onnx, batch = export(d, tmp_path)
     assert compare_goals(onnx, batch) < TOLERANCE
+
+
+def test_the_shipped_goal_model_exports(tmp_path: Path) -> None:
+    onnx, batch = export(ROOT / "models" / "table1-goals", tmp_path)
+    assert compare_goals(onnx, batch) < TOLERANCE

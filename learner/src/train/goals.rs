@@ -136,7 +136,6 @@ impl Learner {
                 chains.push((si, agent, events, first));
             }
         }
-        let boot_first = rows.len();
         let mut boot_at = Vec::with_capacity(segs.len());
         for (si, seg) in segs.iter().enumerate() {
             boot_at.push(rows.len());
@@ -155,7 +154,6 @@ impl Learner {
                 .flatten_all()?
                 .to_vec1()?
         };
-        debug_assert!(boot_first <= values.len());
 
         // 2. Advantages and returns per chain; the decisions with
         //    candidates are the samples.
