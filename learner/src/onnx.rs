@@ -103,14 +103,7 @@ pub fn policy_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
     let preset = model.preset;
     let (ih, iw) = preset.input_hw(model.height, model.width);
     let c = preset.channels();
-    let tensors: HashMap<String, Tensor> = model.tensors().into_iter().collect();
-    let mut g = Builder {
-        preset,
-        tensors,
-        nodes: Vec::new(),
-        inits: Vec::new(),
-        next: 0,
-    };
+    let mut g = Builder::new(model);
     match model.net() {
         PolicyNet::Conv(_) => conv_graph(&mut g, ih, iw)?,
         PolicyNet::Vin(net) => vin_graph(&mut g, ih, iw, &net.transition()?)?,
@@ -156,18 +149,28 @@ pub fn policy_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
 }
 
 /// The nodes and initializers of a graph under construction.
-struct Builder {
-    preset: ModelPreset,
-    tensors: HashMap<String, Tensor>,
-    nodes: Vec<NodeProto>,
-    inits: Vec<TensorProto>,
-    next: usize,
+pub(crate) struct Builder {
+    pub(crate) preset: ModelPreset,
+    pub(crate) tensors: HashMap<String, Tensor>,
+    pub(crate) nodes: Vec<NodeProto>,
+    pub(crate) inits: Vec<TensorProto>,
+    pub(crate) next: usize,
 }
 
 impl Builder {
-    /// The checkpoint's tensor `name` as an initializer of the same name,
-    /// checked to have shape `want`; returns its name.
-    fn weight(&mut self, name: &str, want: &[usize]) -> Result<String, OnnxError> {
+    /// An empty graph over the tensors of `model`.
+    pub(crate) fn new(model: &PolicyModel) -> Self {
+        Self {
+            preset: model.preset,
+            tensors: model.tensors().into_iter().collect(),
+            nodes: Vec::new(),
+            inits: Vec::new(),
+            next: 0,
+        }
+    }
+
+    /// The checkpoint's tensor `name`, checked to have shape `want`.
+    pub(crate) fn tensor(&self, name: &str, want: &[usize]) -> Result<Vec<f32>, OnnxError> {
         let t = self
             .tensors
             .get(name)
@@ -180,25 +183,37 @@ impl Builder {
                 want: want.to_vec(),
             });
         }
-        let data = t.flatten_all()?.to_vec1::<f32>()?;
+        Ok(t.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// The checkpoint's tensor `name` as an initializer of the same name,
+    /// checked to have shape `want`; returns its name.
+    pub(crate) fn weight(&mut self, name: &str, want: &[usize]) -> Result<String, OnnxError> {
+        let data = self.tensor(name, want)?;
         Ok(self.floats(name, want, &data))
     }
 
     /// A float32 initializer.
-    fn floats(&mut self, name: &str, dims: &[usize], data: &[f32]) -> String {
+    pub(crate) fn floats(&mut self, name: &str, dims: &[usize], data: &[f32]) -> String {
         let raw = data.iter().flat_map(|x| x.to_le_bytes()).collect();
         self.init(name, dims, DataType::Float, raw)
     }
 
     /// An int64 initializer.
-    fn ints(&mut self, name: &str, data: &[i64]) -> String {
+    pub(crate) fn ints(&mut self, name: &str, data: &[i64]) -> String {
         let raw = data.iter().flat_map(|x| x.to_le_bytes()).collect();
         self.init(name, &[data.len()], DataType::Int64, raw)
     }
 
     /// An initializer; a name given twice is one tensor (the constants'
     /// names say their values).
-    fn init(&mut self, name: &str, dims: &[usize], ty: DataType, raw: Vec<u8>) -> String {
+    pub(crate) fn init(
+        &mut self,
+        name: &str,
+        dims: &[usize],
+        ty: DataType,
+        raw: Vec<u8>,
+    ) -> String {
         if self.inits.iter().any(|t| t.name.as_deref() == Some(name)) {
             return name.into();
         }
@@ -213,14 +228,14 @@ impl Builder {
     }
 
     /// A node of one output, named after the operator and a counter.
-    fn node(&mut self, op: &str, inputs: &[&str], attrs: Vec<AttributeProto>) -> String {
+    pub(crate) fn node(&mut self, op: &str, inputs: &[&str], attrs: Vec<AttributeProto>) -> String {
         self.next += 1;
         let out = format!("{}_{}", op.to_ascii_lowercase(), self.next);
         self.node_to(op, inputs, attrs, &out)
     }
 
     /// A node whose one output is `out`.
-    fn node_to(
+    pub(crate) fn node_to(
         &mut self,
         op: &str,
         inputs: &[&str],
@@ -306,7 +321,7 @@ fn conv_attrs(k: usize, stride: usize, pad: usize) -> Vec<AttributeProto> {
     ]
 }
 
-fn attr_int(name: &str, v: i64) -> AttributeProto {
+pub(crate) fn attr_int(name: &str, v: i64) -> AttributeProto {
     AttributeProto {
         name: Some(name.into()),
         r#type: Some(AttributeType::Int as i32),
@@ -315,7 +330,16 @@ fn attr_int(name: &str, v: i64) -> AttributeProto {
     }
 }
 
-fn attr_ints(name: &str, v: &[i64]) -> AttributeProto {
+pub(crate) fn attr_float(name: &str, v: f32) -> AttributeProto {
+    AttributeProto {
+        name: Some(name.into()),
+        r#type: Some(AttributeType::Float as i32),
+        f: Some(v),
+        ..AttributeProto::default()
+    }
+}
+
+pub(crate) fn attr_ints(name: &str, v: &[i64]) -> AttributeProto {
     AttributeProto {
         name: Some(name.into()),
         r#type: Some(AttributeType::Ints as i32),

@@ -12,8 +12,6 @@
 //! the graph from the team map (`cmappo_common::goals::candidates`,
 //! `agent_features`), as actors and `learner eval` compute them.
 
-use std::collections::HashMap;
-
 use candle_core::Tensor;
 use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES, replay};
 use cmappo_nn::nets::{GoalInputs, PolicyModel};
@@ -21,116 +19,30 @@ use cmappo_proto::onnx::tensor_proto::DataType;
 use cmappo_proto::onnx::tensor_shape_proto::{Dimension, dimension};
 use cmappo_proto::onnx::type_proto;
 use cmappo_proto::onnx::{
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto,
-    TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
+    GraphProto, ModelProto, OperatorSetIdProto, StringStringEntryProto, TensorShapeProto,
+    TypeProto, ValueInfoProto,
 };
 
-use crate::onnx::{IR_VERSION, OPSET, OUTPUT, OnnxError};
+use crate::onnx::{Builder, IR_VERSION, OPSET, OUTPUT, OnnxError, attr_float, attr_int, attr_ints};
 
 /// Input names of the goal graph.
 pub const CANDIDATES: &str = "candidates";
 pub const AGENTS: &str = "agents";
 pub const KEY_BIAS: &str = "key_bias";
 
-struct G {
-    tensors: HashMap<String, Tensor>,
-    nodes: Vec<NodeProto>,
-    inits: Vec<TensorProto>,
-    next: usize,
-}
-
-fn attr_int(name: &str, v: i64) -> AttributeProto {
-    AttributeProto {
-        name: Some(name.into()),
-        r#type: Some(cmappo_proto::onnx::attribute_proto::AttributeType::Int as i32),
-        i: Some(v),
-        ..AttributeProto::default()
-    }
-}
-
-fn attr_float(name: &str, v: f32) -> AttributeProto {
-    AttributeProto {
-        name: Some(name.into()),
-        r#type: Some(cmappo_proto::onnx::attribute_proto::AttributeType::Float as i32),
-        f: Some(v),
-        ..AttributeProto::default()
-    }
-}
-
-fn attr_ints(name: &str, v: &[i64]) -> AttributeProto {
-    AttributeProto {
-        name: Some(name.into()),
-        r#type: Some(cmappo_proto::onnx::attribute_proto::AttributeType::Ints as i32),
-        ints: v.to_vec(),
-        ..AttributeProto::default()
-    }
-}
-
-impl G {
-    fn init(&mut self, name: &str, dims: &[usize], ty: DataType, raw: Vec<u8>) -> String {
-        if !self.inits.iter().any(|t| t.name.as_deref() == Some(name)) {
-            self.inits.push(TensorProto {
-                dims: dims.iter().map(|&d| d as i64).collect(),
-                data_type: Some(ty as i32),
-                name: Some(name.into()),
-                raw_data: Some(raw),
-                ..TensorProto::default()
-            });
-        }
-        name.into()
-    }
-
-    fn floats(&mut self, name: &str, dims: &[usize], data: &[f32]) -> String {
-        let raw = data.iter().flat_map(|x| x.to_le_bytes()).collect();
-        self.init(name, dims, DataType::Float, raw)
-    }
-
-    fn ints(&mut self, name: &str, data: &[i64]) -> String {
-        let raw = data.iter().flat_map(|x| x.to_le_bytes()).collect();
-        self.init(name, &[data.len()], DataType::Int64, raw)
-    }
-
-    fn tensor(&self, name: &str, want: &[usize]) -> Result<Vec<f32>, OnnxError> {
-        let t = self
-            .tensors
-            .get(name)
-            .ok_or_else(|| OnnxError::Missing(name.into()))?;
-        if t.dims() != want {
-            return Err(OnnxError::Shape {
-                name: name.into(),
-                preset: cmappo_common::preset::ModelPreset::Goals,
-                got: t.dims().to_vec(),
-                want: want.to_vec(),
-            });
-        }
-        Ok(t.flatten_all()?.to_vec1::<f32>()?)
-    }
-
-    fn node(&mut self, op: &str, inputs: &[&str], attrs: Vec<AttributeProto>) -> String {
-        self.next += 1;
-        let out = format!("{}_{}", op.to_ascii_lowercase(), self.next);
-        self.node_to(op, inputs, attrs, &out)
-    }
-
-    fn node_to(
+/// The goal network's layers on the shared graph builder.
+trait GoalLayers {
+    fn linear(
         &mut self,
-        op: &str,
-        inputs: &[&str],
-        attrs: Vec<AttributeProto>,
-        out: &str,
-    ) -> String {
-        self.nodes.push(NodeProto {
-            input: inputs.iter().map(|s| s.to_string()).collect(),
-            output: vec![out.into()],
-            name: Some(format!("{op}_{}", self.nodes.len())),
-            op_type: Some(op.into()),
-            domain: None,
-            attribute: attrs,
-            doc_string: None,
-        });
-        out.into()
-    }
+        x: &str,
+        layer: &str,
+        oi: (usize, usize),
+        relu: bool,
+    ) -> Result<String, OnnxError>;
+    fn norm(&mut self, x: &str, layer: &str, d: usize) -> Result<String, OnnxError>;
+}
 
+impl GoalLayers for Builder {
     /// `x W^T + b` over the last axis of `x` for the checkpoint's
     /// `{layer}.weight` (o, i) (stored transposed as `{layer}.weight_t`)
     /// and `{layer}.bias`; through a ReLU when `relu`.
@@ -149,8 +61,7 @@ impl G {
             }
         }
         let wt = self.floats(&format!("{layer}.weight_t"), &[i, o], &wt);
-        let b = self.tensor(&format!("{layer}.bias"), &[o])?;
-        let b = self.floats(&format!("{layer}.bias"), &[o], &b);
+        let b = self.weight(&format!("{layer}.bias"), &[o])?;
         let y = self.node("MatMul", &[x, &wt], Vec::new());
         let y = self.node("Add", &[&y, &b], Vec::new());
         Ok(if relu {
@@ -161,10 +72,8 @@ impl G {
     }
 
     fn norm(&mut self, x: &str, layer: &str, d: usize) -> Result<String, OnnxError> {
-        let w = self.tensor(&format!("{layer}.weight"), &[d])?;
-        let w = self.floats(&format!("{layer}.weight"), &[d], &w);
-        let b = self.tensor(&format!("{layer}.bias"), &[d])?;
-        let b = self.floats(&format!("{layer}.bias"), &[d], &b);
+        let w = self.weight(&format!("{layer}.weight"), &[d])?;
+        let b = self.weight(&format!("{layer}.bias"), &[d])?;
         Ok(self.node(
             "LayerNormalization",
             &[x, &w, &b],
@@ -214,12 +123,7 @@ pub fn goal_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
     let spec = net.spec;
     let (d, heads, f) = (spec.width, spec.heads, spec.ffn);
     let dh = d / heads;
-    let mut g = G {
-        tensors: model.tensors().into_iter().collect(),
-        nodes: Vec::new(),
-        inits: Vec::new(),
-        next: 0,
-    };
+    let mut g = Builder::new(model);
     let ec = g.linear(CANDIDATES, "policy.cand", (d, GOAL_FEATURES), true)?;
     let ea = g.linear(AGENTS, "policy.agent", (d, AGENT_FEATURES), true)?;
     let mut x = g.node("Concat", &[&ec, &ea], vec![attr_int("axis", 1)]);
@@ -239,7 +143,7 @@ pub fn goal_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
             &[&qkv],
             vec![attr_ints("perm", &[2, 0, 3, 1, 4])],
         );
-        let part = |g: &mut G, k: i64| {
+        let part = |g: &mut Builder, k: i64| {
             let idx = g.ints(&format!("const.index_{k}"), &[k]);
             let t = g.node("Gather", &[&qkv, &idx], vec![attr_int("axis", 0)]);
             let axis0 = g.ints("const.axes_0", &[0]);

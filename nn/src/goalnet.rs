@@ -17,7 +17,7 @@ use candle_nn::{Linear, VarBuilder, linear};
 use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES};
 use cmappo_common::preset::{GoalNetSpec, ModelPreset};
 
-use crate::ops::attn::{NORM_EPS, attention, dot, layer_norm};
+use crate::ops::attn::{Attention, attention, dot, layer_norm, layer_norm_rows};
 use crate::ops::dense::dense;
 
 /// The logit of a padding candidate: exp of it is 0 in f32, so it takes no
@@ -287,17 +287,9 @@ impl NormW {
     }
 
     fn apply(&self, x: &[f32], y: &mut Vec<f32>) {
-        let d = self.w.len();
         y.clear();
         y.resize(x.len(), 0.0);
-        for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
-            let mean = xr.iter().sum::<f32>() / d as f32;
-            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
-            let inv = 1.0 / (var + NORM_EPS).sqrt();
-            for j in 0..d {
-                yr[j] = (xr[j] - mean) * inv * self.w[j] + self.b[j];
-            }
-        }
+        layer_norm_rows(x, &self.w, &self.b, y);
     }
 }
 
@@ -314,7 +306,8 @@ struct BlockW {
 /// The goal network's weights copied out of Candle, for one decision at a
 /// time without a graph: what an actor, `learner eval` and Python run per
 /// decision (Candle's per-op cost dominates a single small decision). The
-/// same arithmetic as [`GoalNet::forward`] (checked in the tests below).
+/// same arithmetic as [`GoalNet::forward`] (the fused ops' slice kernels,
+/// plain dense layers; checked against the graph in the tests below).
 #[derive(Debug, Clone)]
 pub struct GoalWeights {
     spec: GoalNetSpec,
@@ -359,7 +352,6 @@ impl GoalWeights {
         let c = cands.len() / GOAL_FEATURES;
         let a = agents.len() / AGENT_FEATURES;
         let (d, heads) = (self.spec.width, self.spec.heads);
-        let dh = d / heads;
         let t = c + a;
         let (mut x, mut tmp, mut h, mut qkv, mut att) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -367,38 +359,14 @@ impl GoalWeights {
         self.agent
             .apply(&agents[..a * AGENT_FEATURES], true, &mut tmp);
         x.extend_from_slice(&tmp);
-        let scale = 1.0 / (dh as f32).sqrt();
-        let mut p = vec![0f32; t];
+        let op = Attention { b: 1, t, d, heads };
+        let bias = vec![0f32; t];
         for blk in &self.blocks {
             blk.norm1.apply(&x, &mut h);
             blk.qkv.apply(&h, false, &mut qkv);
             att.clear();
             att.resize(t * d, 0.0);
-            for head in 0..heads {
-                let at = |tok: usize, s: usize| tok * 3 * d + s * d + head * dh;
-                for i in 0..t {
-                    let q = &qkv[at(i, 0)..at(i, 0) + dh];
-                    let mut m = f32::NEG_INFINITY;
-                    for (u, pu) in p.iter_mut().enumerate() {
-                        let k = &qkv[at(u, 1)..at(u, 1) + dh];
-                        *pu = dot(q, k) * scale;
-                        m = m.max(*pu);
-                    }
-                    let mut total = 0.0;
-                    for pu in p.iter_mut() {
-                        *pu = (*pu - m).exp();
-                        total += *pu;
-                    }
-                    let o = &mut att[i * d + head * dh..i * d + (head + 1) * dh];
-                    for (u, pu) in p.iter().enumerate() {
-                        let v = &qkv[at(u, 2)..at(u, 2) + dh];
-                        let wgt = pu / total;
-                        for (oj, vj) in o.iter_mut().zip(v) {
-                            *oj += wgt * vj;
-                        }
-                    }
-                }
-            }
+            op.forward_slices(&qkv, &bias, &mut att);
             blk.out.apply(&att, false, &mut tmp);
             x.iter_mut().zip(&tmp).for_each(|(xi, ti)| *xi += ti);
             blk.norm2.apply(&x, &mut h);

@@ -81,12 +81,7 @@ impl CustomOp3 for LayerNorm {
         let w = f32_slice(self.name(), ws, wl, d)?;
         let b = f32_slice(self.name(), bs, bl, d)?;
         let mut y = vec![0f32; n * d];
-        for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
-            let (mean, inv) = stats(xr);
-            for j in 0..d {
-                yr[j] = (xr[j] - mean) * inv * w[j] + b[j];
-            }
-        }
+        layer_norm_rows(x, w, b, &mut y);
         Ok((CpuStorage::F32(y), (n, d).into()))
     }
 
@@ -130,6 +125,17 @@ impl CustomOp3 for LayerNorm {
             Some(Tensor::from_vec(dw, d, dev)?),
             Some(Tensor::from_vec(db, d, dev)?),
         ))
+    }
+}
+
+/// The layer norm of each row of `x` (rows of `w.len()`) into `y`.
+pub fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
+    let d = w.len();
+    for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+        let (mean, inv) = stats(xr);
+        for j in 0..d {
+            yr[j] = (xr[j] - mean) * inv * w[j] + b[j];
+        }
     }
 }
 
@@ -191,22 +197,11 @@ impl Attention {
     }
 }
 
-impl CustomOp2 for Attention {
-    fn name(&self) -> &'static str {
-        "cmappo-attention"
-    }
-
-    fn cpu_fwd(
-        &self,
-        qs: &CpuStorage,
-        ql: &Layout,
-        bs: &CpuStorage,
-        bl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+impl Attention {
+    /// The forward pass on slices: `qkv` (b t, 3 d), `bias` (b t), into
+    /// `out` (b t, d), which must start at zero.
+    pub fn forward_slices(&self, qkv: &[f32], bias: &[f32], out: &mut [f32]) {
         let (b, t, d, dh) = (self.b, self.t, self.d, self.dh());
-        let qkv = f32_slice(self.name(), qs, ql, b * t * 3 * d)?;
-        let bias = f32_slice(self.name(), bs, bl, b * t)?;
-        let mut out = vec![0f32; b * t * d];
         let mut p = vec![0f32; t];
         for s in 0..b {
             for head in 0..self.heads {
@@ -219,6 +214,26 @@ impl CustomOp2 for Attention {
                 }
             }
         }
+    }
+}
+
+impl CustomOp2 for Attention {
+    fn name(&self) -> &'static str {
+        "cmappo-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        qs: &CpuStorage,
+        ql: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, t, d) = (self.b, self.t, self.d);
+        let qkv = f32_slice(self.name(), qs, ql, b * t * 3 * d)?;
+        let bias = f32_slice(self.name(), bs, bl, b * t)?;
+        let mut out = vec![0f32; b * t * d];
+        self.forward_slices(qkv, bias, &mut out);
         Ok((CpuStorage::F32(out), (b * t, d).into()))
     }
 
