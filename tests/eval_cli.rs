@@ -432,3 +432,75 @@ fn agreement_with_the_planners() {
     assert!(r["planners"][1]["same_action"].as_f64().unwrap() < 0.6);
     eval(&["--agreement", "greedy", "--episodes", "1"]).failure_mentioning("--agreement greedy");
 }
+
+/// The goal-level recipe end to end: `learner train --preset table1-goals`
+/// (the service on loopback with its actor clients, one update) writes a
+/// checkpoint of kind `goal-level`; `learner eval` plays it and, with
+/// `--agreement`, counts its goal decisions against the planners' goals per
+/// cell; a goal-level config with the ICM on is refused by name.
+#[test]
+fn goal_level_recipe_trains_through_the_service_and_evaluates() {
+    let dir = scratch("eval_goal_level");
+    let run_dir = dir.join("run");
+    let rd = run_dir.to_str().unwrap();
+    run(
+        LEARNER,
+        &[
+            "train",
+            "--preset",
+            "table1-goals",
+            "--max-samples",
+            "1",
+            "--run-dir",
+            rd,
+        ],
+    )
+    .success();
+    let (_, state) = util::latest_state(&run_dir);
+    assert_eq!(state["kind"], "goal-level");
+    assert_eq!(state["model"], "goals");
+    let out = dir.join("eval");
+    eval(&[
+        "--policy",
+        rd,
+        "--agreement",
+        "nearest-goal",
+        "--episodes",
+        "2",
+        "--agents",
+        "1,3",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .success();
+    let r: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(out.join("agreement.json")).unwrap()).unwrap();
+    let cells = r["goal_decisions"].as_array().unwrap();
+    assert_eq!(cells.len(), 4, "maze and office, 1 and 3 agents");
+    for c in cells {
+        assert!(c["decisions"].as_u64().unwrap() > 0);
+        let (n, a) = (
+            c["nearest_goal"].as_f64().unwrap(),
+            c["assignment"].as_f64().unwrap(),
+        );
+        assert!((0.0..=1.0).contains(&n) && (0.0..=1.0).contains(&a));
+        // One agent: the assignment planner's goal is a nearest one (it
+        // may break a tie between equally near clusters otherwise).
+        if c["agents"] == 1 {
+            assert!((n - a).abs() < 0.1, "{c}");
+        }
+    }
+    let cfg = dir.join("icm.json");
+    fs::write(&cfg, r#"{"model": "goals", "icm": {"enabled": true}}"#).unwrap();
+    run(
+        LEARNER,
+        &[
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--run-dir",
+            dir.join("refused").to_str().unwrap(),
+        ],
+    )
+    .failure_mentioning("icm.enabled");
+}
