@@ -249,6 +249,8 @@ pub fn agent_features(
 #[derive(Debug, Clone, Copy)]
 pub struct DecisionView<'a> {
     pub obs: &'a CompactObs<'a>,
+    /// The executor's plans for `obs` (frontier, every agent's field).
+    pub plans: &'a Plans,
     pub agent: usize,
     /// At least one candidate.
     pub cands: &'a Candidates,
@@ -320,7 +322,6 @@ pub struct Measured<C> {
     tally: std::sync::Arc<GoalAgreement>,
     cell: (String, usize),
     cluster: usize,
-    plans: Plans,
     scratch: Vec<usize>,
 }
 
@@ -331,7 +332,6 @@ impl<C> Measured<C> {
             tally,
             cell: (String::new(), 0),
             cluster,
-            plans: Plans::default(),
             scratch: Vec::new(),
         }
     }
@@ -340,12 +340,10 @@ impl<C> Measured<C> {
 impl<C: GoalChooser> GoalChooser for Measured<C> {
     fn choose(&mut self, v: &DecisionView<'_>) -> usize {
         let pick = self.inner.choose(v).min(v.cands.len() - 1);
-        self.plans.update(v.obs);
         let (h, w) = (v.obs.height, v.obs.width);
-        let clusters =
-            frontier_clusters(&self.plans.frontier, h, w, self.cluster, &mut self.scratch);
+        let clusters = frontier_clusters(&v.plans.frontier, h, w, self.cluster, &mut self.scratch);
         let agents: Vec<usize> = (0..v.obs.agents()).collect();
-        let assigned = crate::planners::assign_clusters(&self.plans, &agents, &clusters, h * w);
+        let assigned = crate::planners::assign_clusters(v.plans, &agents, &clusters, h * w);
         let anchor = v.cands.list[pick].anchor;
         let same = assigned
             .get(v.agent)
@@ -518,6 +516,7 @@ impl<C: GoalChooser> TeamPolicy for GoalLevel<C> {
             agent_features(&obs, &self.plans, i, &self.anchors, &mut self.agent_buf);
             let view = DecisionView {
                 obs: &obs,
+                plans: &self.plans,
                 agent: i,
                 cands: &cands,
                 agents: &self.agent_buf,

@@ -97,8 +97,8 @@ pub fn policy_onnx(model: &PolicyModel) -> Result<Vec<u8>, OnnxError> {
 /// effective weights split into `vi.reward_taps`, `vi.value_taps` and
 /// `vi.bias`.
 pub fn policy_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
-    if model.preset.goal_level() {
-        return crate::onnx_goals::goal_graph(model);
+    if let PolicyNet::Goal(net) = model.net() {
+        return crate::onnx_goals::goal_graph(model, net);
     }
     let preset = model.preset;
     let (ih, iw) = preset.input_hw(model.height, model.width);
@@ -107,7 +107,8 @@ pub fn policy_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
     match model.net() {
         PolicyNet::Conv(_) => conv_graph(&mut g, ih, iw)?,
         PolicyNet::Vin(net) => vin_graph(&mut g, ih, iw, &net.transition()?)?,
-        PolicyNet::Goal(_) => unreachable!("goal networks take the branch above"),
+        // Returned above.
+        PolicyNet::Goal(_) => {}
     }
     let doc = format!(
         "cmappo {preset} policy on a {}x{} grid: input {INPUT} float32 ({BATCH}, {c}, {ih}, {iw}) \
@@ -124,11 +125,21 @@ pub fn policy_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
         output: vec![value_info(OUTPUT, &[None, Some(Action::COUNT)])],
         value_info: Vec::new(),
     };
-    let meta = |k: &str, v: String| StringStringEntryProto {
-        key: Some(k.into()),
-        value: Some(v),
-    };
-    Ok(ModelProto {
+    Ok(model_proto(
+        graph,
+        doc,
+        &[
+            ("preset", preset.name().into()),
+            ("grid_height", model.height.to_string()),
+            ("grid_width", model.width.to_string()),
+        ],
+    ))
+}
+
+/// A model of `graph` (opset [`OPSET`], IR [`IR_VERSION`], producer
+/// cmappo) with `doc` and the metadata entries `meta`.
+pub(crate) fn model_proto(graph: GraphProto, doc: String, meta: &[(&str, String)]) -> ModelProto {
+    ModelProto {
         ir_version: Some(IR_VERSION),
         opset_import: vec![OperatorSetIdProto {
             domain: Some(String::new()),
@@ -140,12 +151,14 @@ pub fn policy_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
         model_version: None,
         doc_string: Some(doc),
         graph: Some(graph),
-        metadata_props: vec![
-            meta("preset", preset.name().into()),
-            meta("grid_height", model.height.to_string()),
-            meta("grid_width", model.width.to_string()),
-        ],
-    })
+        metadata_props: meta
+            .iter()
+            .map(|(k, v)| StringStringEntryProto {
+                key: Some((*k).into()),
+                value: Some(v.clone()),
+            })
+            .collect(),
+    }
 }
 
 /// The nodes and initializers of a graph under construction.

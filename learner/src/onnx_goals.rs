@@ -14,16 +14,13 @@
 
 use candle_core::Tensor;
 use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES, replay};
-use cmappo_nn::nets::{GoalInputs, PolicyModel};
+use cmappo_nn::nets::{GoalInputs, GoalNet, PolicyModel};
 use cmappo_proto::onnx::tensor_proto::DataType;
 use cmappo_proto::onnx::tensor_shape_proto::{Dimension, dimension};
 use cmappo_proto::onnx::type_proto;
-use cmappo_proto::onnx::{
-    GraphProto, ModelProto, OperatorSetIdProto, StringStringEntryProto, TensorShapeProto,
-    TypeProto, ValueInfoProto,
-};
+use cmappo_proto::onnx::{GraphProto, ModelProto, TensorShapeProto, TypeProto, ValueInfoProto};
 
-use crate::onnx::{Builder, IR_VERSION, OPSET, OUTPUT, OnnxError, attr_float, attr_int, attr_ints};
+use crate::onnx::{Builder, OUTPUT, OnnxError, attr_float, attr_int, attr_ints, model_proto};
 
 /// Input names of the goal graph.
 pub const CANDIDATES: &str = "candidates";
@@ -113,13 +110,7 @@ fn value_info(name: &str, dims: &[&str], fixed: Option<usize>) -> ValueInfoProto
 }
 
 /// The ONNX model of a `goals` policy (see the module docs).
-pub fn goal_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
-    let Some(net) = model.net().goal() else {
-        return Err(OnnxError::Invalid(format!(
-            "the {} preset has no goal network",
-            model.preset
-        )));
-    };
+pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, OnnxError> {
     let spec = net.spec;
     let (d, heads, f) = (spec.width, spec.heads, spec.ffn);
     let dh = d / heads;
@@ -199,24 +190,11 @@ pub fn goal_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
         output: vec![value_info(OUTPUT, &["batch", "candidates"], None)],
         value_info: Vec::new(),
     };
-    let meta = |k: &str, v: String| StringStringEntryProto {
-        key: Some(k.into()),
-        value: Some(v),
-    };
-    Ok(ModelProto {
-        ir_version: Some(IR_VERSION),
-        opset_import: vec![OperatorSetIdProto {
-            domain: Some(String::new()),
-            version: Some(OPSET),
-        }],
-        producer_name: Some("cmappo".into()),
-        producer_version: Some(env!("CARGO_PKG_VERSION").into()),
-        domain: None,
-        model_version: None,
-        doc_string: Some(doc),
-        graph: Some(graph),
-        metadata_props: vec![meta("preset", model.preset.name().into())],
-    })
+    Ok(model_proto(
+        graph,
+        doc,
+        &[("preset", model.preset.name().into())],
+    ))
 }
 
 /// Real decisions of the model's own task and Candle's logits on them:
