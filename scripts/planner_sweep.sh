@@ -17,10 +17,10 @@ rows = list(csv.DictReader(open(sys.argv[1])))
 d = {(r["map_kind"], r["agents"]): float(r["amd_mean"]) for r in rows}
 keys = [(m, a) for a in "1234" for m in ("maze", "office")]
 multi = sum(d[k] for k in keys if k[1] != "1") / 6
-print(f"{sys.argv[2]:<34}" + " ".join(f"{d[k]:6.1f}" for k in keys) + f"   {multi:6.2f}")
+print(f"{sys.argv[2]:<40}" + " ".join(f"{d[k]:6.1f}" for k in keys) + f"   {multi:6.2f}")
 PY
 }
-echo "setting                            maze1 offi1  maze2 offi2  maze3 offi3  maze4 offi4   multi-agent mean"
+echo "setting                                  maze1 offi1  maze2 offi2  maze3 offi3  maze4 offi4   multi-agent mean"
 for t in gain order; do row "minpos tie=$t" --policy minpos --planner-tie-break "$t"; done
 for t in order gain; do row "nearest tie=$t" --policy nearest --planner-tie-break "$t"; done
 for b in 0.25 1 2 4; do
@@ -33,5 +33,12 @@ done
 for c in 1 2 4 6 8 12 16; do
   for t in gain order; do
     row "assignment cluster=$c tie=$t" --policy assignment --planner-cluster "$c" --planner-tie-break "$t"
+  done
+done
+# The gain weight of assignment's cost (path length - beta x gain of the
+# cluster), with the gain tie-break, at the cluster sizes around the best.
+for b in 0.25 0.5 1 2; do
+  for c in 4 8 16; do
+    row "assignment beta=$b cluster=$c tie=gain" --policy assignment --planner-beta "$b" --planner-cluster "$c" --planner-tie-break gain
   done
 done

@@ -113,7 +113,8 @@ impl Baseline {
             Baseline::Nearest | Baseline::NearestGain | Baseline::MinPos => {
                 (false, false, false, true)
             }
-            Baseline::Assignment | Baseline::NearestGoal => (false, false, true, true),
+            Baseline::Assignment => (true, false, true, true),
+            Baseline::NearestGoal => (false, false, true, true),
             Baseline::Random | Baseline::Oracle => (false, false, false, false),
         }
     }
@@ -203,6 +204,7 @@ impl Baseline {
                     seed,
                     AssignmentConfig {
                         cluster: params.cluster.unwrap_or(d.cluster),
+                        beta: params.beta.unwrap_or(d.beta),
                         tie: tie(d.tie),
                     },
                 ))

@@ -343,7 +343,8 @@ impl<C: GoalChooser> GoalChooser for Measured<C> {
         let (h, w) = (v.obs.height, v.obs.width);
         let clusters = frontier_clusters(&v.plans.frontier, h, w, self.cluster, &mut self.scratch);
         let agents: Vec<usize> = (0..v.obs.agents()).collect();
-        let assigned = crate::planners::assign_clusters(v.plans, &agents, &clusters, h * w);
+        let assigned =
+            crate::planners::assign_clusters(v.plans, &agents, &clusters, &|_, _| 0.0, h * w);
         let anchor = v.cands.list[pick].anchor;
         let same = assigned
             .get(v.agent)

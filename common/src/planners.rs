@@ -13,8 +13,9 @@
 //!   cells within `range` of its target.
 //! * [`Assignment`]: frontier clusters (4-connected components of frontier
 //!   cells, split into pieces of at most `cluster` cells) assigned to agents
-//!   by a minimum-cost assignment ([`crate::hungarian`]) of path lengths,
-//!   with goal commitment: an agent keeps its cluster until it stands on one
+//!   by a minimum-cost assignment ([`crate::hungarian`]) of path lengths
+//!   (less `beta` times the cluster's information gain, 0 by default: on
+//!   the development seeds every beta > 0 was worse), with goal commitment: an agent keeps its cluster until it stands on one
 //!   of its cells, none of them is a frontier cell any more, or it can reach
 //!   none of them. Then the team is re-assigned: the Hungarian method over
 //!   every agent and every cluster (re-assigning only the freed agent among
@@ -214,6 +215,12 @@ impl TeamPolicy for Utility {
 pub struct AssignmentConfig {
     /// Largest cluster, in frontier cells (S).
     pub cluster: usize,
+    /// Weight of a cluster's information gain against the path length: the
+    /// cost of sending an agent to a cluster is `path length - beta * gain`,
+    /// the gain being the unknown cells within the scan range of any of its
+    /// cells (Burgard et al. 2005's cost-utility trade-off, on clusters).
+    /// 0: path lengths alone.
+    pub beta: f64,
     pub tie: TieBreak,
 }
 
@@ -222,9 +229,40 @@ impl Default for AssignmentConfig {
         // Chosen on the development seeds (docs/planners.md, "Defaults").
         Self {
             cluster: 8,
+            beta: 0.0,
             tie: TieBreak::Gain,
         }
     }
+}
+
+/// Unknown cells within Chebyshev distance `r` of any cell of `cluster`
+/// (each counted once): what scanning the whole cluster would reveal.
+/// `seen` is a per-cell scratch buffer, left all false.
+pub fn cluster_gain(
+    obs: &CompactObs<'_>,
+    cluster: &[usize],
+    r: usize,
+    seen: &mut Vec<bool>,
+) -> u32 {
+    let (h, w) = (obs.height, obs.width);
+    seen.resize(h * w, false);
+    let mut touched = Vec::new();
+    for &cell in cluster {
+        let (row, col) = (cell / w, cell % w);
+        for rr in row.saturating_sub(r)..=(row + r).min(h - 1) {
+            for cc in col.saturating_sub(r)..=(col + r).min(w - 1) {
+                let c = rr * w + cc;
+                if !seen[c] && obs.cells[c] == CELL_UNKNOWN {
+                    seen[c] = true;
+                    touched.push(c);
+                }
+            }
+        }
+    }
+    for &c in &touched {
+        seen[c] = false;
+    }
+    touched.len() as u32
 }
 
 /// Minimum-cost assignment of agents to frontier clusters with goal
@@ -238,19 +276,22 @@ pub struct Assignment {
     /// Per agent: the cells of its committed cluster.
     goals: Vec<Option<Vec<usize>>>,
     cluster_of: Vec<usize>,
+    seen: Vec<bool>,
 }
 
 /// The cluster (an index into `clusters`) the `assignment` planner gives
 /// each agent of `agents` when it re-assigns them: a minimum-cost
 /// assignment of agents to clusters (Hungarian method) on the path length to
-/// each cluster's nearest cell; an agent left over (more agents than
-/// clusters) or assigned only unreachable clusters takes its cheapest
-/// reachable one, shared with whoever holds it; `None` when it reaches
-/// none. `cells` is the grid's cell count.
+/// each cluster's nearest cell, less `bonus(agent, cluster index)` (see
+/// [`AssignmentConfig::beta`]; `&|_, _| 0.0`: path lengths alone); an agent left over (more
+/// agents than clusters) or assigned only unreachable clusters takes its
+/// cheapest reachable one, shared with whoever holds it; `None` when it
+/// reaches none. `cells` is the grid's cell count.
 pub fn assign_clusters(
     plans: &Plans,
     agents: &[usize],
     clusters: &[Vec<usize>],
+    bonus: &dyn Fn(usize, usize) -> f64,
     cells: usize,
 ) -> Vec<Option<usize>> {
     // Path length to a cluster: to its nearest cell.
@@ -261,14 +302,26 @@ pub fn assign_clusters(
             .unwrap_or(UNREACHED)
     };
     // An unreachable pair costs more than any assignment of reachable ones
-    // (each path is shorter than the cell count), so it is taken only where
-    // nothing else is left.
-    let far = (cells * (agents.len() + 1)) as f64;
-    let as_cost = |d: u32| if d == UNREACHED { far } else { d as f64 };
+    // (each path is shorter than the cell count, each bonus at most `top`),
+    // so it is taken only where nothing else is left.
+    let mut top = 0.0f64;
     let mut cost = Vec::with_capacity(agents.len() * clusters.len());
     for &i in agents {
-        for c in clusters {
-            cost.push(as_cost(cost_to(i, c)));
+        for (ci, c) in clusters.iter().enumerate() {
+            let d = cost_to(i, c);
+            cost.push(if d == UNREACHED {
+                f64::NAN
+            } else {
+                let b = bonus(i, ci);
+                top = top.max(b.abs());
+                d as f64 - b
+            });
+        }
+    }
+    let far = (cells as f64 + 2.0 * top) * (agents.len() + 1) as f64;
+    for c in &mut cost {
+        if c.is_nan() {
+            *c = far;
         }
     }
     let picks = hungarian::assign_any(&cost, agents.len(), clusters.len());
@@ -282,9 +335,11 @@ pub fn assign_clusters(
                     clusters
                         .iter()
                         .enumerate()
-                        .map(|(ci, c)| (cost_to(i, c), ci))
-                        .filter(|(d, _)| *d != UNREACHED)
-                        .min()
+                        .filter_map(|(ci, c)| {
+                            let d = cost_to(i, c);
+                            (d != UNREACHED).then(|| (d as f64 - bonus(i, ci), ci))
+                        })
+                        .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
                         .map(|(_, ci)| ci)
                 })
         })
@@ -347,6 +402,7 @@ impl Assignment {
             scan_range: 1,
             goals: Vec::new(),
             cluster_of: Vec::new(),
+            seen: Vec::new(),
         }
     }
 }
@@ -397,7 +453,19 @@ impl TeamPolicy for Assignment {
                 self.cfg.cluster,
                 &mut self.cluster_of,
             );
-            let picks = assign_clusters(&self.plans, &free, &clusters, h * w);
+            let gain: Vec<f64> = if self.cfg.beta > 0.0 {
+                clusters
+                    .iter()
+                    .map(|c| {
+                        self.cfg.beta
+                            * cluster_gain(&obs, c, self.scan_range, &mut self.seen) as f64
+                    })
+                    .collect()
+            } else {
+                vec![0.0; clusters.len()]
+            };
+            let bonus = |_: usize, c: usize| gain[c];
+            let picks = assign_clusters(&self.plans, &free, &clusters, &bonus, h * w);
             for (&i, pick) in free.iter().zip(picks) {
                 self.goals[i] = pick.map(|c| clusters[c].clone());
             }
@@ -530,6 +598,54 @@ mod tests {
             #######";
         act(&mut a, reached);
         assert_eq!(a.goals[0], first[0]);
+    }
+
+    #[test]
+    fn cluster_gain_counts_each_unknown_cell_once() {
+        // Cluster {(2, 7), (3, 7)} on the map below, scan range 1: the
+        // unknown cells within one cell of either are (1, 8), (2, 8),
+        // (3, 8) and (4, 8): (2, 8) and (3, 8) are near both, counted once.
+        let (h, w, cells, positions) = crate::planning::test_maps::team_view(
+            "
+            #########
+            #?######?
+            #...0...?
+            #.......?
+            ########?",
+        );
+        let obs = CompactObs {
+            height: h,
+            width: w,
+            cells: &cells,
+            positions: &positions,
+        };
+        let mut seen = Vec::new();
+        assert_eq!(cluster_gain(&obs, &[2 * w + 7, 3 * w + 7], 1, &mut seen), 4);
+        assert!(seen.iter().all(|s| !s), "the scratch buffer is left clear");
+        // (2, 1) alone: (1, 1) only.
+        assert_eq!(cluster_gain(&obs, &[2 * w + 1], 1, &mut seen), 1);
+    }
+
+    #[test]
+    fn the_gain_weight_sends_the_agent_to_the_cluster_that_reveals_more() {
+        // The utility test's map: clusters {(2, 1)} and {(2, 7)} are both 3
+        // steps away; the first reveals 1 unknown cell, the second 3. Path
+        // lengths alone tie, and the Hungarian method keeps the first
+        // cluster (left); a gain weight of 0.5 prices the right one 1 lower.
+        let map = "
+            #########
+            #?######?
+            #...0...?
+            ########?
+            #########";
+        let mut plain = Assignment::new(0, AssignmentConfig::default());
+        assert_eq!(act(&mut plain, map), vec![Action::Left]);
+        let cfg = AssignmentConfig {
+            beta: 0.5,
+            ..AssignmentConfig::default()
+        };
+        let mut gain = Assignment::new(0, cfg);
+        assert_eq!(act(&mut gain, map), vec![Action::Right]);
     }
 
     #[test]

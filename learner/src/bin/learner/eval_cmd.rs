@@ -25,8 +25,10 @@ use crate::{WorldArgs, parse_maps};
 /// have it (docs/planners.md lists them); learned policies ignore them.
 #[derive(Debug, Args)]
 pub(crate) struct PlannerArgs {
-    /// Path-cost weight: coordinated's beta of eq. 9 (default 0.05), or
-    /// utility's weight of one step against one cell of gain (default 2).
+    /// Path-cost weight: coordinated's beta of eq. 9 (default 0.05),
+    /// utility's weight of one step against one cell of gain (default 2), or
+    /// assignment's weight of one cell of a cluster's gain against one step
+    /// (default 0: path lengths alone).
     #[arg(long)]
     planner_beta: Option<f64>,
     /// Range (Chebyshev cells): coordinated's utility discount around an
