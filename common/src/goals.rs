@@ -563,6 +563,12 @@ pub struct DecisionInput {
     pub candidates: Vec<f32>,
     /// [`AGENT_FEATURES`] per agent, the deciding agent first.
     pub agents: Vec<f32>,
+    /// The candidate holding the cluster the `assignment` planner would
+    /// give the deciding agent if it re-assigned the whole team in this
+    /// state ([`crate::planners::assign_clusters`], path lengths alone, the
+    /// run's cluster size); `None` when that cluster is not a candidate, or
+    /// when the replay was not asked for it ([`replay_with_teacher`]).
+    pub teacher: Option<u32>,
 }
 
 impl DecisionInput {
@@ -583,6 +589,50 @@ pub fn replay(
     cfg: GoalConfig,
     scan_range: usize,
 ) -> Result<Vec<Option<DecisionInput>>> {
+    replay_with_teacher(seg, cfg, scan_range, false)
+}
+
+/// The `assignment` planner's clusters (of `cluster` cells) in the state
+/// `obs` and the cluster it gives each agent when it re-assigns the whole
+/// team ([`crate::planners::assign_clusters`], path lengths alone).
+fn assignment_at(
+    obs: &CompactObs<'_>,
+    plans: &Plans,
+    cluster: usize,
+    scratch: &mut Vec<usize>,
+) -> (Vec<Vec<usize>>, Vec<Option<usize>>) {
+    let (h, w) = (obs.height, obs.width);
+    let clusters = frontier_clusters(&plans.frontier, h, w, cluster, scratch);
+    let agents: Vec<usize> = (0..obs.agents()).collect();
+    let picks = crate::planners::assign_clusters(plans, &agents, &clusters, &|_, _| 0.0, h * w);
+    (clusters, picks)
+}
+
+/// The index of the candidate whose anchor lies in the cluster
+/// `assigned` ([`assignment_at`]) gives `agent`.
+fn assigned_candidate(
+    cands: &Candidates,
+    assigned: &(Vec<Vec<usize>>, Vec<Option<usize>>),
+    agent: usize,
+) -> Option<u32> {
+    let c = assigned.1.get(agent).copied().flatten()?;
+    let cluster = &assigned.0[c];
+    cands
+        .list
+        .iter()
+        .position(|k| cluster.contains(&k.anchor))
+        .map(|k| k as u32)
+}
+
+/// [`replay`], and with `teacher` each decision's
+/// [`DecisionInput::teacher`]: the target of the imitation warm start
+/// (`ppo.imitation`).
+pub fn replay_with_teacher(
+    seg: &Segment,
+    cfg: GoalConfig,
+    scan_range: usize,
+    teacher: bool,
+) -> Result<Vec<Option<DecisionInput>>> {
     let bad = |m: String| Err(CommonError::Segment(m));
     let Some(track) = &seg.goals else {
         return bad("no goal decisions in a segment of a goal-level run".into());
@@ -591,6 +641,9 @@ pub fn replay(
     let mut plans = Plans::default();
     let mut scratch = Vec::new();
     let mut at = None;
+    // The assignment planner's clusters and picks at step `at` (they do not
+    // depend on the deciding agent or the held goals).
+    let mut assigned: (Vec<Vec<usize>>, Vec<Option<usize>>) = (Vec::new(), Vec::new());
     let mut out = Vec::with_capacity(track.decisions.len());
     for (n, d) in track.decisions.iter().enumerate() {
         let (t, i) = (d.step as usize, d.agent as usize);
@@ -598,6 +651,9 @@ pub fn replay(
         if at != Some(t) {
             plans.update(&obs);
             at = Some(t);
+            if teacher {
+                assigned = assignment_at(&obs, &plans, cfg.cluster, &mut scratch);
+            }
         }
         let cands = candidates(&obs, &plans, i, &held, scan_range, cfg, &mut scratch);
         if cands.len() != d.logits.len() {
@@ -622,11 +678,13 @@ pub fn replay(
         let mut agents = Vec::new();
         agent_features(&obs, &plans, i, &held, &mut agents);
         held[i] = Some(cands.list[choice].anchor);
+        let target = assigned_candidate(&cands, &assigned, i);
         out.push(Some(DecisionInput {
             step: t,
             agent: i,
             candidates: cands.features,
             agents,
+            teacher: target,
         }));
     }
     Ok(out)
@@ -658,6 +716,41 @@ mod tests {
         #?.0......?#
         #?......1.?#
         ############";
+
+    /// The imitation target is the assignment planner's cluster, not the
+    /// nearest one: on the planners' two-rooms map (`planners.rs`, where
+    /// the assignment sends agent 0 to the right frontier F2, 2 steps,
+    /// and agent 1 to the left one F1) agent 0's candidates are F1 (1
+    /// step) then F2, so its teacher is candidate 1; agent 1 reaches only
+    /// F1 (agent 0 blocks the corridor), its teacher is candidate 0.
+    #[test]
+    fn the_imitation_target_is_the_assignment_planners_cluster() {
+        let text = "
+            #######
+            ?.0..??
+            #.#####
+            #1#####
+            #######";
+        let (h, w, cells, positions) = team_view(text);
+        let obs = CompactObs {
+            height: h,
+            width: w,
+            cells: &cells,
+            positions: &positions,
+        };
+        let mut plans = Plans::default();
+        plans.update(&obs);
+        let cfg = GoalConfig::default();
+        let mut scratch = Vec::new();
+        let assigned = assignment_at(&obs, &plans, cfg.cluster, &mut scratch);
+        let held = [None, None];
+        let c0 = candidates(&obs, &plans, 0, &held, 1, cfg, &mut scratch);
+        assert_eq!(c0.list[0].anchor, w + 1, "F1 is agent 0's nearest");
+        assert_eq!(assigned_candidate(&c0, &assigned, 0), Some(1));
+        let c1 = candidates(&obs, &plans, 1, &held, 1, cfg, &mut scratch);
+        assert_eq!(c1.list[0].anchor, w + 1);
+        assert_eq!(assigned_candidate(&c1, &assigned, 1), Some(0));
+    }
 
     #[test]
     fn candidates_are_the_reachable_clusters_nearest_first_with_hand_worked_features() {

@@ -90,6 +90,18 @@ pub struct PpoConfig {
     /// unlike the shaping it can change which policy is optimal. 0 (the
     /// default and the paper): off.
     pub progress_loss: f32,
+    /// Goal-level runs only: weight c of a warm start by imitation of the
+    /// `assignment` planner, c x the mean cross-entropy of the goal
+    /// network's logits against the candidate holding the cluster the
+    /// planner would assign the deciding agent in that state (decisions
+    /// where that cluster is not among the candidates count 0); the weight
+    /// falls linearly to 0 over `imitation_samples` trained samples, after
+    /// which only the PPO objective is left, so the policy can depart from
+    /// the planner where that pays. 0 (the default): off.
+    pub imitation: f32,
+    /// The trained samples over which `imitation` falls to 0 (0: it stays
+    /// at its value for the whole run).
+    pub imitation_samples: u64,
 }
 
 impl Default for PpoConfig {
@@ -117,6 +129,8 @@ impl Default for PpoConfig {
             frontier_shaping: 0.0,
             anneal_lr: false,
             progress_loss: 0.0,
+            imitation: 0.0,
+            imitation_samples: 0,
         }
     }
 }
@@ -502,6 +516,14 @@ impl TrainConfig {
         if !(p.progress_loss.is_finite() && p.progress_loss >= 0.0) {
             return bad("ppo.progress_loss must be a finite number >= 0");
         }
+        if !(p.imitation.is_finite() && p.imitation >= 0.0) {
+            return bad("ppo.imitation must be a finite number >= 0");
+        }
+        if p.imitation > 0.0 && !self.model.goal_level() {
+            return bad(
+                "ppo.imitation is the goal-level warm start (it imitates the assignment planner's goals); a move-level model has ppo.progress_loss instead",
+            );
+        }
         if p.minibatch == 0 || p.batch < p.minibatch {
             return bad("ppo.minibatch must be at least 1 and at most ppo.batch");
         }
@@ -632,6 +654,30 @@ mod tests {
         assert_eq!(TrainConfig::from_json("c.json", &json).unwrap(), raw);
         let plain = serde_json::to_string(&TrainConfig::preset("table1").unwrap()).unwrap();
         assert!(!plain.contains("declared_kind"));
+    }
+
+    /// The goal-level warm start is a goal-level switch: a move-level run
+    /// (a learned one included) that sets it is refused by name, and a
+    /// goal-level run with it stays of kind goal-level.
+    #[test]
+    fn imitation_is_for_goal_level_runs_only() {
+        let mut g = TrainConfig::table1_goals();
+        g.ppo.imitation = 1.0;
+        g.ppo.imitation_samples = 1_000_000;
+        g.validate().unwrap();
+        assert_eq!(g.kind(), PolicyKind::GoalLevel);
+        for mut c in [TrainConfig::table1_raw(), TrainConfig::table1()] {
+            c.ppo.imitation = 1.0;
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("ppo.imitation"), "{e}");
+        }
+        g.ppo.imitation = f32::NAN;
+        assert!(
+            g.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("ppo.imitation")
+        );
     }
 
     #[test]

@@ -22,6 +22,8 @@ pub const ENTROPY: &str = "losses/entropy";
 pub const EXPLAINED_VARIANCE: &str = "losses/explained_variance";
 pub const ICM_INVERSE: &str = "losses/icm_inverse";
 pub const ICM_FORWARD: &str = "losses/icm_forward";
+/// The auxiliary imitation term, unweighted: `ppo.progress_loss`'s for a
+/// move-level run, `ppo.imitation`'s cross-entropy for a goal-level one.
 pub const PROGRESS: &str = "losses/progress";
 pub const INTRINSIC_REWARD: &str = "charts/intrinsic_reward";
 pub const EXTRINSIC_REWARD: &str = "charts/extrinsic_reward";

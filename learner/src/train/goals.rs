@@ -76,8 +76,25 @@ pub fn smdp_gae(
 struct Sample<'a> {
     input: &'a DecisionInput,
     choice: u32,
+    /// The imitation target ([`DecisionInput::teacher`]).
+    teacher: Option<u32>,
     old_logits: &'a [f32],
     row: Row,
+}
+
+/// The weight of the imitation term at `samples_trained`: `ppo.imitation`
+/// falling linearly to 0 over `ppo.imitation_samples` (constant when that
+/// is 0).
+pub fn imitation_weight(cfg: &TrainConfig, samples_trained: u64) -> f32 {
+    let p = &cfg.ppo;
+    if p.imitation <= 0.0 {
+        return 0.0;
+    }
+    if p.imitation_samples == 0 {
+        return p.imitation;
+    }
+    let left = 1.0 - samples_trained as f64 / p.imitation_samples as f64;
+    (p.imitation as f64 * left.max(0.0)) as f32
 }
 
 impl Learner {
@@ -197,6 +214,7 @@ impl Learner {
                 samples.push(Sample {
                     input,
                     choice: d.choice as u32,
+                    teacher: input.teacher,
                     old_logits: &d.logits,
                     row: rows[first + j],
                 });
@@ -245,9 +263,10 @@ impl Learner {
             let value_net = &self.nets.value;
             let (popt, vopt) = (&mut self.policy_opt, &mut self.value_opt);
             let beta = self.beta;
+            let imitation = imitation_weight(&cfg, self.counters.samples_trained);
             let phases = std::thread::scope(|scope| {
                 let other = scope.spawn(|| data.value_phase(value_net, vopt, &cfg, seed ^ 1));
-                let policy = data.policy_phase(net, popt, beta, &cfg, seed);
+                let policy = data.policy_phase(net, popt, beta, imitation, &cfg, seed);
                 let value = other.join().unwrap_or_else(|_| {
                     Err(LearnerError::Common(CommonError::Weights(
                         "value thread panicked".into(),
@@ -297,11 +316,15 @@ impl GoalBatch<'_> {
 
     /// E_pi epochs on the KL-penalty objective over decisions (early stop
     /// on KL), then the mean KL(pi_old || pi_new) for the beta rule.
+    /// With `imitation` > 0 the loss also holds `imitation` x the
+    /// cross-entropy against each decision's teacher (logged as the
+    /// progress loss, unweighted).
     fn policy_phase(
         &self,
         net: &GoalNet,
         opt: &mut Adam,
         beta: f32,
+        imitation: f32,
         cfg: &TrainConfig,
         seed: u64,
     ) -> Result<PolicyOut, LearnerError> {
@@ -325,11 +348,19 @@ impl GoalBatch<'_> {
                 if terms.kl.to_scalar::<f32>()? > p.kl_stop * p.kl_target {
                     return Ok(None);
                 }
+                let (loss, ce) = if imitation > 0.0 {
+                    let ce = self.imitation_loss(&logits, chunk)?;
+                    let ce_value = ce.to_scalar::<f32>()?;
+                    ((terms.loss + (ce * imitation as f64)?)?, ce_value)
+                } else {
+                    (terms.loss, f32::NAN)
+                };
                 let logged = [
-                    terms.loss.to_scalar::<f32>()?,
+                    loss.to_scalar::<f32>()?,
                     terms.entropy.to_scalar::<f32>()?,
+                    ce,
                 ];
-                Ok(Some((terms.loss, logged)))
+                Ok(Some((loss, logged)))
             },
         )?;
         let mut kl_sum = 0.0f64;
@@ -340,16 +371,36 @@ impl GoalBatch<'_> {
             let kl = categorical_kl(&old, &net.forward(&x)?)?;
             kl_sum += kl.sum_all()?.to_scalar::<f32>()? as f64;
         }
-        let [loss, entropy] = out.means;
+        let [loss, entropy, progress] = out.means;
         Ok(PolicyOut {
             loss,
             entropy,
-            progress: f32::NAN,
+            progress,
             kl: (kl_sum / n.max(1) as f64) as f32,
             steps: out.steps,
             early_stopped: out.early_stopped,
             skipped: out.skipped,
         })
+    }
+
+    /// The mean over `chunk`'s decisions of -log softmax(logits)[teacher],
+    /// a decision without a teacher counting 0 (`logits` padded as
+    /// [`GoalInputs`] pads them: a padded slot's logit is far below any
+    /// real one, so it takes no probability).
+    fn imitation_loss(&self, logits: &Tensor, chunk: &[usize]) -> candle_core::Result<Tensor> {
+        let targets: Vec<u32> = chunk
+            .iter()
+            .map(|&i| self.samples[i].teacher.unwrap_or(0))
+            .collect();
+        let weights: Vec<f32> = chunk
+            .iter()
+            .map(|&i| self.samples[i].teacher.map_or(0.0, |_| 1.0))
+            .collect();
+        let logp = candle_nn::ops::log_softmax(logits, 1)?;
+        let idx = Tensor::from_vec(targets, (chunk.len(), 1), self.device)?;
+        let picked = logp.gather(&idx, 1)?.squeeze(1)?;
+        let w = Tensor::from_vec(weights, chunk.len(), self.device)?;
+        (picked * w)?.sum_all()?.neg()? / chunk.len() as f64
     }
 
     /// E_V epochs of the critic on the decisions' returns.
@@ -519,5 +570,82 @@ mod tests {
             l.ingest(moves),
             super::super::learner::Ingest::Rejected(e) if e.to_string().contains("without goal decisions")
         ));
+    }
+
+    /// Mean -log pi(teacher) of the goal network over the decisions of
+    /// `replays` that have a teacher, and how many have one.
+    fn teacher_ce(l: &Learner, replays: &[Vec<Option<DecisionInput>>]) -> (f32, usize) {
+        let inputs: Vec<&DecisionInput> = replays
+            .iter()
+            .flatten()
+            .flatten()
+            .filter(|d| d.teacher.is_some())
+            .collect();
+        let net = l.nets.policy.goal().unwrap();
+        let x = GoalInputs::new(
+            inputs.iter().map(|d| (&d.candidates[..], &d.agents[..])),
+            &l.device,
+        )
+        .unwrap();
+        let logp = candle_nn::ops::log_softmax(&net.forward(&x).unwrap(), 1).unwrap();
+        let rows: Vec<Vec<f32>> = logp.to_vec2().unwrap();
+        let sum: f32 = inputs
+            .iter()
+            .zip(&rows)
+            .map(|(d, r)| -r[d.teacher.unwrap() as usize])
+            .sum();
+        (sum / inputs.len() as f32, inputs.len())
+    }
+
+    /// The warm start: with a large `ppo.imitation` (it outweighs the
+    /// surrogate) one update on real segments lowers the cross-entropy
+    /// against the assignment planner's goals, which the logged progress
+    /// loss reports; off, no teacher is computed and the loss is NaN. The
+    /// weight falls linearly to 0 over `imitation_samples`.
+    #[test]
+    fn the_imitation_warm_start_pulls_towards_the_assignment_planner() {
+        let mut c = small();
+        c.ppo.imitation = 10.0;
+        c.ppo.kl_stop = 1e6;
+        c.ppo.policy_epochs = 4;
+        let mut l = Learner::new(c.clone()).unwrap();
+        for s in rollout(&c, &l, 9) {
+            assert!(matches!(
+                l.ingest(s),
+                super::super::learner::Ingest::Accepted
+            ));
+        }
+        let replays = l.pending_goals.clone();
+        let (before, n) = teacher_ce(&l, &replays);
+        assert!(n > 20, "{n} decisions with a teacher");
+        let st = l.update().unwrap().unwrap();
+        let (after, _) = teacher_ce(&l, &replays);
+        assert!(after < 0.9 * before, "cross-entropy {before} -> {after}");
+        assert!(st.progress_loss.is_finite(), "{st:?}");
+
+        let plain = small();
+        let mut l = Learner::new(plain.clone()).unwrap();
+        for s in rollout(&plain, &l, 9) {
+            l.ingest(s);
+        }
+        assert!(
+            l.pending_goals
+                .iter()
+                .flatten()
+                .flatten()
+                .all(|d| d.teacher.is_none())
+        );
+        assert!(l.update().unwrap().unwrap().progress_loss.is_nan());
+
+        let mut sched = small();
+        sched.ppo.imitation = 2.0;
+        sched.ppo.imitation_samples = 1000;
+        assert_eq!(imitation_weight(&sched, 0), 2.0);
+        assert_eq!(imitation_weight(&sched, 250), 1.5);
+        assert_eq!(imitation_weight(&sched, 1000), 0.0);
+        assert_eq!(imitation_weight(&sched, 5000), 0.0);
+        sched.ppo.imitation_samples = 0;
+        assert_eq!(imitation_weight(&sched, 5000), 2.0);
+        assert_eq!(imitation_weight(&small(), 0), 0.0);
     }
 }

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::env::Action;
-use cmappo_common::goals::{DecisionInput, replay};
+use cmappo_common::goals::{DecisionInput, replay_with_teacher};
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::preset::{FrontierField, ModelPreset, encode_agent_input};
 use cmappo_common::trajectory::Segment;
@@ -192,7 +192,14 @@ impl Learner {
             self.cfg
                 .model
                 .goal_level()
-                .then(|| replay(&seg, self.cfg.goals, self.cfg.env.scan_range))
+                .then(|| {
+                    replay_with_teacher(
+                        &seg,
+                        self.cfg.goals,
+                        self.cfg.env.scan_range,
+                        self.cfg.ppo.imitation > 0.0,
+                    )
+                })
                 .transpose()
         });
         let replayed = match replayed {
