@@ -693,19 +693,14 @@ pub fn replay_with_teacher(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planning::test_maps::{act, team_view};
+    use crate::planning::test_maps::{act, with_obs};
 
     fn build(text: &str, agent: usize, held: &[Option<usize>], cfg: GoalConfig) -> Candidates {
-        let (h, w, cells, positions) = team_view(text);
-        let obs = CompactObs {
-            height: h,
-            width: w,
-            cells: &cells,
-            positions: &positions,
-        };
-        let mut plans = Plans::default();
-        plans.update(&obs);
-        candidates(&obs, &plans, agent, held, 1, cfg, &mut Vec::new())
+        with_obs(text, |obs| {
+            let mut plans = Plans::default();
+            plans.update(obs);
+            candidates(obs, &plans, agent, held, 1, cfg, &mut Vec::new())
+        })
     }
 
     // Two frontiers: the free cells (1, 2) and (2, 2) beside the unknown
@@ -731,25 +726,21 @@ mod tests {
             #.#####
             #1#####
             #######";
-        let (h, w, cells, positions) = team_view(text);
-        let obs = CompactObs {
-            height: h,
-            width: w,
-            cells: &cells,
-            positions: &positions,
-        };
-        let mut plans = Plans::default();
-        plans.update(&obs);
-        let cfg = GoalConfig::default();
-        let mut scratch = Vec::new();
-        let assigned = assignment_at(&obs, &plans, cfg.cluster, &mut scratch);
-        let held = [None, None];
-        let c0 = candidates(&obs, &plans, 0, &held, 1, cfg, &mut scratch);
-        assert_eq!(c0.list[0].anchor, w + 1, "F1 is agent 0's nearest");
-        assert_eq!(assigned_candidate(&c0, &assigned, 0), Some(1));
-        let c1 = candidates(&obs, &plans, 1, &held, 1, cfg, &mut scratch);
-        assert_eq!(c1.list[0].anchor, w + 1);
-        assert_eq!(assigned_candidate(&c1, &assigned, 1), Some(0));
+        with_obs(text, |obs| {
+            let w = obs.width;
+            let mut plans = Plans::default();
+            plans.update(obs);
+            let cfg = GoalConfig::default();
+            let mut scratch = Vec::new();
+            let assigned = assignment_at(obs, &plans, cfg.cluster, &mut scratch);
+            let held = [None, None];
+            let c0 = candidates(obs, &plans, 0, &held, 1, cfg, &mut scratch);
+            assert_eq!(c0.list[0].anchor, w + 1, "F1 is agent 0's nearest");
+            assert_eq!(assigned_candidate(&c0, &assigned, 0), Some(1));
+            let c1 = candidates(obs, &plans, 1, &held, 1, cfg, &mut scratch);
+            assert_eq!(c1.list[0].anchor, w + 1);
+            assert_eq!(assigned_candidate(&c1, &assigned, 1), Some(0));
+        });
     }
 
     #[test]

@@ -532,17 +532,20 @@ mod tests {
         // at (2, 4); (2, 1)'s scan reveals one unknown cell, (1, 1), and
         // (2, 7)'s three, (1..=3, 8). Nearest takes the first in cell order
         // (left).
-        let map = "
-            #########
-            #?######?
-            #...0...?
-            ########?
-            #########";
         let mut u = Utility::new(0, UtilityConfig::default());
-        assert_eq!(act(&mut u, map), vec![Action::Right]);
+        assert_eq!(act(&mut u, GAIN_MAP), vec![Action::Right]);
         let mut n = crate::frontier::Frontier::nearest(0);
-        assert_eq!(act(&mut n, map), vec![Action::Left]);
+        assert_eq!(act(&mut n, GAIN_MAP), vec![Action::Left]);
     }
+
+    /// Two frontier cells 3 steps from the agent, (2, 1) revealing 1
+    /// unknown cell, (2, 7) revealing 3.
+    const GAIN_MAP: &str = "
+        #########
+        #?######?
+        #...0...?
+        ########?
+        #########";
 
     /// Two rooms: agent 0 stands in the corridor between the left
     /// frontier F1 (1, 1) and the right frontier F2 (1, 4); agent 1 is in
@@ -605,25 +608,20 @@ mod tests {
         // Cluster {(2, 7), (3, 7)} on the map below, scan range 1: the
         // unknown cells within one cell of either are (1, 8), (2, 8),
         // (3, 8) and (4, 8): (2, 8) and (3, 8) are near both, counted once.
-        let (h, w, cells, positions) = crate::planning::test_maps::team_view(
-            "
+        let map = "
             #########
             #?######?
             #...0...?
             #.......?
-            ########?",
-        );
-        let obs = CompactObs {
-            height: h,
-            width: w,
-            cells: &cells,
-            positions: &positions,
-        };
-        let mut seen = Vec::new();
-        assert_eq!(cluster_gain(&obs, &[2 * w + 7, 3 * w + 7], 1, &mut seen), 4);
-        assert!(seen.iter().all(|s| !s), "the scratch buffer is left clear");
-        // (2, 1) alone: (1, 1) only.
-        assert_eq!(cluster_gain(&obs, &[2 * w + 1], 1, &mut seen), 1);
+            ########?";
+        crate::planning::test_maps::with_obs(map, |obs| {
+            let w = obs.width;
+            let mut seen = Vec::new();
+            assert_eq!(cluster_gain(obs, &[2 * w + 7, 3 * w + 7], 1, &mut seen), 4);
+            assert!(seen.iter().all(|s| !s), "the scratch buffer is left clear");
+            // (2, 1) alone: (1, 1) only.
+            assert_eq!(cluster_gain(obs, &[2 * w + 1], 1, &mut seen), 1);
+        });
     }
 
     #[test]
@@ -632,12 +630,7 @@ mod tests {
         // steps away; the first reveals 1 unknown cell, the second 3. Path
         // lengths alone tie, and the Hungarian method keeps the first
         // cluster (left); a gain weight of 0.5 prices the right one 1 lower.
-        let map = "
-            #########
-            #?######?
-            #...0...?
-            ########?
-            #########";
+        let map = GAIN_MAP;
         let mut plain = Assignment::new(0, AssignmentConfig::default());
         assert_eq!(act(&mut plain, map), vec![Action::Left]);
         let cfg = AssignmentConfig {

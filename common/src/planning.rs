@@ -344,6 +344,17 @@ pub(crate) mod test_maps {
         actions
     }
 
+    /// `f` of the team map `text` (see [`team_view`]) as a [`CompactObs`].
+    pub fn with_obs<R>(text: &str, f: impl FnOnce(&CompactObs<'_>) -> R) -> R {
+        let (h, w, cells, positions) = team_view(text);
+        f(&CompactObs {
+            height: h,
+            width: w,
+            cells: &cells,
+            positions: &positions,
+        })
+    }
+
     /// A team map from ASCII: `#` known wall, `.` known free, `?` unknown,
     /// digits agents on known free cells.
     pub fn team_view(text: &str) -> (usize, usize, Vec<u8>, Vec<Pos>) {
