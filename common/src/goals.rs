@@ -340,17 +340,8 @@ impl<C> Measured<C> {
 impl<C: GoalChooser> GoalChooser for Measured<C> {
     fn choose(&mut self, v: &DecisionView<'_>) -> usize {
         let pick = self.inner.choose(v).min(v.cands.len() - 1);
-        let (h, w) = (v.obs.height, v.obs.width);
-        let clusters = frontier_clusters(&v.plans.frontier, h, w, self.cluster, &mut self.scratch);
-        let agents: Vec<usize> = (0..v.obs.agents()).collect();
-        let assigned =
-            crate::planners::assign_clusters(v.plans, &agents, &clusters, &|_, _| 0.0, h * w);
-        let anchor = v.cands.list[pick].anchor;
-        let same = assigned
-            .get(v.agent)
-            .copied()
-            .flatten()
-            .is_some_and(|c| clusters[c].contains(&anchor));
+        let assigned = assignment_at(v.obs, v.plans, self.cluster, &mut self.scratch);
+        let same = assigned_candidate(v.cands, &assigned, v.agent) == Some(pick as u32);
         self.tally.add(&self.cell, pick == 0, same);
         pick
     }

@@ -301,29 +301,25 @@ pub fn assign_clusters(
             .min()
             .unwrap_or(UNREACHED)
     };
+    // Reachable pairs: (path length, bonus); unreachable: `None`.
+    let pairs: Vec<Option<(f64, f64)>> = agents
+        .iter()
+        .flat_map(|&i| {
+            clusters.iter().enumerate().map(move |(ci, c)| {
+                let d = cost_to(i, c);
+                (d != UNREACHED).then(|| (d as f64, bonus(i, ci)))
+            })
+        })
+        .collect();
     // An unreachable pair costs more than any assignment of reachable ones
     // (each path is shorter than the cell count, each bonus at most `top`),
     // so it is taken only where nothing else is left.
-    let mut top = 0.0f64;
-    let mut cost = Vec::with_capacity(agents.len() * clusters.len());
-    for &i in agents {
-        for (ci, c) in clusters.iter().enumerate() {
-            let d = cost_to(i, c);
-            cost.push(if d == UNREACHED {
-                f64::NAN
-            } else {
-                let b = bonus(i, ci);
-                top = top.max(b.abs());
-                d as f64 - b
-            });
-        }
-    }
+    let top = pairs.iter().flatten().fold(0.0f64, |m, p| m.max(p.1.abs()));
     let far = (cells as f64 + 2.0 * top) * (agents.len() + 1) as f64;
-    for c in &mut cost {
-        if c.is_nan() {
-            *c = far;
-        }
-    }
+    let cost: Vec<f64> = pairs
+        .iter()
+        .map(|p| p.map_or(far, |(d, b)| d - b))
+        .collect();
     let picks = hungarian::assign_any(&cost, agents.len(), clusters.len());
     agents
         .iter()
