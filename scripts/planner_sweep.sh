@@ -42,3 +42,22 @@ for b in 0.25 0.5 1 2; do
     row "assignment beta=$b cluster=$c tie=gain" --policy assignment --planner-beta "$b" --planner-cluster "$c" --planner-tie-break gain
   done
 done
+# tour: cluster size and the weight of the longest route (beta 0: the
+# team's total length alone), gain tie-break; then the order tie-break at
+# the sizes around the best.
+for c in 1 2 3 4 5 6 8 16; do
+  row "tour beta=0 cluster=$c tie=gain" --policy tour --planner-beta 0 --planner-cluster "$c" --planner-tie-break gain
+done
+for b in 0.25 0.5 1 4; do
+  for c in 3 4 8; do
+    row "tour beta=$b cluster=$c tie=gain" --policy tour --planner-beta "$b" --planner-cluster "$c" --planner-tie-break gain
+  done
+done
+for c in 2 5; do
+  row "tour beta=0.25 cluster=$c tie=gain" --policy tour --planner-beta 0.25 --planner-cluster "$c" --planner-tie-break gain
+done
+for c in 3 4 8 16; do
+  for b in 0 0.25; do
+    row "tour beta=$b cluster=$c tie=order" --policy tour --planner-beta "$b" --planner-cluster "$c" --planner-tie-break order
+  done
+done

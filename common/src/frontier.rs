@@ -30,6 +30,8 @@ pub enum Baseline {
     MinPos,
     Utility,
     Assignment,
+    /// [`crate::tour::Tour`]: routes over the known frontier clusters.
+    Tour,
     /// [`crate::goals::GoalLevel`] with [`crate::goals::NearestGoal`]: the
     /// reference rule of goal-level policies.
     NearestGoal,
@@ -54,7 +56,7 @@ pub struct PlannerParams {
 }
 
 impl Baseline {
-    pub const ALL: [Baseline; 10] = [
+    pub const ALL: [Baseline; 11] = [
         Baseline::Coordinated,
         Baseline::CoordinatedGain,
         Baseline::Nearest,
@@ -62,6 +64,7 @@ impl Baseline {
         Baseline::MinPos,
         Baseline::Utility,
         Baseline::Assignment,
+        Baseline::Tour,
         Baseline::NearestGoal,
         Baseline::Random,
         Baseline::Oracle,
@@ -75,6 +78,7 @@ impl Baseline {
             Baseline::MinPos => "minpos",
             Baseline::Utility => "utility",
             Baseline::Assignment => "assignment",
+            Baseline::Tour => "tour",
             Baseline::NearestGoal => "nearest-goal",
             Baseline::Random => "random",
             Baseline::Oracle => "oracle",
@@ -96,6 +100,9 @@ impl Baseline {
             Baseline::Assignment => {
                 "Hungarian assignment of agents to frontier clusters, goal commitment"
             }
+            Baseline::Tour => {
+                "routes over the known frontier clusters (cheapest insertion, or-opt, 2-opt), goal commitment"
+            }
             Baseline::NearestGoal => {
                 "goal-level: each agent takes its nearest frontier cluster, kept until reached or emptied"
             }
@@ -113,7 +120,7 @@ impl Baseline {
             Baseline::Nearest | Baseline::NearestGain | Baseline::MinPos => {
                 (false, false, false, true)
             }
-            Baseline::Assignment => (true, false, true, true),
+            Baseline::Assignment | Baseline::Tour => (true, false, true, true),
             Baseline::NearestGoal => (false, false, true, true),
             Baseline::Random | Baseline::Oracle => (false, false, false, false),
         }
@@ -203,6 +210,17 @@ impl Baseline {
                 Box::new(Assignment::new(
                     seed,
                     AssignmentConfig {
+                        cluster: params.cluster.unwrap_or(d.cluster),
+                        beta: params.beta.unwrap_or(d.beta),
+                        tie: tie(d.tie),
+                    },
+                ))
+            }
+            Baseline::Tour => {
+                let d = crate::tour::TourConfig::default();
+                Box::new(crate::tour::Tour::new(
+                    seed,
+                    crate::tour::TourConfig {
                         cluster: params.cluster.unwrap_or(d.cluster),
                         beta: params.beta.unwrap_or(d.beta),
                         tie: tie(d.tie),

@@ -342,6 +342,35 @@ pub fn assign_clusters(
         .collect()
 }
 
+/// Goal commitment, as `assignment` and `tour` keep their goals: agent `i`
+/// keeps `goals[i]` while it does not stand on one of its cells, some of its
+/// cells are still frontier cells (the others are dropped from it) and it
+/// can reach one of them; otherwise the goal becomes `None`. Returns whether
+/// every agent kept one (no event).
+pub(crate) fn keep_committed(
+    plans: &Plans,
+    obs: &CompactObs<'_>,
+    goals: &mut [Option<Vec<usize>>],
+) -> bool {
+    for (i, goal) in goals.iter_mut().enumerate() {
+        let here = Plans::cell_of(obs, i);
+        let keep = goal.as_mut().is_some_and(|g| {
+            // Reached: standing on a cell of it (the agent's scan has just
+            // made that cell known on all sides, so test this before
+            // dropping the cells that are no longer frontier).
+            if g.contains(&here) {
+                return false;
+            }
+            g.retain(|&c| obs.is_frontier(c));
+            !g.is_empty() && g.iter().any(|&c| plans.dist(i, c) != UNREACHED)
+        });
+        if !keep {
+            *goal = None;
+        }
+    }
+    goals.iter().all(Option::is_some)
+}
+
 /// Frontier clusters: the 4-connected components of `frontier` (sorted
 /// cells), each split in BFS order from its first cell into pieces of at
 /// most `max` cells. `scratch` is a per-cell buffer.
@@ -414,28 +443,10 @@ impl TeamPolicy for Assignment {
         let (h, w) = (obs.height, obs.width);
         let k = obs.agents();
         self.goals.resize(k, None);
-        // Commitment: keep a goal while the agent is not on it, some of its
-        // cells are still frontier cells and it can reach one of them.
-        for i in 0..k {
-            let here = Plans::cell_of(&obs, i);
-            let keep = self.goals[i].as_mut().is_some_and(|g| {
-                // Reached: standing on a cell of it (the agent's scan has
-                // just made that cell known on all sides, so test this
-                // before dropping the cells that are no longer frontier).
-                if g.contains(&here) {
-                    return false;
-                }
-                g.retain(|&c| obs.is_frontier(c));
-                !g.is_empty() && g.iter().any(|&c| self.plans.dist(i, c) != UNREACHED)
-            });
-            if !keep {
-                self.goals[i] = None;
-            }
-        }
         // An event (some agent needs a goal) re-optimises the whole team:
         // every agent is re-assigned, so the assignment stays a minimum-cost
         // one over all agents; between events every goal is kept.
-        if self.goals.iter().any(Option::is_none) {
+        if !keep_committed(&self.plans, &obs, &mut self.goals) {
             for g in &mut self.goals {
                 *g = None;
             }

@@ -26,16 +26,18 @@ use crate::{WorldArgs, parse_maps};
 #[derive(Debug, Args)]
 pub(crate) struct PlannerArgs {
     /// Path-cost weight: coordinated's beta of eq. 9 (default 0.05),
-    /// utility's weight of one step against one cell of gain (default 2), or
+    /// utility's weight of one step against one cell of gain (default 2),
     /// assignment's weight of one cell of a cluster's gain against one step
-    /// (default 0: path lengths alone).
+    /// (default 0: path lengths alone), or tour's weight of the longest
+    /// route per agent against the total length (default 0).
     #[arg(long)]
     planner_beta: Option<f64>,
     /// Range (Chebyshev cells): coordinated's utility discount around an
     /// assigned target (default 2), or utility's claim range (default 3).
     #[arg(long)]
     planner_range: Option<usize>,
-    /// assignment: the largest frontier cluster, in cells (default 8).
+    /// assignment, tour and nearest-goal: the largest frontier cluster, in
+    /// cells (default 8).
     #[arg(long)]
     planner_cluster: Option<usize>,
     /// How every frontier planner picks among equally short moves: order
