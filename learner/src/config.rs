@@ -4,7 +4,7 @@
 use cmappo_common::goals::GoalConfig;
 use cmappo_common::policy::PolicyKind;
 use cmappo_common::preset::ModelPreset;
-use cmappo_common::{EnvConfig, MapKind, Stage};
+use cmappo_common::{EnvConfig, MapKind, RewardConfig, Stage};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -425,24 +425,36 @@ impl TrainConfig {
     /// network picks one of the agent's 16 nearest frontier clusters (of
     /// at most 8 cells) when its goal is reached, emptied or unreachable,
     /// or after 20 team steps, and a shortest path on the team map walks
-    /// there. Eq. 4 rewards summed over the steps between an agent's
-    /// decisions, discounted per step (gamma 0.99), no ICM (its inverse
-    /// model predicts moves, which the policy does not choose), curriculum
-    /// from stage 1 with `table1-ego`'s thresholds; updates of 8192
-    /// agent-steps in minibatches of 256 decisions, two policy epochs.
+    /// there. A team objective instead of eq. 4: every agent pays 0.01 per
+    /// team step until the team has seen every target cell (no explore or
+    /// finish reward), undiscounted (gamma 1), so a decision's return is
+    /// minus the steps left; a warm start by imitation of the `assignment`
+    /// planner, weight 1 falling to 0 over the first 1.5 M samples; no ICM
+    /// (its inverse model predicts moves, which the policy does not
+    /// choose), curriculum from stage 1 with `table1-ego`'s thresholds;
+    /// updates of 8192 agent-steps in minibatches of 256 decisions, two
+    /// policy epochs, 3 M agent-steps (docs/goals.md has the runs that
+    /// chose it on the dev split).
     pub fn table1_goals() -> Self {
         let mut c = Self::table1_ego();
         c.model = ModelPreset::Goals;
         c.declared_kind = Some(PolicyKind::GoalLevel);
         c.icm.enabled = false;
-        c.ppo.gamma = 0.99;
+        c.env.rewards = RewardConfig {
+            explore: 0.0,
+            step: -0.01,
+            finish: 0.0,
+        };
+        c.ppo.gamma = 1.0;
+        c.ppo.imitation = 1.0;
+        c.ppo.imitation_samples = 1_500_000;
         c.ppo.batch = 8192;
         c.ppo.minibatch = 256;
         c.ppo.policy_lr = 3e-4;
         c.ppo.value_lr = 1e-3;
         c.ppo.entropy = 0.01;
         c.ppo.policy_epochs = 2;
-        c.max_samples = 4_000_000;
+        c.max_samples = 3_000_000;
         c.goals = GoalConfig::default();
         c
     }

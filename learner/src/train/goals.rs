@@ -623,7 +623,8 @@ mod tests {
         assert!(after < 0.9 * before, "cross-entropy {before} -> {after}");
         assert!(st.progress_loss.is_finite(), "{st:?}");
 
-        let plain = small();
+        let mut plain = small();
+        plain.ppo.imitation = 0.0;
         let mut l = Learner::new(plain.clone()).unwrap();
         for s in rollout(&plain, &l, 9) {
             l.ingest(s);
@@ -646,6 +647,6 @@ mod tests {
         assert_eq!(imitation_weight(&sched, 5000), 0.0);
         sched.ppo.imitation_samples = 0;
         assert_eq!(imitation_weight(&sched, 5000), 2.0);
-        assert_eq!(imitation_weight(&small(), 0), 0.0);
+        assert_eq!(imitation_weight(&plain, 0), 0.0);
     }
 }
