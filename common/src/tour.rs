@@ -325,7 +325,7 @@ impl TeamPolicy for Tour {
         // detouring around the other in turn) ends the plan, and the next
         // one may not give it the same goal first.
         let mut barred: Vec<Option<Vec<usize>>> = vec![None; k];
-        for i in 0..k {
+        for (i, bar) in barred.iter_mut().enumerate() {
             let Some(g) = &self.goals[i] else { continue };
             let d = g
                 .iter()
@@ -339,7 +339,7 @@ impl TeamPolicy for Tour {
                 p.1 += 1;
             }
             if p.1 >= STALL_STEPS {
-                barred[i] = Some(g.clone());
+                *bar = Some(g.clone());
                 event = true;
             }
         }
