@@ -61,3 +61,19 @@ for c in 3 4 8 16; do
     row "tour beta=$b cluster=$c tie=order" --policy tour --planner-beta "$b" --planner-cluster "$c" --planner-tie-break order
   done
 done
+# The gain margin (gain+M: the gain move only where it reveals at least M
+# cells more than the order move), then assignment's cluster size and tour
+# with gain+1.
+for p in assignment utility minpos; do
+  for t in gain+1 gain+2 gain+3 gain+4 gain+6 gain+9; do
+    row "$p tie=$t" --policy "$p" --planner-tie-break "$t"
+  done
+done
+for c in 2 4 6 12 16; do
+  row "assignment cluster=$c tie=gain+1" --policy assignment --planner-cluster "$c" --planner-tie-break gain+1
+done
+for c in 3 4 5; do
+  row "tour cluster=$c tie=gain+1" --policy tour --planner-cluster "$c" --planner-tie-break gain+1
+done
+row "nearest tie=gain+1" --policy nearest --planner-tie-break gain+1
+row "nearest-goal tie=gain+1" --policy nearest-goal --planner-tie-break gain+1

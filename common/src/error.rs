@@ -32,7 +32,7 @@ pub enum CommonError {
         "unknown policy {0:?} (expected coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, nearest-goal, random or oracle)"
     )]
     PolicyName(String),
-    #[error("unknown tie-break {0:?} (expected order or gain)")]
+    #[error("unknown tie-break {0:?} (expected order, gain or gain+M, M a whole number of cells)")]
     TieBreak(String),
     #[error("action id {0} is not one of 0 up, 1 down, 2 left, 3 right")]
     Action(u8),

@@ -158,7 +158,7 @@ impl Baseline {
             set.push(format!("cluster {v}"));
         }
         if let (true, Some(v)) = (t, params.tie_break) {
-            set.push(format!("tie-break {}", v.name()));
+            set.push(format!("tie-break {v}"));
         }
         set
     }
@@ -368,7 +368,7 @@ impl TeamPolicy for Frontier {
                             .collect();
                         *goal = Some(match tie {
                             TieBreak::Order => at[..1].to_vec(),
-                            TieBreak::Gain => at,
+                            TieBreak::Gain | TieBreak::GainOver(_) => at,
                         });
                     }
                 }

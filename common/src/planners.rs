@@ -230,7 +230,10 @@ impl Default for AssignmentConfig {
         Self {
             cluster: 8,
             beta: 0.0,
-            tie: TieBreak::Gain,
+            // The gain move only where it reveals more than the order move
+            // (`gain+1`): -0.97 +- 0.69 moves against `gain` over the
+            // multi-agent dev episodes.
+            tie: TieBreak::GainOver(1),
         }
     }
 }

@@ -27,13 +27,20 @@ pub enum TieBreak {
     /// left, right. (For `nearest-gain` the goals are every frontier cell
     /// at the nearest distance, so this also picks among them.)
     Gain,
+    /// `gain+M` on the command line: the [`TieBreak::Gain`] move where its
+    /// scan reveals at least `M` more unknown cells than the
+    /// [`TieBreak::Order`] move's, the order move otherwise (a margin that
+    /// keeps the order rule's one-way sweep where the reveals differ little,
+    /// as along a maze corridor). `gain+0` is `gain`.
+    GainOver(u32),
 }
 
-impl TieBreak {
-    pub fn name(self) -> &'static str {
+impl std::fmt::Display for TieBreak {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            TieBreak::Order => "order",
-            TieBreak::Gain => "gain",
+            TieBreak::Order => f.write_str("order"),
+            TieBreak::Gain => f.write_str("gain"),
+            TieBreak::GainOver(m) => write!(f, "gain+{m}"),
         }
     }
 }
@@ -41,10 +48,21 @@ impl TieBreak {
 impl std::str::FromStr for TieBreak {
     type Err = CommonError;
     fn from_str(s: &str) -> Result<Self, CommonError> {
-        match s.trim().to_ascii_lowercase().as_str() {
+        let t = s.trim().to_ascii_lowercase();
+        match t.as_str() {
             "order" => Ok(TieBreak::Order),
             "gain" => Ok(TieBreak::Gain),
-            _ => Err(CommonError::TieBreak(s.to_string())),
+            _ => t
+                .strip_prefix("gain+")
+                .and_then(|m| m.parse::<u32>().ok())
+                .map(|m| {
+                    if m == 0 {
+                        TieBreak::Gain
+                    } else {
+                        TieBreak::GainOver(m)
+                    }
+                })
+                .ok_or_else(|| CommonError::TieBreak(s.to_string())),
         }
     }
 }
@@ -217,12 +235,22 @@ impl Plans {
             return None;
         }
         let (h, w) = (obs.height, obs.width);
-        match tie {
-            TieBreak::Order => {
-                let g = goals.iter().copied().find(|&g| d[g] == best)?;
-                first_move(d, h, w, g)
-            }
-            TieBreak::Gain => {
+        let order_move = || {
+            let g = goals.iter().copied().find(|&g| d[g] == best)?;
+            first_move(d, h, w, g)
+        };
+        let margin = match tie {
+            TieBreak::Order => return order_move(),
+            TieBreak::Gain => None,
+            TieBreak::GainOver(m) => Some(m),
+        };
+        let order = margin.and_then(|m| {
+            let a = order_move()?;
+            let n = neighbour(h, w, Self::cell_of(obs, i), a)?;
+            Some((a, scan_gain(obs, n, r).saturating_add(m)))
+        });
+        {
+            {
                 let nearest: Vec<usize> = goals.iter().copied().filter(|&g| d[g] == best).collect();
                 let cells = obs.cells;
                 let occupied = &self.occupied;
@@ -249,7 +277,12 @@ impl Plans {
                         choice = Some((gain, a));
                     }
                 }
-                choice.map(|(_, a)| a)
+                match (order, choice) {
+                    // The order move unless the gain move beats it by the
+                    // margin.
+                    (Some((a, needed)), Some((g, _))) if g < needed => Some(a),
+                    (_, c) => c.map(|(_, a)| a),
+                }
             }
         }
     }
@@ -440,6 +473,50 @@ mod tests {
             p.step_towards(&o, 0, &goal, TieBreak::Gain, 1),
             Some(Action::Up)
         );
+    }
+
+    #[test]
+    fn the_gain_margin_keeps_the_order_move_unless_the_reveal_beats_it() {
+        // The map of the test above: the order move (Right) reveals 0 cells,
+        // the gain move (Up) 3. A margin of 3 still takes Up (3 >= 0 + 3), a
+        // margin of 4 keeps Right.
+        let v = team_view(
+            "
+            #?????
+            #.....
+            #.0...
+            #.....
+            ######",
+        );
+        let o = obs_of(&v);
+        let mut p = Plans::default();
+        p.update(&o);
+        let goal = [v.1 + 4];
+        assert_eq!(
+            p.step_towards(&o, 0, &goal, TieBreak::GainOver(3), 1),
+            Some(Action::Up)
+        );
+        assert_eq!(
+            p.step_towards(&o, 0, &goal, TieBreak::GainOver(4), 1),
+            Some(Action::Right)
+        );
+    }
+
+    #[test]
+    fn tie_breaks_parse_and_print_back() {
+        for (text, tie) in [
+            ("order", TieBreak::Order),
+            ("gain", TieBreak::Gain),
+            ("gain+0", TieBreak::Gain),
+            ("Gain+3", TieBreak::GainOver(3)),
+        ] {
+            let parsed: TieBreak = text.parse().unwrap();
+            assert_eq!(parsed, tie, "{text}");
+            assert_eq!(parsed.to_string().parse::<TieBreak>().unwrap(), tie);
+        }
+        for bad in ["gain+", "gain+-1", "gain+x", "random"] {
+            assert!(bad.parse::<TieBreak>().is_err(), "{bad}");
+        }
     }
 
     #[test]

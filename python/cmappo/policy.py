@@ -78,7 +78,7 @@ class Policy:
 def planner(name: str, **params: Any) -> Policy:
     """A built-in planner by its ``learner eval --policy`` name (see
     :func:`planners`), with the ``--planner-*`` parameters as keywords:
-    ``beta``, ``range``, ``cluster``, ``tie_break`` ("order" or "gain")."""
+    ``beta``, ``range``, ``cluster``, ``tie_break`` ("order", "gain" or "gain+M")."""
     unknown = set(params) - {"beta", "range", "cluster", "tie_break"}
     if unknown:
         raise ValueError(f"{sorted(unknown)}: not a planner parameter (beta, range, cluster, tie_break)")

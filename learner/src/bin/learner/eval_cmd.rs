@@ -41,9 +41,10 @@ pub(crate) struct PlannerArgs {
     #[arg(long)]
     planner_cluster: Option<usize>,
     /// How every frontier planner picks among equally short moves: order
-    /// (the first shortest path; nearest and coordinated) or gain (the move
+    /// (the first shortest path; nearest and coordinated), gain (the move
     /// whose scan reveals the most; the -gain variants, minpos, utility,
-    /// assignment).
+    /// assignment, tour) or gain+M (the gain move where it reveals at least
+    /// M cells more than the order move, the order move otherwise).
     #[arg(long)]
     planner_tie_break: Option<TieBreak>,
 }
