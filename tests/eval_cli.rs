@@ -367,7 +367,8 @@ fn planners_are_compared_paired_on_a_named_split() {
         .failure_mentioning("--reference minpos");
     eval(&["--policy", "assignment", "--planner-cluster", "0"])
         .failure_mentioning("--planner-cluster");
-    eval(&["--planner-tie-break", "best"]).failure_mentioning("expected order or gain");
+    eval(&["--planner-tie-break", "best"]).failure_mentioning("expected order, gain or gain+M");
+    eval(&["--planner-tie-break", "gain+x"]).failure_mentioning("unknown tie-break \"gain+x\"");
     eval(&["--policy", "utility", "--planner-range", "65"])
         .failure_mentioning("--planner-range 65");
     eval(&["--reference", "nearest"]).failure_mentioning("--reference needs --compare");
