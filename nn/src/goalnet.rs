@@ -17,7 +17,7 @@ use candle_nn::{Linear, VarBuilder, linear};
 use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES};
 use cmappo_common::preset::{GoalNetSpec, ModelPreset};
 
-use crate::ops::attn::{Attention, attention, dot, layer_norm, layer_norm_rows};
+use crate::ops::attn::{Attention, attention, axpy, layer_norm, layer_norm_rows};
 use crate::ops::dense::dense;
 
 /// The logit of a padding candidate: exp of it is 0 in f32, so it takes no
@@ -233,10 +233,11 @@ impl GoalNet {
     }
 }
 
-/// A dense layer's weights as plain floats: (out, in) row-major and out.
+/// A dense layer's weights as plain floats: transposed, (in, out)
+/// row-major, and the bias (out).
 #[derive(Debug, Clone)]
 struct DenseW {
-    w: Vec<f32>,
+    wt: Vec<f32>,
     b: Vec<f32>,
     inp: usize,
     out: usize,
@@ -250,7 +251,12 @@ impl DenseW {
             None => vec![0.0; out],
         };
         Ok(Self {
-            w: l.weight().flatten_all()?.to_vec1::<f32>()?,
+            wt: l
+                .weight()
+                .t()?
+                .contiguous()?
+                .flatten_all()?
+                .to_vec1::<f32>()?,
             b,
             inp,
             out,
@@ -263,12 +269,24 @@ impl DenseW {
         let rows = x.len() / self.inp;
         y.clear();
         y.resize(rows * self.out, 0.0);
-        for (xr, yr) in x.chunks_exact(self.inp).zip(y.chunks_exact_mut(self.out)) {
-            for (o, (yo, wr)) in yr.iter_mut().zip(self.w.chunks_exact(self.inp)).enumerate() {
-                let v = dot(wr, xr) + self.b[o];
-                *yo = if relu { v.max(0.0) } else { v };
-            }
-        }
+        crate::ops::kernels::fast(
+            #[inline(always)]
+            || {
+                // Each output row starts at the bias and takes one vector
+                // update per input feature (no horizontal sums).
+                for (xr, yr) in x.chunks_exact(self.inp).zip(y.chunks_exact_mut(self.out)) {
+                    yr.copy_from_slice(&self.b);
+                    for (&xi, wr) in xr.iter().zip(self.wt.chunks_exact(self.out)) {
+                        axpy(yr, xi, wr);
+                    }
+                    if relu {
+                        for v in yr.iter_mut() {
+                            *v = v.max(0.0);
+                        }
+                    }
+                }
+            },
+        )
     }
 }
 

@@ -12,6 +12,8 @@
 //! Checked against the composed Candle ops, forward and gradients, in the
 //! tests below.
 
+use std::sync::{Arc, Mutex};
+
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, bail};
 
 use crate::ops::geom::f32_slice;
@@ -40,7 +42,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 
 /// y += a x, elementwise.
 #[inline]
-fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+pub(crate) fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
     for (yi, xi) in y.iter_mut().zip(x) {
         *yi += a * xi;
     }
@@ -57,9 +59,25 @@ pub struct LayerNorm {
 /// A row's mean and 1 / sqrt(var + eps).
 fn stats(x: &[f32]) -> (f32, f32) {
     let d = x.len() as f32;
-    let mean = x.iter().sum::<f32>() / d;
-    let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
+    let mean = lanes_sum(x, |v| v) / d;
+    let var = lanes_sum(x, |v| (v - mean) * (v - mean)) / d;
     (mean, 1.0 / (var + NORM_EPS).sqrt())
+}
+
+/// The sum of `f` over a slice in eight independent lanes, then pairwise
+/// over the lanes (a plain `iter().sum()` is one serial chain of additions,
+/// which set the layer norm's speed at the goal network's width of 32).
+#[inline]
+fn lanes_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; 8];
+    let c = x.chunks_exact(8);
+    let tail: f32 = c.remainder().iter().map(|&v| f(v)).sum();
+    for ch in c {
+        for l in 0..8 {
+            acc[l] += f(ch[l]);
+        }
+    }
+    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7])) + tail
 }
 
 impl CustomOp3 for LayerNorm {
@@ -94,37 +112,65 @@ impl CustomOp3 for LayerNorm {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (n, d) = (self.n, self.d);
-        let xv = x.flatten_all()?.to_vec1::<f32>()?;
-        let wv = w.to_vec1::<f32>()?;
-        let g = grad.flatten_all()?.to_vec1::<f32>()?;
-        let (mut dx, mut dw, mut db) = (vec![0f32; n * d], vec![0f32; d], vec![0f32; d]);
+        // One op over the gradient, x and the weight where they are (no
+        // copies out), its three results packed in one tensor.
+        let packed = grad
+            .contiguous()?
+            .apply_op3_no_bwd(x, w, &LayerNormGrad(*self))?;
+        Ok((
+            Some(packed.narrow(0, 0, n * d)?.reshape((n, d))?),
+            Some(packed.narrow(0, n * d, d)?),
+            Some(packed.narrow(0, n * d + d, d)?),
+        ))
+    }
+}
+
+/// The layer norm's backward: (dY (n, d), x (n, d), weight (d)) -> dx, dw
+/// and db packed in one vector of `n d + 2 d`.
+#[derive(Debug, Clone, Copy)]
+struct LayerNormGrad(LayerNorm);
+
+impl CustomOp3 for LayerNormGrad {
+    fn name(&self) -> &'static str {
+        "cmappo-layer-norm-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        gs: &CpuStorage,
+        gl: &Layout,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, d) = (self.0.n, self.0.d);
+        let g = f32_slice(self.name(), gs, gl, n * d)?;
+        let xv = f32_slice(self.name(), xs, xl, n * d)?;
+        let wv = f32_slice(self.name(), ws, wl, d)?;
+        let mut out = vec![0f32; n * d + 2 * d];
+        let (dx, dwb) = out.split_at_mut(n * d);
+        let (dw, db) = dwb.split_at_mut(d);
         let mut xhat = vec![0f32; d];
         let mut dxhat = vec![0f32; d];
         for r in 0..n {
             let xr = &xv[r * d..(r + 1) * d];
             let gr = &g[r * d..(r + 1) * d];
             let (mean, inv) = stats(xr);
-            let (mut sum, mut dot) = (0.0f32, 0.0f32);
             for j in 0..d {
                 xhat[j] = (xr[j] - mean) * inv;
                 dxhat[j] = gr[j] * wv[j];
                 dw[j] += gr[j] * xhat[j];
                 db[j] += gr[j];
-                sum += dxhat[j];
-                dot += dxhat[j] * xhat[j];
             }
+            let (sum, dot) = (lanes_sum(&dxhat, |v| v), dot(&dxhat, &xhat));
             let dr = &mut dx[r * d..(r + 1) * d];
             let k = d as f32;
             for j in 0..d {
                 dr[j] = inv / k * (k * dxhat[j] - sum - xhat[j] * dot);
             }
         }
-        let dev = x.device();
-        Ok((
-            Some(Tensor::from_vec(dx, (n, d), dev)?),
-            Some(Tensor::from_vec(dw, d, dev)?),
-            Some(Tensor::from_vec(db, d, dev)?),
-        ))
+        Ok((CpuStorage::F32(out), (n * d + 2 * d).into()))
     }
 }
 
@@ -186,38 +232,87 @@ impl Attention {
             *pu = dot(q, k) * scale + bias[s * t + u];
             m = m.max(*pu);
         }
-        let mut total = 0.0;
         for pu in p.iter_mut() {
-            *pu = (*pu - m).exp();
-            total += *pu;
+            *pu = exp_nonpositive(*pu - m);
         }
+        let inv = 1.0 / lanes_sum(p, |v| v);
         for pu in p.iter_mut() {
-            *pu /= total;
+            *pu *= inv;
         }
     }
+}
+
+/// `e^x` for `x <= 0` (a score minus the row's maximum), as a loop body
+/// the compiler vectorizes (`f32::exp` is a call per element). With
+/// `x = k ln 2 + r` and `|r| <= ln 2 / 2`: Cephes' degree-6 polynomial for
+/// `e^r` (within 3e-7 of `f32::exp`, relative; tested below), times `2^k`
+/// put in the exponent bits; 0 below -87, where `e^x` leaves the normal
+/// floats, so that a padding key's probability is exactly 0.
+#[inline]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    // ln 2 split in two so that k ln 2 is exact in the high part.
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5 x 2^23: adding and subtracting it rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    let xc = x.max(-87.0);
+    let k = (xc * LOG2_E + ROUND) - ROUND;
+    let r = (xc - k * LN2_HI) - k * LN2_LO;
+    let poly = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2)
+        * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let er = 1.0 + r + r * r * poly;
+    let scale = f32::from_bits((((k as i32) + 127) as u32) << 23);
+    if x < -87.0 { 0.0 } else { er * scale }
 }
 
 impl Attention {
-    /// The forward pass on slices: `qkv` (b t, 3 d), `bias` (b t), into
-    /// `out` (b t, d), which must start at zero.
-    pub fn forward_slices(&self, qkv: &[f32], bias: &[f32], out: &mut [f32]) {
-        let (b, t, d, dh) = (self.b, self.t, self.d, self.dh());
-        let mut p = vec![0f32; t];
-        for s in 0..b {
-            for head in 0..self.heads {
-                for i in 0..t {
-                    self.probs(qkv, bias, s, head, i, &mut p);
-                    let o = &mut out[(s * t + i) * d + head * dh..][..dh];
-                    for (u, &pu) in p.iter().enumerate() {
-                        axpy(o, pu, &qkv[(s * t + u) * 3 * d + 2 * d + head * dh..][..dh]);
-                    }
-                }
+    /// Every query's probabilities, set by set and head by head: row `i`
+    /// of set `s`'s head `head` at `((s * heads + head) * t + i) * t`.
+    pub fn probs_all(&self, qkv: &[f32], bias: &[f32]) -> Vec<f32> {
+        let (b, t, heads) = (self.b, self.t, self.heads);
+        let mut all = vec![0f32; b * heads * t * t];
+        for (row, p) in all.chunks_exact_mut(t).enumerate() {
+            let (s, head, i) = (row / (heads * t), row / t % heads, row % t);
+            self.probs(qkv, bias, s, head, i, p);
+        }
+        all
+    }
+
+    /// The output from the probabilities of [`Self::probs_all`]: `qkv`
+    /// (b t, 3 d) into `out` (b t, d), which must start at zero.
+    pub fn forward_from(&self, qkv: &[f32], probs: &[f32], out: &mut [f32]) {
+        let (t, d, dh, heads) = (self.t, self.d, self.dh(), self.heads);
+        for (row, p) in probs.chunks_exact(t).enumerate() {
+            let (s, head, i) = (row / (heads * t), row / t % heads, row % t);
+            let o = &mut out[(s * t + i) * d + head * dh..][..dh];
+            for (u, &pu) in p.iter().enumerate() {
+                axpy(o, pu, &qkv[(s * t + u) * 3 * d + 2 * d + head * dh..][..dh]);
             }
         }
     }
+
+    /// The forward pass on slices: `qkv` (b t, 3 d), `bias` (b t), into
+    /// `out` (b t, d), which must start at zero.
+    pub fn forward_slices(&self, qkv: &[f32], bias: &[f32], out: &mut [f32]) {
+        let probs = self.probs_all(qkv, bias);
+        self.forward_from(qkv, &probs, out);
+    }
 }
 
-impl CustomOp2 for Attention {
+/// The graph node of [`Attention`]: its forward keeps the probabilities,
+/// which its backward reads instead of computing them again (a third of
+/// the attention's backward was that recomputation).
+#[derive(Debug, Clone)]
+struct AttentionOp {
+    shape: Attention,
+    probs: Arc<Mutex<Vec<f32>>>,
+}
+
+impl CustomOp2 for AttentionOp {
     fn name(&self) -> &'static str {
         "cmappo-attention"
     }
@@ -229,11 +324,15 @@ impl CustomOp2 for Attention {
         bs: &CpuStorage,
         bl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (b, t, d) = (self.b, self.t, self.d);
+        let (b, t, d) = (self.shape.b, self.shape.t, self.shape.d);
         let qkv = f32_slice(self.name(), qs, ql, b * t * 3 * d)?;
         let bias = f32_slice(self.name(), bs, bl, b * t)?;
         let mut out = vec![0f32; b * t * d];
-        self.forward_slices(qkv, bias, &mut out);
+        let probs = self.shape.probs_all(qkv, bias);
+        self.shape.forward_from(qkv, &probs, &mut out);
+        if let Ok(mut saved) = self.probs.lock() {
+            *saved = probs;
+        }
         Ok((CpuStorage::F32(out), (b * t, d).into()))
     }
 
@@ -244,24 +343,77 @@ impl CustomOp2 for Attention {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (b, t, d, dh) = (self.b, self.t, self.d, self.dh());
+        let dq = grad.contiguous()?.apply_op3_no_bwd(
+            qkv,
+            bias,
+            &AttentionGrad {
+                shape: self.shape,
+                probs: self.probs.clone(),
+            },
+        )?;
+        Ok((Some(dq), None))
+    }
+}
+
+/// The attention's backward as an op of its own over the output's
+/// gradient, `qkv` and the key bias, so that it reads all three where they
+/// are instead of copying them out: (dO (b t, d), qkv, bias) -> dqkv.
+#[derive(Debug, Clone)]
+struct AttentionGrad {
+    shape: Attention,
+    probs: Arc<Mutex<Vec<f32>>>,
+}
+
+impl CustomOp3 for AttentionGrad {
+    fn name(&self) -> &'static str {
+        "cmappo-attention-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        gs: &CpuStorage,
+        gl: &Layout,
+        qs: &CpuStorage,
+        ql: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.shape;
+        let (b, t, d, dh, heads) = (op.b, op.t, op.d, op.dh(), op.heads);
+        let g = f32_slice(self.name(), gs, gl, b * t * d)?;
+        let q = f32_slice(self.name(), qs, ql, b * t * 3 * d)?;
+        let bv = f32_slice(self.name(), bs, bl, b * t)?;
         let scale = 1.0 / (dh as f32).sqrt();
-        let q = qkv.flatten_all()?.to_vec1::<f32>()?;
-        let bv = bias.flatten_all()?.to_vec1::<f32>()?;
-        let g = grad.flatten_all()?.to_vec1::<f32>()?;
         let mut dq = vec![0f32; b * t * 3 * d];
-        let mut p = vec![0f32; t];
+        // The forward's probabilities, taken (a second backward through the
+        // same node, or a poisoned lock, computes them again).
+        let saved = self
+            .probs
+            .lock()
+            .map(|mut p| std::mem::take(&mut *p))
+            .unwrap_or_default();
+        let probs = if saved.len() == b * heads * t * t {
+            saved
+        } else {
+            op.probs_all(q, bv)
+        };
         let mut dp = vec![0f32; t];
+        let mut dqi = vec![0f32; dh];
         for s in 0..b {
             let at =
                 |tok: usize, part: usize, head: usize| (s * t + tok) * 3 * d + part * d + head * dh;
-            for head in 0..self.heads {
+            for head in 0..heads {
                 for i in 0..t {
-                    self.probs(&q, &bv, s, head, i, &mut p);
+                    let p = &probs[((s * heads + head) * t + i) * t..][..t];
                     let go = &g[(s * t + i) * d + head * dh..][..dh];
-                    // dV_u += p_u dO_i; dP_u = dO_i . V_u.
+                    // dV_u += p_u dO_i; dP_u = dO_i . V_u (padding keys have
+                    // p_u = 0 exactly and are skipped).
                     let mut row = 0.0f32;
                     for u in 0..t {
+                        if p[u] == 0.0 {
+                            dp[u] = 0.0;
+                            continue;
+                        }
                         let vu = at(u, 2, head);
                         axpy(&mut dq[vu..vu + dh], p[u], go);
                         dp[u] = dot(go, &q[vu..vu + dh]);
@@ -270,28 +422,23 @@ impl CustomOp2 for Attention {
                     // dS_u = p_u (dP_u - sum_u' p_u' dP_u'); dQ_i += scale
                     // dS_u K_u; dK_u += scale dS_u Q_i.
                     let qi = at(i, 0, head);
+                    dqi.fill(0.0);
                     for u in 0..t {
                         let ds = p[u] * (dp[u] - row) * scale;
                         if ds == 0.0 {
                             continue;
                         }
                         let ku = at(u, 1, head);
-                        let (lo, hi) = dq.split_at_mut(qi.max(ku));
-                        let (dqi, dku) = if qi < ku {
-                            (&mut lo[qi..qi + dh], &mut hi[..dh])
-                        } else {
-                            (&mut hi[..dh], &mut lo[ku..ku + dh])
-                        };
-                        axpy(dqi, ds, &q[ku..ku + dh]);
-                        axpy(dku, ds, &q[qi..qi + dh]);
+                        axpy(&mut dqi, ds, &q[ku..ku + dh]);
+                        axpy(&mut dq[ku..ku + dh], ds, &q[qi..qi + dh]);
+                    }
+                    for (x, &y) in dq[qi..qi + dh].iter_mut().zip(&dqi) {
+                        *x += y;
                     }
                 }
             }
         }
-        Ok((
-            Some(Tensor::from_vec(dq, (b * t, 3 * d), qkv.device())?),
-            None,
-        ))
+        Ok((CpuStorage::F32(dq), (b * t, 3 * d).into()))
     }
 }
 
@@ -309,11 +456,14 @@ pub fn attention(qkv: &Tensor, key_bias: &Tensor, heads: usize) -> Result<Tensor
     }
     qkv.contiguous()?.apply_op2(
         &key_bias.contiguous()?,
-        Attention {
-            b,
-            t,
-            d: d3 / 3,
-            heads,
+        AttentionOp {
+            shape: Attention {
+                b,
+                t,
+                d: d3 / 3,
+                heads,
+            },
+            probs: Arc::default(),
         },
     )
 }
@@ -413,6 +563,22 @@ mod tests {
                 1e-4,
             );
         }
+    }
+
+    /// The vectorizable exponential against `f32::exp` over the range the
+    /// softmax uses, and 0 where a padding key's score lands.
+    #[test]
+    fn exp_nonpositive_matches_the_library() {
+        let mut worst = 0f32;
+        for i in 0..=870_000 {
+            let x = -(i as f32) * 1e-4;
+            let (ours, want) = (exp_nonpositive(x), x.exp());
+            worst = worst.max((ours - want).abs() / want);
+        }
+        assert!(worst < 3e-7, "largest relative error {worst}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert_eq!(exp_nonpositive(-1e9), 0.0);
+        assert_eq!(exp_nonpositive(-88.0), 0.0);
     }
 
     /// The same for attention, with padded keys in one of the sets.

@@ -12,7 +12,9 @@
 //! when the input needs no gradient. Checked against Candle's `Linear` in
 //! the tests below.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail,
+};
 
 use crate::ops::geom::f32_slice;
 use crate::ops::matmul::{View, matmul, wrap};
@@ -81,13 +83,38 @@ impl CustomOp3 for Dense {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let dy = relu_backward(grad, res, self.relu)?;
         let dw = dy.apply_op2_no_bwd(x, &DenseGradWeight(*self))?;
-        let db = dy.sum(0)?;
+        let db = dy.apply_op1_no_bwd(&DenseGradBias(*self))?;
         let dx = if x.track_op() {
             Some(dy.apply_op2_no_bwd(w, &DenseGradInput(*self))?)
         } else {
             None
         };
         Ok((dx, Some(dw), Some(db)))
+    }
+}
+
+/// dY (n, out) -> db (out): the column sums of dY, row after row (each
+/// column's sum in row order, as a loop over the rows would; Candle's
+/// `sum(0)` walks the columns with a stride and took a tenth of a goal
+/// network update).
+#[derive(Debug, Clone, Copy)]
+pub struct DenseGradBias(pub Dense);
+
+impl CustomOp1 for DenseGradBias {
+    fn name(&self) -> &'static str {
+        "cmappo-dense-grad-bias"
+    }
+
+    fn cpu_fwd(&self, ds: &CpuStorage, dl: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, out) = (self.0.n, self.0.out);
+        let dy = f32_slice(self.name(), ds, dl, n * out)?;
+        let mut db = vec![0f32; out];
+        for row in dy.chunks_exact(out) {
+            for (a, &v) in db.iter_mut().zip(row) {
+                *a += v;
+            }
+        }
+        Ok((CpuStorage::F32(db), out.into()))
     }
 }
 
