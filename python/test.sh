@@ -3,7 +3,7 @@
 # dependencies and runs the Python tests (PettingZoo's and Gymnasium's API
 # checks, eval parity, planners, policies, ONNX export against onnxruntime).
 #   bash python/test.sh            # from the repository root
-# The wheel is built with the dev profile (optimised, see Cargo.toml), which
+# The wheel is built with the dev profile (the workspace and its hot dependencies optimised, see Cargo.toml), which
 # reuses what `cargo test --workspace` built: the learner binary is built for
 # the whole workspace (not `-p cmappo-learner`) so that its dependencies
 # have the features `cargo test` and the wheel resolve, and compile once
