@@ -614,4 +614,32 @@ mod tests {
         );
         assert!(attention(qkv.as_tensor(), &bias, 3).is_err());
     }
+
+    /// The backward reads the probabilities the forward kept; a second
+    /// backward through the same graph finds them taken and computes them
+    /// again, with the same gradient.
+    #[test]
+    fn a_second_backward_recomputes_the_probabilities() {
+        let dev = Device::Cpu;
+        let (b, t, d, heads) = (2, 4, 8, 2);
+        let qkv = Var::from_vec(rand(b * t * 3 * d, 1.9), (b * t, 3 * d), &dev).unwrap();
+        let mut bias = vec![0f32; b * t];
+        bias[t + 3] = -1e9;
+        let bias = Tensor::from_vec(bias, (b, t), &dev).unwrap();
+        let mix = Tensor::from_vec(rand(b * t * d, 0.4), (b * t, d), &dev).unwrap();
+        let loss = (attention(qkv.as_tensor(), &bias, heads).unwrap() * &mix)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let first = loss.backward().unwrap();
+        let second = loss.backward().unwrap();
+        let (g1, g2) = (
+            first.get(qkv.as_tensor()).unwrap(),
+            second.get(qkv.as_tensor()).unwrap(),
+        );
+        assert_eq!(
+            g1.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            g2.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        );
+    }
 }
