@@ -7,10 +7,11 @@
 //! transposes between them), and at the goal network's sizes (tens of
 //! tokens of width 32) a node's fixed cost, not its arithmetic, set the
 //! speed: a policy step at minibatch 256 took 140 ms. Here each is one pass
-//! over plain slices; the backward recomputes what it needs (the norm's
-//! statistics, the attention's probabilities) instead of storing it.
-//! Checked against the composed Candle ops, forward and gradients, in the
-//! tests below.
+//! over plain slices, and each backward is one op over its inputs where
+//! they are: the norm's recomputes the row statistics, the attention's
+//! reads the probabilities its forward kept (recomputing them cost a third
+//! of its backward). Checked against the composed Candle ops, forward and
+//! gradients, in the tests below.
 
 use std::sync::{Arc, Mutex};
 
