@@ -6,7 +6,8 @@
 Per block of trained samples: success rate and AMD of the training
 episodes that ended in it (each update's value weighted by its episode
 count), the curriculum stage and the policy entropy at the block's last
-update. Then, over updates with `--from < samples <= --to`, the mean AMD per
+update, and the mean of `losses/progress` over the block's updates (the
+move-level loss towards the planner's direction; 0 in runs without it). Then, over updates with `--from < samples <= --to`, the mean AMD per
 team size (`charts/amd_agents_<k>`, updates where that size finished an
 episode). Standard library only.
 """
@@ -29,17 +30,22 @@ def main() -> None:
     for r in rows:
         b = int(num(r, "samples") // a.block)
         e = num(r, "charts/episodes")
-        acc = blocks.setdefault(b, [0.0, 0.0, 0.0, 0.0, 0.0])
+        acc = blocks.setdefault(b, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0])
         acc[0] += e
         acc[1] += e * num(r, "charts/success_rate")
         acc[2] += e * num(r, "charts/amd")
         acc[3] = num(r, "charts/stage")
         acc[4] = num(r, "losses/entropy")
-    print("block_end_samples,episodes,success_rate,amd,stage,entropy")
+        acc[5] += num(r, "losses/progress")
+        acc[6] += 1
+    print("block_end_samples,episodes,success_rate,amd,stage,entropy,progress")
     for b in sorted(blocks):
-        e, s, amd, stage, ent = blocks[b]
+        e, s, amd, stage, ent, prog, n = blocks[b]
         if e > 0:
-            print(f"{(b + 1) * a.block:.0f},{e:.0f},{s / e:.4f},{amd / e:.1f},{stage:.0f},{ent:.3f}")
+            print(
+                f"{(b + 1) * a.block:.0f},{e:.0f},{s / e:.4f},{amd / e:.1f},{stage:.0f},{ent:.3f},"
+                f"{prog / max(n, 1):.3f}"
+            )
 
     if a.lo is not None:
         print(f"team size mean AMD over {a.lo:.0f} < samples <= {a.hi:.0f}")
