@@ -244,46 +244,42 @@ impl Plans {
             TieBreak::Gain => None,
             TieBreak::GainOver(m) => Some(m),
         };
+        let here = Self::cell_of(obs, i);
+        // With a margin: the order move and the reveal the gain move must
+        // reach to replace it.
         let order = margin.and_then(|m| {
             let a = order_move()?;
-            let n = neighbour(h, w, Self::cell_of(obs, i), a)?;
+            let n = neighbour(h, w, here, a)?;
             Some((a, scan_gain(obs, n, r).saturating_add(m)))
         });
-        {
-            {
-                let nearest: Vec<usize> = goals.iter().copied().filter(|&g| d[g] == best).collect();
-                let cells = obs.cells;
-                let occupied = &self.occupied;
-                let through = self.through[i];
-                self.bfs.run(
-                    h,
-                    w,
-                    &nearest,
-                    |c| cells[c] == CELL_FREE && (through || !occupied[c]),
-                    |_, _| false,
-                );
-                self.goal_field.clone_from(&self.bfs.dist);
-                let here = Self::cell_of(obs, i);
-                let mut choice: Option<(u32, Action)> = None;
-                for a in Action::ALL {
-                    let Some(n) = neighbour(h, w, here, a) else {
-                        continue;
-                    };
-                    if self.dists[i][n] != 1 || self.goal_field[n] != best - 1 {
-                        continue;
-                    }
-                    let gain = scan_gain(obs, n, r);
-                    if choice.is_none_or(|(g, _)| gain > g) {
-                        choice = Some((gain, a));
-                    }
-                }
-                match (order, choice) {
-                    // The order move unless the gain move beats it by the
-                    // margin.
-                    (Some((a, needed)), Some((g, _))) if g < needed => Some(a),
-                    (_, c) => c.map(|(_, a)| a),
-                }
+        let nearest: Vec<usize> = goals.iter().copied().filter(|&g| d[g] == best).collect();
+        let cells = obs.cells;
+        let occupied = &self.occupied;
+        let through = self.through[i];
+        self.bfs.run(
+            h,
+            w,
+            &nearest,
+            |c| cells[c] == CELL_FREE && (through || !occupied[c]),
+            |_, _| false,
+        );
+        self.goal_field.clone_from(&self.bfs.dist);
+        let mut choice: Option<(u32, Action)> = None;
+        for a in Action::ALL {
+            let Some(n) = neighbour(h, w, here, a) else {
+                continue;
+            };
+            if self.dists[i][n] != 1 || self.goal_field[n] != best - 1 {
+                continue;
             }
+            let gain = scan_gain(obs, n, r);
+            if choice.is_none_or(|(g, _)| gain > g) {
+                choice = Some((gain, a));
+            }
+        }
+        match (order, choice) {
+            (Some((a, needed)), Some((g, _))) if g < needed => Some(a),
+            (_, c) => c.map(|(_, a)| a),
         }
     }
 }
@@ -446,6 +442,14 @@ mod tests {
         assert_eq!(scan_gain(&o, 7, 2), 4);
     }
 
+    /// An agent at (2, 2) below a row of unknown cells, its goal (1, 4).
+    const FRONT_ROW: &str = "
+        #?????
+        #.....
+        #.0...
+        #.....
+        ######";
+
     #[test]
     fn gain_tie_break_takes_the_move_that_reveals_more() {
         // The agent at (2, 2) is 3 steps from the frontier cell (1, 4); Up
@@ -453,14 +457,7 @@ mod tests {
         // from the goal (down first, then left) and goes Right; the gain
         // rule compares the scans: Up's cell (1, 2) sees the three '?' at
         // (0, 1..=3), Right's cell (2, 3) sees none, so it goes Up.
-        let v = team_view(
-            "
-            #?????
-            #.....
-            #.0...
-            #.....
-            ######",
-        );
+        let v = team_view(FRONT_ROW);
         let o = obs_of(&v);
         let mut p = Plans::default();
         p.update(&o);
@@ -480,14 +477,7 @@ mod tests {
         // The map of the test above: the order move (Right) reveals 0 cells,
         // the gain move (Up) 3. A margin of 3 still takes Up (3 >= 0 + 3), a
         // margin of 4 keeps Right.
-        let v = team_view(
-            "
-            #?????
-            #.....
-            #.0...
-            #.....
-            ######",
-        );
+        let v = team_view(FRONT_ROW);
         let o = obs_of(&v);
         let mut p = Plans::default();
         p.update(&o);

@@ -344,26 +344,19 @@ impl CustomOp2 for AttentionOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let dq = grad.contiguous()?.apply_op3_no_bwd(
-            qkv,
-            bias,
-            &AttentionGrad {
-                shape: self.shape,
-                probs: self.probs.clone(),
-            },
-        )?;
+        let dq = grad
+            .contiguous()?
+            .apply_op3_no_bwd(qkv, bias, &AttentionGrad(self.clone()))?;
         Ok((Some(dq), None))
     }
 }
 
 /// The attention's backward as an op of its own over the output's
 /// gradient, `qkv` and the key bias, so that it reads all three where they
-/// are instead of copying them out: (dO (b t, d), qkv, bias) -> dqkv.
+/// are instead of copying them out: (dO (b t, d), qkv, bias) -> dqkv. It
+/// holds the forward's node, whose probabilities it takes.
 #[derive(Debug, Clone)]
-struct AttentionGrad {
-    shape: Attention,
-    probs: Arc<Mutex<Vec<f32>>>,
-}
+struct AttentionGrad(AttentionOp);
 
 impl CustomOp3 for AttentionGrad {
     fn name(&self) -> &'static str {
@@ -379,7 +372,7 @@ impl CustomOp3 for AttentionGrad {
         bs: &CpuStorage,
         bl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let op = self.shape;
+        let op = self.0.shape;
         let (b, t, d, dh, heads) = (op.b, op.t, op.d, op.dh(), op.heads);
         let g = f32_slice(self.name(), gs, gl, b * t * d)?;
         let q = f32_slice(self.name(), qs, ql, b * t * 3 * d)?;
@@ -389,6 +382,7 @@ impl CustomOp3 for AttentionGrad {
         // The forward's probabilities, taken (a second backward through the
         // same node, or a poisoned lock, computes them again).
         let saved = self
+            .0
             .probs
             .lock()
             .map(|mut p| std::mem::take(&mut *p))
