@@ -11,7 +11,14 @@ plane): Q there (A values), V at its four neighbours (zero beyond the edge),
 the 16 conv features there; one hidden layer of 64 (ReLU) and 4 logits.
 `--iterations 60 --discounted` is the `vin-far` preset: the kernel on V of
 channel a is sigmoid(d_a) * softmax(Wv_a) over its nine taps. The
-value network is the `grid` preset's (bench/torch_grid_net.py). This script
+value network is the `grid` preset's (bench/torch_grid_net.py).
+`--max-plus --iterations 60` is the `vin-path` preset (nn/src/nets.rs
+`PathNet`, nn/src/ops/path.rs): the same two convs, a 1 x 1 conv to a goal
+map G = -2K sigmoid(-u) and a cost map C = softplus(u') + 0.05, K steps of
+V = max(G, max over the four neighbours of V - C), the readout d = V at the
+four neighbours (the cell itself beyond the edge) minus V at the agent's
+cell, clamped to +-4, and logits alpha d + head(relu(f1(d))) with a hidden
+layer of 32. This script
 times the same four operations as the Rust benchmark: policy inference at
 batch 1 and 64 (with sampling), one policy minibatch step (PPO-KL surrogate
 with entropy bonus, gradient clipping, Adam) and one value minibatch step at
@@ -74,6 +81,44 @@ class VinNet(nn.Module):
         return self.head(z)
 
 
+class PathNet(nn.Module):
+    def __init__(self, channels: int = 5, features: int = 16, iterations: int = 60,
+                 hidden: int = 32):
+        super().__init__()
+        self.c1 = nn.Conv2d(channels, features, 3, padding=1)
+        self.c2 = nn.Conv2d(features, features, 3, padding=1)
+        self.maps = nn.Conv2d(features, 2, 1)
+        self.alpha = nn.Parameter(torch.full((1,), 2.0))
+        self.f1 = nn.Linear(4, hidden)
+        self.head = nn.Linear(hidden, 4)
+        self.iterations = iterations
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, _, h, w = x.shape
+        u = self.maps(F.relu(self.c2(F.relu(self.c1(x)))))
+        g = -2.0 * self.iterations * torch.sigmoid(-u[:, 0])
+        c = F.softplus(u[:, 1]) + 0.05
+        v = g
+        for _ in range(self.iterations):
+            p = F.pad(v, (1, 1, 1, 1), value=-1e30)
+            m = torch.maximum(torch.maximum(p[:, :-2, 1:-1], p[:, 2:, 1:-1]),
+                              torch.maximum(p[:, 1:-1, :-2], p[:, 1:-1, 2:]))
+            v = torch.maximum(g, m - c)
+        pos = x[:, 0].flatten(1).argmax(1)
+        rows = torch.arange(b)
+        y, xx = pos // w, pos % w
+        flat = v.flatten(1)
+        here = flat[rows, pos]
+        up = torch.where(y > 0, pos - w, pos)
+        down = torch.where(y + 1 < h, pos + w, pos)
+        left = torch.where(xx > 0, pos - 1, pos)
+        right = torch.where(xx + 1 < w, pos + 1, pos)
+        around = torch.stack([flat[rows, up], flat[rows, down], flat[rows, left],
+                              flat[rows, right]], 1)
+        d = (around - here[:, None]).clamp(-4.0, 4.0)
+        return self.head(F.relu(self.f1(d))) + self.alpha * d
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--threads", type=int, default=1)
@@ -81,12 +126,16 @@ def main() -> None:
     p.add_argument("--width", type=int, default=20)
     p.add_argument("--iterations", type=int, default=30)
     p.add_argument("--discounted", action="store_true")
+    p.add_argument("--max-plus", action="store_true")
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(1)
-    policy = VinNet(iterations=a.iterations, discounted=a.discounted)
+    if a.max_plus:
+        policy = PathNet(iterations=a.iterations)
+    else:
+        policy = VinNet(iterations=a.iterations, discounted=a.discounted)
     value = grid_net(a.height, a.width, 1, 5)
     out = time_ops(policy, value, lambda n: obs(n, 5, a.height, a.width), a.seconds)
     emit(out, a.threads, a.json)

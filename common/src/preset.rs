@@ -65,6 +65,16 @@ pub enum ModelPreset {
     /// transition model, while the reward map starts at zero and is learned.
     #[serde(rename = "vin-pure")]
     VinPure,
+    /// A max-plus value-iteration network ([`PathSpec`]): two 3 x 3
+    /// convolutions over the five planes give each cell a learned goal
+    /// value and a learned step cost, a recurrence over the four moves
+    /// spreads the goal values along the cheapest paths (so it can learn
+    /// minus the path length to the nearest cell worth going to), and the
+    /// move logits read the value at the agent's four neighbours. Nothing
+    /// a planner computes enters: which cells are goals and what a cell
+    /// costs to cross are learned from the reward.
+    #[serde(rename = "vin-path")]
+    VinPath,
     /// A goal-level policy (DESIGN.md section 10, kind `goal-level`): each
     /// decision is a pointer over the agent's candidate goals (frontier
     /// clusters, [`crate::goals::candidates`]) from a Transformer encoder
@@ -141,8 +151,22 @@ pub struct PresetSpec {
     /// The policy is a value-iteration network of these sizes instead of
     /// `convs` and `hidden` (which the value and ICM networks keep).
     pub vin: Option<VinSpec>,
+    /// The policy is a max-plus value-iteration network of these sizes.
+    pub path: Option<PathSpec>,
     /// The policy is a goal-level pointer network of these sizes.
     pub goals: Option<GoalNetSpec>,
+}
+
+/// Sizes of the [`ModelPreset::VinPath`] policy
+/// (`cmappo_nn::nets::PathNet`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PathSpec {
+    /// Channels of the two 3 x 3 convolutions that read the planes.
+    pub features: usize,
+    /// Recurrence steps: how many cells a goal's value travels.
+    pub iterations: usize,
+    /// Width of the hidden layer of the readout.
+    pub hidden: usize,
 }
 
 /// Sizes of the [`ModelPreset::Goals`] policy: tokens (candidates and
@@ -216,7 +240,7 @@ const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2,
 const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
 
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 9] = [
+pub const PRESETS: [PresetSpec; 10] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -226,6 +250,7 @@ pub const PRESETS: [PresetSpec; 9] = [
         convs: PAPER_CONVS,
         hidden: &[256, 256],
         vin: None,
+        path: None,
         goals: None,
     },
     PresetSpec {
@@ -237,6 +262,7 @@ pub const PRESETS: [PresetSpec; 9] = [
         convs: GRID_CONVS,
         hidden: &[128],
         vin: None,
+        path: None,
         goals: None,
     },
     PresetSpec {
@@ -248,6 +274,7 @@ pub const PRESETS: [PresetSpec; 9] = [
         convs: GRID_CONVS,
         hidden: &[128],
         vin: None,
+        path: None,
         goals: None,
     },
     PresetSpec {
@@ -259,6 +286,7 @@ pub const PRESETS: [PresetSpec; 9] = [
         convs: GRID_CONVS,
         hidden: &[128],
         vin: None,
+        path: None,
         goals: None,
     },
     PresetSpec {
@@ -270,6 +298,7 @@ pub const PRESETS: [PresetSpec; 9] = [
         convs: GRID_CONVS,
         hidden: &[128],
         vin: None,
+        path: None,
         goals: None,
     },
     PresetSpec {
@@ -289,6 +318,7 @@ pub const PRESETS: [PresetSpec; 9] = [
             local_features: true,
             move_prior: false,
         }),
+        path: None,
         goals: None,
     },
     PresetSpec {
@@ -308,6 +338,7 @@ pub const PRESETS: [PresetSpec; 9] = [
             local_features: true,
             move_prior: false,
         }),
+        path: None,
         goals: None,
     },
     PresetSpec {
@@ -327,6 +358,23 @@ pub const PRESETS: [PresetSpec; 9] = [
             local_features: false,
             move_prior: true,
         }),
+        path: None,
+        goals: None,
+    },
+    PresetSpec {
+        preset: ModelPreset::VinPath,
+        name: "vin-path",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: None,
+        path: Some(PathSpec {
+            features: 16,
+            iterations: 60,
+            hidden: 32,
+        }),
         goals: None,
     },
     PresetSpec {
@@ -338,6 +386,7 @@ pub const PRESETS: [PresetSpec; 9] = [
         convs: GRID_CONVS,
         hidden: &[128],
         vin: None,
+        path: None,
         goals: Some(GoalNetSpec {
             width: 32,
             heads: 2,
@@ -409,6 +458,12 @@ impl ModelPreset {
         self.spec().vin
     }
 
+    /// The max-plus value-iteration policy's sizes, for
+    /// [`ModelPreset::VinPath`].
+    pub fn path(self) -> Option<PathSpec> {
+        self.spec().path
+    }
+
     /// The goal-level policy's sizes, for [`ModelPreset::Goals`].
     pub fn goal_net(self) -> Option<GoalNetSpec> {
         self.spec().goals
@@ -425,6 +480,14 @@ impl ModelPreset {
     pub fn policy_flops_per_sample(self, h: usize, w: usize) -> u64 {
         if let Some(g) = self.goal_net() {
             return g.flops(16, 4);
+        }
+        if let Some(p) = self.path() {
+            let cells = (h * w) as u64;
+            let (f, c) = (p.features as u64, self.channels() as u64);
+            let convs = 2 * cells * 9 * (c * f + f * f) + 2 * cells * f * 2;
+            let recurrence = 6 * cells * p.iterations as u64;
+            let head = 2 * (4 * p.hidden + p.hidden * 4) as u64;
+            return convs + recurrence + head;
         }
         let Some(v) = self.vin() else {
             return self.flops_per_sample(h, w);
@@ -485,6 +548,7 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
         | ModelPreset::Vin
         | ModelPreset::VinFar
         | ModelPreset::VinPure
+        | ModelPreset::VinPath
         | ModelPreset::Goals => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
@@ -510,6 +574,7 @@ pub fn encode_agent_input(
         | ModelPreset::Vin
         | ModelPreset::VinFar
         | ModelPreset::VinPure
+        | ModelPreset::VinPath
         | ModelPreset::Goals => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {

@@ -634,6 +634,13 @@ mod tests {
         assert_eq!(raw.declared_kind, Some(PolicyKind::Learned));
         assert_eq!(raw.kind(), PolicyKind::Learned);
         raw.validate().unwrap();
+        // Every network over the planes alone is allowed.
+        for model in [ModelPreset::Vin, ModelPreset::VinPure, ModelPreset::VinPath] {
+            let mut c = raw.clone();
+            c.model = model;
+            assert_eq!(c.kind(), PolicyKind::Learned, "{model}");
+            c.validate().unwrap();
+        }
         // The model (as --model sets it), the shaping and the progress loss
         // (as --config sets them): each refused, named in the error.
         let mut by_model = raw.clone();

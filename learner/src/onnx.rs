@@ -21,13 +21,14 @@
 //!   (a BFS through known free cells to the nearest frontier cell, or to the
 //!   agent's own frontier cells for `ego-voronoi`);
 //! - `paper`: the five planes upsampled to 84 x 84 by nearest neighbour;
-//! - `grid`, `vin`, `vin-far`, `vin-pure`: the planes in the map's own frame, nothing
-//!   more. For `vin` and `vin-far` the whole network is in the graph: the
-//!   value iteration unrolled (`K` recurrent steps), the readout at the
-//!   agent's cell (the first maximum of the self plane), V at its four
-//!   neighbours (0 beyond the edge), the features there, and the move mask
-//!   (a known wall, another agent or the grid's edge at a neighbour lowers
-//!   that move's logit by [`MASKED_LOGIT`]).
+//! - `grid`, `vin`, `vin-far`, `vin-pure`, `vin-path`: the planes in the map's own
+//!   frame, nothing more. For the `vin` presets the whole network is in the
+//!   graph: the value iteration unrolled (`K` recurrent steps), the readout
+//!   at the agent's cell (the first maximum of the self plane), V at its
+//!   four neighbours (0 beyond the edge; for `vin-path` the cell itself),
+//!   the features there, and the move mask (a known wall, another agent or
+//!   the grid's edge at a neighbour lowers that move's logit by
+//!   [`MASKED_LOGIT`]).
 //!
 //! docs/export.md says the same for users, with an onnxruntime example.
 
@@ -37,7 +38,10 @@ use candle_core::Tensor;
 use cmappo_common::obs::Channel;
 use cmappo_common::preset::{ModelPreset, encode_input};
 use cmappo_common::{Action, CommonError, Env, EnvConfig, MapKind};
-use cmappo_nn::nets::{MASKED_LOGIT, PolicyModel, PolicyNet, sample_action};
+use cmappo_nn::nets::{
+    MASKED_LOGIT, PATH_CLAMP, PATH_MIN_COST, PolicyModel, PolicyNet, sample_action,
+};
+use cmappo_nn::ops::path::ABSENT as PATH_ABSENT;
 use cmappo_proto::onnx::attribute_proto::AttributeType;
 use cmappo_proto::onnx::tensor_proto::DataType;
 use cmappo_proto::onnx::tensor_shape_proto::{Dimension, dimension};
@@ -107,6 +111,7 @@ pub fn policy_graph(model: &PolicyModel) -> Result<ModelProto, OnnxError> {
     match model.net() {
         PolicyNet::Conv(_) => conv_graph(&mut g, ih, iw)?,
         PolicyNet::Vin(net) => vin_graph(&mut g, ih, iw, &net.transition()?)?,
+        PolicyNet::Path(_) => path_graph(&mut g, ih, iw)?,
         // Returned above.
         PolicyNet::Goal(_) => {}
     }
@@ -440,7 +445,7 @@ fn vin_graph(g: &mut Builder, h: usize, w: usize, wm: &Tensor) -> Result<(), Onn
             ),
         });
     }
-    let (hw, pw) = ((h * w) as i64, (h + 2) * (w + 2));
+    let hw = (h * w) as i64;
     // The two 3 x 3 convolutions (padding 1): features (N, F, H, W).
     let h1 = g.conv_relu(INPUT, "policy.c1", (f, preset.channels(), 3), 1, 1)?;
     let feat = g.conv_relu(&h1, "policy.c2", (f, f, 3), 1, 1)?;
@@ -494,20 +499,8 @@ fn vin_graph(g: &mut Builder, h: usize, w: usize, wm: &Tensor) -> Result<(), Onn
         }
     }
     let v_k = vmax(g, &q);
-    // The agent's cell: the first maximum of the flattened self plane.
-    let me = g.channels(INPUT, Channel::SelfPosition as i64, 1);
-    let me = g.reshape(&me, &[0, hw]);
-    let pos = g.node(
-        "ArgMax",
-        &[&me],
-        vec![
-            attr_int("axis", 1),
-            attr_int("keepdims", 1),
-            attr_int("select_last_index", 0),
-        ],
-    );
-    // Q_K and the features at the cell: GatherElements on the flat maps.
-    let pos3 = g.reshape(&pos, &[0, 1, 1]);
+    let cell = CellIndex::new(g, h, w);
+    let pos3 = g.reshape(&cell.pos, &[0, 1, 1]);
     let at_cell = |g: &mut Builder, x: &str, ch: usize| {
         let flat = g.reshape(x, &[0, ch as i64, hw]);
         let shape = g.ints(&format!("const.expand_1_{ch}_1"), &[1, ch as i64, 1]);
@@ -517,38 +510,8 @@ fn vin_graph(g: &mut Builder, h: usize, w: usize, wm: &Tensor) -> Result<(), Onn
     };
     let q_here = at_cell(g, &q, a);
     let feat_here = at_cell(g, &feat, f);
-    // The padded flat index of the cell, (y + 1)(W + 2) + x + 1 = pos + 2 y
-    // + W + 3, and of its neighbours up, down, left, right.
-    let wc = g.ints("const.width", &[w as i64]);
-    let y = g.node("Div", &[&pos, &wc], Vec::new());
-    let two = g.ints("const.two", &[2]);
-    let y2 = g.node("Mul", &[&y, &two], Vec::new());
-    let c0 = g.node("Add", &[&pos, &y2], Vec::new());
-    let off = g.ints("const.width_plus_3", &[w as i64 + 3]);
-    let centre = g.node("Add", &[&c0, &off], Vec::new());
-    let deltas: Vec<i64> = Action::ALL
-        .iter()
-        .map(|act| {
-            let (dy, dx) = act.delta();
-            dy as i64 * (w as i64 + 2) + dx as i64
-        })
-        .collect();
-    let deltas = g.ints("const.neighbour_offsets", &deltas);
-    let around = g.node("Add", &[&centre, &deltas], Vec::new());
-    // A map padded by one cell of `fill` on each side, flat, read at the
-    // four neighbours: (N, 4).
-    let pads = g.ints("const.pads_hw_1", &[0, 0, 1, 1, 0, 0, 1, 1]);
-    let at_neighbours = |g: &mut Builder, x: &str, fill: &str| {
-        let padded = g.node("Pad", &[x, &pads, fill], Vec::new());
-        let flat = g.reshape(&padded, &[0, pw as i64]);
-        g.node(
-            "GatherElements",
-            &[&flat, &around],
-            vec![attr_int("axis", 1)],
-        )
-    };
     let zero = g.floats("const.zero", &[], &[0.0]);
-    let v_around = at_neighbours(g, &v_k, &zero);
+    let v_around = cell.neighbours(g, &v_k, &zero);
     let readout: Vec<&str> = if spec.local_features {
         vec![&q_here, &v_around, &feat_here]
     } else {
@@ -558,32 +521,190 @@ fn vin_graph(g: &mut Builder, h: usize, w: usize, wm: &Tensor) -> Result<(), Onn
     let z = g.gemm(&z, "policy.f1", (spec.hidden, spec.readout()), None)?;
     let z = g.node("Relu", &[&z], Vec::new());
     let raw = g.gemm(&z, "policy.head", (Action::COUNT, spec.hidden), None)?;
-    // The move mask: another agent or a known wall (> 0.5) at a neighbour,
-    // or the edge (padding 1), lowers the logit by MASKED_LOGIT.
-    let half = g.floats("const.half", &[], &[0.5]);
-    let others = g.channels(
-        INPUT,
-        Channel::OtherAgents as i64,
-        Channel::OtherAgents as i64 + 1,
+    cell.masked_output(g, &raw);
+    Ok(())
+}
+
+/// The agent's cell in a graph over `h` x `w` planes and the padded flat
+/// indices of its four neighbours: what the `vin` and `vin-path` readouts
+/// and their move mask read.
+struct CellIndex {
+    /// (N, 1) int64: the first maximum of the flattened self plane.
+    pos: String,
+    /// (N, 4) int64: the padded flat index, (y + 1)(W + 2) + x + 1, of the
+    /// cell's neighbours up, down, left, right.
+    around: String,
+    /// Cells of a map padded by one on each side.
+    padded: i64,
+}
+
+impl CellIndex {
+    fn new(g: &mut Builder, h: usize, w: usize) -> Self {
+        let hw = (h * w) as i64;
+        let me = g.channels(INPUT, Channel::SelfPosition as i64, 1);
+        let me = g.reshape(&me, &[0, hw]);
+        let pos = g.node(
+            "ArgMax",
+            &[&me],
+            vec![
+                attr_int("axis", 1),
+                attr_int("keepdims", 1),
+                attr_int("select_last_index", 0),
+            ],
+        );
+        // (y + 1)(W + 2) + x + 1 = pos + 2 y + W + 3.
+        let wc = g.ints("const.width", &[w as i64]);
+        let y = g.node("Div", &[&pos, &wc], Vec::new());
+        let two = g.ints("const.two", &[2]);
+        let y2 = g.node("Mul", &[&y, &two], Vec::new());
+        let c0 = g.node("Add", &[&pos, &y2], Vec::new());
+        let off = g.ints("const.width_plus_3", &[w as i64 + 3]);
+        let centre = g.node("Add", &[&c0, &off], Vec::new());
+        let deltas: Vec<i64> = Action::ALL
+            .iter()
+            .map(|act| {
+                let (dy, dx) = act.delta();
+                dy as i64 * (w as i64 + 2) + dx as i64
+            })
+            .collect();
+        let deltas = g.ints("const.neighbour_offsets", &deltas);
+        let around = g.node("Add", &[&centre, &deltas], Vec::new());
+        Self {
+            pos,
+            around,
+            padded: ((h + 2) * (w + 2)) as i64,
+        }
+    }
+
+    /// A map (N, 1, H, W) padded by one cell of `fill` on each side, flat,
+    /// read at the four neighbours: (N, 4).
+    fn neighbours(&self, g: &mut Builder, x: &str, fill: &str) -> String {
+        let pads = g.ints("const.pads_hw_1", &[0, 0, 1, 1, 0, 0, 1, 1]);
+        let padded = g.node("Pad", &[x, &pads, fill], Vec::new());
+        let flat = g.reshape(&padded, &[0, self.padded]);
+        g.node(
+            "GatherElements",
+            &[&flat, &self.around],
+            vec![attr_int("axis", 1)],
+        )
+    }
+
+    /// The move mask added to `raw` (N, 4) into the graph's output: another
+    /// agent or a known wall (> 0.5) at a neighbour, or the edge (padding
+    /// 1), lowers the logit by MASKED_LOGIT.
+    fn masked_output(&self, g: &mut Builder, raw: &str) {
+        let half = g.floats("const.half", &[], &[0.5]);
+        let others = g.channels(
+            INPUT,
+            Channel::OtherAgents as i64,
+            Channel::OtherAgents as i64 + 1,
+        );
+        let walls = g.channels(
+            INPUT,
+            Channel::KnownWall as i64,
+            Channel::KnownWall as i64 + 1,
+        );
+        let others = g.node("Greater", &[&others, &half], Vec::new());
+        let walls = g.node("Greater", &[&walls, &half], Vec::new());
+        let blocked = g.node("Or", &[&others, &walls], Vec::new());
+        let blocked = g.node(
+            "Cast",
+            &[&blocked],
+            vec![attr_int("to", DataType::Float as i64)],
+        );
+        let one = g.floats("const.one", &[], &[1.0]);
+        let blocked = self.neighbours(g, &blocked, &one);
+        let lower = g.floats("const.masked_logit", &[], &[-MASKED_LOGIT]);
+        let mask = g.node("Mul", &[&blocked, &lower], Vec::new());
+        g.node_to("Add", &[raw, &mask], Vec::new(), OUTPUT);
+    }
+}
+
+/// [`cmappo_nn::nets::PathNet`] on an `h` x `w` grid, as
+/// [`cmappo_nn::ops::path`] computes it: the two convolutions, the 1 x 1
+/// maps, G = -2K sigmoid(-u), C = softplus(u') + PATH_MIN_COST, K steps of
+/// V = max(G, max over the four neighbours of V - C) (Pad with the op's
+/// border value, four Slices, Max), the readout d = V at the neighbours
+/// (the cell beyond the edge) - V at the cell, clamped, alpha d +
+/// head(relu(f1(d))), and the move mask.
+fn path_graph(g: &mut Builder, h: usize, w: usize) -> Result<(), OnnxError> {
+    let preset = g.preset;
+    let Some(spec) = preset.path() else {
+        return Err(OnnxError::Network {
+            preset,
+            msg: "a max-plus value-iteration network for a preset without one".into(),
+        });
+    };
+    let (f, k) = (spec.features, spec.iterations);
+    let hw = (h * w) as i64;
+    let h1 = g.conv_relu(INPUT, "policy.c1", (f, preset.channels(), 3), 1, 1)?;
+    let feat = g.conv_relu(&h1, "policy.c2", (f, f, 3), 1, 1)?;
+    // The 1 x 1 maps (N, 2, H, W): the `maps` linear layer as a conv.
+    let mw = g.tensor("policy.maps.weight", &[2, f])?;
+    let mw = g.floats("policy.maps.weight_1x1", &[2, f, 1, 1], &mw);
+    let mb = g.weight("policy.maps.bias", &[2])?;
+    let u = g.node("Conv", &[&feat, &mw, &mb], conv_attrs(1, 1, 0));
+    let ug = g.channels(&u, 0, 1);
+    let uc = g.channels(&u, 1, 2);
+    let neg = g.node("Neg", &[&ug], Vec::new());
+    let sig = g.node("Sigmoid", &[&neg], Vec::new());
+    let floor = g.floats("const.goal_floor", &[], &[-2.0 * k as f32]);
+    let goal = g.node("Mul", &[&sig, &floor], Vec::new());
+    let sp = g.node("Softplus", &[&uc], Vec::new());
+    let least = g.floats("const.min_cost", &[], &[PATH_MIN_COST as f32]);
+    let cost = g.node("Add", &[&sp, &least], Vec::new());
+    // The recurrence, unrolled.
+    let absent = g.floats("const.absent", &[], &[PATH_ABSENT]);
+    let pads = g.ints("const.pads_hw_1", &[0, 0, 1, 1, 0, 0, 1, 1]);
+    let axes = g.ints("const.axes_2_3", &[2, 3]);
+    let (hi, wi) = (h as i64, w as i64);
+    let windows: Vec<(String, String)> = [(0, 1), (2, 1), (1, 0), (1, 2)]
+        .iter()
+        .map(|&(dy, dx)| {
+            (
+                g.ints(&format!("const.window_start_{dy}_{dx}"), &[dy, dx]),
+                g.ints(
+                    &format!("const.window_end_{dy}_{dx}_{hi}_{wi}"),
+                    &[dy + hi, dx + wi],
+                ),
+            )
+        })
+        .collect();
+    let mut v = goal.clone();
+    for _ in 0..k {
+        let p = g.node("Pad", &[&v, &pads, &absent], Vec::new());
+        let shifted: Vec<String> = windows
+            .iter()
+            .map(|(s, e)| g.node("Slice", &[&p, s, e, &axes], Vec::new()))
+            .collect();
+        let refs: Vec<&str> = shifted.iter().map(String::as_str).collect();
+        let m = g.node("Max", &refs, Vec::new());
+        let m = g.node("Sub", &[&m, &cost], Vec::new());
+        v = g.node("Max", &[&goal, &m], Vec::new());
+    }
+    // The readout.
+    let cell = CellIndex::new(g, h, w);
+    let flat = g.reshape(&v, &[0, hw]);
+    let here = g.node(
+        "GatherElements",
+        &[&flat, &cell.pos],
+        vec![attr_int("axis", 1)],
     );
-    let walls = g.channels(
-        INPUT,
-        Channel::KnownWall as i64,
-        Channel::KnownWall as i64 + 1,
-    );
-    let others = g.node("Greater", &[&others, &half], Vec::new());
-    let walls = g.node("Greater", &[&walls, &half], Vec::new());
-    let blocked = g.node("Or", &[&others, &walls], Vec::new());
-    let blocked = g.node(
-        "Cast",
-        &[&blocked],
-        vec![attr_int("to", DataType::Float as i64)],
-    );
-    let one = g.floats("const.one", &[], &[1.0]);
-    let blocked = at_neighbours(g, &blocked, &one);
-    let lower = g.floats("const.masked_logit", &[], &[-MASKED_LOGIT]);
-    let mask = g.node("Mul", &[&blocked, &lower], Vec::new());
-    g.node_to("Add", &[&raw, &mask], Vec::new(), OUTPUT);
+    let around = cell.neighbours(g, &v, &absent);
+    let edge = g.floats("const.absent_half", &[], &[PATH_ABSENT / 2.0]);
+    let beyond = g.node("Less", &[&around, &edge], Vec::new());
+    let around = g.node("Where", &[&beyond, &here, &around], Vec::new());
+    let d = g.node("Sub", &[&around, &here], Vec::new());
+    let lo = g.floats("const.path_clamp_lo", &[], &[-PATH_CLAMP as f32]);
+    let hi = g.floats("const.path_clamp_hi", &[], &[PATH_CLAMP as f32]);
+    let d = g.node("Clip", &[&d, &lo, &hi], Vec::new());
+    let z = g.gemm(&d, "policy.f1", (spec.hidden, Action::COUNT), None)?;
+    let z = g.node("Relu", &[&z], Vec::new());
+    let raw = g.gemm(&z, "policy.head", (Action::COUNT, spec.hidden), None)?;
+    let alpha = g.weight("policy.alpha", &[1])?;
+    let direct = g.node("Mul", &[&d, &alpha], Vec::new());
+    let raw = g.node("Add", &[&raw, &direct], Vec::new());
+    cell.masked_output(g, &raw);
     Ok(())
 }
 
@@ -771,6 +892,13 @@ mod tests {
         "Shape",
         "Less",
         "Where",
+        // The max-plus value iteration's.
+        "Neg",
+        "Sigmoid",
+        "Softplus",
+        "Max",
+        "Sub",
+        "Clip",
     ];
 
     fn model(preset: ModelPreset, h: usize, w: usize) -> PolicyModel {
@@ -859,7 +987,10 @@ mod tests {
             // Every policy tensor but the value iteration's raw ones is an
             // initializer under its own name.
             for (name, _) in m.tensors() {
-                if !name.starts_with("policy.vi.") && name != "policy.reward.weight" {
+                if !name.starts_with("policy.vi.")
+                    && name != "policy.reward.weight"
+                    && name != "policy.maps.weight"
+                {
                     // The goal network's dense weights go in transposed.
                     let t = format!("{name}_t");
                     assert!(

@@ -112,6 +112,7 @@ impl PolicySource {
             | ModelPreset::Vin
             | ModelPreset::VinFar
             | ModelPreset::VinPure
+            | ModelPreset::VinPath
             | ModelPreset::Goals => true,
         };
         if !fits {
@@ -130,6 +131,7 @@ impl PolicySource {
             | ModelPreset::Vin
             | ModelPreset::VinFar
             | ModelPreset::VinPure
+            | ModelPreset::VinPath
             | ModelPreset::Goals => (height, width),
             _ => (s.height, s.width),
         };

@@ -246,6 +246,116 @@ impl Module for VinNet {
     }
 }
 
+/// The policy of the `vin-path` preset ([`ModelPreset::VinPath`]): two
+/// 3 x 3 convolutions over the five planes, a 1 x 1 convolution to two maps
+/// per cell, a goal value `G = -M (1 - sigmoid(u))` (M = 2 K: a cell that
+/// is not a goal lies below every path's value) and a step cost `C =
+/// softplus(u') + C_MIN`; [`crate::ops::path`]'s max-plus recurrence over
+/// the four moves (K steps); then, with `d` the value at each of the
+/// agent's four neighbours minus the value at its cell (clamped to
+/// +-[`PATH_CLAMP`]), the logits `alpha d + head(relu(f1(d)))` (`alpha` a
+/// learned scalar), less the moves the planes show are blocked
+/// ([`MASKED_LOGIT`]). With a goal map that marks the frontier and costs of
+/// 1 on known free cells the recurrence gives minus the path length to the
+/// nearest frontier cell, and `d` is largest along a shortest path: a
+/// nearest-frontier planner is one point of the parameter space, reached
+/// (or not) by training. Fully convolutional up to the readout: any grid.
+#[derive(Debug, Clone)]
+pub struct PathNet {
+    h1: Conv2d,
+    h2: Conv2d,
+    maps: Linear,
+    alpha: Tensor,
+    f1: Linear,
+    head: Linear,
+    iterations: usize,
+}
+
+/// The least step cost of [`PathNet`]: every move costs something, so that
+/// values fall with distance and ties between paths are rare.
+pub const PATH_MIN_COST: f64 = 0.05;
+
+/// The bound on [`PathNet`]'s value differences before the readout (a move
+/// into a wall may differ by the whole goal range).
+pub const PATH_CLAMP: f64 = 4.0;
+
+/// [`PathNet`]'s initial `alpha`: a move one unit of cost closer starts
+/// e^2 = 7.4 times as likely as a move that is not.
+const PATH_ALPHA_INIT: f64 = 2.0;
+
+impl PathNet {
+    pub fn new(preset: ModelPreset, vb: VarBuilder) -> Result<Self> {
+        let Some(spec) = preset.path() else {
+            candle_core::bail!("the {preset} preset has no max-plus value-iteration policy")
+        };
+        let cfg = Conv2dConfig {
+            padding: 1,
+            ..Conv2dConfig::default()
+        };
+        let f = spec.features;
+        Ok(Self {
+            h1: conv2d(preset.channels(), f, 3, cfg, vb.pp("c1"))?,
+            h2: conv2d(f, f, 3, cfg, vb.pp("c2"))?,
+            maps: linear(f, 2, vb.pp("maps"))?,
+            alpha: vb.get_with_hints(1, "alpha", candle_nn::Init::Const(PATH_ALPHA_INIT))?,
+            f1: linear(Action::COUNT, spec.hidden, vb.pp("f1"))?,
+            head: linear(spec.hidden, Action::COUNT, vb.pp("head"))?,
+            iterations: spec.iterations,
+        })
+    }
+
+    /// The goal and cost maps, (b, h, w) each, of a batch of planes.
+    pub fn maps(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, _, h, w) = x.dims4()?;
+        let conv = |x: &Tensor, act, c: &Conv2d| {
+            crate::ops::conv::conv2d_relu(x, act, c.weight(), c.bias(), 1, 1)
+        };
+        // (b, h, w, f), channels-last.
+        let feat = conv(&conv(x, Act::Nchw, &self.h1)?, Act::Nhwc, &self.h2)?;
+        let f = feat.dim(3)?;
+        let u = dense(
+            &feat.reshape((b * h * w, f))?,
+            self.maps.weight(),
+            self.maps.bias(),
+            false,
+        )?;
+        let ug = u.narrow(1, 0, 1)?.reshape((b, h, w))?;
+        let uc = u.narrow(1, 1, 1)?.reshape((b, h, w))?;
+        let floor = 2.0 * self.iterations as f64;
+        // -M (1 - sigmoid(u)) = -M sigmoid(-u).
+        let goal = (candle_nn::ops::sigmoid(&ug.neg()?)? * -floor)?;
+        // softplus(u) = relu(u) + log(1 + e^-|u|), stable for large |u|.
+        let cost = ((uc.relu()? + (uc.abs()?.neg()?.exp()? + 1.0)?.log()?)? + PATH_MIN_COST)?;
+        Ok((goal, cost))
+    }
+}
+
+impl Module for PathNet {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (_, _, h, w) = x.dims4()?;
+        let (goal, cost) = self.maps(x)?;
+        // The agent's cell: the first 1 of the self plane (channel 0).
+        let pos = x.narrow(1, 0, 1)?.flatten_from(1)?.argmax(1)?;
+        let v = crate::ops::path::max_plus_at(&goal, &cost, &pos, self.iterations)?;
+        let d = v
+            .narrow(1, 1, Action::COUNT)?
+            .broadcast_sub(&v.narrow(1, 0, 1)?)?
+            .clamp(-PATH_CLAMP, PATH_CLAMP)?;
+        let z = dense(&d, self.f1.weight(), self.f1.bias(), true)?;
+        let logits = (dense(&z, self.head.weight(), self.head.bias(), false)?
+            + d.broadcast_mul(&self.alpha)?)?;
+        let cells = (h * w) as u32;
+        let rows: Vec<u32> = pos
+            .to_vec1::<u32>()?
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| i as u32 * cells + p)
+            .collect();
+        let rows = Tensor::new(rows.as_slice(), x.device())?;
+        logits.broadcast_add(&blocked_moves(x, &rows, h, w)?)
+    }
+}
+
 /// What a masked move's logit is lowered by: its probability becomes about
 /// e^-30 of an open move's (finite, so that every KL and entropy stays a
 /// number; when all four are blocked the four stay equal).
@@ -294,6 +404,7 @@ fn blocked_moves(x: &Tensor, rows: &Tensor, h: usize, w: usize) -> Result<Tensor
 pub enum PolicyNet {
     Conv(ConvNet),
     Vin(VinNet),
+    Path(PathNet),
     Goal(GoalNet),
 }
 
@@ -303,6 +414,8 @@ impl PolicyNet {
             Self::Goal(GoalNet::new(preset, vb)?)
         } else if preset.vin().is_some() {
             Self::Vin(VinNet::new(preset, vb)?)
+        } else if preset.path().is_some() {
+            Self::Path(PathNet::new(preset, vb)?)
         } else {
             Self::Conv(ConvNet::new(preset, h, w, Some(Action::COUNT), vb)?)
         })
@@ -324,6 +437,7 @@ impl Module for PolicyNet {
         match self {
             Self::Conv(n) => n.forward(x),
             Self::Vin(n) => n.forward(x),
+            Self::Path(n) => n.forward(x),
             Self::Goal(_) => {
                 candle_core::bail!("the goal-level policy scores candidate goals, not planes")
             }
@@ -1040,9 +1154,15 @@ mod tests {
 
     #[test]
     fn the_vin_policy_masks_moves_into_walls_and_team_mates() {
+        for preset in [ModelPreset::Vin, ModelPreset::VinPath] {
+            vin_masks(preset);
+        }
+    }
+
+    fn vin_masks(preset: ModelPreset) {
         let dev = Device::Cpu;
         let (h, w) = (6, 7);
-        let nets = Networks::new(ModelPreset::Vin, h, w, 3, &dev).unwrap();
+        let nets = Networks::new(preset, h, w, 3, &dev).unwrap();
         let at = |c: usize, y: usize, xx: usize| c * h * w + y * w + xx;
         // Logits for the planes with `set` cells at 1 (channel, row, col).
         let logits = |set: &[(usize, usize, usize)]| {
@@ -1066,6 +1186,84 @@ mod tests {
         // An agent in a corner of the grid: the two moves off the grid.
         let l = logits(&[(0, 0, 0)]);
         assert!(masked_up_left(&l), "{l:?}");
+    }
+
+    #[test]
+    fn vin_path_goes_up_the_path_value_to_its_goals() {
+        use cmappo_common::obs::Channel;
+        // Weights set by hand so that the goals are the unknown cells: one
+        // feature copies the unknown plane through both convolutions, the
+        // goal logit is 20 x it - 10, the cost logit 0, the readout's MLP
+        // zero; so G = -120 sigmoid(10 - 20 unknown) and C = ln 2 + 0.05 =
+        // 0.743147 everywhere (by hand).
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let net = PathNet::new(ModelPreset::VinPath, vb).unwrap();
+        let data = vm.data().lock().unwrap();
+        for (name, var) in data.iter() {
+            var.set(&var.as_tensor().zeros_like().unwrap()).unwrap();
+            if name == "alpha" {
+                var.set(&Tensor::new(&[2f32], &dev).unwrap()).unwrap();
+            }
+        }
+        let set = |name: &str, idx: &[usize], v: f32| {
+            let t = data[name].as_tensor();
+            let mut all = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let dims = t.dims();
+            let mut flat = 0;
+            for (i, d) in idx.iter().zip(dims) {
+                flat = flat * d + i;
+            }
+            all[flat] = v;
+            data[name]
+                .set(&Tensor::from_vec(all, dims, &dev).unwrap())
+                .unwrap();
+        };
+        set("c1.weight", &[0, Channel::Unknown as usize, 1, 1], 1.0);
+        set("c2.weight", &[0, 0, 1, 1], 1.0);
+        set("maps.weight", &[0, 0], 20.0);
+        set("maps.bias", &[0], -10.0);
+        drop(data);
+        // A 5 x 7 room known but for its right-hand column; the agent at
+        // (2, 1), five moves from it. Right is one move closer (d = +C),
+        // left one farther (d = -C), up and down as far (the column is as
+        // near from rows 1 and 3: d = 0): logits 2 d.
+        let (h, w) = (5, 7);
+        let mut x = vec![0f32; 5 * h * w];
+        x[2 * w + 1] = 1.0;
+        for y in 0..h {
+            for xx in 0..w {
+                let c = if xx == w - 1 {
+                    Channel::Unknown
+                } else {
+                    Channel::KnownFree
+                };
+                x[c as usize * h * w + y * w + xx] = 1.0;
+            }
+        }
+        let x = Tensor::from_vec(x, (1, 5, h, w), &dev).unwrap();
+        let l = net
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let c = 2.0 * 0.743_147f32;
+        for (got, want) in l.iter().zip([0.0, 0.0, -c, c]) {
+            assert!((got - want).abs() < 1e-3, "{l:?}");
+        }
+        // The gradient reaches the goal and cost maps' weights.
+        let loss = net.forward(&x).unwrap().sqr().unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        let gm = grads
+            .get(data["maps.bias"].as_tensor())
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(gm.iter().all(|v| v.is_finite()) && gm[1] != 0.0, "{gm:?}");
     }
 
     #[test]

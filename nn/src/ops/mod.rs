@@ -13,5 +13,6 @@ pub mod geom;
 pub mod kernels;
 pub mod matmul;
 pub mod par;
+pub mod path;
 pub mod relu;
 pub mod vi;

@@ -103,6 +103,22 @@ impl Peer {
                 }
                 &mut cmd
             }
+            ModelPreset::VinPath => {
+                let spec = preset
+                    .path()
+                    .context("a vin-path preset without its sizes")?;
+                cmd.arg(&self.vin).args([
+                    "--max-plus",
+                    "--height",
+                    &height.to_string(),
+                    "--width",
+                    &width.to_string(),
+                    "--iterations",
+                    &spec.iterations.to_string(),
+                    "--seconds",
+                    &seconds.to_string(),
+                ])
+            }
         };
         cmd.args(["--threads", &self.threads.to_string(), "--json"]);
         let out = cmd
