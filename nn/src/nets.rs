@@ -259,7 +259,9 @@ impl Module for VinNet {
 /// 1 on known free cells the recurrence gives minus the path length to the
 /// nearest frontier cell, and `d` is largest along a shortest path: a
 /// nearest-frontier planner is one point of the parameter space, reached
-/// (or not) by training. Fully convolutional up to the readout: any grid.
+/// (or not) by training. The 1 x 1 maps start at zero (one goal value and
+/// one cost everywhere: a uniform first policy). Fully convolutional up to
+/// the readout: any grid.
 #[derive(Debug, Clone)]
 pub struct PathNet {
     h1: Conv2d,
@@ -296,7 +298,19 @@ impl PathNet {
         Ok(Self {
             h1: conv2d(preset.channels(), f, 3, cfg, vb.pp("c1"))?,
             h2: conv2d(f, f, 3, cfg, vb.pp("c2"))?,
-            maps: linear(f, 2, vb.pp("maps"))?,
+            // Zero: every cell starts with the same goal value and cost, so
+            // V = G everywhere, the first policy is uniform over the open
+            // moves, and the first gradients reach G at the neighbour each
+            // move enters (from a random map they would reach only the few
+            // cells whose values win the recurrence's maxima).
+            maps: {
+                let m = vb.pp("maps");
+                let zero = candle_nn::Init::Const(0.0);
+                Linear::new(
+                    m.get_with_hints((2, f), "weight", zero)?,
+                    Some(m.get_with_hints(2, "bias", zero)?),
+                )
+            },
             alpha: vb.get_with_hints(1, "alpha", candle_nn::Init::Const(PATH_ALPHA_INIT))?,
             f1: linear(Action::COUNT, spec.hidden, vb.pp("f1"))?,
             head: linear(spec.hidden, Action::COUNT, vb.pp("head"))?,
