@@ -370,6 +370,25 @@ impl Module for PathNet {
     }
 }
 
+/// The constant a parameter starts at, for those whose constructor sets
+/// one ([`Networks::new`] draws every other weight): `vin-far`'s and
+/// `vin-pure`'s discount logits ([`DISCOUNT_INIT`]), `vin-path`'s `alpha`,
+/// its 1 x 1 maps and its readout's head (zero: the first policy is uniform
+/// over the open moves).
+fn constant_init(preset: ModelPreset, name: &str) -> Option<f32> {
+    if name.ends_with(".vi.discount") {
+        Some(DISCOUNT_INIT as f32)
+    } else if preset.path().is_none() {
+        None
+    } else if name == "policy.alpha" {
+        Some(PATH_ALPHA_INIT as f32)
+    } else if name.starts_with("policy.maps.") || name.starts_with("policy.head.") {
+        Some(0.0)
+    } else {
+        None
+    }
+}
+
 /// What a masked move's logit is lowered by: its probability becomes about
 /// e^-30 of an open move's (finite, so that every KL and entropy stays a
 /// number; when all four are blocked the four stay equal).
@@ -563,9 +582,15 @@ impl Networks {
         for name in names {
             let var = &data[name];
             let dims = var.dims().to_vec();
-            // Layer norms start as the identity (PyTorch's defaults).
-            if name.contains(".norm") {
-                let v: f32 = if name.ends_with(".weight") { 1.0 } else { 0.0 };
+            // Layer norms start as the identity (PyTorch's defaults); the
+            // parameters whose constructors give them a constant start keep
+            // it ([`constant_init`]).
+            let fixed = if name.contains(".norm") {
+                Some(if name.ends_with(".weight") { 1.0 } else { 0.0 })
+            } else {
+                constant_init(self.preset, name)
+            };
+            if let Some(v) = fixed {
                 var.set(&Tensor::full(v, dims.as_slice(), var.device())?)?;
                 continue;
             }
@@ -1200,6 +1225,29 @@ mod tests {
         // An agent in a corner of the grid: the two moves off the grid.
         let l = logits(&[(0, 0, 0)]);
         assert!(masked_up_left(&l), "{l:?}");
+    }
+
+    #[test]
+    fn constant_starts_survive_the_seeded_init() {
+        let dev = Device::Cpu;
+        let nets = Networks::new(ModelPreset::VinPath, 6, 7, 3, &dev).unwrap();
+        let t: std::collections::HashMap<String, Tensor> =
+            nets.tensors("policy.").into_iter().collect();
+        let values = |n: &str| t[n].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(values("policy.alpha"), vec![2.0]);
+        assert!(values("policy.maps.weight").iter().all(|&v| v == 0.0));
+        assert!(values("policy.maps.bias").iter().all(|&v| v == 0.0));
+        assert!(values("policy.head.weight").iter().all(|&v| v == 0.0));
+        // The convolutions are drawn (PyTorch's bound 1/sqrt(5 x 9) = 0.149).
+        let c1 = values("policy.c1.weight");
+        assert!(c1.iter().any(|&v| v != 0.0) && c1.iter().all(|v| v.abs() <= 0.15));
+        for preset in [ModelPreset::VinFar, ModelPreset::VinPure] {
+            let nets = Networks::new(preset, 6, 7, 3, &dev).unwrap();
+            let t: std::collections::HashMap<String, Tensor> =
+                nets.tensors("policy.").into_iter().collect();
+            let d = t["policy.vi.discount"].to_vec1::<f32>().unwrap();
+            assert_eq!(d, vec![4.0; 4], "{preset}");
+        }
     }
 
     #[test]
