@@ -18,7 +18,10 @@ map G = -2K sigmoid(-u) and a cost map C = softplus(u') + 0.05, K steps of
 V = max(G, max over the four neighbours of V - C), the readout d = V at the
 four neighbours (the cell itself beyond the edge) minus V at the agent's
 cell, clamped to +-4, and logits alpha d + head(relu(f1(d))) with a hidden
-layer of 32. This script
+layer of 32. With `--path-critic` (the `vin-path-critic` preset) the value
+network is one too: its own convs, maps and recurrence, then V at the cell
+/ 2K, the four clamped differences and the mean of the conv features over
+the grid, FC 64 (ReLU) and one output. This script
 times the same four operations as the Rust benchmark: policy inference at
 batch 1 and 64 (with sampling), one policy minibatch step (PPO-KL surrogate
 with entropy bonus, gradient clipping, Adam) and one value minibatch step at
@@ -93,9 +96,11 @@ class PathNet(nn.Module):
         self.head = nn.Linear(hidden, 4)
         self.iterations = iterations
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def torso(self, x: torch.Tensor):
+        """Features, V at the agent's cell (b,) and at its neighbours (b, 4)."""
         b, _, h, w = x.shape
-        u = self.maps(F.relu(self.c2(F.relu(self.c1(x)))))
+        feat = F.relu(self.c2(F.relu(self.c1(x))))
+        u = self.maps(feat)
         g = -2.0 * self.iterations * torch.sigmoid(-u[:, 0])
         c = F.softplus(u[:, 1]) + 0.05
         v = g
@@ -115,8 +120,26 @@ class PathNet(nn.Module):
         right = torch.where(xx + 1 < w, pos + 1, pos)
         around = torch.stack([flat[rows, up], flat[rows, down], flat[rows, left],
                               flat[rows, right]], 1)
+        return feat, here, around
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        _, here, around = self.torso(x)
         d = (around - here[:, None]).clamp(-4.0, 4.0)
         return self.head(F.relu(self.f1(d))) + self.alpha * d
+
+
+class PathValueNet(PathNet):
+    def __init__(self, features: int = 16, iterations: int = 60):
+        super().__init__(features=features, iterations=iterations)
+        self.f1 = nn.Linear(1 + 4 + features, 64)
+        self.head = nn.Linear(64, 1)
+        del self.alpha
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        feat, here, around = self.torso(x)
+        d = (around - here[:, None]).clamp(-4.0, 4.0)
+        z = torch.cat([here[:, None] / (2.0 * self.iterations), d, feat.mean((2, 3))], 1)
+        return self.head(F.relu(self.f1(z)))
 
 
 def main() -> None:
@@ -127,6 +150,7 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=30)
     p.add_argument("--discounted", action="store_true")
     p.add_argument("--max-plus", action="store_true")
+    p.add_argument("--path-critic", action="store_true")
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
@@ -136,7 +160,10 @@ def main() -> None:
         policy = PathNet(iterations=a.iterations)
     else:
         policy = VinNet(iterations=a.iterations, discounted=a.discounted)
-    value = grid_net(a.height, a.width, 1, 5)
+    if a.path_critic:
+        value = PathValueNet(iterations=a.iterations)
+    else:
+        value = grid_net(a.height, a.width, 1, 5)
     out = time_ops(policy, value, lambda n: obs(n, 5, a.height, a.width), a.seconds)
     emit(out, a.threads, a.json)
 

@@ -75,6 +75,12 @@ pub enum ModelPreset {
     /// costs to cross are learned from the reward.
     #[serde(rename = "vin-path")]
     VinPath,
+    /// The `vin-path` policy with a critic of the same kind
+    /// ([`PathSpec::critic`]): its own convolutions, goal and cost maps and
+    /// recurrence, read out at the agent's cell, plus the grid's mean
+    /// features; the ICM stays the `grid` network's.
+    #[serde(rename = "vin-path-critic")]
+    VinPathCritic,
     /// A goal-level policy (DESIGN.md section 10, kind `goal-level`): each
     /// decision is a pointer over the agent's candidate goals (frontier
     /// clusters, [`crate::goals::candidates`]) from a Transformer encoder
@@ -167,6 +173,9 @@ pub struct PathSpec {
     pub iterations: usize,
     /// Width of the hidden layer of the readout.
     pub hidden: usize,
+    /// The critic is a max-plus value-iteration network too
+    /// (`cmappo_nn::nets::PathValueNet`) instead of the `grid` CNN.
+    pub critic: bool,
 }
 
 /// Sizes of the [`ModelPreset::Goals`] policy: tokens (candidates and
@@ -240,7 +249,7 @@ const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2,
 const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
 
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 10] = [
+pub const PRESETS: [PresetSpec; 11] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -374,6 +383,24 @@ pub const PRESETS: [PresetSpec; 10] = [
             features: 16,
             iterations: 60,
             hidden: 32,
+            critic: false,
+        }),
+        goals: None,
+    },
+    PresetSpec {
+        preset: ModelPreset::VinPathCritic,
+        name: "vin-path-critic",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: None,
+        path: Some(PathSpec {
+            features: 16,
+            iterations: 60,
+            hidden: 32,
+            critic: true,
         }),
         goals: None,
     },
@@ -549,6 +576,7 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
         | ModelPreset::VinFar
         | ModelPreset::VinPure
         | ModelPreset::VinPath
+        | ModelPreset::VinPathCritic
         | ModelPreset::Goals => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
@@ -575,6 +603,7 @@ pub fn encode_agent_input(
         | ModelPreset::VinFar
         | ModelPreset::VinPure
         | ModelPreset::VinPath
+        | ModelPreset::VinPathCritic
         | ModelPreset::Goals => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {

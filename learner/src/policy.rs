@@ -113,6 +113,7 @@ impl PolicySource {
             | ModelPreset::VinFar
             | ModelPreset::VinPure
             | ModelPreset::VinPath
+            | ModelPreset::VinPathCritic
             | ModelPreset::Goals => true,
         };
         if !fits {
@@ -132,6 +133,7 @@ impl PolicySource {
             | ModelPreset::VinFar
             | ModelPreset::VinPure
             | ModelPreset::VinPath
+            | ModelPreset::VinPathCritic
             | ModelPreset::Goals => (height, width),
             _ => (s.height, s.width),
         };

@@ -264,13 +264,31 @@ impl Module for VinNet {
 /// the readout: any grid.
 #[derive(Debug, Clone)]
 pub struct PathNet {
-    h1: Conv2d,
-    h2: Conv2d,
-    maps: Linear,
+    torso: PathTorso,
     alpha: Tensor,
     f1: Linear,
     head: Linear,
+}
+
+/// What [`PathNet`] and [`PathValueNet`] share (each with its own
+/// weights): the two convolutions, the 1 x 1 goal and cost maps and the
+/// max-plus recurrence read out at the agent's cell.
+#[derive(Debug, Clone)]
+pub struct PathTorso {
+    h1: Conv2d,
+    h2: Conv2d,
+    maps: Linear,
     iterations: usize,
+}
+
+/// What [`PathTorso::run`] gives per sample.
+struct PathOut {
+    /// (b, h, w, f): the convolution features, channels-last.
+    feat: Tensor,
+    /// (b, 5): V at the agent's cell, then at its four neighbours.
+    v: Tensor,
+    /// (b): flat index of each sample's cell in the batch's maps.
+    rows: Tensor,
 }
 
 /// The least step cost of [`PathNet`]: every move costs something, so that
@@ -285,10 +303,10 @@ pub const PATH_CLAMP: f64 = 4.0;
 /// e^2 = 7.4 times as likely as a move that is not.
 const PATH_ALPHA_INIT: f64 = 2.0;
 
-impl PathNet {
-    pub fn new(preset: ModelPreset, vb: VarBuilder) -> Result<Self> {
+impl PathTorso {
+    fn new(preset: ModelPreset, vb: &VarBuilder) -> Result<Self> {
         let Some(spec) = preset.path() else {
-            candle_core::bail!("the {preset} preset has no max-plus value-iteration policy")
+            candle_core::bail!("the {preset} preset has no max-plus value-iteration network")
         };
         let cfg = Conv2dConfig {
             padding: 1,
@@ -298,11 +316,12 @@ impl PathNet {
         Ok(Self {
             h1: conv2d(preset.channels(), f, 3, cfg, vb.pp("c1"))?,
             h2: conv2d(f, f, 3, cfg, vb.pp("c2"))?,
-            // Zero: every cell starts with the same goal value and cost, so
-            // V = G everywhere, the first policy is uniform over the open
-            // moves, and the first gradients reach G at the neighbour each
-            // move enters (from a random map they would reach only the few
-            // cells whose values win the recurrence's maxima).
+            // Zero (also in [`Networks::new`]'s init, [`constant_init`]):
+            // every cell starts with the same goal value and cost, so V = G
+            // everywhere, the first policy is uniform over the open moves,
+            // and the first gradients reach G at the neighbour each move
+            // enters (from a random map they would reach only the few cells
+            // whose values win the recurrence's maxima).
             maps: {
                 let m = vb.pp("maps");
                 let zero = candle_nn::Init::Const(0.0);
@@ -311,20 +330,17 @@ impl PathNet {
                     Some(m.get_with_hints(2, "bias", zero)?),
                 )
             },
-            alpha: vb.get_with_hints(1, "alpha", candle_nn::Init::Const(PATH_ALPHA_INIT))?,
-            f1: linear(Action::COUNT, spec.hidden, vb.pp("f1"))?,
-            head: linear(spec.hidden, Action::COUNT, vb.pp("head"))?,
             iterations: spec.iterations,
         })
     }
 
-    /// The goal and cost maps, (b, h, w) each, of a batch of planes.
-    pub fn maps(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+    /// The convolution features, (b, h, w, f) channels-last, and the goal
+    /// and cost maps, (b, h, w) each, of a batch of planes.
+    fn maps(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, _, h, w) = x.dims4()?;
         let conv = |x: &Tensor, act, c: &Conv2d| {
             crate::ops::conv::conv2d_relu(x, act, c.weight(), c.bias(), 1, 1)
         };
-        // (b, h, w, f), channels-last.
         let feat = conv(&conv(x, Act::Nchw, &self.h1)?, Act::Nhwc, &self.h2)?;
         let f = feat.dim(3)?;
         let u = dense(
@@ -340,24 +356,15 @@ impl PathNet {
         let goal = (candle_nn::ops::sigmoid(&ug.neg()?)? * -floor)?;
         // softplus(u) = relu(u) + log(1 + e^-|u|), stable for large |u|.
         let cost = ((uc.relu()? + (uc.abs()?.neg()?.exp()? + 1.0)?.log()?)? + PATH_MIN_COST)?;
-        Ok((goal, cost))
+        Ok((feat, goal, cost))
     }
-}
 
-impl Module for PathNet {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    fn run(&self, x: &Tensor) -> Result<PathOut> {
         let (_, _, h, w) = x.dims4()?;
-        let (goal, cost) = self.maps(x)?;
+        let (feat, goal, cost) = self.maps(x)?;
         // The agent's cell: the first 1 of the self plane (channel 0).
         let pos = x.narrow(1, 0, 1)?.flatten_from(1)?.argmax(1)?;
         let v = crate::ops::path::max_plus_at(&goal, &cost, &pos, self.iterations)?;
-        let d = v
-            .narrow(1, 1, Action::COUNT)?
-            .broadcast_sub(&v.narrow(1, 0, 1)?)?
-            .clamp(-PATH_CLAMP, PATH_CLAMP)?;
-        let z = dense(&d, self.f1.weight(), self.f1.bias(), true)?;
-        let logits = (dense(&z, self.head.weight(), self.head.bias(), false)?
-            + d.broadcast_mul(&self.alpha)?)?;
         let cells = (h * w) as u32;
         let rows: Vec<u32> = pos
             .to_vec1::<u32>()?
@@ -366,7 +373,120 @@ impl Module for PathNet {
             .map(|(i, &p)| i as u32 * cells + p)
             .collect();
         let rows = Tensor::new(rows.as_slice(), x.device())?;
-        logits.broadcast_add(&blocked_moves(x, &rows, h, w)?)
+        Ok(PathOut { feat, v, rows })
+    }
+
+    /// (b, 4): V at each neighbour minus V at the cell, clamped.
+    fn differences(v: &Tensor) -> Result<Tensor> {
+        v.narrow(1, 1, Action::COUNT)?
+            .broadcast_sub(&v.narrow(1, 0, 1)?)?
+            .clamp(-PATH_CLAMP, PATH_CLAMP)
+    }
+}
+
+impl PathNet {
+    pub fn new(preset: ModelPreset, vb: VarBuilder) -> Result<Self> {
+        let Some(spec) = preset.path() else {
+            candle_core::bail!("the {preset} preset has no max-plus value-iteration policy")
+        };
+        Ok(Self {
+            torso: PathTorso::new(preset, &vb)?,
+            alpha: vb.get_with_hints(1, "alpha", candle_nn::Init::Const(PATH_ALPHA_INIT))?,
+            f1: linear(Action::COUNT, spec.hidden, vb.pp("f1"))?,
+            head: linear(spec.hidden, Action::COUNT, vb.pp("head"))?,
+        })
+    }
+
+    /// The goal and cost maps, (b, h, w) each, of a batch of planes.
+    pub fn maps(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (_, goal, cost) = self.torso.maps(x)?;
+        Ok((goal, cost))
+    }
+}
+
+impl Module for PathNet {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (_, _, h, w) = x.dims4()?;
+        let out = self.torso.run(x)?;
+        let d = PathTorso::differences(&out.v)?;
+        let z = dense(&d, self.f1.weight(), self.f1.bias(), true)?;
+        let logits = (dense(&z, self.head.weight(), self.head.bias(), false)?
+            + d.broadcast_mul(&self.alpha)?)?;
+        logits.broadcast_add(&blocked_moves(x, &out.rows, h, w)?)
+    }
+}
+
+/// The critic of the `vin-path-critic` preset: its own [`PathTorso`], then
+/// V at the agent's cell (divided by the goal floor 2K, so that it lies in
+/// [-1, 0]), the four clamped value differences and the mean of the
+/// convolution features over the grid (how much of the map is still
+/// unknown, where the path value cannot say), one hidden layer and one
+/// output. It can express "the return falls with the path length to the
+/// nearest goal", which a strided CNN must learn from its flattened
+/// features.
+#[derive(Debug, Clone)]
+pub struct PathValueNet {
+    torso: PathTorso,
+    f1: Linear,
+    head: Linear,
+}
+
+/// Width of [`PathValueNet`]'s hidden layer.
+const PATH_VALUE_HIDDEN: usize = 64;
+
+impl PathValueNet {
+    pub fn new(preset: ModelPreset, vb: VarBuilder) -> Result<Self> {
+        let Some(spec) = preset.path() else {
+            candle_core::bail!("the {preset} preset has no max-plus value-iteration critic")
+        };
+        Ok(Self {
+            torso: PathTorso::new(preset, &vb)?,
+            f1: linear(
+                1 + Action::COUNT + spec.features,
+                PATH_VALUE_HIDDEN,
+                vb.pp("f1"),
+            )?,
+            head: linear(PATH_VALUE_HIDDEN, 1, vb.pp("head"))?,
+        })
+    }
+}
+
+impl Module for PathValueNet {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let out = self.torso.run(x)?;
+        let here = (out.v.narrow(1, 0, 1)? / (2.0 * self.torso.iterations as f64))?;
+        let d = PathTorso::differences(&out.v)?;
+        let pooled = out.feat.mean((1, 2))?;
+        let z = Tensor::cat(&[here, d, pooled], 1)?;
+        let z = dense(&z, self.f1.weight(), self.f1.bias(), true)?;
+        dense(&z, self.head.weight(), self.head.bias(), false)
+    }
+}
+
+/// The value network of a preset: the conv network of its `convs` and
+/// `hidden`, or for `vin-path-critic` a [`PathValueNet`].
+#[derive(Debug, Clone)]
+pub enum ValueNet {
+    Conv(ConvNet),
+    Path(PathValueNet),
+}
+
+impl ValueNet {
+    pub fn new(preset: ModelPreset, h: usize, w: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(if preset.path().is_some_and(|p| p.critic) {
+            Self::Path(PathValueNet::new(preset, vb)?)
+        } else {
+            Self::Conv(ConvNet::new(preset, h, w, Some(1), vb)?)
+        })
+    }
+}
+
+impl Module for ValueNet {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Conv(n) => n.forward(x),
+            Self::Path(n) => n.forward(x),
+        }
     }
 }
 
@@ -382,7 +502,10 @@ fn constant_init(preset: ModelPreset, name: &str) -> Option<f32> {
         None
     } else if name == "policy.alpha" {
         Some(PATH_ALPHA_INIT as f32)
-    } else if name.starts_with("policy.maps.") || name.starts_with("policy.head.") {
+    } else if name.starts_with("policy.maps.")
+        || name.starts_with("policy.head.")
+        || name.starts_with("value.maps.")
+    {
         Some(0.0)
     } else {
         None
@@ -528,7 +651,7 @@ pub struct Networks {
     pub width: usize,
     pub varmap: VarMap,
     pub policy: PolicyNet,
-    pub value: ConvNet,
+    pub value: ValueNet,
     pub icm: Icm,
 }
 
@@ -555,7 +678,7 @@ impl Networks {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         let policy = PolicyNet::new(preset, height, width, vb.pp("policy"))?;
-        let value = ConvNet::new(preset, height, width, Some(1), vb.pp("value"))?;
+        let value = ValueNet::new(preset, height, width, vb.pp("value"))?;
         let icm = Icm::new(preset, height, width, vb.pp("icm"))?;
         let nets = Self {
             preset,
@@ -1241,6 +1364,48 @@ mod tests {
         // The convolutions are drawn (PyTorch's bound 1/sqrt(5 x 9) = 0.149).
         let c1 = values("policy.c1.weight");
         assert!(c1.iter().any(|&v| v != 0.0) && c1.iter().all(|v| v.abs() <= 0.15));
+        // vin-path-critic: the critic's maps start at zero too, and it reads
+        // any grid: one value per row, finite, with gradients into its maps.
+        let nets = Networks::new(ModelPreset::VinPathCritic, 6, 7, 3, &dev).unwrap();
+        assert!(matches!(nets.value, ValueNet::Path(_)));
+        let t: std::collections::HashMap<String, Tensor> =
+            nets.tensors("value.").into_iter().collect();
+        assert!(
+            t["value.maps.weight"]
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .all(|&v| v == 0.0)
+        );
+        for (h, w) in [(6, 7), (9, 5)] {
+            let mut x = vec![0f32; 3 * 5 * h * w];
+            for (i, v) in x.iter_mut().enumerate() {
+                *v = ((i * 7) % 3 == 0) as u8 as f32;
+            }
+            for r in 0..3 {
+                let me = &mut x[r * 5 * h * w..r * 5 * h * w + h * w];
+                me.fill(0.0);
+                me[r * 4 + 1] = 1.0;
+            }
+            let x = Tensor::from_vec(x, (3, 5, h, w), &dev).unwrap();
+            let v = nets.value.forward(&x).unwrap();
+            assert_eq!(v.dims(), &[3, 1]);
+            let grads = v.sum_all().unwrap().backward().unwrap();
+            let g = grads
+                .get(t["value.maps.bias"].as_ref())
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            assert!(g.iter().all(|x| x.is_finite()), "{g:?}");
+        }
+        assert!(matches!(
+            Networks::new(ModelPreset::VinPath, 6, 7, 3, &dev)
+                .unwrap()
+                .value,
+            ValueNet::Conv(_)
+        ));
         for preset in [ModelPreset::VinFar, ModelPreset::VinPure] {
             let nets = Networks::new(preset, 6, 7, 3, &dev).unwrap();
             let t: std::collections::HashMap<String, Tensor> =

@@ -25,7 +25,7 @@ use candle_core::{Module, Tensor};
 use cmappo_common::CommonError;
 use cmappo_common::goals::DecisionInput;
 use cmappo_common::trajectory::Segment;
-use cmappo_nn::nets::{ConvNet, GoalInputs, GoalNet};
+use cmappo_nn::nets::{GoalInputs, GoalNet, ValueNet};
 
 use super::adam::Adam;
 use super::learner::{Learner, LearnerError, Phases, Row, UpdateStats, encode_rows, lr_fraction};
@@ -406,7 +406,7 @@ impl GoalBatch<'_> {
     /// E_V epochs of the critic on the decisions' returns.
     fn value_phase(
         &self,
-        net: &ConvNet,
+        net: &ValueNet,
         opt: &mut Adam,
         cfg: &TrainConfig,
         seed: u64,

@@ -241,7 +241,7 @@ pub(super) struct ValueOut {
 /// E_V epochs of minibatch Adam on the squared error to the returns.
 pub(super) fn value_phase(
     b: &Batch<'_>,
-    net: &cmappo_nn::nets::ConvNet,
+    net: &cmappo_nn::nets::ValueNet,
     opt: &mut Adam,
     cfg: &TrainConfig,
     seed: u64,

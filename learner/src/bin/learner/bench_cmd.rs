@@ -103,7 +103,7 @@ impl Peer {
                 }
                 &mut cmd
             }
-            ModelPreset::VinPath => {
+            ModelPreset::VinPath | ModelPreset::VinPathCritic => {
                 let spec = preset
                     .path()
                     .context("a vin-path preset without its sizes")?;
@@ -117,7 +117,11 @@ impl Peer {
                     &spec.iterations.to_string(),
                     "--seconds",
                     &seconds.to_string(),
-                ])
+                ]);
+                if spec.critic {
+                    cmd.arg("--path-critic");
+                }
+                &mut cmd
             }
         };
         cmd.args(["--threads", &self.threads.to_string(), "--json"]);
