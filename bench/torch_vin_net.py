@@ -17,7 +17,7 @@ value network is the `grid` preset's (bench/torch_grid_net.py).
 map G = -2K sigmoid(-u) and a cost map C = softplus(u') + 0.05, K steps of
 V = max(G, max over the four neighbours of V - C), the readout d = V at the
 four neighbours (the cell itself beyond the edge) minus V at the agent's
-cell, clamped to +-4, and logits alpha d + head(relu(f1(d))) with a hidden
+cell, divided by C at the cell, clamped to +-4, and logits alpha d + head(relu(f1(d))) with a hidden
 layer of 32. With `--path-critic` (the `vin-path-critic` preset) the value
 network is one too: its own convs, maps and recurrence, then V at the cell
 / 2K, the four clamped differences and the mean of the conv features over
@@ -120,11 +120,12 @@ class PathNet(nn.Module):
         right = torch.where(xx + 1 < w, pos + 1, pos)
         around = torch.stack([flat[rows, up], flat[rows, down], flat[rows, left],
                               flat[rows, right]], 1)
-        return feat, here, around
+        cost_here = c.flatten(1)[rows, pos]
+        return feat, here, around, cost_here
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        _, here, around = self.torso(x)
-        d = (around - here[:, None]).clamp(-4.0, 4.0)
+        _, here, around, cost_here = self.torso(x)
+        d = ((around - here[:, None]) / cost_here[:, None]).clamp(-4.0, 4.0)
         return self.head(F.relu(self.f1(d))) + self.alpha * d
 
 
@@ -136,8 +137,8 @@ class PathValueNet(PathNet):
         del self.alpha
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        feat, here, around = self.torso(x)
-        d = (around - here[:, None]).clamp(-4.0, 4.0)
+        feat, here, around, cost_here = self.torso(x)
+        d = ((around - here[:, None]) / cost_here[:, None]).clamp(-4.0, 4.0)
         z = torch.cat([here[:, None] / (2.0 * self.iterations), d, feat.mean((2, 3))], 1)
         return self.head(F.relu(self.f1(z)))
 

@@ -625,7 +625,8 @@ impl CellIndex {
 /// maps, G = -2K sigmoid(-u), C = softplus(u') + PATH_MIN_COST, K steps of
 /// V = max(G, max over the four neighbours of V - C) (Pad with the op's
 /// border value, four Slices, Max), the readout d = V at the neighbours
-/// (the cell beyond the edge) - V at the cell, clamped, alpha d +
+/// (the cell beyond the edge) - V at the cell, divided by C at the cell,
+/// clamped, alpha d +
 /// head(relu(f1(d))), and the move mask.
 fn path_graph(g: &mut Builder, h: usize, w: usize) -> Result<(), OnnxError> {
     let preset = g.preset;
@@ -695,6 +696,13 @@ fn path_graph(g: &mut Builder, h: usize, w: usize) -> Result<(), OnnxError> {
     let beyond = g.node("Less", &[&around, &edge], Vec::new());
     let around = g.node("Where", &[&beyond, &here, &around], Vec::new());
     let d = g.node("Sub", &[&around, &here], Vec::new());
+    let cost_flat = g.reshape(&cost, &[0, hw]);
+    let cost_here = g.node(
+        "GatherElements",
+        &[&cost_flat, &cell.pos],
+        vec![attr_int("axis", 1)],
+    );
+    let d = g.node("Div", &[&d, &cost_here], Vec::new());
     let lo = g.floats("const.path_clamp_lo", &[], &[-PATH_CLAMP as f32]);
     let hi = g.floats("const.path_clamp_hi", &[], &[PATH_CLAMP as f32]);
     let d = g.node("Clip", &[&d, &lo, &hi], Vec::new());

@@ -252,16 +252,18 @@ impl Module for VinNet {
 /// is not a goal lies below every path's value) and a step cost `C =
 /// softplus(u') + C_MIN`; [`crate::ops::path`]'s max-plus recurrence over
 /// the four moves (K steps); then, with `d` the value at each of the
-/// agent's four neighbours minus the value at its cell (clamped to
+/// agent's four neighbours minus the value at its cell, divided by the
+/// cell's cost (1 towards a neighbour on a shortest path; clamped to
 /// +-[`PATH_CLAMP`]), the logits `alpha d + head(relu(f1(d)))` (`alpha` a
 /// learned scalar), less the moves the planes show are blocked
 /// ([`MASKED_LOGIT`]). With a goal map that marks the frontier and costs of
 /// 1 on known free cells the recurrence gives minus the path length to the
 /// nearest frontier cell, and `d` is largest along a shortest path: a
 /// nearest-frontier planner is one point of the parameter space, reached
-/// (or not) by training. The 1 x 1 maps start at zero (one goal value and
-/// one cost everywhere: a uniform first policy). Fully convolutional up to
-/// the readout: any grid.
+/// (or not) by training. The 1 x 1 maps start at zero weights (one goal
+/// value and one cost everywhere: a uniform first policy), the goal logit
+/// at [`PATH_GOAL_LOGIT_INIT`]. Fully convolutional up to the readout: any
+/// grid.
 #[derive(Debug, Clone)]
 pub struct PathNet {
     torso: PathTorso,
@@ -289,6 +291,8 @@ struct PathOut {
     v: Tensor,
     /// (b): flat index of each sample's cell in the batch's maps.
     rows: Tensor,
+    /// (b, 1): the step cost C at each sample's cell.
+    cost_here: Tensor,
 }
 
 /// The least step cost of [`PathNet`]: every move costs something, so that
@@ -298,6 +302,14 @@ pub const PATH_MIN_COST: f64 = 0.05;
 /// The bound on [`PathNet`]'s value differences before the readout (a move
 /// into a wall may differ by the whole goal range).
 pub const PATH_CLAMP: f64 = 4.0;
+
+/// Where the goal logit of [`PathTorso`]'s maps starts (both maps' weights
+/// start at zero): sigmoid(-4) = 0.018, so G starts 2.2 above its floor
+/// everywhere, and the gradient of G in the logit is 120 x 0.018 = 2.1
+/// instead of 30 at a logit of 0: a small change of the weights moves G by
+/// less than a step's cost, so the value map does not fill with local
+/// maxima that trap the agent before the goals are learned.
+pub const PATH_GOAL_LOGIT_INIT: f32 = -4.0;
 
 /// [`PathNet`]'s initial `alpha`: a move one unit of cost closer starts
 /// e^2 = 7.4 times as likely as a move that is not.
@@ -316,7 +328,8 @@ impl PathTorso {
         Ok(Self {
             h1: conv2d(preset.channels(), f, 3, cfg, vb.pp("c1"))?,
             h2: conv2d(f, f, 3, cfg, vb.pp("c2"))?,
-            // Zero (also in [`Networks::new`]'s init, [`constant_init`]):
+            // Zero (also in [`Networks::new`]'s init, [`constant_init`], which
+            // starts the goal logit's bias at [`PATH_GOAL_LOGIT_INIT`]):
             // every cell starts with the same goal value and cost, so V = G
             // everywhere, the first policy is uniform over the open moves,
             // and the first gradients reach G at the neighbour each move
@@ -373,13 +386,26 @@ impl PathTorso {
             .map(|(i, &p)| i as u32 * cells + p)
             .collect();
         let rows = Tensor::new(rows.as_slice(), x.device())?;
-        Ok(PathOut { feat, v, rows })
+        let cost_here = cost.flatten_all()?.index_select(&rows, 0)?.unsqueeze(1)?;
+        Ok(PathOut {
+            feat,
+            v,
+            rows,
+            cost_here,
+        })
     }
 
-    /// (b, 4): V at each neighbour minus V at the cell, clamped.
-    fn differences(v: &Tensor) -> Result<Tensor> {
-        v.narrow(1, 1, Action::COUNT)?
-            .broadcast_sub(&v.narrow(1, 0, 1)?)?
+    /// (b, 4): V at each neighbour minus V at the cell, in units of the
+    /// cell's own step cost (1 for a neighbour on a shortest path, whatever
+    /// the costs' scale), clamped. Without the division a larger cost
+    /// everywhere would both sharpen the policy and shorten how far goal
+    /// values travel; trained that way (runs 5-10 in docs/training.md) the
+    /// costs grew to 3-9 per step and the policy went local.
+    fn differences(out: &PathOut) -> Result<Tensor> {
+        out.v
+            .narrow(1, 1, Action::COUNT)?
+            .broadcast_sub(&out.v.narrow(1, 0, 1)?)?
+            .broadcast_div(&out.cost_here)?
             .clamp(-PATH_CLAMP, PATH_CLAMP)
     }
 }
@@ -408,7 +434,7 @@ impl Module for PathNet {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (_, _, h, w) = x.dims4()?;
         let out = self.torso.run(x)?;
-        let d = PathTorso::differences(&out.v)?;
+        let d = PathTorso::differences(&out)?;
         let z = dense(&d, self.f1.weight(), self.f1.bias(), true)?;
         let logits = (dense(&z, self.head.weight(), self.head.bias(), false)?
             + d.broadcast_mul(&self.alpha)?)?;
@@ -455,7 +481,7 @@ impl Module for PathValueNet {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let out = self.torso.run(x)?;
         let here = (out.v.narrow(1, 0, 1)? / (2.0 * self.torso.iterations as f64))?;
-        let d = PathTorso::differences(&out.v)?;
+        let d = PathTorso::differences(&out)?;
         let pooled = out.feat.mean((1, 2))?;
         let z = Tensor::cat(&[here, d, pooled], 1)?;
         let z = dense(&z, self.f1.weight(), self.f1.bias(), true)?;
@@ -715,6 +741,12 @@ impl Networks {
             };
             if let Some(v) = fixed {
                 var.set(&Tensor::full(v, dims.as_slice(), var.device())?)?;
+                if self.preset.path().is_some() && name.ends_with(".maps.bias") {
+                    // The goal logit starts at PATH_GOAL_LOGIT_INIT, the cost
+                    // logit at zero.
+                    let b = Tensor::new(&[PATH_GOAL_LOGIT_INIT, 0.0], var.device())?;
+                    var.set(&b)?;
+                }
                 continue;
             }
             // fan_in: in_features for linear (out, in); in * k * k for conv.
@@ -1359,7 +1391,7 @@ mod tests {
         let values = |n: &str| t[n].flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(values("policy.alpha"), vec![2.0]);
         assert!(values("policy.maps.weight").iter().all(|&v| v == 0.0));
-        assert!(values("policy.maps.bias").iter().all(|&v| v == 0.0));
+        assert_eq!(values("policy.maps.bias"), vec![PATH_GOAL_LOGIT_INIT, 0.0]);
         assert!(values("policy.head.weight").iter().all(|&v| v == 0.0));
         // The convolutions are drawn (PyTorch's bound 1/sqrt(5 x 9) = 0.149).
         let c1 = values("policy.c1.weight");
@@ -1453,9 +1485,9 @@ mod tests {
         set("maps.bias", &[0], -10.0);
         drop(data);
         // A 5 x 7 room known but for its right-hand column; the agent at
-        // (2, 1), five moves from it. Right is one move closer (d = +C),
-        // left one farther (d = -C), up and down as far (the column is as
-        // near from rows 1 and 3: d = 0): logits 2 d.
+        // (2, 1), five moves from it. Right is one move closer (V up by
+        // C), left one farther (down by C), up and down as far (the column
+        // is as near from rows 1 and 3).
         let (h, w) = (5, 7);
         let mut x = vec![0f32; 5 * h * w];
         x[2 * w + 1] = 1.0;
@@ -1477,8 +1509,8 @@ mod tests {
             .unwrap()
             .to_vec1::<f32>()
             .unwrap();
-        let c = 2.0 * 0.743_147f32;
-        for (got, want) in l.iter().zip([0.0, 0.0, -c, c]) {
+        // In units of the cell's cost: d = +-1, logits +-2.
+        for (got, want) in l.iter().zip([0.0, 0.0, -2.0, 2.0]) {
             assert!((got - want).abs() < 1e-3, "{l:?}");
         }
         // The gradient reaches the goal and cost maps' weights.
