@@ -18,7 +18,8 @@ map G = -2K sigmoid(-u) and a cost map C = softplus(u') + 0.05, K steps of
 V = max(G, max over the four neighbours of V - C), the readout d = V at the
 four neighbours (the cell itself beyond the edge) minus V at the agent's
 cell, divided by C at the cell, clamped to +-4, and logits alpha d + head(relu(f1(d))) with a hidden
-layer of 32. With `--path-critic` (the `vin-path-critic` preset) the value
+layer of 32. `--walls` (the `vin-path-walls` preset) adds 1000 to C on the
+known-wall plane. With `--path-critic` (the `vin-path-critic` preset) the value
 network is one too: its own convs, maps and recurrence, then V at the cell
 / 2K, the four clamped differences and the mean of the conv features over
 the grid, FC 64 (ReLU) and one output. This script
@@ -86,8 +87,9 @@ class VinNet(nn.Module):
 
 class PathNet(nn.Module):
     def __init__(self, channels: int = 5, features: int = 16, iterations: int = 60,
-                 hidden: int = 32):
+                 hidden: int = 32, walls: bool = False):
         super().__init__()
+        self.walls = walls
         self.c1 = nn.Conv2d(channels, features, 3, padding=1)
         self.c2 = nn.Conv2d(features, features, 3, padding=1)
         self.maps = nn.Conv2d(features, 2, 1)
@@ -103,6 +105,8 @@ class PathNet(nn.Module):
         u = self.maps(feat)
         g = -2.0 * self.iterations * torch.sigmoid(-u[:, 0])
         c = F.softplus(u[:, 1]) + 0.05
+        if self.walls:
+            c = c + 1000.0 * x[:, 2]
         v = g
         for _ in range(self.iterations):
             p = F.pad(v, (1, 1, 1, 1), value=-1e30)
@@ -130,8 +134,8 @@ class PathNet(nn.Module):
 
 
 class PathValueNet(PathNet):
-    def __init__(self, features: int = 16, iterations: int = 60):
-        super().__init__(features=features, iterations=iterations)
+    def __init__(self, features: int = 16, iterations: int = 60, walls: bool = False):
+        super().__init__(features=features, iterations=iterations, walls=walls)
         self.f1 = nn.Linear(1 + 4 + features, 64)
         self.head = nn.Linear(64, 1)
         del self.alpha
@@ -152,17 +156,18 @@ def main() -> None:
     p.add_argument("--discounted", action="store_true")
     p.add_argument("--max-plus", action="store_true")
     p.add_argument("--path-critic", action="store_true")
+    p.add_argument("--walls", action="store_true")
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(1)
     if a.max_plus:
-        policy = PathNet(iterations=a.iterations)
+        policy = PathNet(iterations=a.iterations, walls=a.walls)
     else:
         policy = VinNet(iterations=a.iterations, discounted=a.discounted)
     if a.path_critic:
-        value = PathValueNet(iterations=a.iterations)
+        value = PathValueNet(iterations=a.iterations, walls=a.walls)
     else:
         value = grid_net(a.height, a.width, 1, 5)
     out = time_ops(policy, value, lambda n: obs(n, 5, a.height, a.width), a.seconds)

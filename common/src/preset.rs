@@ -81,6 +81,11 @@ pub enum ModelPreset {
     /// features; the ICM stays the `grid` network's.
     #[serde(rename = "vin-path-critic")]
     VinPathCritic,
+    /// The `vin-path` policy whose recurrence reads the known-wall plane as
+    /// the move mask does ([`PathSpec::walls`]): a known wall costs
+    /// [`WALL_COST`] to cross, so no goal value leaks through one.
+    #[serde(rename = "vin-path-walls")]
+    VinPathWalls,
     /// A goal-level policy (DESIGN.md section 10, kind `goal-level`): each
     /// decision is a pointer over the agent's candidate goals (frontier
     /// clusters, [`crate::goals::candidates`]) from a Transformer encoder
@@ -176,7 +181,15 @@ pub struct PathSpec {
     /// The critic is a max-plus value-iteration network too
     /// (`cmappo_nn::nets::PathValueNet`) instead of the `grid` CNN.
     pub critic: bool,
+    /// The cells the planes show as known walls cost
+    /// [`WALL_COST`] to cross in the recurrence (the move mask's reading of
+    /// the planes, applied to the values as well as to the moves).
+    pub walls: bool,
 }
+
+/// The step cost a known wall adds in a [`PathSpec::walls`] recurrence:
+/// more than any goal value's range (2 K), so no value crosses a wall.
+pub const WALL_COST: f32 = 1000.0;
 
 /// Sizes of the [`ModelPreset::Goals`] policy: tokens (candidates and
 /// agents, [`crate::goals::GOAL_FEATURES`] / [`crate::goals::AGENT_FEATURES`]
@@ -249,7 +262,7 @@ const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2,
 const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
 
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 11] = [
+pub const PRESETS: [PresetSpec; 12] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -384,6 +397,7 @@ pub const PRESETS: [PresetSpec; 11] = [
             iterations: 60,
             hidden: 32,
             critic: false,
+            walls: false,
         }),
         goals: None,
     },
@@ -401,6 +415,25 @@ pub const PRESETS: [PresetSpec; 11] = [
             iterations: 60,
             hidden: 32,
             critic: true,
+            walls: false,
+        }),
+        goals: None,
+    },
+    PresetSpec {
+        preset: ModelPreset::VinPathWalls,
+        name: "vin-path-walls",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: None,
+        path: Some(PathSpec {
+            features: 16,
+            iterations: 60,
+            hidden: 32,
+            critic: false,
+            walls: true,
         }),
         goals: None,
     },
@@ -577,6 +610,7 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
         | ModelPreset::VinPure
         | ModelPreset::VinPath
         | ModelPreset::VinPathCritic
+        | ModelPreset::VinPathWalls
         | ModelPreset::Goals => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
@@ -604,6 +638,7 @@ pub fn encode_agent_input(
         | ModelPreset::VinPure
         | ModelPreset::VinPath
         | ModelPreset::VinPathCritic
+        | ModelPreset::VinPathWalls
         | ModelPreset::Goals => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {

@@ -102,6 +102,14 @@ pub struct PpoConfig {
     /// The trained samples over which `imitation` falls to 0 (0: it stays
     /// at its value for the whole run).
     pub imitation_samples: u64,
+    /// The `vin-path` presets only: weight c of an auxiliary reward
+    /// prediction (as UNREAL's, Jaderberg et al. 2016), c x the mean
+    /// binary cross-entropy of the goal logit at the cell each move enters
+    /// against whether that agent's scan revealed a cell at that step, read
+    /// from its eq. 4 reward (the explore term was paid). The target is the
+    /// environment's reward and nothing else, so a run stays `learned`. 0
+    /// (the default): off.
+    pub reveal_loss: f32,
 }
 
 impl Default for PpoConfig {
@@ -131,6 +139,7 @@ impl Default for PpoConfig {
             progress_loss: 0.0,
             imitation: 0.0,
             imitation_samples: 0,
+            reveal_loss: 0.0,
         }
     }
 }
@@ -528,6 +537,19 @@ impl TrainConfig {
         if !(p.progress_loss.is_finite() && p.progress_loss >= 0.0) {
             return bad("ppo.progress_loss must be a finite number >= 0");
         }
+        if !(p.reveal_loss.is_finite() && p.reveal_loss >= 0.0) {
+            return bad("ppo.reveal_loss must be a finite number >= 0");
+        }
+        if p.reveal_loss > 0.0 && self.model.path().is_none() {
+            return bad(
+                "ppo.reveal_loss trains the goal map of a vin-path model; this model has none",
+            );
+        }
+        if p.reveal_loss > 0.0 && self.env.rewards.explore <= 0.0 {
+            return bad(
+                "ppo.reveal_loss reads the explore reward, which env.rewards.explore = 0 switches off",
+            );
+        }
         if !(p.imitation.is_finite() && p.imitation >= 0.0) {
             return bad("ppo.imitation must be a finite number >= 0");
         }
@@ -641,6 +663,40 @@ mod tests {
             assert_eq!(c.kind(), PolicyKind::Learned, "{model}");
             c.validate().unwrap();
         }
+        // The reward prediction reads only the eq. 4 reward: still learned;
+        // refused without a goal map or an explore reward.
+        let mut reveal = raw.clone();
+        reveal.model = ModelPreset::VinPath;
+        reveal.ppo.reveal_loss = 1.0;
+        assert_eq!(reveal.kind(), PolicyKind::Learned);
+        reveal.validate().unwrap();
+        let mut no_map = reveal.clone();
+        no_map.model = ModelPreset::Vin;
+        assert!(
+            no_map
+                .validate()
+                .unwrap_err()
+                .to_string()
+                .contains("ppo.reveal_loss")
+        );
+        let mut no_reward = reveal.clone();
+        no_reward.env.rewards.explore = 0.0;
+        assert!(
+            no_reward
+                .validate()
+                .unwrap_err()
+                .to_string()
+                .contains("explore")
+        );
+        let mut negative = reveal.clone();
+        negative.ppo.reveal_loss = -1.0;
+        assert!(
+            negative
+                .validate()
+                .unwrap_err()
+                .to_string()
+                .contains("ppo.reveal_loss")
+        );
         // The model (as --model sets it), the shaping and the progress loss
         // (as --config sets them): each refused, named in the error.
         let mut by_model = raw.clone();

@@ -25,6 +25,8 @@ pub const ICM_FORWARD: &str = "losses/icm_forward";
 /// The auxiliary imitation term, unweighted: `ppo.progress_loss`'s for a
 /// move-level run, `ppo.imitation`'s cross-entropy for a goal-level one.
 pub const PROGRESS: &str = "losses/progress";
+/// The reward prediction of `ppo.reveal_loss`, unweighted.
+pub const REVEAL: &str = "losses/reveal";
 pub const INTRINSIC_REWARD: &str = "charts/intrinsic_reward";
 pub const EXTRINSIC_REWARD: &str = "charts/extrinsic_reward";
 pub const SAMPLES_PER_S: &str = "charts/samples_per_s";
@@ -50,7 +52,7 @@ pub const LEARNING_RATE: &str = "charts/learning_rate";
 
 /// The columns of `metrics.csv`, in order (a resumed run's file keeps the
 /// order it was started with).
-pub const COLUMNS: [&str; 35] = [
+pub const COLUMNS: [&str; 36] = [
     SAMPLES,
     UPDATES,
     VERSION,
@@ -64,6 +66,7 @@ pub const COLUMNS: [&str; 35] = [
     ICM_INVERSE,
     ICM_FORWARD,
     PROGRESS,
+    REVEAL,
     INTRINSIC_REWARD,
     EXTRINSIC_REWARD,
     SAMPLES_PER_S,
@@ -195,6 +198,7 @@ pub(crate) fn update_values(
         (ICM_INVERSE.into(), s.icm_inverse_loss as f64),
         (ICM_FORWARD.into(), s.icm_forward_loss as f64),
         (PROGRESS.into(), s.progress_loss as f64),
+        (REVEAL.into(), s.reveal_loss as f64),
         (INTRINSIC_REWARD.into(), s.intrinsic_reward as f64),
         (EXTRINSIC_REWARD.into(), s.extrinsic_reward as f64),
         (SAMPLES_PER_S.into(), sps),

@@ -653,7 +653,17 @@ fn path_graph(g: &mut Builder, h: usize, w: usize) -> Result<(), OnnxError> {
     let goal = g.node("Mul", &[&sig, &floor], Vec::new());
     let sp = g.node("Softplus", &[&uc], Vec::new());
     let least = g.floats("const.min_cost", &[], &[PATH_MIN_COST as f32]);
-    let cost = g.node("Add", &[&sp, &least], Vec::new());
+    let mut cost = g.node("Add", &[&sp, &least], Vec::new());
+    if spec.walls {
+        let wall = g.channels(
+            INPUT,
+            Channel::KnownWall as i64,
+            Channel::KnownWall as i64 + 1,
+        );
+        let big = g.floats("const.wall_cost", &[], &[cmappo_common::preset::WALL_COST]);
+        let extra = g.node("Mul", &[&wall, &big], Vec::new());
+        cost = g.node("Add", &[&cost, &extra], Vec::new());
+    }
     // The recurrence, unrolled.
     let absent = g.floats("const.absent", &[], &[PATH_ABSENT]);
     let pads = g.ints("const.pads_hw_1", &[0, 0, 1, 1, 0, 0, 1, 1]);

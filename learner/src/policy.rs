@@ -114,6 +114,7 @@ impl PolicySource {
             | ModelPreset::VinPure
             | ModelPreset::VinPath
             | ModelPreset::VinPathCritic
+            | ModelPreset::VinPathWalls
             | ModelPreset::Goals => true,
         };
         if !fits {
@@ -134,6 +135,7 @@ impl PolicySource {
             | ModelPreset::VinPure
             | ModelPreset::VinPath
             | ModelPreset::VinPathCritic
+            | ModelPreset::VinPathWalls
             | ModelPreset::Goals => (height, width),
             _ => (s.height, s.width),
         };

@@ -281,6 +281,8 @@ pub struct PathTorso {
     h2: Conv2d,
     maps: Linear,
     iterations: usize,
+    /// [`cmappo_common::preset::PathSpec::walls`].
+    walls: bool,
 }
 
 /// What [`PathTorso::run`] gives per sample.
@@ -344,12 +346,13 @@ impl PathTorso {
                 )
             },
             iterations: spec.iterations,
+            walls: spec.walls,
         })
     }
 
     /// The convolution features, (b, h, w, f) channels-last, and the goal
-    /// and cost maps, (b, h, w) each, of a batch of planes.
-    fn maps(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    /// and cost logits u and u', (b, h, w) each, of a batch of planes.
+    fn logits(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, _, h, w) = x.dims4()?;
         let conv = |x: &Tensor, act, c: &Conv2d| {
             crate::ops::conv::conv2d_relu(x, act, c.weight(), c.bias(), 1, 1)
@@ -364,11 +367,26 @@ impl PathTorso {
         )?;
         let ug = u.narrow(1, 0, 1)?.reshape((b, h, w))?;
         let uc = u.narrow(1, 1, 1)?.reshape((b, h, w))?;
+        Ok((feat, ug, uc))
+    }
+
+    /// The convolution features, (b, h, w, f) channels-last, and the goal
+    /// and cost maps, (b, h, w) each, of a batch of planes.
+    fn maps(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let (feat, ug, uc) = self.logits(x)?;
         let floor = 2.0 * self.iterations as f64;
         // -M (1 - sigmoid(u)) = -M sigmoid(-u).
         let goal = (candle_nn::ops::sigmoid(&ug.neg()?)? * -floor)?;
         // softplus(u) = relu(u) + log(1 + e^-|u|), stable for large |u|.
-        let cost = ((uc.relu()? + (uc.abs()?.neg()?.exp()? + 1.0)?.log()?)? + PATH_MIN_COST)?;
+        let mut cost = ((uc.relu()? + (uc.abs()?.neg()?.exp()? + 1.0)?.log()?)? + PATH_MIN_COST)?;
+        if self.walls {
+            // The known-wall plane (0/1), read as the move mask reads it.
+            let (b, _, h, w) = x.dims4()?;
+            let wall = x
+                .narrow(1, cmappo_common::obs::Channel::KnownWall as usize, 1)?
+                .reshape((b, h, w))?;
+            cost = (cost + (wall * cmappo_common::preset::WALL_COST as f64)?)?;
+        }
         Ok((feat, goal, cost))
     }
 
@@ -427,6 +445,12 @@ impl PathNet {
     pub fn maps(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let (_, goal, cost) = self.torso.maps(x)?;
         Ok((goal, cost))
+    }
+
+    /// The goal logits u (G = -2K sigmoid(-u)), (b, h, w), of a batch of
+    /// planes: what `ppo.reveal_loss` trains.
+    pub fn goal_logits(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.torso.logits(x)?.1)
     }
 }
 
@@ -1523,6 +1547,92 @@ mod tests {
             .to_vec1::<f32>()
             .unwrap();
         assert!(gm.iter().all(|v| v.is_finite()) && gm[1] != 0.0, "{gm:?}");
+    }
+
+    /// `vin-path-walls`: the known-wall plane blocks the values. All-zero
+    /// maps (one goal value, the same cost 0.743 everywhere) but for the
+    /// goal logit, 20 x the unknown plane - 10, as in the test above; a
+    /// 5 x 7 room known but for its right-hand column, walls at column 3
+    /// (rows 0 to 3) and row 3 (columns 1 to 3), the agent at (2, 1).
+    /// Through the walls the unknown column is 5 moves right; around them
+    /// (left, down to row 4, along it) 9, and from the left neighbour 8,
+    /// from the right and upper ones 10 (by hand). `vin-path` heads right
+    /// (the values cross the wall), `vin-path-walls` left, with logits 2
+    /// there and -2 right and up (down, into a wall, is masked).
+    #[test]
+    fn vin_path_walls_keeps_values_out_of_known_walls() {
+        use cmappo_common::obs::Channel;
+        let dev = Device::Cpu;
+        let (h, w) = (5, 7);
+        let mut x = vec![0f32; 5 * h * w];
+        x[2 * w + 1] = 1.0;
+        for y in 0..h {
+            for xx in 0..w {
+                let c = if xx == w - 1 {
+                    Channel::Unknown
+                } else if (xx == 3 && y < 4) || (y == 3 && (1..=3).contains(&xx)) {
+                    Channel::KnownWall
+                } else {
+                    Channel::KnownFree
+                };
+                x[c as usize * h * w + y * w + xx] = 1.0;
+            }
+        }
+        let x = Tensor::from_vec(x, (1, 5, h, w), &dev).unwrap();
+        let logits = |preset| {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let net = PathNet::new(preset, vb).unwrap();
+            let data = vm.data().lock().unwrap();
+            for (name, var) in data.iter() {
+                var.set(&var.as_tensor().zeros_like().unwrap()).unwrap();
+                if name == "alpha" {
+                    var.set(&Tensor::new(&[2f32], &dev).unwrap()).unwrap();
+                }
+            }
+            let one_hot = |name: &str, idx: usize, n: usize, v: f32| {
+                let mut all = vec![0f32; n];
+                all[idx] = v;
+                let dims = data[name].as_tensor().dims().to_vec();
+                data[name]
+                    .set(&Tensor::from_vec(all, dims, &dev).unwrap())
+                    .unwrap();
+            };
+            one_hot(
+                "c1.weight",
+                Channel::Unknown as usize * 9 + 4,
+                16 * 5 * 9,
+                1.0,
+            );
+            one_hot("c2.weight", 4, 16 * 16 * 9, 1.0);
+            let mut mw = vec![0f32; 32];
+            mw[0] = 20.0;
+            data["maps.weight"]
+                .set(&Tensor::from_vec(mw, (2, 16), &dev).unwrap())
+                .unwrap();
+            data["maps.bias"]
+                .set(&Tensor::new(&[-10f32, 0.0], &dev).unwrap())
+                .unwrap();
+            drop(data);
+            net.forward(&x)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let best = |l: &[f32]| (0..4).max_by(|&a, &b| l[a].total_cmp(&l[b])).unwrap();
+        let plain = logits(ModelPreset::VinPath);
+        assert_eq!(best(&plain), Action::Right as usize, "{plain:?}");
+        let walled = logits(ModelPreset::VinPathWalls);
+        assert_eq!(best(&walled), Action::Left as usize, "{walled:?}");
+        for (a, want) in [
+            (Action::Left, 2.0),
+            (Action::Right, -2.0),
+            (Action::Up, -2.0),
+        ] {
+            assert!((walled[a as usize] - want).abs() < 1e-3, "{walled:?}");
+        }
     }
 
     #[test]

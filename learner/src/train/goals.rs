@@ -376,6 +376,7 @@ impl GoalBatch<'_> {
             loss,
             entropy,
             progress,
+            reveal: f32::NAN,
             kl: (kl_sum / n.max(1) as f64) as f32,
             steps: out.steps,
             early_stopped: out.early_stopped,

@@ -100,6 +100,9 @@ pub struct UpdateStats {
     /// weight; NaN when `ppo.progress_loss` is off). `policy_loss` is the
     /// PPO-KL objective alone, so it compares across recipes.
     pub progress_loss: f32,
+    /// Mean reward-prediction loss of the policy steps (without its weight;
+    /// NaN when `ppo.reveal_loss` is off).
+    pub reveal_loss: f32,
 }
 
 /// One observation row: segment, step (== steps for the final state), agent.
@@ -364,6 +367,15 @@ impl Learner {
             _ => None,
         };
 
+        // The cell each move enters and whether its agent's scan revealed a
+        // cell (the explore reward), for the reward prediction.
+        let reveal = if cfg.ppo.reveal_loss > 0.0 {
+            let (cells, labels) = reveal_targets(&segs, cfg.env.rewards);
+            Some((cells, Tensor::from_vec(labels, n, &self.device)?))
+        } else {
+            None
+        };
+
         // 3. The policy phase beside the value and ICM phases.
         let actions_t = Tensor::from_slice(&samples.actions, n, &self.device)?;
         let old_logits_t =
@@ -388,6 +400,7 @@ impl Learner {
             advantages: &adv_t,
             returns: &ret_t,
             progress: progress.as_ref(),
+            reveal: reveal.as_ref(),
             minibatch: cfg.ppo.minibatch.min(n),
         };
         let frac = lr_fraction(&cfg, self.counters.samples_trained);
@@ -487,6 +500,7 @@ impl Learner {
         stats.policy_loss = p.loss;
         stats.entropy = p.entropy;
         stats.progress_loss = p.progress;
+        stats.reveal_loss = p.reveal;
         stats.kl = p.kl;
         if p.kl.is_finite() {
             self.beta = adapt_beta(
@@ -583,6 +597,40 @@ impl BatchRows {
 
 /// One sample per agent per step: the rows of s_t and s_t+1, the action and
 /// the behaviour logits.
+/// Per sample, in [`Samples`]' order: the flat cell its move enters (its
+/// own cell for a move off the grid) and 1 where its agent's scan revealed
+/// a cell at that step, 0 elsewhere, read from the eq. 4 reward (less the
+/// step term, less the finish bonus on a segment's terminal step).
+fn reveal_targets(segs: &[Segment], rw: cmappo_common::env::RewardConfig) -> (Vec<u32>, Vec<f32>) {
+    let (mut cells, mut labels) = (Vec::new(), Vec::new());
+    for seg in segs {
+        let (k, h, w) = (seg.agents, seg.height, seg.width);
+        let steps = seg.steps();
+        for t in 0..steps {
+            for a in 0..k {
+                let i = t * k + a;
+                let p = seg.positions[i];
+                let (row, col) = (p.row as usize, p.col as usize);
+                let (dy, dx) = Action::from_index(seg.actions[i] as usize).delta();
+                let (ny, nx) = (row as isize + dy, col as isize + dx);
+                let inside = ny >= 0 && nx >= 0 && (ny as usize) < h && (nx as usize) < w;
+                let (ey, ex) = if inside {
+                    (ny as usize, nx as usize)
+                } else {
+                    (row, col)
+                };
+                cells.push((ey * w + ex) as u32);
+                let mut e = seg.rewards[i] - rw.step;
+                if seg.terminated && t + 1 == steps {
+                    e -= rw.finish;
+                }
+                labels.push(f32::from(e > 0.5 * rw.explore));
+            }
+        }
+    }
+    (cells, labels)
+}
+
 struct Samples {
     cur: Vec<usize>,
     next: Vec<usize>,
@@ -814,6 +862,57 @@ mod tests {
             close(&r, &[0.199 + 0.01 + 0.11, -0.001 + 0.01 + 0.1]),
             "{r:?}"
         );
+    }
+
+    /// The corridor's moves enter (1, 2) and (1, 3); the first step paid
+    /// the explore reward (0.199 = 0.2 - 0.001), the second did not. On a
+    /// terminal step the finish bonus is not a reveal; a move off the grid
+    /// enters the agent's own cell.
+    #[test]
+    fn reveal_targets_read_the_explore_reward() {
+        let rw = cfg().env.rewards;
+        let mut s = corridor();
+        let (cells, labels) = reveal_targets(std::slice::from_ref(&s), rw);
+        assert_eq!((cells, labels), (vec![12, 13], vec![1.0, 0.0]));
+        s.terminated = true;
+        s.rewards[1] = -0.001 + rw.finish;
+        let (_, labels) = reveal_targets(std::slice::from_ref(&s), rw);
+        assert_eq!(labels, vec![1.0, 0.0]);
+        s.positions[0] = Pos::new(0, 5);
+        s.actions[0] = Action::Up as u8;
+        let (cells, _) = reveal_targets(std::slice::from_ref(&s), rw);
+        assert_eq!(cells[0], 5);
+    }
+
+    /// With a large `ppo.reveal_loss`, repeated updates on the corridor lower
+    /// the logged cross-entropy of the goal logits at the entered cells.
+    #[test]
+    fn the_reveal_loss_trains_the_goal_logits() {
+        let mut c = cfg();
+        c.model = ModelPreset::VinPath;
+        c.ppo.reveal_loss = 10.0;
+        c.ppo.kl_stop = f32::INFINITY;
+        c.icm.enabled = false;
+        let mut l = Learner::new(c).unwrap();
+        let mut losses = Vec::new();
+        for _ in 0..5 {
+            for _ in 0..40 {
+                let mut seg = corridor();
+                seg.policy_version = l.version;
+                l.ingest(seg);
+            }
+            let s = l.update().unwrap().unwrap();
+            assert!(s.reveal_loss.is_finite(), "{s:?}");
+            losses.push(s.reveal_loss);
+        }
+        assert!(l.weights_finite().unwrap());
+        assert!(losses[4] < losses[0], "{losses:?}");
+        // Off by default.
+        let mut l = Learner::new(cfg()).unwrap();
+        for _ in 0..40 {
+            l.ingest(segment());
+        }
+        assert!(l.update().unwrap().unwrap().reveal_loss.is_nan());
     }
 
     /// In the corridor, (1, 1) is 2 steps from the frontier cell (1, 3) and

@@ -108,10 +108,32 @@ pub fn adapt_beta(beta: f32, kl: f32, target: f32, alpha: f32, min: f32, max: f3
     b.clamp(min, max)
 }
 
+/// The reward prediction of `ppo.reveal_loss`: the mean binary
+/// cross-entropy of logits `u` (n,) against labels `y` (n,) in {0, 1},
+/// softplus(u) - y u with the stable softplus relu(u) + log(1 + e^-|u|).
+pub fn reveal_loss(u: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let softplus = (u.relu()? + (u.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+    (softplus - (u * y)?)?.mean_all()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::{Device, Tensor, Var};
+
+    /// u = (0, 2), y = (1, 0): (ln 2 + ln(1 + e^2)) / 2 = (0.693147 +
+    /// 2.126928) / 2 = 1.410038 (by hand).
+    #[test]
+    fn reveal_loss_is_the_binary_cross_entropy() {
+        let u = Tensor::from_slice(&[0f32, 2.0], 2, &Device::Cpu).unwrap();
+        let y = Tensor::from_slice(&[1f32, 0.0], 2, &Device::Cpu).unwrap();
+        let l = reveal_loss(&u, &y).unwrap().to_scalar::<f32>().unwrap();
+        assert!((l - 1.410_038).abs() < 1e-5, "{l}");
+        // Large logits stay finite.
+        let u = Tensor::from_slice(&[-200f32, 200.0], 2, &Device::Cpu).unwrap();
+        let l = reveal_loss(&u, &y).unwrap().to_scalar::<f32>().unwrap();
+        assert!((l - 200.0).abs() < 1e-3, "{l}");
+    }
 
     fn t(v: &[f32], shape: (usize, usize)) -> Tensor {
         Tensor::from_slice(v, shape, &Device::Cpu).unwrap()

@@ -12,7 +12,9 @@ use rand_chacha::ChaCha8Rng;
 
 use super::adam::Adam;
 use super::learner::{LearnerError, Row, encode_rows};
-use super::losses::{forward_error, inverse_loss, policy_terms, progress_loss, value_loss};
+use super::losses::{
+    forward_error, inverse_loss, policy_terms, progress_loss, reveal_loss, value_loss,
+};
 use super::shaping::FrontierDists;
 use crate::config::TrainConfig;
 
@@ -33,6 +35,9 @@ pub(super) struct Batch<'a> {
     pub(super) returns: &'a Tensor,
     /// Mask (n, 4) and weight (n,) of the progress loss, when it is on.
     pub(super) progress: Option<&'a (Tensor, Tensor)>,
+    /// Entered cell (n,) and reveal label (n,) of the reward prediction,
+    /// when it is on.
+    pub(super) reveal: Option<&'a (Vec<u32>, Tensor)>,
     pub(super) minibatch: usize,
 }
 
@@ -157,6 +162,7 @@ pub(super) struct PolicyOut {
     pub(super) loss: f32,
     pub(super) entropy: f32,
     pub(super) progress: f32,
+    pub(super) reveal: f32,
     pub(super) kl: f32,
     pub(super) steps: usize,
     pub(super) early_stopped: bool,
@@ -201,16 +207,34 @@ pub(super) fn policy_phase(
             }
             None => None,
         };
+        let reveal = match (b.reveal, net) {
+            (Some((cells, labels)), cmappo_nn::nets::PolicyNet::Path(pn)) => {
+                let hw = (b.height * b.width) as u32;
+                let at: Vec<u32> = chunk
+                    .iter()
+                    .enumerate()
+                    .map(|(j, &i)| j as u32 * hw + cells[i])
+                    .collect();
+                let at = Tensor::from_vec(at, chunk.len(), b.device)?;
+                let u = pn.goal_logits(&x)?.flatten_all()?.index_select(&at, 0)?;
+                let l = reveal_loss(&u, &labels.index_select(&idx, 0)?)?;
+                terms.loss = (&terms.loss + (&l * p.reveal_loss as f64)?)?;
+                Some(l.to_scalar::<f32>()?)
+            }
+            _ => None,
+        };
         if terms.kl.to_scalar::<f32>()? > p.kl_stop * p.kl_target {
             return Ok(None);
         }
-        // Logged: the surrogate without the progress term, the entropy and
-        // the progress loss (NaN when it is off).
+        // Logged: the surrogate without the auxiliary terms, the entropy,
+        // the progress loss and the reward prediction (NaN when off).
         let loss = terms.loss.to_scalar::<f32>()?;
         let logged = [
-            loss - progress.map_or(0.0, |v| p.progress_loss * v),
+            loss - progress.map_or(0.0, |v| p.progress_loss * v)
+                - reveal.map_or(0.0, |v| p.reveal_loss * v),
             terms.entropy.to_scalar::<f32>()?,
             progress.unwrap_or(f32::NAN),
+            reveal.unwrap_or(f32::NAN),
         ];
         Ok(Some((terms.loss, logged)))
     })?;
@@ -221,11 +245,12 @@ pub(super) fn policy_phase(
         let kl = super::losses::categorical_kl(&old, &net.forward(&x)?)?;
         kl_sum += kl.sum_all()?.to_scalar::<f32>()? as f64;
     }
-    let [loss, entropy, progress] = out.means;
+    let [loss, entropy, progress, reveal] = out.means;
     Ok(PolicyOut {
         loss,
         entropy,
         progress,
+        reveal,
         kl: (kl_sum / b.len().max(1) as f64) as f32,
         steps: out.steps,
         early_stopped: out.early_stopped,

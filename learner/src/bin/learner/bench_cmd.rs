@@ -103,7 +103,7 @@ impl Peer {
                 }
                 &mut cmd
             }
-            ModelPreset::VinPath | ModelPreset::VinPathCritic => {
+            ModelPreset::VinPath | ModelPreset::VinPathCritic | ModelPreset::VinPathWalls => {
                 let spec = preset
                     .path()
                     .context("a vin-path preset without its sizes")?;
@@ -120,6 +120,9 @@ impl Peer {
                 ]);
                 if spec.critic {
                     cmd.arg("--path-critic");
+                }
+                if spec.walls {
+                    cmd.arg("--walls");
                 }
                 &mut cmd
             }
