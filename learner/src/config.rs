@@ -414,17 +414,23 @@ impl TrainConfig {
 
     /// The paper's task learned from the five planes alone (kind
     /// `learned`, declared, so that no planner feature can be switched on):
-    /// the `vin` network (value iteration over a learned reward map, read
-    /// out at the agent's cell), eq. 4 rewards plus ICM, curriculum from
-    /// stage 1 with `table1-ego`'s thresholds, gamma 0.99 (a transit to a
-    /// distant frontier is tens of steps), two policy epochs.
+    /// the `vin-path-walls` network (a max-plus value iteration over learned
+    /// goal and step-cost maps, known walls blocking it as they block the
+    /// moves, read out as value differences towards the four moves), eq. 4
+    /// rewards plus ICM, a reward-prediction auxiliary (`ppo.reveal_loss`
+    /// 1: the goal map at each entered cell predicts whether the scan
+    /// revealed a cell), curriculum from stage 1 with `table1-ego`'s
+    /// thresholds, gamma 0.99 (a transit to a distant frontier is tens of
+    /// steps), two policy epochs (docs/training.md has the runs that chose
+    /// it on the dev split).
     pub fn table1_raw() -> Self {
         let mut c = Self::table1_ego();
-        c.model = ModelPreset::Vin;
+        c.model = ModelPreset::VinPathWalls;
         c.declared_kind = Some(PolicyKind::Learned);
         c.ppo.gamma = 0.99;
+        c.ppo.reveal_loss = 1.0;
         // Two policy epochs instead of four: the value iteration makes the
-        // policy's update the learner's slowest phase by far.
+        // policy's update the learner's slowest phase.
         c.ppo.policy_epochs = 2;
         c.max_samples = 6_000_000;
         c
@@ -540,16 +546,6 @@ impl TrainConfig {
         if !(p.reveal_loss.is_finite() && p.reveal_loss >= 0.0) {
             return bad("ppo.reveal_loss must be a finite number >= 0");
         }
-        if p.reveal_loss > 0.0 && self.model.path().is_none() {
-            return bad(
-                "ppo.reveal_loss trains the goal map of a vin-path model; this model has none",
-            );
-        }
-        if p.reveal_loss > 0.0 && self.env.rewards.explore <= 0.0 {
-            return bad(
-                "ppo.reveal_loss reads the explore reward, which env.rewards.explore = 0 switches off",
-            );
-        }
         if !(p.imitation.is_finite() && p.imitation >= 0.0) {
             return bad("ppo.imitation must be a finite number >= 0");
         }
@@ -615,6 +611,18 @@ impl TrainConfig {
                 declared.name()
             )));
         }
+        // After the kind: a learned run given a planner's network hears
+        // about the planner first.
+        if p.reveal_loss > 0.0 && self.model.path().is_none() {
+            return bad(
+                "ppo.reveal_loss trains the goal map of a vin-path model; this model has none",
+            );
+        }
+        if p.reveal_loss > 0.0 && self.env.rewards.explore <= 0.0 {
+            return bad(
+                "ppo.reveal_loss reads the explore reward, which env.rewards.explore = 0 switches off",
+            );
+        }
         Ok(())
     }
 }
@@ -657,7 +665,11 @@ mod tests {
         assert_eq!(raw.kind(), PolicyKind::Learned);
         raw.validate().unwrap();
         // Every network over the planes alone is allowed.
-        for model in [ModelPreset::Vin, ModelPreset::VinPure, ModelPreset::VinPath] {
+        for model in [
+            ModelPreset::VinPath,
+            ModelPreset::VinPathCritic,
+            ModelPreset::VinPathWalls,
+        ] {
             let mut c = raw.clone();
             c.model = model;
             assert_eq!(c.kind(), PolicyKind::Learned, "{model}");
@@ -665,11 +677,8 @@ mod tests {
         }
         // The reward prediction reads only the eq. 4 reward: still learned;
         // refused without a goal map or an explore reward.
-        let mut reveal = raw.clone();
-        reveal.model = ModelPreset::VinPath;
-        reveal.ppo.reveal_loss = 1.0;
-        assert_eq!(reveal.kind(), PolicyKind::Learned);
-        reveal.validate().unwrap();
+        let reveal = raw.clone();
+        assert_eq!(reveal.ppo.reveal_loss, 1.0);
         let mut no_map = reveal.clone();
         no_map.model = ModelPreset::Vin;
         assert!(

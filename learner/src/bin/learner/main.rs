@@ -149,8 +149,8 @@ struct RunArgs {
     /// table1-no-ci (neither); the recipes before it: table1-voronoi (no
     /// progress loss), table1-frontier (the ego-frontier network),
     /// table1-ego (the paper's five input channels and rewards). table1-raw:
-    /// the task learned from the five planes alone (kind learned, the vin
-    /// network).
+    /// the task learned from the five planes alone (kind learned, the
+    /// vin-path-walls network). table1-goals: goal-level decisions.
     #[arg(long, default_value = "default")]
     preset: String,
     /// A JSON training config (every field optional; see README); replaces --preset.
