@@ -238,6 +238,32 @@ pub(crate) fn f32_slice<'a>(
     Ok(&v[a..b])
 }
 
+/// One flat cell index per sample (u32, contiguous, `batch` of them), each
+/// checked to lie inside a grid of `cells` cells: the positions input of the
+/// value-iteration ops read out at one cell per sample.
+pub(crate) fn cell_positions<'a>(
+    op: &str,
+    s: &'a CpuStorage,
+    l: &Layout,
+    batch: usize,
+    cells: usize,
+) -> Result<&'a [u32]> {
+    let CpuStorage::U32(v) = s else {
+        bail!("{op}: positions must be u32")
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        bail!("{op}: positions must be contiguous")
+    };
+    if b - a != batch {
+        bail!("{op}: expected {batch} positions, got {}", b - a)
+    }
+    let pos = &v[a..b];
+    if let Some(bad) = pos.iter().find(|&&p| p as usize >= cells) {
+        bail!("{op}: position {bad} outside a grid of {cells} cells")
+    }
+    Ok(pos)
+}
+
 /// Appends a run of the input. Runs are short (2-3 floats for the `grid`
 /// network's first layer, 40-128 for the `paper` network's): moved in
 /// fixed-size pieces the compiler inlines as vector moves, not by a call to

@@ -31,7 +31,7 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
 
-use crate::ops::geom::f32_slice;
+use crate::ops::geom::{cell_positions, f32_slice};
 use crate::ops::{kernels, par};
 
 /// Values per sample of the readout: V at the cell, then at its four
@@ -230,32 +230,6 @@ impl MaxPlusAt {
         }
         Ok(())
     }
-
-    fn positions<'a>(&self, s: &'a CpuStorage, l: &Layout) -> Result<&'a [u32]> {
-        let CpuStorage::U32(v) = s else {
-            bail!("{}: positions must be u32", self.name())
-        };
-        let Some((a, b)) = l.contiguous_offsets() else {
-            bail!("{}: positions must be contiguous", self.name())
-        };
-        if b - a != self.batch {
-            bail!(
-                "{}: expected {} positions, got {}",
-                self.name(),
-                self.batch,
-                b - a
-            )
-        }
-        let cells = self.cells();
-        let pos = &v[a..b];
-        if let Some(bad) = pos.iter().find(|&&p| p as usize >= cells) {
-            bail!(
-                "{}: position {bad} outside a grid of {cells} cells",
-                self.name()
-            )
-        }
-        Ok(pos)
-    }
 }
 
 impl CustomOp3 for MaxPlusAt {
@@ -276,7 +250,7 @@ impl CustomOp3 for MaxPlusAt {
         let n = self.cells();
         let g = f32_slice(self.name(), gs, gl, self.batch * n)?;
         let c = f32_slice(self.name(), cs, cl, self.batch * n)?;
-        let pos = self.positions(ps, pl)?;
+        let pos = cell_positions(self.name(), ps, pl, self.batch, self.cells())?;
         let mut out = vec![0f32; self.batch * READOUT];
         let min = par::min_items(self.flops_per_sample());
         par::try_for_parts_mut(&mut out, READOUT, self.batch, 1, min, |part, dst| {

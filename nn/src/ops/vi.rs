@@ -31,7 +31,7 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
 
-use crate::ops::geom::f32_slice;
+use crate::ops::geom::{cell_positions, f32_slice};
 use crate::ops::{kernels, par};
 
 /// Columns of the weight matrix: 9 on the reward map, 9 on the value map,
@@ -359,32 +359,6 @@ impl ValueIterationAt {
         }
         best
     }
-
-    fn positions<'a>(&self, s: &'a CpuStorage, l: &Layout) -> Result<&'a [u32]> {
-        let CpuStorage::U32(v) = s else {
-            bail!("{}: positions must be u32", self.name())
-        };
-        let Some((a, b)) = l.contiguous_offsets() else {
-            bail!("{}: positions must be contiguous", self.name())
-        };
-        if b - a != self.0.batch {
-            bail!(
-                "{}: expected {} positions, got {}",
-                self.name(),
-                self.0.batch,
-                b - a
-            )
-        }
-        let cells = self.0.cells();
-        let pos = &v[a..b];
-        if let Some(bad) = pos.iter().find(|&&p| p as usize >= cells) {
-            bail!(
-                "{}: position {bad} outside a grid of {cells} cells",
-                self.name()
-            )
-        }
-        Ok(pos)
-    }
 }
 
 impl CustomOp3 for ValueIterationAt {
@@ -406,7 +380,7 @@ impl CustomOp3 for ValueIterationAt {
         let (n, np, ch) = (vi.cells(), vi.padded(), vi.channels);
         let r = f32_slice(self.name(), rs, rl, vi.batch * n)?;
         let wm = f32_slice(self.name(), ws, wl, ch * WEIGHT_COLS)?;
-        let pos = self.positions(ps, pl)?;
+        let pos = cell_positions(self.name(), ps, pl, self.0.batch, self.0.cells())?;
         let per = ch + NEIGHBOURS;
         let mut out = vec![0f32; vi.batch * per];
         let min = par::min_items(vi.flops_per_sample());
