@@ -19,7 +19,10 @@ V = max(G, max over the four neighbours of V - C), the readout d = V at the
 four neighbours (the cell itself beyond the edge) minus V at the agent's
 cell, divided by C at the cell, clamped to +-4, and logits alpha d + head(relu(f1(d))) with a hidden
 layer of 32. `--walls` (the `vin-path-walls` preset) adds 1000 to C on the
-known-wall plane. With `--path-critic` (the `vin-path-critic` preset) the value
+known-wall plane. `--converge` (the `vin-path-far` preset, with `--walls
+--iterations 200 --bounded-cost`) runs the recurrence until no value
+changes, at most max(K, H x W) steps (the goal range stays 2K), and
+`--bounded-cost` makes C = 0.05 + 1.95 sigmoid(u'). With `--path-critic` (the `vin-path-critic` preset) the value
 network is one too: its own convs, maps and recurrence, then V at the cell
 / 2K, the four clamped differences and the mean of the conv features over
 the grid, FC 64 (ReLU) and one output. This script
@@ -87,9 +90,12 @@ class VinNet(nn.Module):
 
 class PathNet(nn.Module):
     def __init__(self, channels: int = 5, features: int = 16, iterations: int = 60,
-                 hidden: int = 32, walls: bool = False):
+                 hidden: int = 32, walls: bool = False, converge: bool = False,
+                 bounded_cost: bool = False):
         super().__init__()
+        self.bounded_cost = bounded_cost
         self.walls = walls
+        self.converge = converge
         self.c1 = nn.Conv2d(channels, features, 3, padding=1)
         self.c2 = nn.Conv2d(features, features, 3, padding=1)
         self.maps = nn.Conv2d(features, 2, 1)
@@ -104,15 +110,23 @@ class PathNet(nn.Module):
         feat = F.relu(self.c2(F.relu(self.c1(x))))
         u = self.maps(feat)
         g = -2.0 * self.iterations * torch.sigmoid(-u[:, 0])
-        c = F.softplus(u[:, 1]) + 0.05
+        if self.bounded_cost:
+            c = 0.05 + 1.95 * torch.sigmoid(u[:, 1])
+        else:
+            c = F.softplus(u[:, 1]) + 0.05
         if self.walls:
             c = c + 1000.0 * x[:, 2]
         v = g
-        for _ in range(self.iterations):
+        steps = max(self.iterations, h * w) if self.converge else self.iterations
+        for _ in range(steps):
             p = F.pad(v, (1, 1, 1, 1), value=-1e30)
             m = torch.maximum(torch.maximum(p[:, :-2, 1:-1], p[:, 2:, 1:-1]),
                               torch.maximum(p[:, 1:-1, :-2], p[:, 1:-1, 2:]))
-            v = torch.maximum(g, m - c)
+            new = torch.maximum(g, m - c)
+            settled = self.converge and torch.equal(new, v)
+            v = new
+            if settled:
+                break
         pos = x[:, 0].flatten(1).argmax(1)
         rows = torch.arange(b)
         y, xx = pos // w, pos % w
@@ -134,8 +148,10 @@ class PathNet(nn.Module):
 
 
 class PathValueNet(PathNet):
-    def __init__(self, features: int = 16, iterations: int = 60, walls: bool = False):
-        super().__init__(features=features, iterations=iterations, walls=walls)
+    def __init__(self, features: int = 16, iterations: int = 60, walls: bool = False,
+                 converge: bool = False, bounded_cost: bool = False):
+        super().__init__(features=features, iterations=iterations, walls=walls,
+                         converge=converge, bounded_cost=bounded_cost)
         self.f1 = nn.Linear(1 + 4 + features, 64)
         self.head = nn.Linear(64, 1)
         del self.alpha
@@ -157,17 +173,21 @@ def main() -> None:
     p.add_argument("--max-plus", action="store_true")
     p.add_argument("--path-critic", action="store_true")
     p.add_argument("--walls", action="store_true")
+    p.add_argument("--converge", action="store_true")
+    p.add_argument("--bounded-cost", action="store_true")
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(1)
     if a.max_plus:
-        policy = PathNet(iterations=a.iterations, walls=a.walls)
+        policy = PathNet(iterations=a.iterations, walls=a.walls, converge=a.converge,
+                         bounded_cost=a.bounded_cost)
     else:
         policy = VinNet(iterations=a.iterations, discounted=a.discounted)
     if a.path_critic:
-        value = PathValueNet(iterations=a.iterations, walls=a.walls)
+        value = PathValueNet(iterations=a.iterations, walls=a.walls, converge=a.converge,
+                         bounded_cost=a.bounded_cost)
     else:
         value = grid_net(a.height, a.width, 1, 5)
     out = time_ops(policy, value, lambda n: obs(n, 5, a.height, a.width), a.seconds)

@@ -86,6 +86,17 @@ pub enum ModelPreset {
     /// [`WALL_COST`] to cross, so no goal value leaks through one.
     #[serde(rename = "vin-path-walls")]
     VinPathWalls,
+    /// The `vin-path-walls` policy with goal values that reach across the
+    /// whole grid: a goal range 2 K of 400 (K = 200), step costs bounded
+    /// to at most [`PATH_MAX_COST`] ([`PathSpec::bounded_cost`]), and a
+    /// recurrence that runs until its values settle
+    /// ([`PathSpec::converge`]). So a goal's value reaches every cell within
+    /// 200 moves of it, where `vin-path-walls` reaches 2K / C: about 40
+    /// moves with the costs of 2.5 to 3 that training gave it, beyond which
+    /// every value is the floor and the policy has nothing to climb. The
+    /// same parameters as `vin-path-walls`.
+    #[serde(rename = "vin-path-far")]
+    VinPathFar,
     /// A goal-level policy (DESIGN.md section 10, kind `goal-level`): each
     /// decision is a pointer over the agent's candidate goals (frontier
     /// clusters, [`crate::goals::candidates`]) from a Transformer encoder
@@ -174,7 +185,8 @@ pub struct PresetSpec {
 pub struct PathSpec {
     /// Channels of the two 3 x 3 convolutions that read the planes.
     pub features: usize,
-    /// Recurrence steps: how many cells a goal's value travels.
+    /// K: the recurrence steps (how many cells a goal's value travels; with
+    /// [`Self::converge`] the least of them) and the goal range 2 K.
     pub iterations: usize,
     /// Width of the hidden layer of the readout.
     pub hidden: usize,
@@ -185,6 +197,31 @@ pub struct PathSpec {
     /// [`WALL_COST`] to cross in the recurrence (the move mask's reading of
     /// the planes, applied to the values as well as to the moves).
     pub walls: bool,
+    /// The recurrence runs to its fixed point (at most one step per cell of
+    /// the grid, the longest a shortest path can be) instead of
+    /// `iterations` steps; `iterations` still sets the goal range 2 K.
+    pub converge: bool,
+    /// The step cost is `C_min + (PATH_MAX_COST - C_min) sigmoid(u')`
+    /// instead of `softplus(u') + C_min`: no cell costs more than
+    /// [`PATH_MAX_COST`] (known walls apart), so the goal range bounds how
+    /// far a value travels from below, 2 K / [`PATH_MAX_COST`] moves.
+    pub bounded_cost: bool,
+}
+
+/// The largest step cost of a [`PathSpec::bounded_cost`] network.
+pub const PATH_MAX_COST: f32 = 2.0;
+
+impl PathSpec {
+    /// Recurrence steps on an `h` x `w` grid: `iterations`, or with
+    /// [`Self::converge`] enough to settle every value (the op stops at
+    /// the fixed point, so the steps actually run are fewer).
+    pub fn steps(&self, h: usize, w: usize) -> usize {
+        if self.converge {
+            self.iterations.max(h * w)
+        } else {
+            self.iterations
+        }
+    }
 }
 
 /// The step cost a known wall adds in a [`PathSpec::walls`] recurrence:
@@ -262,7 +299,7 @@ const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2,
 const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
 
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 12] = [
+pub const PRESETS: [PresetSpec; 13] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -398,6 +435,8 @@ pub const PRESETS: [PresetSpec; 12] = [
             hidden: 32,
             critic: false,
             walls: false,
+            converge: false,
+            bounded_cost: false,
         }),
         goals: None,
     },
@@ -416,6 +455,8 @@ pub const PRESETS: [PresetSpec; 12] = [
             hidden: 32,
             critic: true,
             walls: false,
+            converge: false,
+            bounded_cost: false,
         }),
         goals: None,
     },
@@ -434,6 +475,28 @@ pub const PRESETS: [PresetSpec; 12] = [
             hidden: 32,
             critic: false,
             walls: true,
+            converge: false,
+            bounded_cost: false,
+        }),
+        goals: None,
+    },
+    PresetSpec {
+        preset: ModelPreset::VinPathFar,
+        name: "vin-path-far",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: None,
+        path: Some(PathSpec {
+            features: 16,
+            iterations: 200,
+            hidden: 32,
+            critic: false,
+            walls: true,
+            converge: true,
+            bounded_cost: true,
         }),
         goals: None,
     },
@@ -611,6 +674,7 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
         | ModelPreset::VinPath
         | ModelPreset::VinPathCritic
         | ModelPreset::VinPathWalls
+        | ModelPreset::VinPathFar
         | ModelPreset::Goals => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
@@ -639,6 +703,7 @@ pub fn encode_agent_input(
         | ModelPreset::VinPath
         | ModelPreset::VinPathCritic
         | ModelPreset::VinPathWalls
+        | ModelPreset::VinPathFar
         | ModelPreset::Goals => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {

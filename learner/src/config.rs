@@ -110,6 +110,16 @@ pub struct PpoConfig {
     /// environment's reward and nothing else, so a run stays `learned`. 0
     /// (the default): off.
     pub reveal_loss: f32,
+    /// The `vin-path` presets only: weight of an auxiliary reach
+    /// prediction, the Huber loss of the path value V at the agent's cell
+    /// against minus the steps until that agent's scan next revealed a
+    /// cell in its own trajectory (the same label as `reveal_loss`, read
+    /// from the eq. 4 reward; steps with no reveal later in their segment
+    /// are left out). It puts the learned step costs in units of steps
+    /// actually taken, so that a goal's value reaches as far as a path to
+    /// it goes. The target is the environment's reward and nothing else,
+    /// so a run stays `learned`. 0 (the default): off.
+    pub reach_loss: f32,
 }
 
 impl Default for PpoConfig {
@@ -140,6 +150,7 @@ impl Default for PpoConfig {
             imitation: 0.0,
             imitation_samples: 0,
             reveal_loss: 0.0,
+            reach_loss: 0.0,
         }
     }
 }
@@ -414,21 +425,24 @@ impl TrainConfig {
 
     /// The paper's task learned from the five planes alone (kind
     /// `learned`, declared, so that no planner feature can be switched on):
-    /// the `vin-path-walls` network (a max-plus value iteration over learned
+    /// the `vin-path-far` network (a max-plus value iteration over learned
     /// goal and step-cost maps, known walls blocking it as they block the
-    /// moves, read out as value differences towards the four moves), eq. 4
-    /// rewards plus ICM, a reward-prediction auxiliary (`ppo.reveal_loss`
-    /// 1: the goal map at each entered cell predicts whether the scan
-    /// revealed a cell), curriculum from stage 1 with `table1-ego`'s
-    /// thresholds, gamma 0.99 (a transit to a distant frontier is tens of
-    /// steps), two policy epochs (docs/training.md has the runs that chose
-    /// it on the dev split).
+    /// moves, run until its values settle, read out as value differences
+    /// towards the four moves), eq. 4 rewards plus ICM, two predictions of
+    /// the agent's own explore reward: `ppo.reveal_loss` 1 (the goal map at
+    /// each entered cell predicts whether the scan revealed a cell) and
+    /// `ppo.reach_loss` 0.5 (the path value at the agent's cell predicts
+    /// minus the steps to its next reveal), curriculum from stage 1 with
+    /// `table1-ego`'s thresholds, gamma 0.99 (a transit to a distant
+    /// frontier is tens of steps), two policy epochs (docs/training.md has
+    /// the runs that chose it on the dev split).
     pub fn table1_raw() -> Self {
         let mut c = Self::table1_ego();
-        c.model = ModelPreset::VinPathWalls;
+        c.model = ModelPreset::VinPathFar;
         c.declared_kind = Some(PolicyKind::Learned);
         c.ppo.gamma = 0.99;
         c.ppo.reveal_loss = 1.0;
+        c.ppo.reach_loss = 0.5;
         // Two policy epochs instead of four: the value iteration makes the
         // policy's update the learner's slowest phase.
         c.ppo.policy_epochs = 2;
@@ -546,6 +560,9 @@ impl TrainConfig {
         if !(p.reveal_loss.is_finite() && p.reveal_loss >= 0.0) {
             return bad("ppo.reveal_loss must be a finite number >= 0");
         }
+        if !(p.reach_loss.is_finite() && p.reach_loss >= 0.0) {
+            return bad("ppo.reach_loss must be a finite number >= 0");
+        }
         if !(p.imitation.is_finite() && p.imitation >= 0.0) {
             return bad("ppo.imitation must be a finite number >= 0");
         }
@@ -623,6 +640,16 @@ impl TrainConfig {
                 "ppo.reveal_loss reads the explore reward, which env.rewards.explore = 0 switches off",
             );
         }
+        if p.reach_loss > 0.0 && self.model.path().is_none() {
+            return bad(
+                "ppo.reach_loss trains the path value of a vin-path model; this model has none",
+            );
+        }
+        if p.reach_loss > 0.0 && self.env.rewards.explore <= 0.0 {
+            return bad(
+                "ppo.reach_loss reads the explore reward, which env.rewards.explore = 0 switches off",
+            );
+        }
         Ok(())
     }
 }
@@ -669,6 +696,7 @@ mod tests {
             ModelPreset::VinPath,
             ModelPreset::VinPathCritic,
             ModelPreset::VinPathWalls,
+            ModelPreset::VinPathFar,
         ] {
             let mut c = raw.clone();
             c.model = model;
@@ -706,6 +734,26 @@ mod tests {
                 .to_string()
                 .contains("ppo.reveal_loss")
         );
+        // The reach prediction likewise: learned, refused without a path
+        // value or an explore reward, or when negative.
+        let mut reach = raw.clone();
+        reach.ppo.reach_loss = 1.0;
+        assert_eq!(reach.kind(), PolicyKind::Learned);
+        reach.validate().unwrap();
+        for (edit, named) in [
+            (
+                (|c: &mut TrainConfig| c.model = ModelPreset::Vin) as fn(&mut TrainConfig),
+                "ppo.reach_loss",
+            ),
+            (|c| c.env.rewards.explore = 0.0, "explore"),
+            (|c| c.ppo.reach_loss = -1.0, "ppo.reach_loss"),
+        ] {
+            let mut c = reach.clone();
+            c.ppo.reveal_loss = 0.0;
+            edit(&mut c);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(named), "{e}");
+        }
         // The model (as --model sets it), the shaping and the progress loss
         // (as --config sets them): each refused, named in the error.
         let mut by_model = raw.clone();

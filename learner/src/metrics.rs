@@ -27,6 +27,8 @@ pub const ICM_FORWARD: &str = "losses/icm_forward";
 pub const PROGRESS: &str = "losses/progress";
 /// The reward prediction of `ppo.reveal_loss`, unweighted.
 pub const REVEAL: &str = "losses/reveal";
+/// The reach prediction of `ppo.reach_loss`, unweighted.
+pub const REACH: &str = "losses/reach";
 pub const INTRINSIC_REWARD: &str = "charts/intrinsic_reward";
 pub const EXTRINSIC_REWARD: &str = "charts/extrinsic_reward";
 pub const SAMPLES_PER_S: &str = "charts/samples_per_s";
@@ -52,7 +54,7 @@ pub const LEARNING_RATE: &str = "charts/learning_rate";
 
 /// The columns of `metrics.csv`, in order (a resumed run's file keeps the
 /// order it was started with).
-pub const COLUMNS: [&str; 36] = [
+pub const COLUMNS: [&str; 37] = [
     SAMPLES,
     UPDATES,
     VERSION,
@@ -89,6 +91,7 @@ pub const COLUMNS: [&str; 36] = [
     SERVICE_AGENT_STEPS_RECEIVED,
     SERVICE_BYTES_PER_AGENT_STEP,
     LEARNING_RATE,
+    REACH,
 ];
 
 /// Mean AMD of the episodes of `k` agents.
@@ -199,6 +202,7 @@ pub(crate) fn update_values(
         (ICM_FORWARD.into(), s.icm_forward_loss as f64),
         (PROGRESS.into(), s.progress_loss as f64),
         (REVEAL.into(), s.reveal_loss as f64),
+        (REACH.into(), s.reach_loss as f64),
         (INTRINSIC_REWARD.into(), s.intrinsic_reward as f64),
         (EXTRINSIC_REWARD.into(), s.extrinsic_reward as f64),
         (SAMPLES_PER_S.into(), sps),

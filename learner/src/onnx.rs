@@ -622,7 +622,8 @@ impl CellIndex {
 
 /// [`cmappo_nn::nets::PathNet`] on an `h` x `w` grid, as
 /// [`cmappo_nn::ops::path`] computes it: the two convolutions, the 1 x 1
-/// maps, G = -2K sigmoid(-u), C = softplus(u') + PATH_MIN_COST, K steps of
+/// maps, G = -2K sigmoid(-u), C = softplus(u') + PATH_MIN_COST (`vin-path-far`:
+/// PATH_MIN_COST + (PATH_MAX_COST - PATH_MIN_COST) sigmoid(u')), K steps of
 /// V = max(G, max over the four neighbours of V - C) (Pad with the op's
 /// border value, four Slices, Max), the readout d = V at the neighbours
 /// (the cell beyond the edge) - V at the cell, divided by C at the cell,
@@ -651,7 +652,17 @@ fn path_graph(g: &mut Builder, h: usize, w: usize) -> Result<(), OnnxError> {
     let sig = g.node("Sigmoid", &[&neg], Vec::new());
     let floor = g.floats("const.goal_floor", &[], &[-2.0 * k as f32]);
     let goal = g.node("Mul", &[&sig, &floor], Vec::new());
-    let sp = g.node("Softplus", &[&uc], Vec::new());
+    let sp = if spec.bounded_cost {
+        let sig = g.node("Sigmoid", &[&uc], Vec::new());
+        let span = g.floats(
+            "const.cost_span",
+            &[],
+            &[cmappo_common::preset::PATH_MAX_COST - PATH_MIN_COST as f32],
+        );
+        g.node("Mul", &[&sig, &span], Vec::new())
+    } else {
+        g.node("Softplus", &[&uc], Vec::new())
+    };
     let least = g.floats("const.min_cost", &[], &[PATH_MIN_COST as f32]);
     let mut cost = g.node("Add", &[&sp, &least], Vec::new());
     if spec.walls {
@@ -681,8 +692,11 @@ fn path_graph(g: &mut Builder, h: usize, w: usize) -> Result<(), OnnxError> {
             )
         })
         .collect();
+    // `vin-path-far`: as many steps as the grid has cells, the most a
+    // value needs to settle (the op stops there; here the steps after it
+    // change nothing).
     let mut v = goal.clone();
-    for _ in 0..k {
+    for _ in 0..spec.steps(h, w) {
         let p = g.node("Pad", &[&v, &pads, &absent], Vec::new());
         let shifted: Vec<String> = windows
             .iter()

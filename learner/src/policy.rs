@@ -115,6 +115,7 @@ impl PolicySource {
             | ModelPreset::VinPath
             | ModelPreset::VinPathCritic
             | ModelPreset::VinPathWalls
+            | ModelPreset::VinPathFar
             | ModelPreset::Goals => true,
         };
         if !fits {
@@ -136,6 +137,7 @@ impl PolicySource {
             | ModelPreset::VinPath
             | ModelPreset::VinPathCritic
             | ModelPreset::VinPathWalls
+            | ModelPreset::VinPathFar
             | ModelPreset::Goals => (height, width),
             _ => (s.height, s.width),
         };

@@ -14,7 +14,7 @@ use cmappo_common::bfs::Bfs;
 use cmappo_common::goals::{DecisionView, GoalChooser, GoalConfig, GoalLevel};
 use cmappo_common::obs::CompactObs;
 use cmappo_common::policy::TeamPolicy;
-use cmappo_common::preset::{ModelPreset, encode_input};
+use cmappo_common::preset::{ModelPreset, PathSpec, encode_input};
 use cmappo_common::{Action, CommonError};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -280,9 +280,9 @@ pub struct PathTorso {
     h1: Conv2d,
     h2: Conv2d,
     maps: Linear,
-    iterations: usize,
-    /// [`cmappo_common::preset::PathSpec::walls`].
-    walls: bool,
+    /// Its sizes: the goal range 2 K, the recurrence's steps
+    /// ([`PathSpec::steps`]), whether known walls block the values.
+    spec: PathSpec,
 }
 
 /// What [`PathTorso::run`] gives per sample.
@@ -345,8 +345,7 @@ impl PathTorso {
                     Some(m.get_with_hints(2, "bias", zero)?),
                 )
             },
-            iterations: spec.iterations,
-            walls: spec.walls,
+            spec,
         })
     }
 
@@ -374,12 +373,17 @@ impl PathTorso {
     /// and cost maps, (b, h, w) each, of a batch of planes.
     fn maps(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let (feat, ug, uc) = self.logits(x)?;
-        let floor = 2.0 * self.iterations as f64;
+        let floor = 2.0 * self.spec.iterations as f64;
         // -M (1 - sigmoid(u)) = -M sigmoid(-u).
         let goal = (candle_nn::ops::sigmoid(&ug.neg()?)? * -floor)?;
-        // softplus(u) = relu(u) + log(1 + e^-|u|), stable for large |u|.
-        let mut cost = ((uc.relu()? + (uc.abs()?.neg()?.exp()? + 1.0)?.log()?)? + PATH_MIN_COST)?;
-        if self.walls {
+        let mut cost = if self.spec.bounded_cost {
+            let span = cmappo_common::preset::PATH_MAX_COST as f64 - PATH_MIN_COST;
+            ((candle_nn::ops::sigmoid(&uc)? * span)? + PATH_MIN_COST)?
+        } else {
+            // softplus(u) = relu(u) + log(1 + e^-|u|), stable for large |u|.
+            ((uc.relu()? + (uc.abs()?.neg()?.exp()? + 1.0)?.log()?)? + PATH_MIN_COST)?
+        };
+        if self.spec.walls {
             // The known-wall plane (0/1), read as the move mask reads it.
             let (b, _, h, w) = x.dims4()?;
             let wall = x
@@ -395,7 +399,8 @@ impl PathTorso {
         let (feat, goal, cost) = self.maps(x)?;
         // The agent's cell: the first 1 of the self plane (channel 0).
         let pos = x.narrow(1, 0, 1)?.flatten_from(1)?.argmax(1)?;
-        let v = crate::ops::path::max_plus_at(&goal, &cost, &pos, self.iterations)?;
+        let steps = self.spec.steps(h, w);
+        let v = crate::ops::path::max_plus_at(&goal, &cost, &pos, steps)?;
         let cells = (h * w) as u32;
         let rows: Vec<u32> = pos
             .to_vec1::<u32>()?
@@ -454,15 +459,24 @@ impl PathNet {
     }
 }
 
-impl Module for PathNet {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+impl PathNet {
+    /// The logits, (b, 4), and the path value V at each sample's cell,
+    /// (b,), from one pass: what `ppo.reach_loss` trains beside the policy.
+    pub fn forward_with_value(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let (_, _, h, w) = x.dims4()?;
         let out = self.torso.run(x)?;
         let d = PathTorso::differences(&out)?;
         let z = dense(&d, self.f1.weight(), self.f1.bias(), true)?;
         let logits = (dense(&z, self.head.weight(), self.head.bias(), false)?
             + d.broadcast_mul(&self.alpha)?)?;
-        logits.broadcast_add(&blocked_moves(x, &out.rows, h, w)?)
+        let logits = logits.broadcast_add(&blocked_moves(x, &out.rows, h, w)?)?;
+        Ok((logits, out.v.narrow(1, 0, 1)?.flatten_all()?))
+    }
+}
+
+impl Module for PathNet {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.forward_with_value(x)?.0)
     }
 }
 
@@ -504,7 +518,7 @@ impl PathValueNet {
 impl Module for PathValueNet {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let out = self.torso.run(x)?;
-        let here = (out.v.narrow(1, 0, 1)? / (2.0 * self.torso.iterations as f64))?;
+        let here = (out.v.narrow(1, 0, 1)? / (2.0 * self.torso.spec.iterations as f64))?;
         let d = PathTorso::differences(&out)?;
         let pooled = out.feat.mean((1, 2))?;
         let z = Tensor::cat(&[here, d, pooled], 1)?;
@@ -1549,6 +1563,55 @@ mod tests {
         assert!(gm.iter().all(|v| v.is_finite()) && gm[1] != 0.0, "{gm:?}");
     }
 
+    /// The logits of a `vin-path*` `preset` on the planes `x` (1, 5, h, w)
+    /// with hand-set weights: everything zero but alpha (2) and the goal
+    /// logit, 20 x the unknown plane - 10 (one convolution channel passes
+    /// the unknown plane through both layers); the cost logit stays 0.
+    fn hand_set_path_logits(preset: ModelPreset, x: &Tensor) -> Vec<f32> {
+        use cmappo_common::obs::Channel;
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let net = PathNet::new(preset, vb).unwrap();
+        let data = vm.data().lock().unwrap();
+        for (name, var) in data.iter() {
+            var.set(&var.as_tensor().zeros_like().unwrap()).unwrap();
+            if name == "alpha" {
+                var.set(&Tensor::new(&[2f32], &dev).unwrap()).unwrap();
+            }
+        }
+        let one_hot = |name: &str, idx: usize, n: usize, v: f32| {
+            let mut all = vec![0f32; n];
+            all[idx] = v;
+            let dims = data[name].as_tensor().dims().to_vec();
+            data[name]
+                .set(&Tensor::from_vec(all, dims, &dev).unwrap())
+                .unwrap();
+        };
+        one_hot(
+            "c1.weight",
+            Channel::Unknown as usize * 9 + 4,
+            16 * 5 * 9,
+            1.0,
+        );
+        one_hot("c2.weight", 4, 16 * 16 * 9, 1.0);
+        let mut mw = vec![0f32; 32];
+        mw[0] = 20.0;
+        data["maps.weight"]
+            .set(&Tensor::from_vec(mw, (2, 16), &dev).unwrap())
+            .unwrap();
+        data["maps.bias"]
+            .set(&Tensor::new(&[-10f32, 0.0], &dev).unwrap())
+            .unwrap();
+        drop(data);
+        net.forward(x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    }
+
     /// `vin-path-walls`: the known-wall plane blocks the values. All-zero
     /// maps (one goal value, the same cost 0.743 everywhere) but for the
     /// goal logit, 20 x the unknown plane - 10, as in the test above; a
@@ -1579,48 +1642,7 @@ mod tests {
             }
         }
         let x = Tensor::from_vec(x, (1, 5, h, w), &dev).unwrap();
-        let logits = |preset| {
-            let vm = VarMap::new();
-            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-            let net = PathNet::new(preset, vb).unwrap();
-            let data = vm.data().lock().unwrap();
-            for (name, var) in data.iter() {
-                var.set(&var.as_tensor().zeros_like().unwrap()).unwrap();
-                if name == "alpha" {
-                    var.set(&Tensor::new(&[2f32], &dev).unwrap()).unwrap();
-                }
-            }
-            let one_hot = |name: &str, idx: usize, n: usize, v: f32| {
-                let mut all = vec![0f32; n];
-                all[idx] = v;
-                let dims = data[name].as_tensor().dims().to_vec();
-                data[name]
-                    .set(&Tensor::from_vec(all, dims, &dev).unwrap())
-                    .unwrap();
-            };
-            one_hot(
-                "c1.weight",
-                Channel::Unknown as usize * 9 + 4,
-                16 * 5 * 9,
-                1.0,
-            );
-            one_hot("c2.weight", 4, 16 * 16 * 9, 1.0);
-            let mut mw = vec![0f32; 32];
-            mw[0] = 20.0;
-            data["maps.weight"]
-                .set(&Tensor::from_vec(mw, (2, 16), &dev).unwrap())
-                .unwrap();
-            data["maps.bias"]
-                .set(&Tensor::new(&[-10f32, 0.0], &dev).unwrap())
-                .unwrap();
-            drop(data);
-            net.forward(&x)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
-        };
+        let logits = |preset| hand_set_path_logits(preset, &x);
         let best = |l: &[f32]| (0..4).max_by(|&a, &b| l[a].total_cmp(&l[b])).unwrap();
         let plain = logits(ModelPreset::VinPath);
         assert_eq!(best(&plain), Action::Right as usize, "{plain:?}");
@@ -1632,6 +1654,50 @@ mod tests {
             (Action::Up, -2.0),
         ] {
             assert!((walled[a as usize] - want).abs() < 1e-3, "{walled:?}");
+        }
+    }
+
+    /// `vin-path-far`: a goal 85 moves away still gives the policy a way
+    /// to go. A 7 x 21 serpentine (known free rows 0, 2, 4, 6, joined at
+    /// the right end between rows 0 and 2 and 4 and 6, at the left end
+    /// between 2 and 4), one unknown cell at (6, 0), the agent at (0, 0)
+    /// where only the move right is open (up and left: the edge, down: a
+    /// wall): the path runs 20 + 2 + 20 + 2 + 20 + 2 + 20 = 86 moves, 85 to
+    /// the cell beside the goal (by hand). With the weights of the test
+    /// above, `vin-path-walls` (60 steps) leaves V at the floor around the
+    /// agent, so the move right gets logit 0, as would any move;
+    /// `vin-path-far` settles, and right, one move closer, gets alpha x 1 =
+    /// 2.
+    #[test]
+    fn vin_path_far_reaches_a_goal_beyond_sixty_moves() {
+        use cmappo_common::obs::Channel;
+        let (h, w) = (7, 21);
+        let mut x = vec![0f32; 5 * h * w];
+        x[0] = 1.0;
+        for y in 0..h {
+            for xx in 0..w {
+                let open = y % 2 == 0
+                    || (y == 1 && xx == w - 1)
+                    || (y == 3 && xx == 0)
+                    || (y == 5 && xx == w - 1);
+                let c = if (y, xx) == (6, 0) {
+                    Channel::Unknown
+                } else if open {
+                    Channel::KnownFree
+                } else {
+                    Channel::KnownWall
+                };
+                x[c as usize * h * w + y * w + xx] = 1.0;
+            }
+        }
+        let x = Tensor::from_vec(x, (1, 5, h, w), &Device::Cpu).unwrap();
+        let near = hand_set_path_logits(ModelPreset::VinPathWalls, &x);
+        let far = hand_set_path_logits(ModelPreset::VinPathFar, &x);
+        assert!(near[Action::Right as usize].abs() < 1e-3, "{near:?}");
+        assert!((far[Action::Right as usize] - 2.0).abs() < 1e-3, "{far:?}");
+        for a in [Action::Up, Action::Down, Action::Left] {
+            let masked = -MASKED_LOGIT / 2.0;
+            assert!(near[a as usize] < masked && far[a as usize] < masked, "{near:?} {far:?}");
         }
     }
 

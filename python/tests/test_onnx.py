@@ -22,7 +22,7 @@ ort = pytest.importorskip("onnxruntime")
 
 ROOT = Path(__file__).resolve().parents[2]
 TOLERANCE = 1e-4
-PRESETS = ["grid", "ego", "ego-frontier", "ego-voronoi", "paper", "vin", "vin-far", "vin-pure", "vin-path"]
+PRESETS = ["grid", "ego", "ego-frontier", "ego-voronoi", "paper", "vin", "vin-far", "vin-pure", "vin-path", "vin-path-far"]
 SHIPPED = ["table1", "table1-ego", "table1-frontier", "table1-voronoi", "table1-raw"]
 CHANNELS = {"ego-frontier": 6, "ego-voronoi": 6}
 

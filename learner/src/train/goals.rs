@@ -377,6 +377,7 @@ impl GoalBatch<'_> {
             entropy,
             progress,
             reveal: f32::NAN,
+            reach: f32::NAN,
             kl: (kl_sum / n.max(1) as f64) as f32,
             steps: out.steps,
             early_stopped: out.early_stopped,

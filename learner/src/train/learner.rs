@@ -103,6 +103,9 @@ pub struct UpdateStats {
     /// Mean reward-prediction loss of the policy steps (without its weight;
     /// NaN when `ppo.reveal_loss` is off).
     pub reveal_loss: f32,
+    /// Mean reach-prediction loss of the policy steps (without its weight;
+    /// NaN when `ppo.reach_loss` is off).
+    pub reach_loss: f32,
 }
 
 /// One observation row: segment, step (== steps for the final state), agent.
@@ -375,6 +378,17 @@ impl Learner {
         } else {
             None
         };
+        // Steps until each agent's next reveal, for the reach prediction.
+        let reach = if cfg.ppo.reach_loss > 0.0 {
+            let (_, labels) = reveal_targets(&segs, cfg.env.rewards);
+            let (steps, weights) = reach_targets(&segs, &labels);
+            Some((
+                Tensor::from_vec(steps, n, &self.device)?,
+                Tensor::from_vec(weights, n, &self.device)?,
+            ))
+        } else {
+            None
+        };
 
         // 3. The policy phase beside the value and ICM phases.
         let actions_t = Tensor::from_slice(&samples.actions, n, &self.device)?;
@@ -401,6 +415,7 @@ impl Learner {
             returns: &ret_t,
             progress: progress.as_ref(),
             reveal: reveal.as_ref(),
+            reach: reach.as_ref(),
             minibatch: cfg.ppo.minibatch.min(n),
         };
         let frac = lr_fraction(&cfg, self.counters.samples_trained);
@@ -501,6 +516,7 @@ impl Learner {
         stats.entropy = p.entropy;
         stats.progress_loss = p.progress;
         stats.reveal_loss = p.reveal;
+        stats.reach_loss = p.reach;
         stats.kl = p.kl;
         if p.kl.is_finite() {
             self.beta = adapt_beta(
@@ -629,6 +645,33 @@ fn reveal_targets(segs: &[Segment], rw: cmappo_common::env::RewardConfig) -> (Ve
         }
     }
     (cells, labels)
+}
+
+/// Per sample, in [`Samples`]' order, from the reveal labels of
+/// [`reveal_targets`]: the steps from that step to its agent's next step
+/// with a reveal, counting both (1 when the step itself revealed), and
+/// weight 1; where no later step of the segment revealed, 0 and weight 0.
+fn reach_targets(segs: &[Segment], labels: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let (mut steps, mut weights) = (vec![0f32; labels.len()], vec![0f32; labels.len()]);
+    let mut base = 0;
+    for seg in segs {
+        let (k, n) = (seg.agents, seg.steps());
+        for a in 0..k {
+            let mut next: Option<usize> = None;
+            for t in (0..n).rev() {
+                let i = base + t * k + a;
+                if labels.get(i).is_some_and(|&l| l > 0.5) {
+                    next = Some(t);
+                }
+                if let Some(r) = next {
+                    steps[i] = (r - t + 1) as f32;
+                    weights[i] = 1.0;
+                }
+            }
+        }
+        base += n * k;
+    }
+    (steps, weights)
 }
 
 struct Samples {
@@ -882,6 +925,49 @@ mod tests {
         s.actions[0] = Action::Up as u8;
         let (cells, _) = reveal_targets(std::slice::from_ref(&s), rw);
         assert_eq!(cells[0], 5);
+    }
+
+    /// Two corridor segments (one agent, two steps each) with reveals at
+    /// the second step of the first and the first step of the second: the
+    /// first segment's steps are 2 and 1 steps from a reveal, the second's
+    /// first 1, its last has none after it (weight 0). By hand.
+    #[test]
+    fn reach_targets_count_the_steps_to_the_next_reveal() {
+        let segs = [corridor(), corridor()];
+        let (steps, weights) = reach_targets(&segs, &[0.0, 1.0, 1.0, 0.0]);
+        assert_eq!(steps, vec![2.0, 1.0, 1.0, 0.0]);
+        assert_eq!(weights, vec![1.0, 1.0, 1.0, 0.0]);
+    }
+
+    /// With a large `ppo.reach_loss`, repeated updates on the corridor
+    /// (whose one reveal is the first step's) lower the logged Huber loss of
+    /// the path value at the agent's cell; off by default.
+    #[test]
+    fn the_reach_loss_trains_the_path_value() {
+        let mut c = cfg();
+        c.model = ModelPreset::VinPathFar;
+        c.ppo.reach_loss = 10.0;
+        c.ppo.kl_stop = f32::INFINITY;
+        c.icm.enabled = false;
+        let mut l = Learner::new(c).unwrap();
+        let mut losses = Vec::new();
+        for _ in 0..5 {
+            for _ in 0..40 {
+                let mut seg = corridor();
+                seg.policy_version = l.version;
+                l.ingest(seg);
+            }
+            let s = l.update().unwrap().unwrap();
+            assert!(s.reach_loss.is_finite(), "{s:?}");
+            losses.push(s.reach_loss);
+        }
+        assert!(l.weights_finite().unwrap());
+        assert!(losses[4] < losses[0], "{losses:?}");
+        let mut l = Learner::new(cfg()).unwrap();
+        for _ in 0..40 {
+            l.ingest(corridor());
+        }
+        assert!(l.update().unwrap().unwrap().reach_loss.is_nan());
     }
 
     /// With a large `ppo.reveal_loss`, repeated updates on the corridor lower

@@ -116,10 +116,42 @@ pub fn reveal_loss(u: &Tensor, y: &Tensor) -> Result<Tensor> {
     (softplus - (u * y)?)?.mean_all()
 }
 
+/// The reach prediction of `ppo.reach_loss`: the Huber loss (delta 1) of
+/// `v + t`, the path value at the agent's cell `v` (n,) against minus the
+/// steps `t` (n,) until the agent's scan next revealed a cell, weighted by
+/// `w` (n,) (1 where a reveal followed within the segment, 0 where none
+/// did), summed over the weights: `sum w huber(v + t) / max(sum w, 1)`.
+pub fn reach_loss(v: &Tensor, t: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let e = (v + t)?.abs()?;
+    let m = e.clamp(0f32, 1f32)?;
+    let huber = (((&m * &m)? * 0.5)? + (e - &m)?)?;
+    let total = w.sum_all()?.to_scalar::<f32>()?.max(1.0);
+    (huber * w)?.sum_all()? / total as f64
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::{Device, Tensor, Var};
+
+    /// v = (-3, -0.5, -10), t = (5, 1, 2), w = (1, 1, 0): errors 2, 0.5
+    /// (and 8, weighted 0); Huber 2 - 0.5 = 1.5 and 0.5 x 0.25 = 0.125;
+    /// (1.5 + 0.125) / 2 = 0.8125 (by hand). All weights 0: 0.
+    #[test]
+    fn reach_loss_is_the_weighted_huber_loss() {
+        let f = |v: &[f32]| Tensor::from_slice(v, v.len(), &Device::Cpu).unwrap();
+        let (v, t) = (f(&[-3.0, -0.5, -10.0]), f(&[5.0, 1.0, 2.0]));
+        let l = reach_loss(&v, &t, &f(&[1.0, 1.0, 0.0]))
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!((l - 0.8125).abs() < 1e-6, "{l}");
+        let l = reach_loss(&v, &t, &f(&[0.0, 0.0, 0.0]))
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(l, 0.0);
+    }
 
     /// u = (0, 2), y = (1, 0): (ln 2 + ln(1 + e^2)) / 2 = (0.693147 +
     /// 2.126928) / 2 = 1.410038 (by hand).

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use super::adam::Adam;
 use super::learner::{LearnerError, Row, encode_rows};
 use super::losses::{
-    forward_error, inverse_loss, policy_terms, progress_loss, reveal_loss, value_loss,
+    forward_error, inverse_loss, policy_terms, progress_loss, reach_loss, reveal_loss, value_loss,
 };
 use super::shaping::FrontierDists;
 use crate::config::TrainConfig;
@@ -38,6 +38,9 @@ pub(super) struct Batch<'a> {
     /// Entered cell (n,) and reveal label (n,) of the reward prediction,
     /// when it is on.
     pub(super) reveal: Option<&'a (Vec<u32>, Tensor)>,
+    /// Steps to the next reveal (n,) and their weights (n,) of the reach
+    /// prediction, when it is on.
+    pub(super) reach: Option<&'a (Tensor, Tensor)>,
     pub(super) minibatch: usize,
 }
 
@@ -163,6 +166,7 @@ pub(super) struct PolicyOut {
     pub(super) entropy: f32,
     pub(super) progress: f32,
     pub(super) reveal: f32,
+    pub(super) reach: f32,
     pub(super) kl: f32,
     pub(super) steps: usize,
     pub(super) early_stopped: bool,
@@ -185,7 +189,13 @@ pub(super) fn policy_phase(
     let out = minibatch_epochs(b, p.policy_epochs, seed, opt, p.max_grad_norm, |chunk| {
         let idx = b.index(chunk)?;
         let x = b.encode(&Batch::rows(b.cur, chunk), &mut buf)?;
-        let logits = net.forward(&x)?;
+        let (logits, path_value) = match (b.reach, net) {
+            (Some(_), cmappo_nn::nets::PolicyNet::Path(pn)) => {
+                let (l, v) = pn.forward_with_value(&x)?;
+                (l, Some(v))
+            }
+            _ => (net.forward(&x)?, None),
+        };
         let mut terms = policy_terms(
             &logits,
             &b.old_logits.index_select(&idx, 0)?,
@@ -223,18 +233,33 @@ pub(super) fn policy_phase(
             }
             _ => None,
         };
+        let reach = match (b.reach, path_value) {
+            (Some((steps, weights)), Some(v)) => {
+                let l = reach_loss(
+                    &v,
+                    &steps.index_select(&idx, 0)?,
+                    &weights.index_select(&idx, 0)?,
+                )?;
+                terms.loss = (&terms.loss + (&l * p.reach_loss as f64)?)?;
+                Some(l.to_scalar::<f32>()?)
+            }
+            _ => None,
+        };
         if terms.kl.to_scalar::<f32>()? > p.kl_stop * p.kl_target {
             return Ok(None);
         }
         // Logged: the surrogate without the auxiliary terms, the entropy,
-        // the progress loss and the reward prediction (NaN when off).
+        // the progress loss, the reward and the reach predictions (NaN
+        // when off).
         let loss = terms.loss.to_scalar::<f32>()?;
         let logged = [
             loss - progress.map_or(0.0, |v| p.progress_loss * v)
-                - reveal.map_or(0.0, |v| p.reveal_loss * v),
+                - reveal.map_or(0.0, |v| p.reveal_loss * v)
+                - reach.map_or(0.0, |v| p.reach_loss * v),
             terms.entropy.to_scalar::<f32>()?,
             progress.unwrap_or(f32::NAN),
             reveal.unwrap_or(f32::NAN),
+            reach.unwrap_or(f32::NAN),
         ];
         Ok(Some((terms.loss, logged)))
     })?;
@@ -245,12 +270,13 @@ pub(super) fn policy_phase(
         let kl = super::losses::categorical_kl(&old, &net.forward(&x)?)?;
         kl_sum += kl.sum_all()?.to_scalar::<f32>()? as f64;
     }
-    let [loss, entropy, progress, reveal] = out.means;
+    let [loss, entropy, progress, reveal, reach] = out.means;
     Ok(PolicyOut {
         loss,
         entropy,
         progress,
         reveal,
+        reach,
         kl: (kl_sum / b.len().max(1) as f64) as f32,
         steps: out.steps,
         early_stopped: out.early_stopped,

@@ -12,6 +12,10 @@
 //! output  = V_K at one cell per sample, then at its four neighbours
 //! ```
 //!
+//! A sample's recurrence stops at the first step that changes no value (a
+//! fixed point: V_K equals it for every larger K), so a large K costs only
+//! the steps that the sample's values need to settle.
+//!
 //! With `C` = 1 on the cells a path may cross and large elsewhere, and `G`
 //! = 0 on goal cells and very negative elsewhere, `V_K` is minus the path
 //! length to the nearest goal (up to K cells away): a shortest path is one
@@ -99,7 +103,11 @@ impl MaxPlusAt {
 
     /// One sample's recurrence: `v` (padded) ends as V_K. With `trace`, the
     /// winner of every cell at every step k = 1 .. K is written there
-    /// (K padded maps: 0 the goal term, 1 + j neighbour j).
+    /// (K padded maps: 0 the goal term, 1 + j neighbour j). Returns the
+    /// steps it took: it stops after the first step that changes no value
+    /// (V_k = V_(k-1): a fixed point, every later step would give the same
+    /// values and the same winners), so V is exactly V_K with fewer steps,
+    /// and the backward pass through the steps taken is V_K's gradient.
     #[inline(always)]
     fn forward_sample(
         &self,
@@ -108,7 +116,7 @@ impl MaxPlusAt {
         v: &mut Vec<f32>,
         next: &mut Vec<f32>,
         mut trace: Option<&mut [u8]>,
-    ) {
+    ) -> usize {
         let (h, w, np, pw) = (self.height, self.width, self.padded(), self.width + 2);
         v.clear();
         v.resize(np, ABSENT);
@@ -119,6 +127,7 @@ impl MaxPlusAt {
             v[row..row + w].copy_from_slice(&g[y * w..(y + 1) * w]);
         }
         for k in 0..self.iterations {
+            let mut changed = false;
             for y in 0..h {
                 let row = self.at(y, 0);
                 let (gy, cy) = (&g[y * w..(y + 1) * w], &c[y * w..(y + 1) * w]);
@@ -126,12 +135,14 @@ impl MaxPlusAt {
                 let down = &v[row + pw..row + pw + w];
                 let left = &v[row - 1..row - 1 + w];
                 let right = &v[row + 1..row + 1 + w];
+                let here = &v[row..row + w];
                 let out = &mut next[row..row + w];
                 match trace.as_mut() {
                     None => {
                         for x in 0..w {
                             let m = up[x].max(down[x]).max(left[x]).max(right[x]) - cy[x];
                             out[x] = if m > gy[x] { m } else { gy[x] };
+                            changed |= out[x] != here[x];
                         }
                     }
                     Some(t) => {
@@ -149,12 +160,17 @@ impl MaxPlusAt {
                             }
                             out[x] = best;
                             arg[x] = who;
+                            changed |= best != here[x];
                         }
                     }
                 }
             }
             std::mem::swap(v, next);
+            if !changed {
+                return k + 1;
+            }
         }
+        self.iterations
     }
 
     /// The readout of a padded V_K: (V at the cell, at up, down, left,
@@ -183,7 +199,7 @@ impl MaxPlusAt {
         let (h, w, np) = (self.height, self.width, self.padded());
         let mut v = Vec::new();
         let mut next = Vec::new();
-        self.forward_sample(g, c, &mut v, &mut next, Some(trace));
+        let steps = self.forward_sample(g, c, &mut v, &mut next, Some(trace));
         let mut dv = vec![0f32; np];
         let (centre, around) = self.around(cell);
         dv[centre] += gout[0];
@@ -194,7 +210,7 @@ impl MaxPlusAt {
         let mut dprev = vec![0f32; np];
         dg.fill(0.0);
         dc.fill(0.0);
-        for k in (0..self.iterations).rev() {
+        for k in (0..steps).rev() {
             dprev.fill(0.0);
             let arg = &trace[k * np..(k + 1) * np];
             for y in 0..h {
@@ -484,6 +500,50 @@ mod tests {
         assert!(max_plus_at(g.as_tensor(), c.as_tensor(), &pos, 0).is_err());
         let short = c.as_tensor().narrow(2, 0, 5).unwrap();
         assert!(max_plus_at(g.as_tensor(), &short, &pos, 3).is_err());
+    }
+
+    #[test]
+    fn stops_at_the_fixed_point_with_the_same_values_and_gradients() {
+        // Costs of 0.1 to 3 on a 6 x 7 grid: every value has settled long
+        // before 200 steps, so 200 and 2000 steps must give the same floats,
+        // the Candle-ops recurrence run for all 200 steps the same values
+        // and gradients, and the op must have stopped early.
+        let (b, h, w) = (3, 6, 7);
+        let (g, c) = inputs(77, b, h, w);
+        let cells = [0u32, 20, 41];
+        let pos = Tensor::new(cells.as_slice(), &Device::Cpu).unwrap();
+        let op = MaxPlusAt {
+            batch: b,
+            height: h,
+            width: w,
+            iterations: 2000,
+        };
+        let (gv, cv) = (
+            g.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            c.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        let (mut v, mut next) = (Vec::new(), Vec::new());
+        let steps = op.forward_sample(&gv[..h * w], &cv[..h * w], &mut v, &mut next, None);
+        assert!(steps < 200, "{steps} steps");
+        let grads = |k: usize| {
+            let out = max_plus_at(g.as_tensor(), c.as_tensor(), &pos, k).unwrap();
+            let gr = out.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            (flat(&out), flat(gr.get(&g).unwrap()), flat(gr.get(&c).unwrap()))
+        };
+        assert_eq!(grads(200), grads(2000));
+        let theirs = reference(g.as_tensor(), c.as_tensor(), 200, &cells);
+        let ours = max_plus_at(g.as_tensor(), c.as_tensor(), &pos, 200).unwrap();
+        assert!(max_diff(&ours, &theirs) < 1e-5);
+        let gr = theirs.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let (_, dg, dc) = grads(200);
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (x, y) in flat(gr.get(&g).unwrap()).iter().zip(&dg) {
+            assert!((x - y).abs() < 1e-3, "dG {x} {y}");
+        }
+        for (x, y) in flat(gr.get(&c).unwrap()).iter().zip(&dc) {
+            assert!((x - y).abs() < 1e-3, "dC {x} {y}");
+        }
     }
 
     #[test]

@@ -103,7 +103,10 @@ impl Peer {
                 }
                 &mut cmd
             }
-            ModelPreset::VinPath | ModelPreset::VinPathCritic | ModelPreset::VinPathWalls => {
+            ModelPreset::VinPath
+            | ModelPreset::VinPathCritic
+            | ModelPreset::VinPathWalls
+            | ModelPreset::VinPathFar => {
                 let spec = preset
                     .path()
                     .context("a vin-path preset without its sizes")?;
@@ -123,6 +126,12 @@ impl Peer {
                 }
                 if spec.walls {
                     cmd.arg("--walls");
+                }
+                if spec.converge {
+                    cmd.arg("--converge");
+                }
+                if spec.bounded_cost {
+                    cmd.arg("--bounded-cost");
                 }
                 &mut cmd
             }
