@@ -446,7 +446,9 @@ impl TrainConfig {
         // Two policy epochs instead of four: the value iteration makes the
         // policy's update the learner's slowest phase.
         c.ppo.policy_epochs = 2;
-        c.max_samples = 6_000_000;
+        // Run 15 (seed 1) was at 100% training success in every cell by
+        // 1.8 M samples; both seeds of the recipe are trained for 2.5 M.
+        c.max_samples = 2_500_000;
         c
     }
 

@@ -1697,7 +1697,10 @@ mod tests {
         assert!((far[Action::Right as usize] - 2.0).abs() < 1e-3, "{far:?}");
         for a in [Action::Up, Action::Down, Action::Left] {
             let masked = -MASKED_LOGIT / 2.0;
-            assert!(near[a as usize] < masked && far[a as usize] < masked, "{near:?} {far:?}");
+            assert!(
+                near[a as usize] < masked && far[a as usize] < masked,
+                "{near:?} {far:?}"
+            );
         }
     }
 

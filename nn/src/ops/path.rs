@@ -529,7 +529,11 @@ mod tests {
             let out = max_plus_at(g.as_tensor(), c.as_tensor(), &pos, k).unwrap();
             let gr = out.sqr().unwrap().sum_all().unwrap().backward().unwrap();
             let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            (flat(&out), flat(gr.get(&g).unwrap()), flat(gr.get(&c).unwrap()))
+            (
+                flat(&out),
+                flat(gr.get(&g).unwrap()),
+                flat(gr.get(&c).unwrap()),
+            )
         };
         assert_eq!(grads(200), grads(2000));
         let theirs = reference(g.as_tensor(), c.as_tensor(), 200, &cells);
