@@ -632,25 +632,20 @@ impl TrainConfig {
         }
         // After the kind: a learned run given a planner's network hears
         // about the planner first.
-        if p.reveal_loss > 0.0 && self.model.path().is_none() {
-            return bad(
-                "ppo.reveal_loss trains the goal map of a vin-path model; this model has none",
-            );
-        }
-        if p.reveal_loss > 0.0 && self.env.rewards.explore <= 0.0 {
-            return bad(
-                "ppo.reveal_loss reads the explore reward, which env.rewards.explore = 0 switches off",
-            );
-        }
-        if p.reach_loss > 0.0 && self.model.path().is_none() {
-            return bad(
-                "ppo.reach_loss trains the path value of a vin-path model; this model has none",
-            );
-        }
-        if p.reach_loss > 0.0 && self.env.rewards.explore <= 0.0 {
-            return bad(
-                "ppo.reach_loss reads the explore reward, which env.rewards.explore = 0 switches off",
-            );
+        for (name, weight, trains) in [
+            ("ppo.reveal_loss", p.reveal_loss, "the goal map"),
+            ("ppo.reach_loss", p.reach_loss, "the path value"),
+        ] {
+            if weight > 0.0 && self.model.path().is_none() {
+                return bad(&format!(
+                    "{name} trains {trains} of a vin-path model; this model has none"
+                ));
+            }
+            if weight > 0.0 && self.env.rewards.explore <= 0.0 {
+                return bad(&format!(
+                    "{name} reads the explore reward, which env.rewards.explore = 0 switches off"
+                ));
+            }
         }
         Ok(())
     }

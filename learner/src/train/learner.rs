@@ -371,23 +371,27 @@ impl Learner {
         };
 
         // The cell each move enters and whether its agent's scan revealed a
-        // cell (the explore reward), for the reward prediction.
-        let reveal = if cfg.ppo.reveal_loss > 0.0 {
+        // cell (the explore reward), for the reward prediction; the steps
+        // until each agent's next reveal, for the reach prediction.
+        let (reveal, reach) = if cfg.ppo.reveal_loss > 0.0 || cfg.ppo.reach_loss > 0.0 {
             let (cells, labels) = reveal_targets(&segs, cfg.env.rewards);
-            Some((cells, Tensor::from_vec(labels, n, &self.device)?))
+            let reach = if cfg.ppo.reach_loss > 0.0 {
+                let (steps, weights) = reach_targets(&segs, &labels);
+                Some((
+                    Tensor::from_vec(steps, n, &self.device)?,
+                    Tensor::from_vec(weights, n, &self.device)?,
+                ))
+            } else {
+                None
+            };
+            let reveal = if cfg.ppo.reveal_loss > 0.0 {
+                Some((cells, Tensor::from_vec(labels, n, &self.device)?))
+            } else {
+                None
+            };
+            (reveal, reach)
         } else {
-            None
-        };
-        // Steps until each agent's next reveal, for the reach prediction.
-        let reach = if cfg.ppo.reach_loss > 0.0 {
-            let (_, labels) = reveal_targets(&segs, cfg.env.rewards);
-            let (steps, weights) = reach_targets(&segs, &labels);
-            Some((
-                Tensor::from_vec(steps, n, &self.device)?,
-                Tensor::from_vec(weights, n, &self.device)?,
-            ))
-        } else {
-            None
+            (None, None)
         };
 
         // 3. The policy phase beside the value and ICM phases.
@@ -939,6 +943,26 @@ mod tests {
         assert_eq!(weights, vec![1.0, 1.0, 1.0, 0.0]);
     }
 
+    /// Five updates of `c` on 40 corridor segments each: the logged loss that
+    /// `pick` reads from each update's stats (each must be finite), and the
+    /// weights must stay finite.
+    fn corridor_losses(c: TrainConfig, pick: fn(&UpdateStats) -> f32) -> Vec<f32> {
+        let mut l = Learner::new(c).unwrap();
+        let mut losses = Vec::new();
+        for _ in 0..5 {
+            for _ in 0..40 {
+                let mut seg = corridor();
+                seg.policy_version = l.version;
+                l.ingest(seg);
+            }
+            let s = l.update().unwrap().unwrap();
+            assert!(pick(&s).is_finite(), "{s:?}");
+            losses.push(pick(&s));
+        }
+        assert!(l.weights_finite().unwrap());
+        losses
+    }
+
     /// With a large `ppo.reach_loss`, repeated updates on the corridor
     /// (whose one reveal is the first step's) lower the logged Huber loss of
     /// the path value at the agent's cell; off by default.
@@ -949,19 +973,7 @@ mod tests {
         c.ppo.reach_loss = 10.0;
         c.ppo.kl_stop = f32::INFINITY;
         c.icm.enabled = false;
-        let mut l = Learner::new(c).unwrap();
-        let mut losses = Vec::new();
-        for _ in 0..5 {
-            for _ in 0..40 {
-                let mut seg = corridor();
-                seg.policy_version = l.version;
-                l.ingest(seg);
-            }
-            let s = l.update().unwrap().unwrap();
-            assert!(s.reach_loss.is_finite(), "{s:?}");
-            losses.push(s.reach_loss);
-        }
-        assert!(l.weights_finite().unwrap());
+        let losses = corridor_losses(c, |s| s.reach_loss);
         assert!(losses[4] < losses[0], "{losses:?}");
         let mut l = Learner::new(cfg()).unwrap();
         for _ in 0..40 {
@@ -979,19 +991,7 @@ mod tests {
         c.ppo.reveal_loss = 10.0;
         c.ppo.kl_stop = f32::INFINITY;
         c.icm.enabled = false;
-        let mut l = Learner::new(c).unwrap();
-        let mut losses = Vec::new();
-        for _ in 0..5 {
-            for _ in 0..40 {
-                let mut seg = corridor();
-                seg.policy_version = l.version;
-                l.ingest(seg);
-            }
-            let s = l.update().unwrap().unwrap();
-            assert!(s.reveal_loss.is_finite(), "{s:?}");
-            losses.push(s.reveal_loss);
-        }
-        assert!(l.weights_finite().unwrap());
+        let losses = corridor_losses(c, |s| s.reveal_loss);
         assert!(losses[4] < losses[0], "{losses:?}");
         // Off by default.
         let mut l = Learner::new(cfg()).unwrap();
