@@ -375,7 +375,7 @@ impl PathTorso {
         let (feat, ug, uc) = self.logits(x)?;
         let floor = 2.0 * self.spec.iterations as f64;
         // -M (1 - sigmoid(u)) = -M sigmoid(-u).
-        let goal = (candle_nn::ops::sigmoid(&ug.neg()?)? * -floor)?;
+        let mut far = candle_nn::ops::sigmoid(&ug.neg()?)?;
         let mut cost = if self.spec.bounded_cost {
             let span = cmappo_common::preset::PATH_MAX_COST as f64 - PATH_MIN_COST;
             ((candle_nn::ops::sigmoid(&uc)? * span)? + PATH_MIN_COST)?
@@ -389,8 +389,15 @@ impl PathTorso {
             let wall = x
                 .narrow(1, cmappo_common::obs::Channel::KnownWall as usize, 1)?
                 .reshape((b, h, w))?;
-            cost = (cost + (wall * cmappo_common::preset::WALL_COST as f64)?)?;
+            cost = (cost + (&wall * cmappo_common::preset::WALL_COST as f64)?)?;
+            // Nor is a known wall a goal: the agent can never stand on one,
+            // and a wall's goal value would reach its free neighbours at
+            // the price of their own step (the recurrence charges the cell
+            // left, not the cell entered), a local maximum that traps the
+            // agent beside the wall (docs/training.md, run 16).
+            far = far.maximum(&wall)?;
         }
+        let goal = (far * -floor)?;
         Ok((feat, goal, cost))
     }
 
