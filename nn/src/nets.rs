@@ -374,7 +374,7 @@ impl PathTorso {
     fn maps(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let (feat, ug, uc) = self.logits(x)?;
         let floor = 2.0 * self.spec.iterations as f64;
-        // -M (1 - sigmoid(u)) = -M sigmoid(-u).
+        // G = -M (1 - sigmoid(u)) = -M sigmoid(-u).
         let mut far = candle_nn::ops::sigmoid(&ug.neg()?)?;
         let mut cost = if self.spec.bounded_cost {
             let span = cmappo_common::preset::PATH_MAX_COST as f64 - PATH_MIN_COST;
@@ -384,18 +384,26 @@ impl PathTorso {
             ((uc.relu()? + (uc.abs()?.neg()?.exp()? + 1.0)?.log()?)? + PATH_MIN_COST)?
         };
         if self.spec.walls {
-            // The known-wall plane (0/1), read as the move mask reads it.
+            // Planes (0/1) read as the move mask reads them.
             let (b, _, h, w) = x.dims4()?;
-            let wall = x
-                .narrow(1, cmappo_common::obs::Channel::KnownWall as usize, 1)?
-                .reshape((b, h, w))?;
+            let plane = |c: cmappo_common::obs::Channel| {
+                x.narrow(1, c as usize, 1)?.reshape((b, h, w))
+            };
+            let wall = plane(cmappo_common::obs::Channel::KnownWall)?;
             cost = (cost + (&wall * cmappo_common::preset::WALL_COST as f64)?)?;
-            // Nor is a known wall a goal: the agent can never stand on one,
-            // and a wall's goal value would reach its free neighbours at
-            // the price of their own step (the recurrence charges the cell
-            // left, not the cell entered), a local maximum that traps the
-            // agent beside the wall (docs/training.md, run 16).
-            far = far.maximum(&wall)?;
+            // Goals are cells to enter (DESIGN.md section 10 allows what
+            // the move mask reads), so G is at its floor on a known wall,
+            // which no move enters, and on the agent's own cell, which no
+            // move enters either (there is no stay action). Without the
+            // first, a wall beside unknown cells was a goal its free
+            // neighbours reached for one step's cost (the recurrence
+            // charges the cell left), a local maximum that trapped the
+            // agent beside it; without the second, a goal under the agent
+            // moved with it, an easy fit of `ppo.reach_loss` (minus the
+            // typical steps to a reveal) that made the policy a random walk
+            // wherever the frontier was farther (docs/training.md, run 16).
+            let me = plane(cmappo_common::obs::Channel::SelfPosition)?;
+            far = far.maximum(&wall)?.maximum(&me)?;
         }
         let goal = (far * -floor)?;
         Ok((feat, goal, cost))
