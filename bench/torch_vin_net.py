@@ -19,7 +19,8 @@ V = max(G, max over the four neighbours of V - C), the readout d = V at the
 four neighbours (the cell itself beyond the edge) minus V at the agent's
 cell, divided by C at the cell, clamped to +-4, and logits alpha d + head(relu(f1(d))) with a hidden
 layer of 32. `--walls` (the `vin-path-walls` preset) adds 1000 to C on the
-known-wall plane. `--converge` (the `vin-path-far` preset, with `--walls
+known-wall plane and puts G at its floor -2K on the known-wall and self
+planes (goals are cells to enter). `--converge` (the `vin-path-far` preset, with `--walls
 --iterations 200 --bounded-cost`) runs the recurrence until no value
 changes, at most max(K, H x W) steps (the goal range stays 2K), and
 `--bounded-cost` makes C = 0.05 + 1.95 sigmoid(u'). With `--path-critic` (the `vin-path-critic` preset) the value
@@ -116,6 +117,10 @@ class PathNet(nn.Module):
             c = F.softplus(u[:, 1]) + 0.05
         if self.walls:
             c = c + 1000.0 * x[:, 2]
+            # Goals are cells to enter: the floor on a known wall and on
+            # the agent's own cell.
+            far = torch.maximum(torch.sigmoid(-u[:, 0]), torch.maximum(x[:, 2], x[:, 0]))
+            g = -2.0 * self.iterations * far
         v = g
         steps = max(self.iterations, h * w) if self.converge else self.iterations
         for _ in range(steps):

@@ -651,7 +651,7 @@ fn path_graph(g: &mut Builder, h: usize, w: usize) -> Result<(), OnnxError> {
     let neg = g.node("Neg", &[&ug], Vec::new());
     let sig = g.node("Sigmoid", &[&neg], Vec::new());
     let floor = g.floats("const.goal_floor", &[], &[-2.0 * k as f32]);
-    let goal = g.node("Mul", &[&sig, &floor], Vec::new());
+    let mut goal = g.node("Mul", &[&sig, &floor], Vec::new());
     let sp = if spec.bounded_cost {
         let sig = g.node("Sigmoid", &[&uc], Vec::new());
         let span = g.floats(
@@ -674,6 +674,15 @@ fn path_graph(g: &mut Builder, h: usize, w: usize) -> Result<(), OnnxError> {
         let big = g.floats("const.wall_cost", &[], &[cmappo_common::preset::WALL_COST]);
         let extra = g.node("Mul", &[&wall, &big], Vec::new());
         cost = g.node("Add", &[&cost, &extra], Vec::new());
+        // Goals are cells to enter: the floor on a known wall and on the
+        // agent's own cell (nets.rs, `PathTorso::maps`).
+        let me = g.channels(
+            INPUT,
+            Channel::SelfPosition as i64,
+            Channel::SelfPosition as i64 + 1,
+        );
+        let far = g.node("Max", &[&sig, &wall, &me], Vec::new());
+        goal = g.node("Mul", &[&far, &floor], Vec::new());
     }
     // The recurrence, unrolled.
     let absent = g.floats("const.absent", &[], &[PATH_ABSENT]);

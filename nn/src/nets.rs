@@ -386,9 +386,8 @@ impl PathTorso {
         if self.spec.walls {
             // Planes (0/1) read as the move mask reads them.
             let (b, _, h, w) = x.dims4()?;
-            let plane = |c: cmappo_common::obs::Channel| {
-                x.narrow(1, c as usize, 1)?.reshape((b, h, w))
-            };
+            let plane =
+                |c: cmappo_common::obs::Channel| x.narrow(1, c as usize, 1)?.reshape((b, h, w));
             let wall = plane(cmappo_common::obs::Channel::KnownWall)?;
             cost = (cost + (&wall * cmappo_common::preset::WALL_COST as f64)?)?;
             // Goals are cells to enter (DESIGN.md section 10 allows what
@@ -1672,6 +1671,63 @@ mod tests {
         }
     }
 
+    /// Goals are cells to enter: with every weight 0 and the goal logit's
+    /// bias 10, G = -2K sigmoid(-10) = -2K x 4.5398899e-5 everywhere (by
+    /// hand), except, with known walls blocking (`vin-path-walls`, K = 60,
+    /// and `vin-path-far`, K = 200), on a known wall and on the agent's own
+    /// cell, where it is the floor -2K; `vin-path` has no such mask.
+    #[test]
+    fn path_goals_are_never_on_a_known_wall_or_under_the_agent() {
+        use cmappo_common::obs::Channel;
+        let dev = Device::Cpu;
+        let (h, w) = (3, 4);
+        let mut x = vec![0f32; 5 * h * w];
+        let (me, wall) = (w + 1, 2);
+        x[Channel::SelfPosition as usize * h * w + me] = 1.0;
+        for cell in 0..h * w {
+            let c = if cell == wall {
+                Channel::KnownWall
+            } else if cell == h * w - 1 {
+                Channel::Unknown
+            } else {
+                Channel::KnownFree
+            };
+            x[c as usize * h * w + cell] = 1.0;
+        }
+        let x = Tensor::from_vec(x, (1, 5, h, w), &dev).unwrap();
+        for (preset, k, masked) in [
+            (ModelPreset::VinPath, 60.0, false),
+            (ModelPreset::VinPathWalls, 60.0, true),
+            (ModelPreset::VinPathFar, 200.0, true),
+        ] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let net = PathNet::new(preset, vb).unwrap();
+            for (name, var) in vm.data().lock().unwrap().iter() {
+                let t = var.as_tensor();
+                var.set(&if name == "maps.bias" {
+                    Tensor::new(&[10f32, 0.0], &dev).unwrap()
+                } else {
+                    t.zeros_like().unwrap()
+                })
+                .unwrap();
+            }
+            let (goal, _) = net.maps(&x).unwrap();
+            let goal = goal.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for (cell, g) in goal.iter().enumerate() {
+                let want = if masked && (cell == me || cell == wall) {
+                    -2.0 * k
+                } else {
+                    -2.0 * k * 4.5398899e-5
+                };
+                assert!(
+                    (g - want).abs() < 1e-4,
+                    "{preset} cell {cell}: {g} vs {want}"
+                );
+            }
+        }
+    }
+
     /// `vin-path-far`: a goal 85 moves away still gives the policy a way
     /// to go. A 7 x 21 serpentine (known free rows 0, 2, 4, 6, joined at
     /// the right end between rows 0 and 2 and 4 and 6, at the left end
@@ -1680,7 +1736,7 @@ mod tests {
     /// wall): the path runs 20 + 2 + 20 + 2 + 20 + 2 + 20 = 86 moves, 85 to
     /// the cell beside the goal (by hand). With the weights of the test
     /// above, `vin-path-walls` (60 steps) leaves V at the floor around the
-    /// agent, so the move right gets logit 0, as would any move;
+    /// agent, so the move right gets a logit near 0, as would any move;
     /// `vin-path-far` settles, and right, one move closer, gets alpha x 1 =
     /// 2.
     #[test]
@@ -1708,7 +1764,11 @@ mod tests {
         let x = Tensor::from_vec(x, (1, 5, h, w), &Device::Cpu).unwrap();
         let near = hand_set_path_logits(ModelPreset::VinPathWalls, &x);
         let far = hand_set_path_logits(ModelPreset::VinPathFar, &x);
-        assert!(near[Action::Right as usize].abs() < 1e-3, "{near:?}");
+        // Near: the floor, but for the agent's own cell, at -2K exactly,
+        // 120 sigmoid(-10) = 0.0054 below its neighbours (their goal logit
+        // is -10), so right gets 2 x 0.0054 / 0.743 = 0.015 (C = softplus(0)
+        // + 0.05 = 0.743), next to nothing beside the 2 of `vin-path-far`.
+        assert!(near[Action::Right as usize].abs() < 0.02, "{near:?}");
         assert!((far[Action::Right as usize] - 2.0).abs() < 1e-3, "{far:?}");
         for a in [Action::Up, Action::Down, Action::Left] {
             let masked = -MASKED_LOGIT / 2.0;
