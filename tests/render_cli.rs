@@ -1,4 +1,5 @@
-//! `learner render` writes a real animated GIF and a PNG of the last frame.
+//! `learner render` writes a real animated GIF and a PNG of the last frame;
+//! `learner maps` draws what a path policy sees at one step of an episode.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests fail loudly
 
@@ -106,4 +107,78 @@ fn every_new_planner_renders_beside_another() {
             .unwrap();
         assert!(d.width() > 2 * 80, "two panels side by side: {}", d.width());
     }
+}
+
+/// `learner maps` on an episode of the shipped `table1-raw` (a
+/// `vin-path-far` policy): the four grids, one row per map row, the move
+/// probabilities summing to 1; an ambiguous seed, a missing one and a
+/// network without a path value are refused by name.
+#[test]
+fn maps_draws_what_a_path_policy_sees() {
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/table1-raw");
+    let dir = scratch("maps_cli");
+    let out = dir.to_str().unwrap();
+    run(
+        LEARNER,
+        &[
+            "eval",
+            "--policy",
+            model,
+            "--episodes",
+            "1",
+            "--seed",
+            "5",
+            "--agents",
+            "1,2",
+            "--maps",
+            "maze",
+            "--out",
+            out,
+        ],
+    )
+    .success();
+    let file = dir.join("episodes.jsonl");
+    let file = file.to_str().unwrap();
+    let base = ["maps", "--policy", model, "--episodes", file, "--seed", "5"];
+    let with = |extra: &[&str]| {
+        let mut a = base.to_vec();
+        a.extend_from_slice(extra);
+        run(LEARNER, &a)
+    };
+    let text = with(&["--agents", "2", "--agent", "1", "--step", "3"])
+        .success()
+        .stdout();
+    for title in ["team map", "goal map G", "step cost C", "path value V"] {
+        assert!(text.contains(title), "{text}");
+    }
+    assert!(text.contains("after 3 of"), "{text}");
+    let rows = text
+        .lines()
+        .filter(|l| l.split_whitespace().count() == 20)
+        .count();
+    assert_eq!(rows, 4 * 20, "{text}");
+    let p: f32 = text
+        .lines()
+        .filter_map(|l| l.split_once(": ").and_then(|(_, p)| p.parse::<f32>().ok()))
+        .sum();
+    assert!((p - 1.0).abs() < 1e-2, "{text}");
+    with(&[]).failure_mentioning("choose one with --map and --agents");
+    with(&["--agents", "3"]).failure_mentioning("no episode with seed 5");
+    with(&["--agents", "2", "--agent", "2"]).failure_mentioning("the episode has 2 agents");
+    let hybrid = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/table1");
+    run(
+        LEARNER,
+        &[
+            "maps",
+            "--policy",
+            hybrid,
+            "--episodes",
+            file,
+            "--seed",
+            "5",
+            "--agents",
+            "1",
+        ],
+    )
+    .failure_mentioning("not a max-plus value-iteration network");
 }

@@ -44,6 +44,49 @@ pub fn policy_seed(seed: u64, agents: usize, kind: MapKind) -> u64 {
     seed ^ ((agents as u64) << 48) ^ ((kind as u64) << 56)
 }
 
+impl EpisodeRecord {
+    /// The episode's environment after its first `steps` team steps (all
+    /// of them when there are fewer): the scenario generated again from the
+    /// seed, checked against the recorded map and starts, then the recorded
+    /// actions.
+    pub fn replay(&self, steps: usize) -> Result<Env> {
+        let bad = |msg: String| crate::error::CommonError::Record(msg);
+        let cfg = EnvConfig {
+            height: self.map.len(),
+            width: self.map.first().map_or(0, |r| r.chars().count()),
+            map_kind: self.map_kind,
+            agents: self.agents,
+            scan_range: self.scan_range,
+            max_steps: self.max_steps,
+            stage: crate::curriculum::Stage::new(self.stage)?,
+            ..EnvConfig::default()
+        };
+        let mut env = Env::from_scenario(cfg.clone(), Scenario::generate(&cfg, self.seed)?)?;
+        if env.grid().to_ascii_lines(&[]) != self.map {
+            return Err(bad(format!(
+                "seed {} does not generate the recorded {} map (recorded with another version of the generator?)",
+                self.seed, self.map_kind
+            )));
+        }
+        let starts: Vec<[u16; 2]> = env.starts().iter().map(|p| [p.row, p.col]).collect();
+        if starts != self.starts {
+            return Err(bad(format!(
+                "seed {} starts the agents at {starts:?}, the record at {:?}",
+                self.seed, self.starts
+            )));
+        }
+        for (t, step) in self.actions.iter().take(steps).enumerate() {
+            let acts = step
+                .iter()
+                .map(|&a| Action::try_from(a))
+                .collect::<Result<Vec<_>>>()
+                .map_err(|e| bad(format!("team step {t}: {e}")))?;
+            env.step(&acts)?;
+        }
+        Ok(env)
+    }
+}
+
 /// Plays one episode of `cfg` with `seed` to the end and returns its record.
 pub fn run_episode(
     cfg: &EnvConfig,
@@ -82,4 +125,38 @@ pub fn run_episode(
         moves: env.moves().to_vec(),
         metrics: EpisodeMetrics::of(&env),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frontier::Baseline;
+
+    /// Replaying a record's first t steps puts every agent where the
+    /// record's paths (written while the episode was played) say it was
+    /// after step t; a record whose map or actions were altered is refused.
+    #[test]
+    fn a_replay_puts_the_agents_where_the_record_says() {
+        let cfg = EnvConfig {
+            map_kind: MapKind::Office,
+            agents: 3,
+            ..EnvConfig::default()
+        };
+        let mut p = Baseline::Nearest.build(7);
+        let rec = run_episode(&cfg, 7, "nearest", p.as_mut()).unwrap();
+        for t in [1, rec.actions.len() / 2, rec.actions.len()] {
+            let env = rec.replay(t).unwrap();
+            let at: Vec<[u16; 2]> = env.positions().iter().map(|p| [p.row, p.col]).collect();
+            let want: Vec<[u16; 2]> = rec.paths.iter().map(|path| path[t - 1]).collect();
+            assert_eq!(at, want, "after {t} steps");
+        }
+        assert!(rec.replay(rec.actions.len() + 5).unwrap().is_done());
+        let mut other_map = rec.clone();
+        other_map.seed += 1;
+        assert!(other_map.replay(0).is_err());
+        let mut bad_action = rec.clone();
+        bad_action.actions[0][0] = 9;
+        let err = bad_action.replay(1).unwrap_err().to_string();
+        assert!(err.contains("team step 0"), "{err}");
+    }
 }

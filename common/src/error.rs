@@ -59,6 +59,8 @@ pub enum CommonError {
     Segment(String),
     #[error("rollout config: {0}")]
     Config(String),
+    #[error("episode record: {0}")]
+    Record(String),
     #[error("compact observation: {0}")]
     Compact(String),
 }

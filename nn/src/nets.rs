@@ -474,6 +474,32 @@ impl PathNet {
 }
 
 impl PathNet {
+    /// For a diagnosis (`learner maps`): the goal map G, the step-cost map
+    /// C and the path value V of every cell (row-major, h x w each) of one
+    /// sample of planes, (1, c, h, w); V as the recurrence computes it at
+    /// the agent's cell, here at every cell.
+    pub fn value_maps(&self, x: &Tensor) -> Result<[Vec<f32>; 3]> {
+        let (b, _, h, w) = x.dims4()?;
+        if b != 1 {
+            candle_core::bail!("value_maps: one sample at a time, got {b}")
+        }
+        let (_, goal, cost) = self.torso.maps(x)?;
+        let n = h * w;
+        let every = |t: &Tensor| t.broadcast_as((n, h, w))?.contiguous();
+        let cells = Tensor::arange(0u32, n as u32, x.device())?;
+        let v = crate::ops::path::max_plus_at(
+            &every(&goal)?,
+            &every(&cost)?,
+            &cells,
+            self.torso.spec.steps(h, w),
+        )?;
+        Ok([
+            goal.flatten_all()?.to_vec1()?,
+            cost.flatten_all()?.to_vec1()?,
+            v.narrow(1, 0, 1)?.flatten_all()?.to_vec1()?,
+        ])
+    }
+
     /// The logits, (b, 4), and the path value V at each sample's cell,
     /// (b,), from one pass: what `ppo.reach_loss` trains beside the policy.
     pub fn forward_with_value(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {

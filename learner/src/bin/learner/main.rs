@@ -7,6 +7,7 @@
 
 mod bench_cmd;
 mod eval_cmd;
+mod maps_cmd;
 
 use std::fs;
 use std::io::BufWriter;
@@ -73,6 +74,11 @@ enum Command {
     Render(eval_cmd::RenderArgs),
     /// Print a generated map in ASCII.
     Map(MapArgs),
+    /// What a `vin-path*` policy sees at one step of an evaluated episode
+    /// (`learner eval --out DIR` writes DIR/episodes.jsonl): the team map,
+    /// the goal map, the step costs, the path values and the move
+    /// probabilities, as text.
+    Maps(maps_cmd::MapsArgs),
     /// Benchmarks of the hot paths.
     Bench {
         #[command(subcommand)]
@@ -345,6 +351,7 @@ fn main() -> Result<()> {
         Command::Export(a) => export_cmd(a),
         Command::Render(a) => eval_cmd::render_cmd(a),
         Command::Map(a) => map(a),
+        Command::Maps(a) => maps_cmd::maps(a),
         Command::Bench { what } => match what {
             BenchCommand::Env {
                 seconds,
