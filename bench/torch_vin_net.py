@@ -19,8 +19,9 @@ V = max(G, max over the four neighbours of V - C), the readout d = V at the
 four neighbours (the cell itself beyond the edge) minus V at the agent's
 cell, divided by C at the cell, clamped to +-4, and logits alpha d + head(relu(f1(d))) with a hidden
 layer of 32. `--walls` (the `vin-path-walls` preset) adds 1000 to C on the
-known-wall plane and puts G at its floor -2K on the known-wall and self
-planes (goals are cells to enter). `--converge` (the `vin-path-far` preset, with `--walls
+known-wall plane, puts G at its floor -2K on the known-wall and self
+planes (goals are cells to enter) and keeps the self plane out of the
+convolutions (the maps read the map, not the agent). `--converge` (the `vin-path-far` preset, with `--walls
 --iterations 200 --bounded-cost`) runs the recurrence until no value
 changes, at most max(K, H x W) steps (the goal range stays 2K), and
 `--bounded-cost` makes C = 0.05 + 1.95 sigmoid(u'). With `--path-critic` (the `vin-path-critic` preset) the value
@@ -63,7 +64,9 @@ class VinNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, _, h, w = x.shape
-        feat = F.relu(self.c2(F.relu(self.c1(x))))
+        # With --walls the convolutions do not see the self plane.
+        planes = torch.cat([torch.zeros_like(x[:, :1]), x[:, 1:]], 1) if self.walls else x
+        feat = F.relu(self.c2(F.relu(self.c1(planes))))
         r = self.reward(feat)
         p = self.wr(r)
         v = p.max(1, keepdim=True).values
@@ -108,7 +111,9 @@ class PathNet(nn.Module):
     def torso(self, x: torch.Tensor):
         """Features, V at the agent's cell (b,) and at its neighbours (b, 4)."""
         b, _, h, w = x.shape
-        feat = F.relu(self.c2(F.relu(self.c1(x))))
+        # With --walls the convolutions do not see the self plane.
+        planes = torch.cat([torch.zeros_like(x[:, :1]), x[:, 1:]], 1) if self.walls else x
+        feat = F.relu(self.c2(F.relu(self.c1(planes))))
         u = self.maps(feat)
         g = -2.0 * self.iterations * torch.sigmoid(-u[:, 0])
         if self.bounded_cost:

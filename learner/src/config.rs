@@ -446,9 +446,11 @@ impl TrainConfig {
         // Two policy epochs instead of four: the value iteration makes the
         // policy's update the learner's slowest phase.
         c.ppo.policy_epochs = 2;
-        // Run 15 (seed 1) was at 100% training success in every cell by
-        // 1.8 M samples; both seeds of the recipe are trained for 2.5 M.
-        c.max_samples = 2_500_000;
+        // With goals only on cells a move enters (run 16), training success
+        // was 100% in every cell from 0.2 M samples on, and the checkpoint
+        // at 0.67 M was already at least as good on the dev split as run
+        // 15's at 2.5 M; both seeds of the recipe are trained for 1 M.
+        c.max_samples = 1_000_000;
         c
     }
 

@@ -639,7 +639,17 @@ fn path_graph(g: &mut Builder, h: usize, w: usize) -> Result<(), OnnxError> {
     };
     let (f, k) = (spec.features, spec.iterations);
     let hw = (h * w) as i64;
-    let h1 = g.conv_relu(INPUT, "policy.c1", (f, preset.channels(), 3), 1, 1)?;
+    // With walls blocking, the convolutions do not see the self plane
+    // (nets.rs, `PathTorso::logits`).
+    let planes = if spec.walls {
+        let mut keep = vec![1f32; preset.channels()];
+        keep[Channel::SelfPosition as usize] = 0.0;
+        let keep = g.floats("const.keep_but_self", &[1, keep.len(), 1, 1], &keep);
+        g.node("Mul", &[INPUT, &keep], Vec::new())
+    } else {
+        INPUT.to_string()
+    };
+    let h1 = g.conv_relu(&planes, "policy.c1", (f, preset.channels(), 3), 1, 1)?;
     let feat = g.conv_relu(&h1, "policy.c2", (f, f, 3), 1, 1)?;
     // The 1 x 1 maps (N, 2, H, W): the `maps` linear layer as a conv.
     let mw = g.tensor("policy.maps.weight", &[2, f])?;

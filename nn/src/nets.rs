@@ -356,6 +356,38 @@ impl PathTorso {
         let conv = |x: &Tensor, act, c: &Conv2d| {
             crate::ops::conv::conv2d_relu(x, act, c.weight(), c.bias(), 1, 1)
         };
+        // With walls blocking (`vin-path-walls`, `vin-path-far`) the maps
+        // read the map, not the agent: the self plane is left out of the
+        // convolutions (it still says where V is read). Seen by them, a
+        // goal a cell or two from the agent moved with it, an easy fit of
+        // `ppo.reach_loss` that trapped the agent in dead ends
+        // (docs/training.md, run 16).
+        let blind;
+        let x = if self.spec.walls {
+            let mut keep = [1f32; cmappo_common::obs::CHANNELS];
+            keep[cmappo_common::obs::Channel::SelfPosition as usize] = 0.0;
+            let keep = Tensor::from_slice(&keep, (1, keep.len(), 1, 1), x.device())?;
+            blind = x.broadcast_mul(&keep)?;
+            &blind
+        } else {
+            x
+        };
+        // With walls blocking (`vin-path-walls`, `vin-path-far`) the maps
+        // read the map, not the agent: the self plane is left out of the
+        // convolutions (it still says where V is read). Seen by them, a
+        // goal a cell or two from the agent moved with it, an easy fit of
+        // `ppo.reach_loss` that trapped the agent in dead ends
+        // (docs/training.md, run 16).
+        let blind;
+        let x = if self.spec.walls {
+            let mut keep = [1f32; cmappo_common::obs::CHANNELS];
+            keep[cmappo_common::obs::Channel::SelfPosition as usize] = 0.0;
+            let keep = Tensor::from_slice(&keep, (1, keep.len(), 1, 1), x.device())?;
+            blind = x.broadcast_mul(&keep)?;
+            &blind
+        } else {
+            x
+        };
         let feat = conv(&conv(x, Act::Nchw, &self.h1)?, Act::Nhwc, &self.h2)?;
         let f = feat.dim(3)?;
         let u = dense(
@@ -1750,6 +1782,58 @@ mod tests {
                     (g - want).abs() < 1e-4,
                     "{preset} cell {cell}: {g} vs {want}"
                 );
+            }
+        }
+    }
+
+    /// The maps read the map, not the agent: with random weights, two
+    /// inputs that differ only in where the agent is give `vin-path-far`
+    /// the same cost map everywhere and the same goal map away from the
+    /// two agent cells (floored there), where `vin-path` sees the move.
+    #[test]
+    fn path_maps_with_walls_do_not_see_the_agent() {
+        use cmappo_common::obs::Channel;
+        let dev = Device::Cpu;
+        let (h, w) = (6, 6);
+        let planes = |me: usize| {
+            let mut x = vec![0f32; 5 * h * w];
+            x[Channel::SelfPosition as usize * h * w + me] = 1.0;
+            for cell in 0..h * w {
+                let c = if cell % 7 == 0 {
+                    Channel::Unknown
+                } else {
+                    Channel::KnownFree
+                };
+                x[c as usize * h * w + cell] = 1.0;
+            }
+            Tensor::from_vec(x, (1, 5, h, w), &dev).unwrap()
+        };
+        let (a, b) = (8, 15);
+        for (preset, blind) in [
+            (ModelPreset::VinPath, false),
+            (ModelPreset::VinPathFar, true),
+        ] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let net = PathNet::new(preset, vb).unwrap();
+            for (name, var) in vm.data().lock().unwrap().iter() {
+                if name.starts_with("maps") {
+                    let t = var.as_tensor();
+                    var.set(&(t.randn_like(0.0, 1.0).unwrap())).unwrap();
+                }
+            }
+            let maps = |x: &Tensor| {
+                let (g, c) = net.maps(x).unwrap();
+                let v = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                (v(g), v(c))
+            };
+            let ((ga, ca), (gb, cb)) = (maps(&planes(a)), maps(&planes(b)));
+            let differ = (0..h * w)
+                .filter(|&i| i != a && i != b)
+                .any(|i| (ga[i] - gb[i]).abs() > 1e-6 || (ca[i] - cb[i]).abs() > 1e-6);
+            assert_eq!(differ, !blind, "{preset}");
+            if blind {
+                assert_eq!(ca, cb, "{preset}");
             }
         }
     }
