@@ -372,22 +372,6 @@ impl PathTorso {
         } else {
             x
         };
-        // With walls blocking (`vin-path-walls`, `vin-path-far`) the maps
-        // read the map, not the agent: the self plane is left out of the
-        // convolutions (it still says where V is read). Seen by them, a
-        // goal a cell or two from the agent moved with it, an easy fit of
-        // `ppo.reach_loss` that trapped the agent in dead ends
-        // (docs/training.md, run 16).
-        let blind;
-        let x = if self.spec.walls {
-            let mut keep = [1f32; cmappo_common::obs::CHANNELS];
-            keep[cmappo_common::obs::Channel::SelfPosition as usize] = 0.0;
-            let keep = Tensor::from_slice(&keep, (1, keep.len(), 1, 1), x.device())?;
-            blind = x.broadcast_mul(&keep)?;
-            &blind
-        } else {
-            x
-        };
         let feat = conv(&conv(x, Act::Nchw, &self.h1)?, Act::Nhwc, &self.h2)?;
         let f = feat.dim(3)?;
         let u = dense(
