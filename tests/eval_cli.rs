@@ -369,6 +369,8 @@ fn planners_are_compared_paired_on_a_named_split() {
         .failure_mentioning("--planner-cluster");
     eval(&["--planner-tie-break", "best"]).failure_mentioning("expected order, gain or gain+M");
     eval(&["--planner-tie-break", "gain+x"]).failure_mentioning("unknown tie-break \"gain+x\"");
+    eval(&["--policy", "assignment", "--planner-leftover", "stay"])
+        .failure_mentioning("expected share or wait");
     eval(&["--policy", "utility", "--planner-range", "65"])
         .failure_mentioning("--planner-range 65");
     eval(&["--reference", "nearest"]).failure_mentioning("--reference needs --compare");
@@ -402,6 +404,18 @@ fn planners_are_compared_paired_on_a_named_split() {
         "{}",
         r.stderr()
     );
+    let r = eval(&[
+        "--policy",
+        "assignment",
+        "--planner-leftover",
+        "share",
+        "--episodes",
+        "2",
+        "--agents",
+        "3",
+    ])
+    .success();
+    assert!(r.stderr().contains("assignment (leftover share)"), "{}", r.stderr());
 }
 
 /// `--agreement`: a planner asked on its own trajectory agrees with itself

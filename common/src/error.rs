@@ -34,6 +34,8 @@ pub enum CommonError {
     PolicyName(String),
     #[error("unknown tie-break {0:?} (expected order, gain or gain+M, M a whole number of cells)")]
     TieBreak(String),
+    #[error("unknown leftover rule {0:?} (expected share or wait)")]
+    Leftover(String),
     #[error("action id {0} is not one of 0 up, 1 down, 2 left, 3 right")]
     Action(u8),
     #[error("expected {expected} actions (one per agent), got {got}")]

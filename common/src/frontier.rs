@@ -16,7 +16,7 @@ use crate::env::{Action, Env, random_actions};
 use crate::error::CommonError;
 use crate::obs::CompactObs;
 use crate::oracle::Oracle;
-use crate::planners::{Assignment, AssignmentConfig, MinPos, Utility, UtilityConfig};
+use crate::planners::{Assignment, AssignmentConfig, Leftover, MinPos, Utility, UtilityConfig};
 use crate::planning::{Plans, TieBreak, walk};
 use crate::policy::{PolicyKind, TeamPolicy};
 
@@ -53,6 +53,18 @@ pub struct PlannerParams {
     pub cluster: Option<usize>,
     /// Every frontier planner: how equally short moves are chosen.
     pub tie_break: Option<TieBreak>,
+    /// `assignment`: what the agents it leaves over do.
+    pub leftover: Option<Leftover>,
+}
+
+/// Which of the [`PlannerParams`] a policy reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Reads {
+    pub beta: bool,
+    pub range: bool,
+    pub cluster: bool,
+    pub tie_break: bool,
+    pub leftover: bool,
 }
 
 impl Baseline {
@@ -110,19 +122,28 @@ impl Baseline {
             Baseline::Oracle => "knows the true map: greedy + local-search tour (not online)",
         }
     }
-    /// Which of the [`PlannerParams`] this policy reads: (beta, range,
-    /// cluster, tie-break).
-    pub fn reads(self) -> (bool, bool, bool, bool) {
-        match self {
-            Baseline::Coordinated | Baseline::CoordinatedGain | Baseline::Utility => {
-                (true, true, false, true)
-            }
-            Baseline::Nearest | Baseline::NearestGain | Baseline::MinPos => {
-                (false, false, false, true)
-            }
-            Baseline::Assignment | Baseline::Tour => (true, false, true, true),
-            Baseline::NearestGoal => (false, false, true, true),
-            Baseline::Random | Baseline::Oracle => (false, false, false, false),
+    /// Which of the [`PlannerParams`] this policy reads.
+    pub fn reads(self) -> Reads {
+        let tie_break = !matches!(self, Baseline::Random | Baseline::Oracle);
+        Reads {
+            beta: matches!(
+                self,
+                Baseline::Coordinated
+                    | Baseline::CoordinatedGain
+                    | Baseline::Utility
+                    | Baseline::Assignment
+                    | Baseline::Tour
+            ),
+            range: matches!(
+                self,
+                Baseline::Coordinated | Baseline::CoordinatedGain | Baseline::Utility
+            ),
+            cluster: matches!(
+                self,
+                Baseline::Assignment | Baseline::Tour | Baseline::NearestGoal
+            ),
+            tie_break,
+            leftover: self == Baseline::Assignment,
         }
     }
     /// The name, with every parameter of `params` that this policy reads
@@ -146,19 +167,22 @@ impl Baseline {
     }
     /// The parameters of `params` this policy reads, as `beta 1`, ...
     fn overrides(self, params: &PlannerParams) -> Vec<String> {
-        let (b, r, c, t) = self.reads();
+        let reads = self.reads();
         let mut set = Vec::new();
-        if let (true, Some(v)) = (b, params.beta) {
+        if let (true, Some(v)) = (reads.beta, params.beta) {
             set.push(format!("beta {v}"));
         }
-        if let (true, Some(v)) = (r, params.range) {
+        if let (true, Some(v)) = (reads.range, params.range) {
             set.push(format!("range {v}"));
         }
-        if let (true, Some(v)) = (c, params.cluster) {
+        if let (true, Some(v)) = (reads.cluster, params.cluster) {
             set.push(format!("cluster {v}"));
         }
-        if let (true, Some(v)) = (t, params.tie_break) {
+        if let (true, Some(v)) = (reads.tie_break, params.tie_break) {
             set.push(format!("tie-break {v}"));
+        }
+        if let (true, Some(v)) = (reads.leftover, params.leftover) {
+            set.push(format!("leftover {v}"));
         }
         set
     }
@@ -213,6 +237,7 @@ impl Baseline {
                         cluster: params.cluster.unwrap_or(d.cluster),
                         beta: params.beta.unwrap_or(d.beta),
                         tie: tie(d.tie),
+                        leftover: params.leftover.unwrap_or(d.leftover),
                     },
                 ))
             }

@@ -21,14 +21,17 @@
 //!   every agent and every cluster (re-assigning only the freed agent among
 //!   the clusters nobody holds was 0.3-1.5 moves worse on the development
 //!   seeds, docs/planners.md). Agents left over when there are more agents
-//!   than clusters (or with only unreachable ones) share the cheapest
-//!   cluster they can reach; an agent that can reach none is idle.
+//!   than clusters (or with only unreachable ones) wait until the next
+//!   re-assignment ([`Leftover::Wait`], the idle rule; [`Leftover::Share`]:
+//!   they share the cheapest cluster they can reach); an agent that can
+//!   reach none is idle.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::bfs::UNREACHED;
 use crate::env::{Action, Env};
+use crate::error::CommonError;
 use crate::hungarian;
 use crate::obs::{CELL_UNKNOWN, CompactObs};
 use crate::planning::{Plans, TieBreak, chebyshev, count_window, walk};
@@ -222,6 +225,42 @@ pub struct AssignmentConfig {
     /// 0: path lengths alone.
     pub beta: f64,
     pub tie: TieBreak,
+    /// What an agent does that the minimum-cost assignment leaves without a
+    /// cluster of its own (more agents than reachable clusters).
+    pub leftover: Leftover,
+}
+
+/// The rule for the agents a minimum-cost assignment leaves over (more
+/// agents than clusters they can reach).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Leftover {
+    /// Share the cheapest cluster it can reach with whoever holds it.
+    Share,
+    /// Wait until the next re-assignment: the idle rule
+    /// ([`crate::planning::idle_move`]; a move into a known wall costs a
+    /// step and no move).
+    #[default]
+    Wait,
+}
+
+impl std::fmt::Display for Leftover {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Leftover::Share => "share",
+            Leftover::Wait => "wait",
+        })
+    }
+}
+
+impl std::str::FromStr for Leftover {
+    type Err = CommonError;
+    fn from_str(s: &str) -> Result<Self, CommonError> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "share" => Ok(Leftover::Share),
+            "wait" => Ok(Leftover::Wait),
+            _ => Err(CommonError::Leftover(s.to_string())),
+        }
+    }
 }
 
 impl Default for AssignmentConfig {
@@ -234,6 +273,9 @@ impl Default for AssignmentConfig {
             // (`gain+1`): -0.97 +- 0.69 moves against `gain` over the
             // multi-agent dev episodes.
             tie: TieBreak::GainOver(1),
+            // Waiting: -3.8 moves per agent against sharing over the
+            // multi-agent dev episodes, team steps within a move.
+            leftover: Leftover::Wait,
         }
     }
 }
@@ -278,6 +320,9 @@ pub struct Assignment {
     scan_range: usize,
     /// Per agent: the cells of its committed cluster.
     goals: Vec<Option<Vec<usize>>>,
+    /// Per agent: left over by the last assignment and waiting
+    /// ([`Leftover::Wait`]).
+    parked: Vec<bool>,
     cluster_of: Vec<usize>,
     seen: Vec<bool>,
 }
@@ -297,19 +342,57 @@ pub fn assign_clusters(
     bonus: &dyn Fn(usize, usize) -> f64,
     cells: usize,
 ) -> Vec<Option<usize>> {
-    // Path length to a cluster: to its nearest cell.
-    let cost_to = |i: usize, c: &[usize]| {
-        c.iter()
-            .map(|&x| plans.dist(i, x))
-            .min()
-            .unwrap_or(UNREACHED)
-    };
+    assign_distinct(plans, agents, clusters, bonus, cells)
+        .into_iter()
+        .zip(agents)
+        .map(|(pick, &i)| pick.or_else(|| cheapest_cluster(plans, i, clusters, bonus)))
+        .collect()
+}
+
+/// Path length from agent `i` to the nearest cell of `cluster`.
+fn cost_to(plans: &Plans, i: usize, cluster: &[usize]) -> u32 {
+    cluster
+        .iter()
+        .map(|&x| plans.dist(i, x))
+        .min()
+        .unwrap_or(UNREACHED)
+}
+
+/// The cheapest cluster agent `i` can reach (path length less bonus; equal
+/// costs: the first), if any.
+fn cheapest_cluster(
+    plans: &Plans,
+    i: usize,
+    clusters: &[Vec<usize>],
+    bonus: &dyn Fn(usize, usize) -> f64,
+) -> Option<usize> {
+    clusters
+        .iter()
+        .enumerate()
+        .filter_map(|(ci, c)| {
+            let d = cost_to(plans, i, c);
+            (d != UNREACHED).then(|| (d as f64 - bonus(i, ci), ci))
+        })
+        .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+        .map(|(_, ci)| ci)
+}
+
+/// The minimum-cost assignment of [`assign_clusters`] alone: each agent's
+/// own reachable cluster, `None` for the agents it leaves over (more agents
+/// than clusters) or gives only an unreachable one.
+pub fn assign_distinct(
+    plans: &Plans,
+    agents: &[usize],
+    clusters: &[Vec<usize>],
+    bonus: &dyn Fn(usize, usize) -> f64,
+    cells: usize,
+) -> Vec<Option<usize>> {
     // Reachable pairs: (path length, bonus); unreachable: `None`.
     let pairs: Vec<Option<(f64, f64)>> = agents
         .iter()
         .flat_map(|&i| {
             clusters.iter().enumerate().map(move |(ci, c)| {
-                let d = cost_to(i, c);
+                let d = cost_to(plans, i, c);
                 (d != UNREACHED).then(|| (d as f64, bonus(i, ci)))
             })
         })
@@ -327,21 +410,7 @@ pub fn assign_clusters(
     agents
         .iter()
         .enumerate()
-        .map(|(row, &i)| {
-            picks[row]
-                .filter(|&c| cost_to(i, &clusters[c]) != UNREACHED)
-                .or_else(|| {
-                    clusters
-                        .iter()
-                        .enumerate()
-                        .filter_map(|(ci, c)| {
-                            let d = cost_to(i, c);
-                            (d != UNREACHED).then(|| (d as f64 - bonus(i, ci), ci))
-                        })
-                        .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
-                        .map(|(_, ci)| ci)
-                })
-        })
+        .map(|(row, &i)| picks[row].filter(|&c| cost_to(plans, i, &clusters[c]) != UNREACHED))
         .collect()
 }
 
@@ -429,6 +498,7 @@ impl Assignment {
             rng: ChaCha8Rng::seed_from_u64(seed),
             scan_range: 1,
             goals: Vec::new(),
+            parked: Vec::new(),
             cluster_of: Vec::new(),
             seen: Vec::new(),
         }
@@ -439,6 +509,7 @@ impl TeamPolicy for Assignment {
     fn begin(&mut self, env: &Env) {
         self.scan_range = env.config().scan_range;
         self.goals.clear();
+        self.parked.clear();
     }
 
     fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
@@ -446,16 +517,18 @@ impl TeamPolicy for Assignment {
         let (h, w) = (obs.height, obs.width);
         let k = obs.agents();
         self.goals.resize(k, None);
+        self.parked.resize(k, false);
         // An event (some agent needs a goal) re-optimises the whole team:
         // every agent is re-assigned, so the assignment stays a minimum-cost
-        // one over all agents; between events every goal is kept.
-        if !keep_committed(&self.plans, &obs, &mut self.goals) {
+        // one over all agents; between events every goal is kept (and a
+        // waiting agent waits).
+        keep_committed(&self.plans, &obs, &mut self.goals);
+        let event = (0..k).any(|i| self.goals[i].is_none() && !self.parked[i]);
+        if event {
             for g in &mut self.goals {
                 *g = None;
             }
-        }
-        let free: Vec<usize> = (0..k).filter(|&i| self.goals[i].is_none()).collect();
-        if !free.is_empty() {
+            self.parked.fill(false);
             let clusters = frontier_clusters(
                 &self.plans.frontier,
                 h,
@@ -475,8 +548,24 @@ impl TeamPolicy for Assignment {
                 vec![0.0; clusters.len()]
             };
             let bonus = |_: usize, c: usize| gain[c];
-            let picks = assign_clusters(&self.plans, &free, &clusters, &bonus, h * w);
-            for (&i, pick) in free.iter().zip(picks) {
+            let team: Vec<usize> = (0..k).collect();
+            let mut picks = assign_distinct(&self.plans, &team, &clusters, &bonus, h * w);
+            let left: Vec<usize> = (0..k).filter(|&i| picks[i].is_none()).collect();
+            match self.cfg.leftover {
+                Leftover::Share => {
+                    for &i in &left {
+                        picks[i] = cheapest_cluster(&self.plans, i, &clusters, &bonus);
+                    }
+                }
+                Leftover::Wait => {
+                    for &i in &left {
+                        // Nothing reachable at all: the idle rule either way.
+                        self.parked[i] =
+                            cheapest_cluster(&self.plans, i, &clusters, &bonus).is_some();
+                    }
+                }
+            }
+            for (i, pick) in picks.into_iter().enumerate() {
                 self.goals[i] = pick.map(|c| clusters[c].clone());
             }
         }
@@ -581,6 +670,42 @@ mod tests {
             crate::frontier::CoordinatedConfig::default(),
         );
         assert_eq!(act(&mut c, TWO_ROOMS), vec![Action::Left, Action::Up]);
+    }
+
+    /// One frontier cell (1, 5) and two agents: agent 1 is 1 step from it,
+    /// agent 0 (at (1, 1)) is 4 steps away behind agent 1.
+    const ONE_CLUSTER: &str = "
+        #######
+        #0..1.?
+        #######";
+
+    #[test]
+    fn an_agent_the_assignment_leaves_over_waits_until_the_next_event() {
+        // The Hungarian method gives the one cluster to agent 1; agent 0 is
+        // left over. Waiting, it moves into the wall above it (no move is
+        // counted); sharing, it walks towards agent 1's cluster.
+        let mut wait = Assignment::new(0, AssignmentConfig::default());
+        assert_eq!(act(&mut wait, ONE_CLUSTER), vec![Action::Up, Action::Right]);
+        assert_eq!((wait.goals[0].is_none(), wait.parked[0]), (true, true));
+        let share_cfg = AssignmentConfig {
+            leftover: Leftover::Share,
+            ..AssignmentConfig::default()
+        };
+        let mut share = Assignment::new(0, share_cfg);
+        assert_eq!(act(&mut share, ONE_CLUSTER), vec![Action::Right, Action::Right]);
+        // A waiting agent is no event: while agent 1 keeps its goal, agent
+        // 0 keeps waiting.
+        assert_eq!(act(&mut wait, ONE_CLUSTER), vec![Action::Up, Action::Right]);
+        assert!(wait.parked[0]);
+        // Agent 1 reaches its cell and a second frontier is known: the
+        // event re-assigns the team and agent 0 walks again.
+        let reached = "
+            ##?####
+            #0...1?
+            #######";
+        let acts = act(&mut wait, reached);
+        assert_eq!(acts[0], Action::Right, "agent 0 takes the frontier (1, 2)");
+        assert!(!wait.parked[0] && wait.goals[0].is_some());
     }
 
     #[test]

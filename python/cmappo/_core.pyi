@@ -114,6 +114,7 @@ class Policy:
         range: int | None = None,
         cluster: int | None = None,
         tie_break: str | None = None,
+        leftover: str | None = None,
     ) -> "Policy": ...
     @staticmethod
     def load(path: str, height: int = 20, width: int = 20, greedy: bool = False) -> "Policy": ...

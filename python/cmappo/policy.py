@@ -78,10 +78,13 @@ class Policy:
 def planner(name: str, **params: Any) -> Policy:
     """A built-in planner by its ``learner eval --policy`` name (see
     :func:`planners`), with the ``--planner-*`` parameters as keywords:
-    ``beta``, ``range``, ``cluster``, ``tie_break`` ("order", "gain" or "gain+M")."""
-    unknown = set(params) - {"beta", "range", "cluster", "tie_break"}
+    ``beta``, ``range``, ``cluster``, ``tie_break`` ("order", "gain" or "gain+M"),
+    ``leftover`` ("wait" or "share")."""
+    unknown = set(params) - {"beta", "range", "cluster", "tie_break", "leftover"}
     if unknown:
-        raise ValueError(f"{sorted(unknown)}: not a planner parameter (beta, range, cluster, tie_break)")
+        raise ValueError(
+            f"{sorted(unknown)}: not a planner parameter (beta, range, cluster, tie_break, leftover)"
+        )
     return Policy(_core.Policy.planner(name, **params))
 
 

@@ -698,13 +698,14 @@ impl Policy {
     /// A built-in planner by name (`learner eval --policy` names), with
     /// optional parameters (`learner eval --planner-*`).
     #[staticmethod]
-    #[pyo3(signature = (name, beta = None, range = None, cluster = None, tie_break = None))]
+    #[pyo3(signature = (name, beta = None, range = None, cluster = None, tie_break = None, leftover = None))]
     fn planner(
         name: &str,
         beta: Option<f64>,
         range: Option<usize>,
         cluster: Option<usize>,
         tie_break: Option<&str>,
+        leftover: Option<&str>,
     ) -> PyResult<Self> {
         let b: Baseline = name
             .parse()
@@ -717,6 +718,10 @@ impl Policy {
                 .map(str::parse)
                 .transpose()
                 .map_err(|e| PyValueError::new_err(format!("tie_break: {e}")))?,
+            leftover: leftover
+                .map(str::parse)
+                .transpose()
+                .map_err(|e| PyValueError::new_err(format!("leftover: {e}")))?,
         };
         let source = PolicySource::Baseline(b, params);
         Ok(Self {

@@ -26,6 +26,9 @@ def test_planner_parameters_and_errors() -> None:
         cmappo.planner("teleport")
     with pytest.raises(ValueError, match="tie_break"):
         cmappo.planner("nearest", tie_break="coin")
+    assert "leftover share" in cmappo.planner("assignment", leftover="share").name
+    with pytest.raises(ValueError, match="leftover"):
+        cmappo.planner("assignment", leftover="stay")
     with pytest.raises(ValueError, match="speed"):
         cmappo.planner("nearest", speed=2)
 

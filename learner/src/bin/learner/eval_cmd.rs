@@ -11,6 +11,7 @@ use cmappo_common::MapKind;
 use cmappo_common::frontier::{Baseline, PlannerParams};
 use cmappo_common::goals::GoalAgreement;
 use cmappo_common::planning::TieBreak;
+use cmappo_common::planners::Leftover;
 use cmappo_common::policy::{PolicyKind, TeamPolicy};
 use cmappo_learner::agreement::{Agreement, Tally};
 use cmappo_learner::eval::{EvalSpec, Split, evaluate};
@@ -47,6 +48,12 @@ pub(crate) struct PlannerArgs {
     /// M cells more than the order move, the order move otherwise).
     #[arg(long)]
     planner_tie_break: Option<TieBreak>,
+    /// assignment: what an agent it leaves over (more agents than clusters)
+    /// does until the next re-assignment: wait (the idle rule: a move into
+    /// a known wall, no move counted; default) or share (walk to the
+    /// cheapest cluster it can reach, held by a team-mate).
+    #[arg(long)]
+    planner_leftover: Option<Leftover>,
 }
 
 impl PlannerArgs {
@@ -72,6 +79,7 @@ impl PlannerArgs {
             range: self.planner_range,
             cluster: self.planner_cluster,
             tie_break: self.planner_tie_break,
+            leftover: self.planner_leftover,
         })
     }
 }
@@ -362,7 +370,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
 
 /// Warns about a `--planner-*` parameter that no evaluated policy reads.
 fn warn_unread_params(params: &PlannerParams, sources: &[PolicySource]) {
-    let reads: Vec<(bool, bool, bool, bool)> = sources
+    let reads: Vec<cmappo_common::frontier::Reads> = sources
         .iter()
         .filter_map(|s| match s {
             PolicySource::Baseline(b, _) => Some(b.reads()),
@@ -372,23 +380,28 @@ fn warn_unread_params(params: &PlannerParams, sources: &[PolicySource]) {
     for (set, read, flag) in [
         (
             params.beta.is_some(),
-            reads.iter().any(|r| r.0),
+            reads.iter().any(|r| r.beta),
             "--planner-beta",
         ),
         (
             params.range.is_some(),
-            reads.iter().any(|r| r.1),
+            reads.iter().any(|r| r.range),
             "--planner-range",
         ),
         (
             params.cluster.is_some(),
-            reads.iter().any(|r| r.2),
+            reads.iter().any(|r| r.cluster),
             "--planner-cluster",
         ),
         (
             params.tie_break.is_some(),
-            reads.iter().any(|r| r.3),
+            reads.iter().any(|r| r.tie_break),
             "--planner-tie-break",
+        ),
+        (
+            params.leftover.is_some(),
+            reads.iter().any(|r| r.leftover),
+            "--planner-leftover",
         ),
     ] {
         if set && !read {
