@@ -415,7 +415,11 @@ fn planners_are_compared_paired_on_a_named_split() {
         "3",
     ])
     .success();
-    assert!(r.stderr().contains("assignment (leftover share)"), "{}", r.stderr());
+    assert!(
+        r.stderr().contains("assignment (leftover share)"),
+        "{}",
+        r.stderr()
+    );
 }
 
 /// `--agreement`: a planner asked on its own trajectory agrees with itself

@@ -74,6 +74,12 @@ pub struct RewardConfig {
     pub step: f32,
     /// f: to every agent on the step that completes the exploration.
     pub finish: f32,
+    /// Not in eq. 4 (0 there): to every agent, per cell the team moved
+    /// this step, divided by the team size. Summed over an episode it is
+    /// this weight times the team's AMD (DESIGN.md section 8): a move cost
+    /// shared by the team, so a negative weight prices what AMD counts,
+    /// where `step` prices time.
+    pub team_move: f32,
 }
 
 impl Default for RewardConfig {
@@ -82,6 +88,7 @@ impl Default for RewardConfig {
             explore: 0.2,
             step: -0.001,
             finish: 1.0,
+            team_move: 0.0,
         }
     }
 }
@@ -447,6 +454,7 @@ impl Env {
             *s += 1;
         }
         let walls = self.grid.walls();
+        let mut moved = 0u32;
         for (i, &a) in actions.iter().enumerate() {
             let cell = self.cells[i];
             let (row, col) = (cell / self.w, cell % self.w);
@@ -466,6 +474,7 @@ impl Env {
             self.cells[i] = next;
             self.positions[i] = Pos::new(next / self.w, next % self.w);
             self.moves[i] += 1;
+            moved += 1;
         }
         self.longest_still = self
             .still
@@ -473,9 +482,10 @@ impl Env {
             .copied()
             .fold(self.longest_still, u32::max);
         let rw = self.cfg.rewards;
+        let shared = rw.step + rw.team_move * moved as f32 / k as f32;
         for i in 0..k {
             let revealed = self.scan(i);
-            self.rewards[i] = rw.step + if revealed { rw.explore } else { 0.0 };
+            self.rewards[i] = shared + if revealed { rw.explore } else { 0.0 };
         }
         if self.steps_to_90.is_none() && self.reached_90() {
             self.steps_to_90 = Some(self.steps);

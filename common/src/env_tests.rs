@@ -178,6 +178,47 @@ fn shared_reveal_is_credited_once() {
 }
 
 #[test]
+fn the_team_move_cost_is_shared_and_sums_to_the_amd() {
+    // The shared_reveal fixture with eq. 4 off and a team move cost of -1:
+    // agent 0 moves, agent 1 walks into a wall. Each agent gets
+    // -1 x 1 moved / 2 agents - 0.01 (the step cost); then both move.
+    let text = "
+        ########
+        #......#
+        #01....#
+        #.#....#
+        #......#
+        #......#
+        ########";
+    let cfg = EnvConfig {
+        rewards: crate::env::RewardConfig {
+            explore: 0.0,
+            step: -0.01,
+            finish: 0.0,
+            team_move: -1.0,
+        },
+        ..EnvConfig::default()
+    };
+    let mut env = env_from(text, cfg);
+    let mut total = 0.0f32;
+    env.step(&[Down, Down]).unwrap();
+    assert_eq!(env.positions(), &[Pos::new(3, 1), Pos::new(2, 2)]);
+    for r in env.rewards() {
+        assert!((r - (-0.5 - 0.01)).abs() < 1e-6, "{r}");
+    }
+    total += env.rewards()[0];
+    env.step(&[Down, Right]).unwrap();
+    assert_eq!(env.positions(), &[Pos::new(4, 1), Pos::new(2, 3)]);
+    for r in env.rewards() {
+        assert!((r - (-1.0 - 0.01)).abs() < 1e-6, "{r}");
+    }
+    total += env.rewards()[0];
+    // Summed: minus the team's AMD (3 cells over 2 agents) and the steps.
+    let amd = env.moves().iter().sum::<u32>() as f32 / 2.0;
+    assert!((total - (-amd - 0.02)).abs() < 1e-6, "{total} {amd}");
+}
+
+#[test]
 fn finishing_terminates_with_the_finish_reward_for_everyone() {
     // The targets are the 6 cells of row 1; the initial scans of agents 0
     // (1,1) and 1 (1,6) leave (1,3) and (1,4) unknown. Agent 0 stepping right

@@ -69,6 +69,13 @@ pub struct GoalConfig {
     /// An agent re-decides after keeping a goal this many team steps (N),
     /// besides when it is reached, emptied or unreachable.
     pub decide_every: u32,
+    /// Execution: an agent whose goal shares a cell with the goal of a
+    /// team-mate that is nearer to it waits (the idle rule,
+    /// [`crate::planning::idle_move`]: no move counted) instead of walking
+    /// behind it, as `assignment`'s left-over agents do; it keeps the goal,
+    /// so it decides again when the goal is reached, emptied or kept
+    /// `decide_every` steps. Off: it walks there too.
+    pub wait_behind: bool,
 }
 
 impl Default for GoalConfig {
@@ -77,6 +84,7 @@ impl Default for GoalConfig {
             max_candidates: 16,
             cluster: 8,
             decide_every: 20,
+            wait_behind: false,
         }
     }
 }
@@ -439,6 +447,28 @@ impl<C: GoalChooser> GoalLevel<C> {
         self
     }
 
+    /// Whether a team-mate nearer to agent `i`'s goal holds a goal that
+    /// shares a cell with it ([`GoalConfig::wait_behind`]).
+    fn behind(&self, i: usize) -> bool {
+        let Some(g) = &self.goals[i] else {
+            return false;
+        };
+        let near = |j: usize| {
+            g.iter()
+                .map(|&c| self.plans.dist(j, c))
+                .min()
+                .unwrap_or(UNREACHED)
+        };
+        let mine = near(i);
+        (0..self.goals.len()).any(|j| {
+            j != i
+                && self.goals[j]
+                    .as_ref()
+                    .is_some_and(|h| h.iter().any(|c| g.contains(c)))
+                && near(j) < mine
+        })
+    }
+
     /// Whether agent `i` must decide: no goal, reached, no frontier cell
     /// left in it, unreachable, or kept `decide_every` steps.
     fn must_decide(&mut self, obs: &CompactObs<'_>, i: usize) -> bool {
@@ -527,10 +557,19 @@ impl<C: GoalChooser> TeamPolicy for GoalLevel<C> {
             self.goals[i] = Some(cells);
             self.anchors[i] = Some(anchor);
         }
+        let waiting: Vec<Option<Vec<usize>>>;
+        let walking = if self.cfg.wait_behind {
+            waiting = (0..k)
+                .map(|i| (!self.behind(i)).then(|| self.goals[i].clone()).flatten())
+                .collect();
+            &waiting
+        } else {
+            &self.goals
+        };
         walk(
             &mut self.plans,
             &obs,
-            &self.goals,
+            walking,
             self.tie,
             self.scan_range,
             &mut self.rng,
@@ -865,9 +904,31 @@ mod tests {
         assert_eq!(far.chooser.0, vec![2, 2]);
     }
 
+    #[test]
+    fn an_agent_behind_a_nearer_team_mate_with_its_goal_waits() {
+        // One cluster, (1, 5): both agents take it (the nearest rule);
+        // agent 1 is 1 step from it, agent 0 4 steps (through agent 1).
+        // Waiting behind, agent 0 moves into the wall above it (no move);
+        // otherwise it walks right, behind agent 1.
+        let map = "
+            #######
+            #0..1.?
+            #######";
+        let wait = GoalConfig {
+            wait_behind: true,
+            ..every(25)
+        };
+        let mut p = GoalLevel::new(NearestGoal, wait, 0);
+        assert_eq!(act(&mut p, map), vec![Action::Up, Action::Right]);
+        assert_eq!(p.goals[0], p.goals[1], "it keeps the goal it chose");
+        let mut p = GoalLevel::new(NearestGoal, every(25), 0);
+        assert_eq!(act(&mut p, map), vec![Action::Right, Action::Right]);
+    }
+
     /// 100 seeds per cell: the nearest-goal rule finishes every episode on
     /// both map kinds for 1 to 4 agents, re-deciding every 5 steps or only
-    /// at events, and never decides more often than the agents can.
+    /// at events, waiting behind nearer team-mates or not, and never
+    /// decides more often than the agents can.
     #[test]
     fn the_nearest_goal_rule_finishes_every_episode() {
         use crate::env::EnvConfig;
@@ -880,13 +941,17 @@ mod tests {
                     agents,
                     ..EnvConfig::default()
                 };
-                for every in [5, 1000] {
+                for (every, wait_behind) in [(5, false), (1000, false), (5, true), (20, true)] {
                     for seed in 0..100 {
-                        let mut p = GoalLevel::new(NearestGoal, self::every(every), seed);
+                        let cfg_goals = GoalConfig {
+                            wait_behind,
+                            ..self::every(every)
+                        };
+                        let mut p = GoalLevel::new(NearestGoal, cfg_goals, seed);
                         let rec = run_episode(&cfg, seed, "nearest-goal", &mut p).unwrap();
                         assert!(
                             rec.metrics.success,
-                            "{kind} {agents} agents, every {every}, seed {seed}"
+                            "{kind} {agents} agents, every {every}, wait {wait_behind}, seed {seed}"
                         );
                         assert!(p.decisions <= rec.metrics.team_steps as u64 * agents as u64);
                     }

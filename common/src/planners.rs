@@ -692,7 +692,10 @@ mod tests {
             ..AssignmentConfig::default()
         };
         let mut share = Assignment::new(0, share_cfg);
-        assert_eq!(act(&mut share, ONE_CLUSTER), vec![Action::Right, Action::Right]);
+        assert_eq!(
+            act(&mut share, ONE_CLUSTER),
+            vec![Action::Right, Action::Right]
+        );
         // A waiting agent is no event: while agent 1 keeps its goal, agent
         // 0 keeps waiting.
         assert_eq!(act(&mut wait, ONE_CLUSTER), vec![Action::Up, Action::Right]);

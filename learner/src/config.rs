@@ -477,6 +477,7 @@ impl TrainConfig {
             explore: 0.0,
             step: -0.01,
             finish: 0.0,
+            team_move: 0.0,
         };
         c.ppo.gamma = 1.0;
         c.ppo.imitation = 1.0;
@@ -542,6 +543,19 @@ impl TrainConfig {
         };
         env.validate()
             .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        let r = &self.env.rewards;
+        for (name, v) in [
+            ("explore", r.explore),
+            ("step", r.step),
+            ("finish", r.finish),
+            ("team_move", r.team_move),
+        ] {
+            if !v.is_finite() {
+                return Err(ConfigError::Invalid(format!(
+                    "env.rewards.{name} must be a finite number, got {v}"
+                )));
+            }
+        }
         if self.agents_min == 0 || self.agents_min > self.agents_max {
             return bad("agents_min must be at least 1 and at most agents_max");
         }

@@ -404,7 +404,7 @@ pub fn config_hash(cfg: &RolloutConfig) -> u64 {
     let e = &cfg.env;
     let g = &cfg.goals;
     let text = format!(
-        "{}|{}x{}|r{}|m{}|{:?}|{:?}|{:?}|a{}-{}|{:?}|t{}|g{}-{}-{}",
+        "{}|{}x{}|r{}|m{}|{:?}|{:?}|{:?}|a{}-{}|{:?}|t{}|g{}-{}-{}{}{}",
         cfg.preset.name(),
         e.height,
         e.width,
@@ -419,7 +419,14 @@ pub fn config_hash(cfg: &RolloutConfig) -> u64 {
         cfg.segment_steps,
         g.max_candidates,
         g.cluster,
-        g.decide_every
+        g.decide_every,
+        // Appended only when on, so the hashes of earlier configs stay.
+        if g.wait_behind { "-w" } else { "" },
+        if e.rewards.team_move != 0.0 {
+            format!("|tm{}", e.rewards.team_move.to_bits())
+        } else {
+            String::new()
+        }
     );
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for b in text.bytes() {
@@ -447,6 +454,7 @@ pub fn rollout_to_join(
             max_steps: e.max_steps,
             reward_explore: e.rewards.explore,
             reward_step: e.rewards.step,
+            reward_team_move: e.rewards.team_move,
             reward_finish: e.rewards.finish,
         }),
         agents_min: cfg.agents_min as u32,
@@ -457,6 +465,7 @@ pub fn rollout_to_join(
             max_candidates: cfg.goals.max_candidates as u32,
             cluster: cfg.goals.cluster as u32,
             decide_every: cfg.goals.decide_every,
+            wait_behind: cfg.goals.wait_behind,
         }),
         seed: cfg.seed,
         config_hash: config_hash(cfg),
@@ -493,6 +502,7 @@ pub fn rollout_from_join(r: &pb::JoinReply, envs: usize) -> Result<RolloutConfig
                 explore: e.reward_explore,
                 step: e.reward_step,
                 finish: e.reward_finish,
+                team_move: e.reward_team_move,
             },
             ..EnvConfig::default()
         },
@@ -507,6 +517,7 @@ pub fn rollout_from_join(r: &pb::JoinReply, envs: usize) -> Result<RolloutConfig
                 max_candidates: g.max_candidates as usize,
                 cluster: g.cluster as usize,
                 decide_every: g.decide_every,
+                wait_behind: g.wait_behind,
             },
             None if preset.goal_level() => {
                 return err("join.goals", "missing for a goal-level preset");
@@ -519,6 +530,7 @@ pub fn rollout_from_join(r: &pb::JoinReply, envs: usize) -> Result<RolloutConfig
         ("explore", cfg.env.rewards.explore),
         ("step", cfg.env.rewards.step),
         ("finish", cfg.env.rewards.finish),
+        ("team_move", cfg.env.rewards.team_move),
     ] {
         if !v.is_finite() {
             return err(format!("join.env.reward_{name}"), "not finite");
@@ -766,6 +778,27 @@ mod tests {
         r2 = r;
         r2.maps = vec!["cave".into()];
         assert_eq!(rollout_from_join(&r2, 2).unwrap_err().field, "join.maps");
+        // A goal-level config with the waiting rule and a team move cost
+        // travels whole; each changes the hash, and with both off the hash
+        // is the one the earlier fields alone give (so it stays put).
+        let mut g = cfg();
+        g.preset = ModelPreset::Goals;
+        let plain = config_hash(&g);
+        g.goals.wait_behind = true;
+        g.env.rewards.team_move = -0.01;
+        let r = rollout_to_join(&g, 0, 1 << 20, 512, "0.1.0");
+        assert_eq!(rollout_from_join(&r, g.envs).unwrap(), g);
+        assert_ne!(config_hash(&g), plain);
+        g.goals.wait_behind = false;
+        assert_ne!(config_hash(&g), plain);
+        g.env.rewards.team_move = 0.0;
+        assert_eq!(config_hash(&g), plain);
+        let mut r3 = rollout_to_join(&g, 0, 1 << 20, 512, "0.1.0");
+        r3.env.as_mut().unwrap().reward_team_move = f32::NAN;
+        assert_eq!(
+            rollout_from_join(&r3, 2).unwrap_err().field,
+            "join.env.reward_team_move"
+        );
     }
 
     #[test]
