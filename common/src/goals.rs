@@ -110,6 +110,21 @@ impl GoalConfig {
     }
 }
 
+/// Whose goal the imitation warm start imitates (`ppo.imitation_teacher`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Teacher {
+    /// The cluster the `assignment` planner would give the deciding agent
+    /// if it re-assigned the whole team in that state.
+    #[default]
+    Assignment,
+    /// In a team of one, the first cluster of the route the `tour` planner
+    /// (its defaults) would plan in that state; in larger teams
+    /// `assignment`'s. (With one agent `tour` is the best planner of the
+    /// dev split in offices, `assignment` with two to four.)
+    TourAlone,
+}
+
 /// One candidate goal: a frontier cluster and the cell of it the agent
 /// would walk to.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -619,7 +634,7 @@ pub fn replay(
     cfg: GoalConfig,
     scan_range: usize,
 ) -> Result<Vec<Option<DecisionInput>>> {
-    replay_with_teacher(seg, cfg, scan_range, false)
+    replay_with_teacher(seg, cfg, scan_range, None)
 }
 
 /// The `assignment` planner's clusters (of `cluster` cells) in the state
@@ -654,14 +669,32 @@ fn assigned_candidate(
         .map(|k| k as u32)
 }
 
-/// [`replay`], and with `teacher` each decision's
+/// The index of the first (nearest) candidate that holds a cell of the
+/// cluster `tour` ([`crate::tour::Tour::first_clusters`]) gives `agent`:
+/// its clusters are smaller than the candidates', so they overlap rather
+/// than nest.
+fn touring_candidate(
+    cands: &Candidates,
+    planned: &(Vec<Vec<usize>>, Vec<Option<usize>>),
+    agent: usize,
+) -> Option<u32> {
+    let c = planned.1.get(agent).copied().flatten()?;
+    let cluster = &planned.0[c];
+    cands
+        .list
+        .iter()
+        .position(|k| k.cells.iter().any(|x| cluster.contains(x)))
+        .map(|k| k as u32)
+}
+
+/// [`replay`], and with a `teacher` each decision's
 /// [`DecisionInput::teacher`]: the target of the imitation warm start
 /// (`ppo.imitation`).
 pub fn replay_with_teacher(
     seg: &Segment,
     cfg: GoalConfig,
     scan_range: usize,
-    teacher: bool,
+    teacher: Option<Teacher>,
 ) -> Result<Vec<Option<DecisionInput>>> {
     let bad = |m: String| Err(CommonError::Segment(m));
     let Some(track) = &seg.goals else {
@@ -681,8 +714,13 @@ pub fn replay_with_teacher(
         if at != Some(t) {
             plans.update(&obs);
             at = Some(t);
-            if teacher {
-                assigned = assignment_at(&obs, &plans, cfg.cluster, &mut scratch);
+            match teacher {
+                Some(Teacher::TourAlone) if obs.agents() == 1 => {
+                    assigned =
+                        crate::tour::Tour::first_clusters(&obs, crate::tour::TourConfig::default());
+                }
+                Some(_) => assigned = assignment_at(&obs, &plans, cfg.cluster, &mut scratch),
+                None => {}
             }
         }
         let cands = candidates(&obs, &plans, i, &held, scan_range, cfg, &mut scratch);
@@ -708,7 +746,13 @@ pub fn replay_with_teacher(
         let mut agents = Vec::new();
         agent_features(&obs, &plans, i, &held, &mut agents);
         held[i] = Some(cands.list[choice].anchor);
-        let target = assigned_candidate(&cands, &assigned, i);
+        let target = match teacher {
+            Some(Teacher::TourAlone) if obs.agents() == 1 => {
+                touring_candidate(&cands, &assigned, i)
+            }
+            Some(_) => assigned_candidate(&cands, &assigned, i),
+            None => None,
+        };
         out.push(Some(DecisionInput {
             step: t,
             agent: i,
@@ -770,6 +814,37 @@ mod tests {
             let c1 = candidates(obs, &plans, 1, &held, 1, cfg, &mut scratch);
             assert_eq!(c1.list[0].anchor, w + 1);
             assert_eq!(assigned_candidate(&c1, &assigned, 1), Some(0));
+        });
+    }
+
+    /// `tour`'s dead-end map (`tour.rs`): alone, `assignment` takes the
+    /// nearest cluster L1 (1, 7), candidate 0; `tour` prices whole routes
+    /// and takes the dead end R (1, 10) first, candidate 1.
+    #[test]
+    fn the_touring_teacher_takes_the_dead_end_first() {
+        let text = "
+            #?##?##?##?#
+            #.......0..#
+            ############";
+        with_obs(text, |obs| {
+            let w = obs.width;
+            let mut plans = Plans::default();
+            plans.update(obs);
+            let cands = candidates(
+                obs,
+                &plans,
+                0,
+                &[None],
+                1,
+                GoalConfig::default(),
+                &mut Vec::new(),
+            );
+            let anchors: Vec<usize> = cands.list.iter().map(|c| c.anchor).collect();
+            assert_eq!(anchors, vec![w + 7, w + 10, w + 4, w + 1]);
+            let assigned = assignment_at(obs, &plans, 8, &mut Vec::new());
+            assert_eq!(assigned_candidate(&cands, &assigned, 0), Some(0));
+            let toured = crate::tour::Tour::first_clusters(obs, crate::tour::TourConfig::default());
+            assert_eq!(touring_candidate(&cands, &toured, 0), Some(1));
         });
     }
 

@@ -270,6 +270,26 @@ impl Tour {
         }
     }
 
+    /// The first cluster of each agent's route if the team were planned on
+    /// `obs` now, as at an event with no barred pair: the clusters (of
+    /// `cfg.cluster` cells) and one pick per agent (`None`: it reaches
+    /// none). What `tour` would give a team that re-plans in this state.
+    pub fn first_clusters(
+        obs: &CompactObs<'_>,
+        cfg: TourConfig,
+    ) -> (Vec<Vec<usize>>, Vec<Option<usize>>) {
+        let mut t = Tour::new(0, cfg);
+        t.plans.update(obs);
+        let (h, w) = (obs.height, obs.width);
+        let clusters = frontier_clusters(&t.plans.frontier, h, w, cfg.cluster, &mut t.cluster_of);
+        let team: Vec<usize> = (0..obs.agents()).collect();
+        let first = assign_clusters(&t.plans, &team, &clusters, &|_, _| 0.0, h * w);
+        t.price(obs, &clusters);
+        let routes = plan_routes(&t.costs, &first, cfg.beta);
+        let picks = routes.iter().map(|r| r.first().copied()).collect();
+        (clusters, picks)
+    }
+
     /// The path lengths of [`RouteCosts`] for `clusters` on `obs`: agents'
     /// from their fields, between clusters by a BFS from each cluster's
     /// cells through known free cells (team-mates move, so they are no

@@ -1,7 +1,7 @@
 //! Training configuration: every hyperparameter, with documented defaults,
 //! as serde (JSON) so a run directory records exactly what it ran.
 
-use cmappo_common::goals::GoalConfig;
+use cmappo_common::goals::{GoalConfig, Teacher};
 use cmappo_common::policy::PolicyKind;
 use cmappo_common::preset::ModelPreset;
 use cmappo_common::{EnvConfig, MapKind, RewardConfig, Stage};
@@ -102,6 +102,10 @@ pub struct PpoConfig {
     /// The trained samples over which `imitation` falls to 0 (0: it stays
     /// at its value for the whole run).
     pub imitation_samples: u64,
+    /// Goal-level runs: whose goal the warm start imitates: `assignment`
+    /// (the default) or `tour-alone` (`tour`'s first cluster in a team of
+    /// one, `assignment`'s in larger teams).
+    pub imitation_teacher: Teacher,
     /// The `vin-path` presets only: weight c of an auxiliary reward
     /// prediction (as UNREAL's, Jaderberg et al. 2016), c x the mean
     /// binary cross-entropy of the goal logit at the cell each move enters
@@ -149,6 +153,7 @@ impl Default for PpoConfig {
             progress_loss: 0.0,
             imitation: 0.0,
             imitation_samples: 0,
+            imitation_teacher: Teacher::Assignment,
             reveal_loss: 0.0,
             reach_loss: 0.0,
         }
