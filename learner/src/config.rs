@@ -463,10 +463,13 @@ impl TrainConfig {
     /// network picks one of the agent's 16 nearest frontier clusters (of
     /// at most 8 cells) when its goal is reached, emptied or unreachable,
     /// or after 20 team steps, and a shortest path on the team map walks
-    /// there. A team objective instead of eq. 4: every agent pays 0.01 per
-    /// team step until the team has seen every target cell (no explore or
-    /// finish reward), undiscounted (gamma 1), so a decision's return is
-    /// minus the steps left; a warm start by imitation of the `assignment`
+    /// there; an agent whose goal a nearer team-mate also holds waits
+    /// (`goals.wait_behind`). A team objective instead of eq. 4: every
+    /// agent pays 0.002 per team step and 0.01 per cell the team moves
+    /// divided by the team size, until the team has seen every target cell
+    /// (no explore or finish reward), undiscounted (gamma 1), so a
+    /// decision's return is minus the AMD (and a fifth of the steps) left;
+    /// a warm start by imitation of the `assignment`
     /// planner, weight 1 falling to 0 over the first 1.5 M samples; no ICM
     /// (its inverse model predicts moves, which the policy does not
     /// choose), curriculum from stage 1 with `table1-ego`'s thresholds;
@@ -478,11 +481,14 @@ impl TrainConfig {
         c.model = ModelPreset::Goals;
         c.declared_kind = Some(PolicyKind::GoalLevel);
         c.icm.enabled = false;
+        // A move objective: summed over an episode, minus 0.01 x the team's
+        // AMD and 0.002 x its steps (chosen on the dev split against the
+        // team objective, step -0.01 alone, docs/goals.md).
         c.env.rewards = RewardConfig {
             explore: 0.0,
-            step: -0.01,
+            step: -0.002,
             finish: 0.0,
-            team_move: 0.0,
+            team_move: -0.01,
         };
         c.ppo.gamma = 1.0;
         c.ppo.imitation = 1.0;
@@ -494,7 +500,10 @@ impl TrainConfig {
         c.ppo.entropy = 0.01;
         c.ppo.policy_epochs = 2;
         c.max_samples = 3_000_000;
-        c.goals = GoalConfig::default();
+        c.goals = GoalConfig {
+            wait_behind: true,
+            ..GoalConfig::default()
+        };
         c
     }
 
@@ -828,6 +837,29 @@ mod tests {
                 .to_string()
                 .contains("ppo.imitation")
         );
+    }
+
+    /// The preset's move objective and waiting rule, and a reward that is
+    /// not a number refused by name.
+    #[test]
+    fn the_goal_preset_prices_moves_and_waits() {
+        let g = TrainConfig::table1_goals();
+        assert_eq!(
+            (g.env.rewards.step, g.env.rewards.team_move),
+            (-0.002, -0.01)
+        );
+        assert!(g.goals.wait_behind);
+        let json = serde_json::to_string(&g).unwrap();
+        let back: TrainConfig = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, g);
+        let mut bad = g.clone();
+        bad.env.rewards.team_move = f32::INFINITY;
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("env.rewards.team_move"), "{e}");
+        bad = g;
+        bad.ppo.imitation_teacher = Teacher::TourAlone;
+        let json = serde_json::to_string(&bad).unwrap();
+        assert!(json.contains("\"tour-alone\""), "{json}");
     }
 
     #[test]
