@@ -155,18 +155,21 @@ fn exploration_reward_goes_to_the_first_agent_to_reveal() {
     assert!((r[1] + 0.001).abs() < 1e-7, "{r:?}");
 }
 
+/// Agent 1 stands right of agent 0 with a wall below it.
+const WALL_BELOW_AGENT_1: &str = "
+    ########
+    #......#
+    #01....#
+    #.#....#
+    #......#
+    #......#
+    ########";
+
 #[test]
 fn shared_reveal_is_credited_once() {
     // Agent 1 stands right of agent 0 and both step down; agent 1 is then
     // blocked (wall) so its scan covers a subset of agent 0's new cells.
-    let text = "
-        ########
-        #......#
-        #01....#
-        #.#....#
-        #......#
-        #......#
-        ########";
+    let text = WALL_BELOW_AGENT_1;
     let mut env = env_from(text, EnvConfig::default());
     // Agent 0 moves down to (3,1), revealing row 4 columns 0-2; agent 1 tries
     // down into the wall at (3,2) and stays: its scan reveals nothing new.
@@ -182,14 +185,7 @@ fn the_team_move_cost_is_shared_and_sums_to_the_amd() {
     // The shared_reveal fixture with eq. 4 off and a team move cost of -1:
     // agent 0 moves, agent 1 walks into a wall. Each agent gets
     // -1 x 1 moved / 2 agents - 0.01 (the step cost); then both move.
-    let text = "
-        ########
-        #......#
-        #01....#
-        #.#....#
-        #......#
-        #......#
-        ########";
+    let text = WALL_BELOW_AGENT_1;
     let cfg = EnvConfig {
         rewards: crate::env::RewardConfig {
             explore: 0.0,

@@ -364,7 +364,7 @@ impl<C: GoalChooser> GoalChooser for Measured<C> {
     fn choose(&mut self, v: &DecisionView<'_>) -> usize {
         let pick = self.inner.choose(v).min(v.cands.len() - 1);
         let assigned = assignment_at(v.obs, v.plans, self.cluster, &mut self.scratch);
-        let same = assigned_candidate(v.cands, &assigned, v.agent) == Some(pick as u32);
+        let same = teacher_candidate(v.cands, &assigned, v.agent, false) == Some(pick as u32);
         self.tally.add(&self.cell, pick == 0, same);
         pick
     }
@@ -653,37 +653,29 @@ fn assignment_at(
     (clusters, picks)
 }
 
-/// The index of the candidate whose anchor lies in the cluster
-/// `assigned` ([`assignment_at`]) gives `agent`.
-fn assigned_candidate(
-    cands: &Candidates,
-    assigned: &(Vec<Vec<usize>>, Vec<Option<usize>>),
-    agent: usize,
-) -> Option<u32> {
-    let c = assigned.1.get(agent).copied().flatten()?;
-    let cluster = &assigned.0[c];
-    cands
-        .list
-        .iter()
-        .position(|k| cluster.contains(&k.anchor))
-        .map(|k| k as u32)
-}
-
-/// The index of the first (nearest) candidate that holds a cell of the
-/// cluster `tour` ([`crate::tour::Tour::first_clusters`]) gives `agent`:
-/// its clusters are smaller than the candidates', so they overlap rather
-/// than nest.
-fn touring_candidate(
+/// The index of the candidate holding the cluster `planned` gives
+/// `agent`: the one whose anchor lies in it ([`assignment_at`]'s clusters
+/// are the candidates'), or with `overlap` the first (nearest) that shares
+/// a cell with it (`tour`'s clusters, [`crate::tour::Tour::first_clusters`],
+/// are smaller than the candidates', so they overlap rather than nest).
+fn teacher_candidate(
     cands: &Candidates,
     planned: &(Vec<Vec<usize>>, Vec<Option<usize>>),
     agent: usize,
+    overlap: bool,
 ) -> Option<u32> {
     let c = planned.1.get(agent).copied().flatten()?;
     let cluster = &planned.0[c];
     cands
         .list
         .iter()
-        .position(|k| k.cells.iter().any(|x| cluster.contains(x)))
+        .position(|k| {
+            if overlap {
+                k.cells.iter().any(|x| cluster.contains(x))
+            } else {
+                cluster.contains(&k.anchor)
+            }
+        })
         .map(|k| k as u32)
 }
 
@@ -708,19 +700,19 @@ pub fn replay_with_teacher(
     // depend on the deciding agent or the held goals).
     let mut assigned: (Vec<Vec<usize>>, Vec<Option<usize>>) = (Vec::new(), Vec::new());
     let mut out = Vec::with_capacity(track.decisions.len());
+    // `tour`'s first cluster is the target in a team of one.
+    let touring = teacher == Some(Teacher::TourAlone) && seg.agents == 1;
     for (n, d) in track.decisions.iter().enumerate() {
         let (t, i) = (d.step as usize, d.agent as usize);
         let obs = seg.obs(t);
         if at != Some(t) {
             plans.update(&obs);
             at = Some(t);
-            match teacher {
-                Some(Teacher::TourAlone) if obs.agents() == 1 => {
-                    assigned =
-                        crate::tour::Tour::first_clusters(&obs, crate::tour::TourConfig::default());
-                }
-                Some(_) => assigned = assignment_at(&obs, &plans, cfg.cluster, &mut scratch),
-                None => {}
+            if touring {
+                assigned =
+                    crate::tour::Tour::first_clusters(&obs, crate::tour::TourConfig::default());
+            } else if teacher.is_some() {
+                assigned = assignment_at(&obs, &plans, cfg.cluster, &mut scratch);
             }
         }
         let cands = candidates(&obs, &plans, i, &held, scan_range, cfg, &mut scratch);
@@ -746,13 +738,7 @@ pub fn replay_with_teacher(
         let mut agents = Vec::new();
         agent_features(&obs, &plans, i, &held, &mut agents);
         held[i] = Some(cands.list[choice].anchor);
-        let target = match teacher {
-            Some(Teacher::TourAlone) if obs.agents() == 1 => {
-                touring_candidate(&cands, &assigned, i)
-            }
-            Some(_) => assigned_candidate(&cands, &assigned, i),
-            None => None,
-        };
+        let target = teacher.and_then(|_| teacher_candidate(&cands, &assigned, i, touring));
         out.push(Some(DecisionInput {
             step: t,
             agent: i,
@@ -810,10 +796,10 @@ mod tests {
             let held = [None, None];
             let c0 = candidates(obs, &plans, 0, &held, 1, cfg, &mut scratch);
             assert_eq!(c0.list[0].anchor, w + 1, "F1 is agent 0's nearest");
-            assert_eq!(assigned_candidate(&c0, &assigned, 0), Some(1));
+            assert_eq!(teacher_candidate(&c0, &assigned, 0, false), Some(1));
             let c1 = candidates(obs, &plans, 1, &held, 1, cfg, &mut scratch);
             assert_eq!(c1.list[0].anchor, w + 1);
-            assert_eq!(assigned_candidate(&c1, &assigned, 1), Some(0));
+            assert_eq!(teacher_candidate(&c1, &assigned, 1, false), Some(0));
         });
     }
 
@@ -842,9 +828,9 @@ mod tests {
             let anchors: Vec<usize> = cands.list.iter().map(|c| c.anchor).collect();
             assert_eq!(anchors, vec![w + 7, w + 10, w + 4, w + 1]);
             let assigned = assignment_at(obs, &plans, 8, &mut Vec::new());
-            assert_eq!(assigned_candidate(&cands, &assigned, 0), Some(0));
+            assert_eq!(teacher_candidate(&cands, &assigned, 0, false), Some(0));
             let toured = crate::tour::Tour::first_clusters(obs, crate::tour::TourConfig::default());
-            assert_eq!(touring_candidate(&cands, &toured, 0), Some(1));
+            assert_eq!(teacher_candidate(&cands, &toured, 0, true), Some(1));
         });
     }
 
