@@ -2,8 +2,8 @@
 """PyTorch peer of cmappo's `goals` network preset, for `learner bench nets`.
 
 The goal-level policy (nn/src/goalnet.rs `GoalNet`): tokens are 16
-candidates and 4 agents of 8 features each; each kind embedded by its own
-Linear(8, 32) + ReLU; two pre-norm Transformer blocks (LayerNorm, a
+candidates of 10 features and 4 agents of 8 features; each kind embedded
+by its own Linear(10 or 8, 32) + ReLU; two pre-norm Transformer blocks (LayerNorm, a
 Linear(32, 96) to q, k, v, 2-head self-attention over all 20 tokens with a
 key mask, Linear(32, 32) back, residual; LayerNorm, Linear(32, 64) + ReLU,
 Linear(64, 32), residual); a final LayerNorm; per candidate token
@@ -29,7 +29,7 @@ from torch.nn import functional as F
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from torch_grid_net import emit, grid_net, obs, samples_per_s  # noqa: E402
 
-CANDS, AGENTS, FEATURES = 16, 4, 8
+CANDS, AGENTS, GOAL_FEATURES, AGENT_FEATURES = 16, 4, 10, 8
 
 
 class Block(nn.Module):
@@ -55,8 +55,8 @@ class Block(nn.Module):
 class GoalNet(nn.Module):
     def __init__(self, width: int = 32, heads: int = 2, layers: int = 2, ffn: int = 64):
         super().__init__()
-        self.cand = nn.Linear(FEATURES, width)
-        self.agent = nn.Linear(FEATURES, width)
+        self.cand = nn.Linear(GOAL_FEATURES, width)
+        self.agent = nn.Linear(AGENT_FEATURES, width)
         self.blocks = nn.ModuleList(Block(width, heads, ffn) for _ in range(layers))
         self.norm = nn.LayerNorm(width)
         self.score1 = nn.Linear(width, width)
@@ -74,7 +74,7 @@ class GoalNet(nn.Module):
 
 def decisions(n: int):
     """A batch of n decisions of uniform random features, every token real."""
-    return (torch.rand(n, CANDS, FEATURES), torch.rand(n, AGENTS, FEATURES),
+    return (torch.rand(n, CANDS, GOAL_FEATURES), torch.rand(n, AGENTS, AGENT_FEATURES),
             torch.ones(n, CANDS + AGENTS, dtype=torch.bool))
 
 

@@ -21,10 +21,11 @@ use serde::{Deserialize, Serialize};
 use crate::bfs::UNREACHED;
 use crate::env::{Action, Env};
 use crate::error::{CommonError, Result};
-use crate::obs::CompactObs;
+use crate::obs::{CELL_FREE, CompactObs};
 use crate::planners::frontier_clusters;
 use crate::planning::{Plans, TieBreak, chebyshev, scan_gain, walk};
 use crate::policy::TeamPolicy;
+use crate::tour::{RouteCosts, plan_routes};
 use crate::trajectory::{GoalDecision, Segment};
 
 /// Features per candidate, each in [0, 1], in this order:
@@ -39,8 +40,21 @@ use crate::trajectory::{GoalDecision, Segment};
 ///    `(2r + 1)^2` cells;
 /// 5. the Chebyshev distance from the anchor to the nearest goal a
 ///    team-mate holds, over `max(H, W)` (1 when none holds one);
-/// 6. and 7. the anchor's row over `H - 1` and column over `W - 1`.
-pub const GOAL_FEATURES: usize = 8;
+/// 6. and 7. the anchor's row over `H - 1` and column over `W - 1`;
+/// 8. its place in the deciding agent's own route over the candidates, over
+///    `candidates - 1` (0: first; 1 when alone or off the route): the
+///    route of [`crate::tour::plan_routes`] for this agent alone, from the
+///    nearest candidate, priced by path lengths through known free cells
+///    (cheapest insertion, or-opt and 2-opt), what `tour` plans for a team
+///    of one over these clusters;
+/// 9. the path length from its cells to the nearest other candidate's, the
+///    scale of 0 (1 when it is the only one or none is reachable).
+///
+/// 8 and 9 are the only features that look at the candidates together:
+/// a cluster at the end of a dead end is taken before the agent walks off
+/// along the corridor only if the network can see that walking off leaves
+/// it behind.
+pub const GOAL_FEATURES: usize = 10;
 
 /// Features per agent token, each in [0, 1], for the deciding agent first
 /// and then its team-mates in index order:
@@ -192,8 +206,9 @@ pub fn candidates(
         }
     };
     let window = ((2 * scan_range + 1) * (2 * scan_range + 1)) as f32;
+    let (place, nearest_other) = route_features(obs, &reachable);
     let mut out = Candidates::default();
-    for (d, cand) in reachable {
+    for (n, (d, cand)) in reachable.into_iter().enumerate() {
         let mates = (0..k).filter(|&j| j != agent);
         let nearest_mate = mates
             .clone()
@@ -221,10 +236,65 @@ pub fn candidates(
             held_by_mates.map_or(1.0, |c| c as f32 / h.max(w) as f32),
             (cand.anchor / w) as f32 / (h - 1).max(1) as f32,
             (cand.anchor % w) as f32 / (w - 1).max(1) as f32,
+            place[n],
+            path(nearest_other[n]),
         ]);
         out.list.push(cand);
     }
     out
+}
+
+/// Features 8 and 9 of [`GOAL_FEATURES`] for `reachable` (nearest first,
+/// with the deciding agent's path length to each): each candidate's place
+/// in the agent's own route over them, over `n - 1`, and the path length
+/// to the nearest other candidate ([`UNREACHED`] when none).
+fn route_features(obs: &CompactObs<'_>, reachable: &[(u32, Candidate)]) -> (Vec<f32>, Vec<u32>) {
+    let n = reachable.len();
+    let cells = obs.cells;
+    let mut bfs = crate::bfs::Bfs::default();
+    let between: Vec<Vec<Option<u32>>> = reachable
+        .iter()
+        .map(|(_, c)| {
+            bfs.run(
+                obs.height,
+                obs.width,
+                &c.cells,
+                |x| cells[x] == CELL_FREE,
+                |_, _| false,
+            );
+            reachable
+                .iter()
+                .map(|(_, o)| {
+                    o.cells
+                        .iter()
+                        .map(|&x| bfs.dist[x])
+                        .min()
+                        .filter(|&v| v != UNREACHED)
+                })
+                .collect()
+        })
+        .collect();
+    let nearest_other = (0..n)
+        .map(|a| {
+            (0..n)
+                .filter(|&b| b != a)
+                .filter_map(|b| between[a][b])
+                .min()
+                .unwrap_or(UNREACHED)
+        })
+        .collect();
+    let mut place = vec![1.0; n];
+    if n > 1 {
+        let costs = RouteCosts {
+            start: vec![reachable.iter().map(|(d, _)| Some(*d)).collect()],
+            between,
+        };
+        let route = plan_routes(&costs, &[Some(0)], 0.0);
+        for (p, &c) in route[0].iter().enumerate() {
+            place[c] = p as f32 / (n - 1) as f32;
+        }
+    }
+    (place, nearest_other)
 }
 
 /// The agent tokens of agent `agent`'s decision ([`AGENT_FEATURES`] per
@@ -306,6 +376,10 @@ pub struct GoalCounts {
     /// The cluster the `assignment` planner would give the agent if it
     /// re-assigned the whole team now ([`crate::planners::assign_clusters`]).
     pub assignment: u64,
+    /// A candidate that shares a cell with the first cluster of the agent's
+    /// route if the `tour` planner (its defaults) re-planned the team now
+    /// ([`crate::tour::Tour::first_clusters`]).
+    pub tour: u64,
 }
 
 /// [`GoalCounts`] per cell (map kind, team size), shared by the episodes of
@@ -324,20 +398,22 @@ impl GoalAgreement {
             .unwrap_or_default()
     }
 
-    fn add(&self, cell: &(String, usize), nearest: bool, assignment: bool) {
+    fn add(&self, cell: &(String, usize), nearest: bool, assignment: bool, tour: bool) {
         if let Ok(mut m) = self.cells.lock() {
             let c = m.entry(cell.clone()).or_default();
             c.decisions += 1;
             c.nearest += nearest as u64;
             c.assignment += assignment as u64;
+            c.tour += tour as u64;
         }
     }
 }
 
 /// A chooser that plays `inner` and counts, for every decision, whether it
-/// took the goal of the `nearest-goal` planner (the first candidate) and of
+/// took the goal of the `nearest-goal` planner (the first candidate), of
 /// the `assignment` planner (the cluster it would assign the agent now,
-/// with clusters of `cluster` cells). Measurement only: it never changes a
+/// with clusters of `cluster` cells) and of the `tour` planner (the first
+/// candidate that overlaps the first cluster of the agent's route). Measurement only: it never changes a
 /// choice.
 #[derive(Debug)]
 pub struct Measured<C> {
@@ -365,7 +441,9 @@ impl<C: GoalChooser> GoalChooser for Measured<C> {
         let pick = self.inner.choose(v).min(v.cands.len() - 1);
         let assigned = assignment_at(v.obs, v.plans, self.cluster, &mut self.scratch);
         let same = teacher_candidate(v.cands, &assigned, v.agent, false) == Some(pick as u32);
-        self.tally.add(&self.cell, pick == 0, same);
+        let toured = crate::tour::Tour::first_clusters(v.obs, crate::tour::TourConfig::default());
+        let tour = teacher_candidate(v.cands, &toured, v.agent, true) == Some(pick as u32);
+        self.tally.add(&self.cell, pick == 0, same, tour);
         pick
     }
 
@@ -827,6 +905,16 @@ mod tests {
             );
             let anchors: Vec<usize> = cands.list.iter().map(|c| c.anchor).collect();
             assert_eq!(anchors, vec![w + 7, w + 10, w + 4, w + 1]);
+            // The agent's own route (feature 8), by hand from column 8:
+            // 10, 7, 4, 1 is 2 + 3 + 3 + 3 = 11 steps, against 13 for 7, 10,
+            // 4, 1 and 16 for 7, 4, 1, 10; so the dead end (candidate 1) is
+            // first, the nearest cluster second. Every cluster is 3 steps
+            // from its nearest neighbour (feature 9, over 2 (3 + 12)).
+            let place: Vec<f32> = (0..4).map(|c| cands.features_of(c)[8]).collect();
+            assert_eq!(place, vec![1.0 / 3.0, 0.0, 2.0 / 3.0, 1.0]);
+            for c in 0..4 {
+                assert!((cands.features_of(c)[9] - 0.1).abs() < 1e-6);
+            }
             let assigned = assignment_at(obs, &plans, 8, &mut Vec::new());
             assert_eq!(teacher_candidate(&cands, &assigned, 0, false), Some(0));
             let toured = crate::tour::Tour::first_clusters(obs, crate::tour::TourConfig::default());
@@ -861,6 +949,10 @@ mod tests {
             1.0,
             1.0 / 3.0,
             2.0 / 11.0,
+            // First of agent 0's own route (left, then right); the right
+            // cluster's nearest cell is 7 steps from the left one's.
+            0.0,
+            7.0 / scale,
         ];
         for (a, b) in f0.iter().zip(want0) {
             assert!((a - b).abs() < 1e-6, "{f0:?}");
@@ -870,6 +962,8 @@ mod tests {
         let f1 = c.features_of(1);
         assert!((f1[0] - 6.0 / scale).abs() < 1e-6 && (f1[1] - 2.0 / scale).abs() < 1e-6);
         assert_eq!(f1[2], 1.0);
+        assert_eq!(f1[8], 1.0, "second and last of the route");
+        assert!((f1[9] - 7.0 / scale).abs() < 1e-6);
     }
 
     #[test]
@@ -916,6 +1010,8 @@ mod tests {
         assert_eq!(alone.len(), 1);
         assert_eq!(&alone.features_of(0)[1..3], &[1.0, 0.0]);
         assert_eq!(alone.features_of(0)[5], 1.0);
+        // The only candidate: off any route of two, no other candidate.
+        assert_eq!(&alone.features_of(0)[8..], &[1.0, 1.0]);
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! pointer network of [`cmappo_nn::goalnet::GoalNet`] as a graph of
 //! standard opset-17 operators, and a check batch of real decisions.
 //!
-//! Inputs (float32): [`CANDIDATES`] (N, C, 8), the candidates' features
+//! Inputs (float32): [`CANDIDATES`] (N, C, 10), the candidates' features
 //! ([`cmappo_common::goals::GOAL_FEATURES`]), [`AGENTS`] (N, A, 8), the agent
 //! tokens ([`cmappo_common::goals::AGENT_FEATURES`], the deciding agent
 //! first), and [`KEY_BIAS`] (N, C + A), 0 for a real token and -1e9 for
@@ -201,7 +201,7 @@ pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, Onnx
 /// what `learner export --onnx --check-batch` writes for a `goals` policy.
 #[derive(Debug, Clone)]
 pub struct GoalCheckBatch {
-    /// (N, C, 8), (N, A, 8), (N, C + A), (N, C).
+    /// (N, C, 10), (N, A, 8), (N, C + A), (N, C).
     pub candidates: (Vec<usize>, Vec<f32>),
     pub agents: (Vec<usize>, Vec<f32>),
     pub key_bias: (Vec<usize>, Vec<f32>),
