@@ -106,6 +106,11 @@ pub struct PpoConfig {
     /// (the default) or `tour-alone` (`tour`'s first cluster in a team of
     /// one, `assignment`'s in larger teams).
     pub imitation_teacher: Teacher,
+    /// Goal-level runs: the imitation weight on the decisions of teams of
+    /// one never falls below this (a standing imitation of the teacher for
+    /// an agent alone while the warm start of teams falls to 0); 0 (the
+    /// default): the one schedule of `imitation` for every team size.
+    pub imitation_alone: f32,
     /// The `vin-path` presets only: weight c of an auxiliary reward
     /// prediction (as UNREAL's, Jaderberg et al. 2016), c x the mean
     /// binary cross-entropy of the goal logit at the cell each move enters
@@ -154,6 +159,7 @@ impl Default for PpoConfig {
             imitation: 0.0,
             imitation_samples: 0,
             imitation_teacher: Teacher::Assignment,
+            imitation_alone: 0.0,
             reveal_loss: 0.0,
             reach_loss: 0.0,
         }
@@ -460,8 +466,8 @@ impl TrainConfig {
     }
 
     /// Goal-level decisions (kind `goal-level`, declared): the `goals`
-    /// network picks one of the agent's 16 nearest frontier clusters (of
-    /// at most 8 cells) when its goal is reached, emptied or unreachable,
+    /// network picks one of the agent's 32 nearest frontier clusters (of
+    /// at most 3 cells) when its goal is reached, emptied or unreachable,
     /// or after 20 team steps, and a shortest path on the team map walks
     /// there; an agent whose goal a nearer team-mate also holds waits
     /// (`goals.wait_behind`). A team objective instead of eq. 4: every
@@ -470,7 +476,10 @@ impl TrainConfig {
     /// (no explore or finish reward), undiscounted (gamma 1), so a
     /// decision's return is minus the AMD (and a fifth of the steps) left;
     /// a warm start by imitation of the `assignment`
-    /// planner, weight 1 falling to 0 over the first 1.5 M samples; no ICM
+    /// planner, weight 1 falling to 0 over the first 1.5 M samples, and for
+    /// an agent alone a standing imitation of `tour`'s first cluster
+    /// (weight 1 throughout: `tour` is the best planner alone in offices,
+    /// and PPO alone drifted from it, docs/goals.md); no ICM
     /// (its inverse model predicts moves, which the policy does not
     /// choose), curriculum from stage 1 with `table1-ego`'s thresholds;
     /// updates of 8192 agent-steps in minibatches of 256 decisions, two
@@ -500,8 +509,16 @@ impl TrainConfig {
         c.ppo.entropy = 0.01;
         c.ppo.policy_epochs = 2;
         c.max_samples = 3_000_000;
+        // Alone, `tour`'s first cluster is the target throughout (clusters
+        // of 3, `tour`'s size; the candidates' route features make it
+        // learnable), chosen on the dev split against the warm start alone
+        // (docs/goals.md).
+        c.ppo.imitation_teacher = Teacher::TourAlone;
+        c.ppo.imitation_alone = 1.0;
         c.goals = GoalConfig {
             wait_behind: true,
+            cluster: 3,
+            max_candidates: 32,
             ..GoalConfig::default()
         };
         c
@@ -598,7 +615,10 @@ impl TrainConfig {
         if !(p.imitation.is_finite() && p.imitation >= 0.0) {
             return bad("ppo.imitation must be a finite number >= 0");
         }
-        if p.imitation > 0.0 && !self.model.goal_level() {
+        if !(p.imitation_alone.is_finite() && p.imitation_alone >= 0.0) {
+            return bad("ppo.imitation_alone must be a finite number >= 0");
+        }
+        if (p.imitation > 0.0 || p.imitation_alone > 0.0) && !self.model.goal_level() {
             return bad(
                 "ppo.imitation is the goal-level warm start (it imitates the assignment planner's goals); a move-level model has ppo.progress_loss instead",
             );
@@ -856,10 +876,18 @@ mod tests {
         bad.env.rewards.team_move = f32::INFINITY;
         let e = bad.validate().unwrap_err().to_string();
         assert!(e.contains("env.rewards.team_move"), "{e}");
-        bad = g;
-        bad.ppo.imitation_teacher = Teacher::TourAlone;
-        let json = serde_json::to_string(&bad).unwrap();
+        assert_eq!(g.ppo.imitation_teacher, Teacher::TourAlone);
+        assert_eq!((g.goals.cluster, g.goals.max_candidates), (3, 32));
+        let json = serde_json::to_string(&g).unwrap();
         assert!(json.contains("\"tour-alone\""), "{json}");
+        bad = g.clone();
+        bad.ppo.imitation_alone = -1.0;
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("ppo.imitation_alone"), "{e}");
+        let mut moves = TrainConfig::table1();
+        moves.ppo.imitation_alone = 1.0;
+        let e = moves.validate().unwrap_err().to_string();
+        assert!(e.contains("ppo.imitation"), "{e}");
     }
 
     #[test]

@@ -23,7 +23,7 @@ use std::time::Instant;
 
 use candle_core::{Module, Tensor};
 use cmappo_common::CommonError;
-use cmappo_common::goals::DecisionInput;
+use cmappo_common::goals::{AGENT_FEATURES, DecisionInput};
 use cmappo_common::trajectory::Segment;
 use cmappo_nn::nets::{GoalInputs, GoalNet, ValueNet};
 
@@ -95,6 +95,17 @@ pub fn imitation_weight(cfg: &TrainConfig, samples_trained: u64) -> f32 {
     }
     let left = 1.0 - samples_trained as f64 / p.imitation_samples as f64;
     (p.imitation as f64 * left.max(0.0)) as f32
+}
+
+/// The imitation weight of one decision of a team of `team` agents: the
+/// schedule's `imitation`, or `ppo.imitation_alone` when the agent is alone
+/// and that is higher.
+pub fn decision_imitation(imitation: f32, alone: f32, team: usize) -> f32 {
+    if team == 1 {
+        imitation.max(alone)
+    } else {
+        imitation
+    }
 }
 
 impl Learner {
@@ -348,10 +359,10 @@ impl GoalBatch<'_> {
                 if terms.kl.to_scalar::<f32>()? > p.kl_stop * p.kl_target {
                     return Ok(None);
                 }
-                let (loss, ce) = if imitation > 0.0 {
-                    let ce = self.imitation_loss(&logits, chunk)?;
-                    let ce_value = ce.to_scalar::<f32>()?;
-                    ((terms.loss + (ce * imitation as f64)?)?, ce_value)
+                let alone = p.imitation_alone;
+                let (loss, ce) = if imitation > 0.0 || alone > 0.0 {
+                    let (ce, weighted) = self.imitation_loss(&logits, chunk, imitation, alone)?;
+                    ((terms.loss + weighted)?, ce.to_scalar::<f32>()?)
                 } else {
                     (terms.loss, f32::NAN)
                 };
@@ -388,21 +399,36 @@ impl GoalBatch<'_> {
     /// The mean over `chunk`'s decisions of -log softmax(logits)[teacher],
     /// a decision without a teacher counting 0 (`logits` padded as
     /// [`GoalInputs`] pads them: a padded slot's logit is far below any
-    /// real one, so it takes no probability).
-    fn imitation_loss(&self, logits: &Tensor, chunk: &[usize]) -> candle_core::Result<Tensor> {
+    /// real one, so it takes no probability), and the loss term: the same
+    /// mean with each decision weighted by [`decision_imitation`].
+    fn imitation_loss(
+        &self,
+        logits: &Tensor,
+        chunk: &[usize],
+        imitation: f32,
+        alone: f32,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
         let targets: Vec<u32> = chunk
             .iter()
             .map(|&i| self.samples[i].teacher.unwrap_or(0))
             .collect();
-        let weights: Vec<f32> = chunk
-            .iter()
-            .map(|&i| self.samples[i].teacher.map_or(0.0, |_| 1.0))
-            .collect();
+        let (mut has, mut weights) = (Vec::new(), Vec::new());
+        for &i in chunk {
+            let s = &self.samples[i];
+            let on = s.teacher.map_or(0.0, |_| 1.0);
+            has.push(on);
+            let team = s.input.agents.len() / AGENT_FEATURES;
+            weights.push(on * decision_imitation(imitation, alone, team));
+        }
         let logp = candle_nn::ops::log_softmax(logits, 1)?;
         let idx = Tensor::from_vec(targets, (chunk.len(), 1), self.device)?;
         let picked = logp.gather(&idx, 1)?.squeeze(1)?;
-        let w = Tensor::from_vec(weights, chunk.len(), self.device)?;
-        (picked * w)?.sum_all()?.neg()? / chunk.len() as f64
+        let n = chunk.len() as f64;
+        let mean = |w: Vec<f32>| -> candle_core::Result<Tensor> {
+            let w = Tensor::from_vec(w, chunk.len(), self.device)?;
+            (&picked * w)?.sum_all()?.neg()? / n
+        };
+        Ok((mean(has)?, mean(weights)?))
     }
 
     /// E_V epochs of the critic on the decisions' returns.
@@ -650,5 +676,11 @@ mod tests {
         sched.ppo.imitation_samples = 0;
         assert_eq!(imitation_weight(&sched, 5000), 2.0);
         assert_eq!(imitation_weight(&plain, 0), 0.0);
+        // A standing imitation for an agent alone: teams of one keep it
+        // once the schedule is below it, larger teams follow the schedule.
+        assert_eq!(decision_imitation(0.0, 0.5, 1), 0.5);
+        assert_eq!(decision_imitation(2.0, 0.5, 1), 2.0);
+        assert_eq!(decision_imitation(0.0, 0.5, 3), 0.0);
+        assert_eq!(decision_imitation(1.5, 0.5, 2), 1.5);
     }
 }

@@ -203,7 +203,8 @@ impl Learner {
                         &seg,
                         self.cfg.goals,
                         self.cfg.env.scan_range,
-                        (self.cfg.ppo.imitation > 0.0).then_some(self.cfg.ppo.imitation_teacher),
+                        (self.cfg.ppo.imitation > 0.0 || self.cfg.ppo.imitation_alone > 0.0)
+                            .then_some(self.cfg.ppo.imitation_teacher),
                     )
                 })
                 .transpose()
