@@ -994,7 +994,7 @@ mod tests {
                     vec![
                         DimParam("batch".into()),
                         DimParam("candidates".into()),
-                        DimValue(8)
+                        DimValue(cmappo_common::goals::GOAL_FEATURES as i64)
                     ]
                 );
                 assert_eq!(

@@ -653,6 +653,7 @@ mod tests {
 
         let mut plain = small();
         plain.ppo.imitation = 0.0;
+        plain.ppo.imitation_alone = 0.0;
         let mut l = Learner::new(plain.clone()).unwrap();
         for s in rollout(&plain, &l, 9) {
             l.ingest(s);
