@@ -1116,4 +1116,65 @@ mod tests {
             }
         }
     }
+
+    /// Checks every decision's features: each in [0, 1]; the candidates'
+    /// places on the route distinct multiples of 1 / (n - 1) (every
+    /// candidate on it once, exactly one first); a lone candidate's route
+    /// features both 1.
+    struct RouteChecked(u64);
+
+    impl GoalChooser for RouteChecked {
+        fn choose(&mut self, v: &DecisionView<'_>) -> usize {
+            let n = v.cands.len();
+            let place: Vec<f32> = (0..n).map(|c| v.cands.features_of(c)[8]).collect();
+            for c in 0..n {
+                let f = v.cands.features_of(c);
+                assert!(f.iter().all(|x| (0.0..=1.0).contains(x)), "{f:?}");
+            }
+            if n == 1 {
+                assert_eq!(&v.cands.features_of(0)[8..], &[1.0, 1.0]);
+            } else {
+                let mut slots: Vec<u32> = place
+                    .iter()
+                    .map(|p| (p * (n - 1) as f32).round() as u32)
+                    .collect();
+                assert_eq!(slots.iter().filter(|&&s| s == 0).count(), 1, "{place:?}");
+                slots.sort_unstable();
+                slots.dedup();
+                assert_eq!(
+                    slots.len(),
+                    n,
+                    "every candidate on the route once: {place:?}"
+                );
+            }
+            self.0 += 1;
+            0
+        }
+    }
+
+    #[test]
+    fn every_candidate_has_one_place_on_the_agents_route() {
+        use crate::env::EnvConfig;
+        use crate::episode::run_episode;
+        use crate::mapgen::MapKind;
+        for kind in MapKind::ALL {
+            for agents in [1, 3] {
+                let cfg = EnvConfig {
+                    map_kind: kind,
+                    agents,
+                    ..EnvConfig::default()
+                };
+                for seed in 0..10 {
+                    let goals = GoalConfig {
+                        cluster: 3,
+                        max_candidates: 32,
+                        ..GoalConfig::default()
+                    };
+                    let mut p = GoalLevel::new(RouteChecked(0), goals, seed);
+                    run_episode(&cfg, seed, "route-checked", &mut p).unwrap();
+                    assert!(p.chooser.0 > 10, "{kind} {agents} seed {seed}");
+                }
+            }
+        }
+    }
 }
