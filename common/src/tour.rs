@@ -280,14 +280,51 @@ impl Tour {
     ) -> (Vec<Vec<usize>>, Vec<Option<usize>>) {
         let mut t = Tour::new(0, cfg);
         t.plans.update(obs);
-        let (h, w) = (obs.height, obs.width);
-        let clusters = frontier_clusters(&t.plans.frontier, h, w, cfg.cluster, &mut t.cluster_of);
-        let team: Vec<usize> = (0..obs.agents()).collect();
-        let first = assign_clusters(&t.plans, &team, &clusters, &|_, _| 0.0, h * w);
-        t.price(obs, &clusters);
-        let routes = plan_routes(&t.costs, &first, cfg.beta);
+        let (clusters, routes) = t.plan(obs, &vec![None; obs.agents()]);
         let picks = routes.iter().map(|r| r.first().copied()).collect();
         (clusters, picks)
+    }
+
+    /// The team's routes on `obs` (the plans updated for it) over the
+    /// clusters of `cfg.cluster` cells: the minimum-cost first clusters,
+    /// then [`plan_routes`]. `barred[i]`: cells agent `i` may not take
+    /// first unless they hold its only cluster (a cluster sharing a cell
+    /// with them costs more than any path in the assignment and is no
+    /// first cluster but the assigned one in the routes).
+    fn plan(
+        &mut self,
+        obs: &CompactObs<'_>,
+        barred: &[Option<Vec<usize>>],
+    ) -> (Vec<Vec<usize>>, Vec<Vec<usize>>) {
+        let (h, w) = (obs.height, obs.width);
+        let clusters = frontier_clusters(
+            &self.plans.frontier,
+            h,
+            w,
+            self.cfg.cluster,
+            &mut self.cluster_of,
+        );
+        let is_barred = |i: usize, c: usize| {
+            barred[i]
+                .as_ref()
+                .is_some_and(|b| clusters[c].iter().any(|x| b.contains(x)))
+        };
+        // A barred pair costs more than any path (it stays possible when
+        // it is the agent's only cluster).
+        let penalty = (h * w) as f64;
+        let bonus = |i: usize, c: usize| if is_barred(i, c) { -penalty } else { 0.0 };
+        let team: Vec<usize> = (0..obs.agents()).collect();
+        let first = assign_clusters(&self.plans, &team, &clusters, &bonus, h * w);
+        self.price(obs, &clusters);
+        for (i, f) in first.iter().enumerate() {
+            for c in 0..clusters.len() {
+                if is_barred(i, c) && *f != Some(c) {
+                    self.costs.start[i][c] = None;
+                }
+            }
+        }
+        let routes = plan_routes(&self.costs, &first, self.cfg.beta);
+        (clusters, routes)
     }
 
     /// The path lengths of [`RouteCosts`] for `clusters` on `obs`: agents'
@@ -335,7 +372,6 @@ impl TeamPolicy for Tour {
 
     fn act(&mut self, obs: CompactObs<'_>, actions: &mut [Action]) {
         self.plans.update(&obs);
-        let (h, w) = (obs.height, obs.width);
         let k = obs.agents();
         self.goals.resize(k, None);
         self.progress.resize(k, (UNREACHED, 0));
@@ -364,33 +400,7 @@ impl TeamPolicy for Tour {
             }
         }
         if event {
-            let clusters = frontier_clusters(
-                &self.plans.frontier,
-                h,
-                w,
-                self.cfg.cluster,
-                &mut self.cluster_of,
-            );
-            let is_barred = |i: usize, c: usize| {
-                barred[i]
-                    .as_ref()
-                    .is_some_and(|b| clusters[c].iter().any(|x| b.contains(x)))
-            };
-            // A barred pair costs more than any path (it stays possible when
-            // it is the agent's only cluster).
-            let penalty = (h * w) as f64;
-            let bonus = |i: usize, c: usize| if is_barred(i, c) { -penalty } else { 0.0 };
-            let team: Vec<usize> = (0..k).collect();
-            let first = assign_clusters(&self.plans, &team, &clusters, &bonus, h * w);
-            self.price(&obs, &clusters);
-            for (i, f) in first.iter().enumerate() {
-                for c in 0..clusters.len() {
-                    if is_barred(i, c) && *f != Some(c) {
-                        self.costs.start[i][c] = None;
-                    }
-                }
-            }
-            let routes = plan_routes(&self.costs, &first, self.cfg.beta);
+            let (clusters, routes) = self.plan(&obs, &barred);
             for (i, route) in routes.iter().enumerate() {
                 self.goals[i] = route.first().map(|&c| clusters[c].clone());
                 self.progress[i] = (UNREACHED, 0);
