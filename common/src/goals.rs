@@ -490,6 +490,8 @@ pub struct GoalLevel<C> {
     kept: Vec<u32>,
     scratch: Vec<usize>,
     agent_buf: Vec<f32>,
+    /// The goals the agents walk to this step ([`GoalConfig::wait_behind`]).
+    walking: Vec<Option<Vec<usize>>>,
     recording: bool,
     /// With recording on: the decisions of the last [`TeamPolicy::act`]
     /// (step 0; the caller knows the segment step).
@@ -515,6 +517,7 @@ impl<C: GoalChooser> GoalLevel<C> {
             kept: Vec::new(),
             scratch: Vec::new(),
             agent_buf: Vec::new(),
+            walking: Vec::new(),
             recording: false,
             last: Vec::new(),
             decisions: 0,
@@ -650,24 +653,33 @@ impl<C: GoalChooser> TeamPolicy for GoalLevel<C> {
             self.goals[i] = Some(cells);
             self.anchors[i] = Some(anchor);
         }
-        let waiting: Vec<Option<Vec<usize>>>;
-        let walking = if self.cfg.wait_behind {
-            waiting = (0..k)
-                .map(|i| (!self.behind(i)).then(|| self.goals[i].clone()).flatten())
-                .collect();
-            &waiting
-        } else {
-            &self.goals
-        };
+        // With waiting: the goals of the agents that walk, in a buffer kept
+        // between steps (`clone_from` reuses its cells' allocations).
+        let mut walking = std::mem::take(&mut self.walking);
+        if self.cfg.wait_behind {
+            walking.resize(k, None);
+            for (i, w) in walking.iter_mut().enumerate() {
+                if self.behind(i) {
+                    *w = None;
+                } else {
+                    w.clone_from(&self.goals[i]);
+                }
+            }
+        }
         walk(
             &mut self.plans,
             &obs,
-            walking,
+            if self.cfg.wait_behind {
+                &walking
+            } else {
+                &self.goals
+            },
             self.tie,
             self.scan_range,
             &mut self.rng,
             actions,
         );
+        self.walking = walking;
         for kept in &mut self.kept {
             *kept += 1;
         }
