@@ -396,8 +396,7 @@ impl PathTorso {
             let span = cmappo_common::preset::PATH_MAX_COST as f64 - PATH_MIN_COST;
             ((candle_nn::ops::sigmoid(&uc)? * span)? + PATH_MIN_COST)?
         } else {
-            // softplus(u) = relu(u) + log(1 + e^-|u|), stable for large |u|.
-            ((uc.relu()? + (uc.abs()?.neg()?.exp()? + 1.0)?.log()?)? + PATH_MIN_COST)?
+            (softplus(&uc)? + PATH_MIN_COST)?
         };
         if self.spec.walls {
             // Planes (0/1) read as the move mask reads them.
@@ -1105,6 +1104,12 @@ impl PolicyModel {
     }
 }
 
+/// softplus(u) = log(1 + e^u) elementwise, as relu(u) + log(1 + e^-|u|):
+/// stable for large |u| (no overflow, no cancellation).
+pub fn softplus(u: &Tensor) -> Result<Tensor> {
+    u.relu()? + (u.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
 /// Samples an action from 4 logits with a uniform number `u` in [0, 1).
 pub fn sample_action(logits: &[f32], u: f32) -> usize {
     let m = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -1326,6 +1331,20 @@ impl TeamPolicy for NetPolicy {
 mod tests {
     use super::*;
     use cmappo_common::obs::CHANNELS;
+
+    /// Golden values: log1p(exp(x)) in Python's math module (float64):
+    /// x = -30, 0, 2, 30 give 9.357623e-14, 0.6931472, 2.126928, 30.0.
+    #[test]
+    fn softplus_is_stable_at_both_ends() {
+        let u = Tensor::new(&[-30f32, 0.0, 2.0, 30.0], &Device::Cpu).unwrap();
+        let got: Vec<f32> = softplus(&u).unwrap().to_vec1().unwrap();
+        let want = [9.357623e-14f32, std::f32::consts::LN_2, 2.126_928, 30.0];
+        for (g, w) in got.iter().zip(want) {
+            // Within 1e-6, relative above 1 (f32: at -30 the log term
+            // rounds to 0, which is what the stable form allows).
+            assert!((g - w).abs() <= 1e-6 * w.max(1.0), "{got:?}");
+        }
+    }
 
     #[test]
     fn shapes_flops_and_team_size_independence() {

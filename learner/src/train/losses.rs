@@ -110,10 +110,9 @@ pub fn adapt_beta(beta: f32, kl: f32, target: f32, alpha: f32, min: f32, max: f3
 
 /// The reward prediction of `ppo.reveal_loss`: the mean binary
 /// cross-entropy of logits `u` (n,) against labels `y` (n,) in {0, 1},
-/// softplus(u) - y u with the stable softplus relu(u) + log(1 + e^-|u|).
+/// softplus(u) - y u ([`cmappo_nn::nets::softplus`], the stable form).
 pub fn reveal_loss(u: &Tensor, y: &Tensor) -> Result<Tensor> {
-    let softplus = (u.relu()? + (u.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-    (softplus - (u * y)?)?.mean_all()
+    (cmappo_nn::nets::softplus(u)? - (u * y)?)?.mean_all()
 }
 
 /// The reach prediction of `ppo.reach_loss`: the Huber loss (delta 1) of
