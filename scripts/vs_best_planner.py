@@ -16,6 +16,7 @@ every policy that is not a planner of --best). One markdown row per policy;
 import json
 import math
 import os
+import re
 import sys
 
 DEV_BEST = {("maze", 1): "nearest-goal", ("office", 1): "tour"}
@@ -48,7 +49,8 @@ def main(argv):
         elif a == "--best":
             for kv in next(it).split(","):
                 cell, planner = kv.split("=")
-                best[(cell.rstrip("0123456789"), int(cell[len(cell.rstrip("0123456789")):]))] = planner
+                kind, agents = re.fullmatch(r"([a-z]+)(\d+)", cell).groups()
+                best[(kind, int(agents))] = planner
         else:
             dirs.append(a)
     if not dirs:

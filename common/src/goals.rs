@@ -21,11 +21,11 @@ use serde::{Deserialize, Serialize};
 use crate::bfs::UNREACHED;
 use crate::env::{Action, Env};
 use crate::error::{CommonError, Result};
-use crate::obs::{CELL_FREE, CompactObs};
+use crate::obs::CompactObs;
 use crate::planners::frontier_clusters;
 use crate::planning::{Plans, TieBreak, chebyshev, scan_gain, walk};
 use crate::policy::TeamPolicy;
-use crate::tour::{RouteCosts, plan_routes};
+use crate::tour::{RouteCosts, between_clusters, plan_routes};
 use crate::trajectory::{GoalDecision, Segment};
 
 /// Features per candidate, each in [0, 1], in this order:
@@ -250,30 +250,8 @@ pub fn candidates(
 /// to the nearest other candidate ([`UNREACHED`] when none).
 fn route_features(obs: &CompactObs<'_>, reachable: &[(u32, Candidate)]) -> (Vec<f32>, Vec<u32>) {
     let n = reachable.len();
-    let cells = obs.cells;
-    let mut bfs = crate::bfs::Bfs::default();
-    let between: Vec<Vec<Option<u32>>> = reachable
-        .iter()
-        .map(|(_, c)| {
-            bfs.run(
-                obs.height,
-                obs.width,
-                &c.cells,
-                |x| cells[x] == CELL_FREE,
-                |_, _| false,
-            );
-            reachable
-                .iter()
-                .map(|(_, o)| {
-                    o.cells
-                        .iter()
-                        .map(|&x| bfs.dist[x])
-                        .min()
-                        .filter(|&v| v != UNREACHED)
-                })
-                .collect()
-        })
-        .collect();
+    let cells: Vec<&[usize]> = reachable.iter().map(|(_, c)| &c.cells[..]).collect();
+    let between = between_clusters(obs, &cells, &mut crate::bfs::Bfs::default());
     let nearest_other = (0..n)
         .map(|a| {
             (0..n)
@@ -709,6 +687,10 @@ pub struct DecisionInput {
 impl DecisionInput {
     pub fn candidate_count(&self) -> usize {
         self.candidates.len() / GOAL_FEATURES
+    }
+    /// The team's size (one agent token each).
+    pub fn agent_count(&self) -> usize {
+        self.agents.len() / AGENT_FEATURES
     }
 }
 

@@ -328,39 +328,56 @@ impl Tour {
     }
 
     /// The path lengths of [`RouteCosts`] for `clusters` on `obs`: agents'
-    /// from their fields, between clusters by a BFS from each cluster's
-    /// cells through known free cells (team-mates move, so they are no
-    /// obstacles here).
+    /// from their fields, between clusters by [`between_clusters`].
     fn price(&mut self, obs: &CompactObs<'_>, clusters: &[Vec<usize>]) {
-        let nearest =
-            |d: &[u32], c: &[usize]| c.iter().map(|&x| d[x]).min().filter(|&v| v != UNREACHED);
         let k = obs.agents();
         self.costs.start = (0..k)
             .map(|i| {
                 clusters
                     .iter()
-                    .map(|c| nearest(&self.plans.dists[i], c))
+                    .map(|c| nearest_cell(&self.plans.dists[i], c))
                     .collect()
             })
             .collect();
-        let cells = obs.cells;
-        self.costs.between = clusters
-            .iter()
-            .map(|c| {
-                self.bfs.run(
-                    obs.height,
-                    obs.width,
-                    c,
-                    |x| cells[x] == CELL_FREE,
-                    |_, _| false,
-                );
-                clusters
-                    .iter()
-                    .map(|d| nearest(&self.bfs.dist, d))
-                    .collect()
-            })
-            .collect();
+        self.costs.between = between_clusters(obs, clusters, &mut self.bfs);
     }
+}
+
+/// The path length in `dist` to the nearest of `cells` (`None`: none is
+/// reached).
+fn nearest_cell(dist: &[u32], cells: &[usize]) -> Option<u32> {
+    cells
+        .iter()
+        .map(|&x| dist[x])
+        .min()
+        .filter(|&v| v != UNREACHED)
+}
+
+/// [`RouteCosts::between`] for `clusters` on `obs`: from each cluster's
+/// cells (a BFS through known free cells; team-mates move, so they are no
+/// obstacles here) to the nearest cell of every cluster.
+pub fn between_clusters<C: AsRef<[usize]>>(
+    obs: &CompactObs<'_>,
+    clusters: &[C],
+    bfs: &mut Bfs,
+) -> Vec<Vec<Option<u32>>> {
+    let cells = obs.cells;
+    clusters
+        .iter()
+        .map(|c| {
+            bfs.run(
+                obs.height,
+                obs.width,
+                c.as_ref(),
+                |x| cells[x] == CELL_FREE,
+                |_, _| false,
+            );
+            clusters
+                .iter()
+                .map(|d| nearest_cell(&bfs.dist, d.as_ref()))
+                .collect()
+        })
+        .collect()
 }
 
 impl TeamPolicy for Tour {

@@ -131,6 +131,15 @@ pub struct PpoConfig {
     pub reach_loss: f32,
 }
 
+impl PpoConfig {
+    /// Whether a goal-level run imitates a teacher at all (`imitation` or
+    /// `imitation_alone` above 0): then every decision's teacher is
+    /// computed at ingest.
+    pub fn imitates(&self) -> bool {
+        self.imitation > 0.0 || self.imitation_alone > 0.0
+    }
+}
+
 impl Default for PpoConfig {
     fn default() -> Self {
         Self {
@@ -618,7 +627,7 @@ impl TrainConfig {
         if !(p.imitation_alone.is_finite() && p.imitation_alone >= 0.0) {
             return bad("ppo.imitation_alone must be a finite number >= 0");
         }
-        if (p.imitation > 0.0 || p.imitation_alone > 0.0) && !self.model.goal_level() {
+        if p.imitates() && !self.model.goal_level() {
             return bad(
                 "ppo.imitation is the goal-level warm start (it imitates the assignment planner's goals); a move-level model has ppo.progress_loss instead",
             );

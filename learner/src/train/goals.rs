@@ -23,7 +23,7 @@ use std::time::Instant;
 
 use candle_core::{Module, Tensor};
 use cmappo_common::CommonError;
-use cmappo_common::goals::{AGENT_FEATURES, DecisionInput};
+use cmappo_common::goals::DecisionInput;
 use cmappo_common::trajectory::Segment;
 use cmappo_nn::nets::{GoalInputs, GoalNet, ValueNet};
 
@@ -417,8 +417,7 @@ impl GoalBatch<'_> {
             let s = &self.samples[i];
             let on = s.teacher.map_or(0.0, |_| 1.0);
             has.push(on);
-            let team = s.input.agents.len() / AGENT_FEATURES;
-            weights.push(on * decision_imitation(imitation, alone, team));
+            weights.push(on * decision_imitation(imitation, alone, s.input.agent_count()));
         }
         let logp = candle_nn::ops::log_softmax(logits, 1)?;
         let idx = Tensor::from_vec(targets, (chunk.len(), 1), self.device)?;

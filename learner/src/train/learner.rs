@@ -203,7 +203,9 @@ impl Learner {
                         &seg,
                         self.cfg.goals,
                         self.cfg.env.scan_range,
-                        (self.cfg.ppo.imitation > 0.0 || self.cfg.ppo.imitation_alone > 0.0)
+                        self.cfg
+                            .ppo
+                            .imitates()
                             .then_some(self.cfg.ppo.imitation_teacher),
                     )
                 })
