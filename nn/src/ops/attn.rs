@@ -25,7 +25,7 @@ pub const NORM_EPS: f32 = 1e-5;
 /// The dot product of two equally long slices in eight independent lanes,
 /// which the compiler keeps in one vector register (a plain `zip().sum()`
 /// is one serial chain of additions).
-#[inline]
+#[inline(always)]
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
@@ -42,7 +42,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// y += a x, elementwise.
-#[inline]
+#[inline(always)]
 pub(crate) fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
     for (yi, xi) in y.iter_mut().zip(x) {
         *yi += a * xi;
@@ -58,6 +58,7 @@ pub struct LayerNorm {
 }
 
 /// A row's mean and 1 / sqrt(var + eps).
+#[inline(always)]
 fn stats(x: &[f32]) -> (f32, f32) {
     let d = x.len() as f32;
     let mean = lanes_sum(x, |v| v) / d;
@@ -68,7 +69,7 @@ fn stats(x: &[f32]) -> (f32, f32) {
 /// The sum of `f` over a slice in eight independent lanes, then pairwise
 /// over the lanes (a plain `iter().sum()` is one serial chain of additions,
 /// which set the layer norm's speed at the goal network's width of 32).
-#[inline]
+#[inline(always)]
 fn lanes_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut acc = [0f32; 8];
     let c = x.chunks_exact(8);
@@ -221,25 +222,32 @@ impl Attention {
         self.d / self.heads
     }
 
-    /// Row `i` of set `s`'s probabilities for `head` into `p` (length t).
-    fn probs(&self, qkv: &[f32], bias: &[f32], s: usize, head: usize, i: usize, p: &mut [f32]) {
+    /// Set `s`'s `part` (1: keys, 2: values) of `head`, times `scale`,
+    /// transposed into `kt` (dh rows of t): a query's scores are then dh
+    /// row updates over all the keys at once (vectorized over the keys)
+    /// instead of t dot products of dh, each ending in a horizontal sum.
+    #[inline(always)]
+    fn part_t(&self, qkv: &[f32], s: usize, part: usize, head: usize, scale: f32, kt: &mut [f32]) {
         let (t, d, dh) = (self.t, self.d, self.dh());
-        let scale = 1.0 / (dh as f32).sqrt();
-        let at = |tok: usize, part: usize| (s * t + tok) * 3 * d + part * d + head * dh;
-        let q = &qkv[at(i, 0)..at(i, 0) + dh];
-        let mut m = f32::NEG_INFINITY;
-        for (u, pu) in p.iter_mut().enumerate() {
-            let k = &qkv[at(u, 1)..at(u, 1) + dh];
-            *pu = dot(q, k) * scale + bias[s * t + u];
-            m = m.max(*pu);
+        for u in 0..t {
+            let k = &qkv[(s * t + u) * 3 * d + part * d + head * dh..][..dh];
+            for (j, &kj) in k.iter().enumerate() {
+                kt[j * t + u] = kj * scale;
+            }
         }
-        for pu in p.iter_mut() {
-            *pu = exp_nonpositive(*pu - m);
-        }
-        let inv = 1.0 / lanes_sum(p, |v| v);
-        for pu in p.iter_mut() {
-            *pu *= inv;
-        }
+    }
+}
+
+/// Softmax of one row of scores in place (the maximum subtracted first).
+#[inline(always)]
+fn softmax_in_place(p: &mut [f32]) {
+    let m = p.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    for pu in p.iter_mut() {
+        *pu = exp_nonpositive(*pu - m);
+    }
+    let inv = 1.0 / lanes_sum(p, |v| v);
+    for pu in p.iter_mut() {
+        *pu *= inv;
     }
 }
 
@@ -249,7 +257,7 @@ impl Attention {
 /// `e^r` (within 3e-7 of `f32::exp`, relative; tested below), times `2^k`
 /// put in the exponent bits; 0 below -87, where `e^x` leaves the normal
 /// floats, so that a padding key's probability is exactly 0.
-#[inline]
+#[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
     const LOG2_E: f32 = std::f32::consts::LOG2_E;
     // ln 2 split in two so that k ln 2 is exact in the high part.
@@ -273,25 +281,41 @@ pub fn exp_nonpositive(x: f32) -> f32 {
 impl Attention {
     /// Every query's probabilities, set by set and head by head: row `i`
     /// of set `s`'s head `head` at `((s * heads + head) * t + i) * t`.
+    /// Scores are `key bias + q . (k / sqrt(dh))`.
     pub fn probs_all(&self, qkv: &[f32], bias: &[f32]) -> Vec<f32> {
-        let (b, t, heads) = (self.b, self.t, self.heads);
+        let (b, t, d, dh, heads) = (self.b, self.t, self.d, self.dh(), self.heads);
+        let scale = 1.0 / (dh as f32).sqrt();
         let mut all = vec![0f32; b * heads * t * t];
-        for (row, p) in all.chunks_exact_mut(t).enumerate() {
-            let (s, head, i) = (row / (heads * t), row / t % heads, row % t);
-            self.probs(qkv, bias, s, head, i, p);
+        let mut kt = vec![0f32; dh * t];
+        for (sh, block) in all.chunks_exact_mut(t * t).enumerate() {
+            let (s, head) = (sh / heads, sh % heads);
+            self.part_t(qkv, s, 1, head, scale, &mut kt);
+            let key_bias = &bias[s * t..(s + 1) * t];
+            for (i, p) in block.chunks_exact_mut(t).enumerate() {
+                let q = &qkv[(s * t + i) * 3 * d + head * dh..][..dh];
+                p.copy_from_slice(key_bias);
+                for (&qj, ktj) in q.iter().zip(kt.chunks_exact(t)) {
+                    axpy(p, qj, ktj);
+                }
+                softmax_in_place(p);
+            }
         }
         all
     }
 
     /// The output from the probabilities of [`Self::probs_all`]: `qkv`
-    /// (b t, 3 d) into `out` (b t, d), which must start at zero.
+    /// (b t, 3 d) into `out` (b t, d), which must start at zero. Padding
+    /// keys (probability exactly 0) are skipped.
     pub fn forward_from(&self, qkv: &[f32], probs: &[f32], out: &mut [f32]) {
         let (t, d, dh, heads) = (self.t, self.d, self.dh(), self.heads);
         for (row, p) in probs.chunks_exact(t).enumerate() {
             let (s, head, i) = (row / (heads * t), row / t % heads, row % t);
             let o = &mut out[(s * t + i) * d + head * dh..][..dh];
+            let v = &qkv[s * t * 3 * d + 2 * d + head * dh..];
             for (u, &pu) in p.iter().enumerate() {
-                axpy(o, pu, &qkv[(s * t + u) * 3 * d + 2 * d + head * dh..][..dh]);
+                if pu != 0.0 {
+                    axpy(o, pu, &v[u * 3 * d..][..dh]);
+                }
             }
         }
     }
@@ -576,38 +600,41 @@ mod tests {
         assert_eq!(exp_nonpositive(-88.0), 0.0);
     }
 
-    /// The same for attention, with padded keys in one of the sets.
+    /// The same for attention, with padded keys in one of the sets, at a
+    /// small odd size and at the goal network's (20 tokens, width 32, two
+    /// heads).
     #[test]
     fn attention_matches_candle() {
         let dev = Device::Cpu;
-        let (b, t, d, heads) = (3, 5, 8, 2);
-        let qkv = Var::from_vec(rand(b * t * 3 * d, 0.7), (b * t, 3 * d), &dev).unwrap();
-        let mut bias = vec![0f32; b * t];
-        bias[t + 3] = -1e9;
-        bias[t + 4] = -1e9;
-        let bias = Tensor::from_vec(bias, (b, t), &dev).unwrap();
-        let mix = Tensor::from_vec(rand(b * t * d, 3.0), (b * t, d), &dev).unwrap();
-        let ours = attention(qkv.as_tensor(), &bias, heads).unwrap();
-        let theirs = attn_ref(qkv.as_tensor(), &bias, heads);
-        close(&ours, &theirs, 1e-5);
-        let g1 = (ours * &mix)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let g2 = (theirs * &mix)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        close(
-            g1.get(qkv.as_tensor()).unwrap(),
-            g2.get(qkv.as_tensor()).unwrap(),
-            1e-4,
-        );
-        assert!(attention(qkv.as_tensor(), &bias, 3).is_err());
+        for (b, t, d, heads) in [(3, 5, 8, 2), (4, 20, 32, 2)] {
+            let qkv = Var::from_vec(rand(b * t * 3 * d, 0.7), (b * t, 3 * d), &dev).unwrap();
+            let mut bias = vec![0f32; b * t];
+            bias[2 * t - 2] = -1e9;
+            bias[2 * t - 1] = -1e9;
+            let bias = Tensor::from_vec(bias, (b, t), &dev).unwrap();
+            let mix = Tensor::from_vec(rand(b * t * d, 3.0), (b * t, d), &dev).unwrap();
+            let ours = attention(qkv.as_tensor(), &bias, heads).unwrap();
+            let theirs = attn_ref(qkv.as_tensor(), &bias, heads);
+            close(&ours, &theirs, 1e-5);
+            let g1 = (ours * &mix)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let g2 = (theirs * &mix)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            close(
+                g1.get(qkv.as_tensor()).unwrap(),
+                g2.get(qkv.as_tensor()).unwrap(),
+                1e-4,
+            );
+            assert!(attention(qkv.as_tensor(), &bias, 3).is_err());
+        }
     }
 
     /// The backward reads the probabilities the forward kept; a second
