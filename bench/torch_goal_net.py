@@ -84,12 +84,14 @@ def main() -> None:
     p.add_argument("--height", type=int, default=20)
     p.add_argument("--width", type=int, default=20)
     p.add_argument("--seconds", type=float, default=3.0)
+    p.add_argument("--channels", type=int, default=5,
+                   help="critic input planes (6 for goals-privileged)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(1)
     policy = GoalNet()
-    value = grid_net(a.height, a.width, 1, 5)
+    value = grid_net(a.height, a.width, 1, a.channels)
     p_opt = torch.optim.Adam(policy.parameters(), lr=3e-4)
     v_opt = torch.optim.Adam(value.parameters(), lr=1e-3)
     out = {}
@@ -120,7 +122,7 @@ def main() -> None:
         p_opt.step()
 
     out[f"policy_update_mb{mb}"] = samples_per_s(policy_step, mb, a.seconds)
-    planes = obs(mb, 5, a.height, a.width)
+    planes = obs(mb, a.channels, a.height, a.width)
 
     def value_step():
         loss = (value(planes).squeeze(1) - ret).pow(2).mean()

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use candle_core::Device;
 use cmappo_common::goals::GoalLevel;
 use cmappo_common::metrics::EpisodeMetrics;
+use cmappo_common::obs::{CELL_FREE, CELL_WALL};
 use cmappo_common::preset::encode_input;
 use cmappo_common::trajectory::GoalTrack;
 pub use cmappo_common::trajectory::RolloutConfig;
@@ -148,6 +149,19 @@ impl RolloutWorker {
                 decisions: Vec::new(),
             }
         });
+        if self.cfg.preset.privileged() {
+            // The privileged critic's true map (training-time only).
+            let grid = env.grid();
+            s.true_cells = (0..env.height() * env.width())
+                .map(|c| {
+                    if grid.is_wall_at(c) {
+                        CELL_WALL
+                    } else {
+                        CELL_FREE
+                    }
+                })
+                .collect();
+        }
         s
     }
 
@@ -338,6 +352,7 @@ impl RolloutWorker {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use cmappo_common::obs::CELL_UNKNOWN;
     use cmappo_common::preset::ModelPreset;
     use cmappo_nn::nets::Networks;
 
@@ -392,6 +407,39 @@ mod tests {
         );
         w.step(&mut segs, &mut ended).unwrap();
         assert_eq!(w.version(), 8);
+    }
+
+    /// A worker of a privileged-critic run sends the true map of its
+    /// episode's grid with every segment (free and wall codes, as the
+    /// learner's check wants); a `goals` worker sends none.
+    #[test]
+    fn privileged_segments_carry_the_true_map() {
+        for preset in [ModelPreset::GoalsPrivileged, ModelPreset::Goals] {
+            let mut c = cfg();
+            c.preset = preset;
+            let nets = Networks::new(preset, 10, 10, 1, &Device::Cpu).unwrap();
+            let bytes = nets.policy_bytes().unwrap();
+            let mut w = RolloutWorker::new(c.clone(), &bytes, 0, Stage::FULL).unwrap();
+            let (mut segs, mut ended) = (Vec::new(), Vec::new());
+            for _ in 0..30 {
+                w.step(&mut segs, &mut ended).unwrap();
+            }
+            w.flush(&mut segs);
+            assert!(!segs.is_empty());
+            for s in &segs {
+                c.check_segment(s).unwrap();
+                if preset.privileged() {
+                    assert_eq!(s.true_cells.len(), 100);
+                    // Every cell the team has seen agrees with the truth.
+                    for (t, &team) in s.cells.iter().enumerate() {
+                        let truth = s.true_cells[t % 100];
+                        assert!(team == CELL_UNKNOWN || team == truth, "cell {t}");
+                    }
+                } else {
+                    assert!(s.true_cells.is_empty());
+                }
+            }
+        }
     }
 
     /// A goal-level worker's segments carry its decisions and no move

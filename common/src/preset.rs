@@ -106,6 +106,16 @@ pub enum ModelPreset {
     /// and every agent's position) and the ICM are the `grid` networks on
     /// the five planes.
     Goals,
+    /// The `goals` policy with a privileged critic (DESIGN.md section 10,
+    /// the issue's "a critic that also sees privileged training-time
+    /// information"): the value network (and the ICM) read a sixth plane,
+    /// the cells that are free on the true map and not yet seen by the
+    /// team ([`Segment::true_free`](crate::trajectory::Segment)), which
+    /// the actors send with every segment of such a run. The policy is the
+    /// `goals` network on the same candidates: nothing privileged reaches
+    /// a decision, and acting (eval, export, Python) is the same.
+    #[serde(rename = "goals-privileged")]
+    GoalsPrivileged,
 }
 
 /// Which frontier-distance field a preset's progress plane reads (and the
@@ -299,7 +309,7 @@ const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2,
 const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
 
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 13] = [
+pub const PRESETS: [PresetSpec; 14] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -517,6 +527,23 @@ pub const PRESETS: [PresetSpec; 13] = [
             ffn: 64,
         }),
     },
+    PresetSpec {
+        preset: ModelPreset::GoalsPrivileged,
+        name: "goals-privileged",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: None,
+        path: None,
+        goals: Some(GoalNetSpec {
+            width: 32,
+            heads: 2,
+            layers: 2,
+            ffn: 64,
+        }),
+    },
 ];
 
 impl ModelPreset {
@@ -537,7 +564,14 @@ impl ModelPreset {
     /// Input planes per agent: the five 0/1 channels of [`crate::obs::Channel`],
     /// plus the frontier-progress plane for `ego-frontier` and `ego-voronoi`.
     pub fn channels(self) -> usize {
-        CHANNELS + self.frontier_field().is_some() as usize
+        CHANNELS + self.frontier_field().is_some() as usize + self.privileged() as usize
+    }
+
+    /// Whether the critic (and the ICM) read the privileged plane of
+    /// [`ModelPreset::GoalsPrivileged`]: a training-time input the actors
+    /// send and no policy reads.
+    pub fn privileged(self) -> bool {
+        matches!(self, ModelPreset::GoalsPrivileged)
     }
 
     /// The field the preset's progress plane reads, if it has one.
@@ -675,7 +709,8 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
         | ModelPreset::VinPathCritic
         | ModelPreset::VinPathWalls
         | ModelPreset::VinPathFar
-        | ModelPreset::Goals => obs.encode_team(out),
+        | ModelPreset::Goals
+        | ModelPreset::GoalsPrivileged => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
         ModelPreset::EgoVoronoi => obs.encode_team_centered_owned(out),
@@ -704,7 +739,8 @@ pub fn encode_agent_input(
         | ModelPreset::VinPathCritic
         | ModelPreset::VinPathWalls
         | ModelPreset::VinPathFar
-        | ModelPreset::Goals => obs.encode_agent(agent, out),
+        | ModelPreset::Goals
+        | ModelPreset::GoalsPrivileged => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
             let (h, w) = (obs.height, obs.width);

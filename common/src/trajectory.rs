@@ -8,7 +8,7 @@ use crate::goals::GoalConfig;
 use crate::grid::Pos;
 use crate::mapgen::MapKind;
 use crate::metrics::EpisodeMetrics;
-use crate::obs::{CELL_WALL, CompactObs};
+use crate::obs::{CELL_FREE, CELL_WALL, CompactObs};
 use crate::preset::ModelPreset;
 
 /// One goal decision of a goal-level policy (DESIGN.md section 10): at
@@ -68,6 +68,11 @@ pub struct Segment {
     /// A goal-level policy's decisions (the moves in `actions` are its
     /// executor's).
     pub goals: Option<GoalTrack>,
+    /// The true map (cell codes, free or wall, `height * width`), sent only
+    /// in a run whose critic is privileged
+    /// ([`ModelPreset::privileged`](crate::preset::ModelPreset::privileged)),
+    /// empty otherwise. No policy reads it.
+    pub true_cells: Vec<u8>,
 }
 
 impl Segment {
@@ -97,6 +102,7 @@ impl Segment {
             truncated: false,
             episode: None,
             goals: None,
+            true_cells: Vec::new(),
         }
     }
 
@@ -378,6 +384,31 @@ impl RolloutConfig {
                 } else {
                     "chooses moves"
                 }
+            ));
+        }
+        let n = seg.height * seg.width;
+        if self.preset.privileged() {
+            if seg.true_cells.len() != n {
+                return bad(format!(
+                    "true map of {} cells, the {} preset's critic needs the {n} of the grid",
+                    seg.true_cells.len(),
+                    self.preset
+                ));
+            }
+            if let Some(c) = seg
+                .true_cells
+                .iter()
+                .position(|&c| c != CELL_FREE && c != CELL_WALL)
+            {
+                return bad(format!(
+                    "true map cell {c} has code {}, expected free ({CELL_FREE}) or wall ({CELL_WALL})",
+                    seg.true_cells[c]
+                ));
+            }
+        } else if !seg.true_cells.is_empty() {
+            return bad(format!(
+                "a true map was sent, the {} preset's critic does not read one",
+                self.preset
             ));
         }
         seg.validate(self.segment_steps)

@@ -269,10 +269,11 @@ pub fn goal_nets_throughput(
         Ok(())
     })?;
     push(&format!("policy_update_mb{mb}"), r);
-    let planes: Vec<f32> = (0..mb * 5 * height * width)
+    let c = preset.channels();
+    let planes: Vec<f32> = (0..mb * c * height * width)
         .map(|_| (rng.random::<f32>() < 0.3) as u8 as f32)
         .collect();
-    let x = Tensor::from_vec(planes, (mb, 5, height, width), &dev)?;
+    let x = Tensor::from_vec(planes, (mb, c, height, width), &dev)?;
     let mut vopt = Adam::new(nets.vars("value."), 3e-4, 1e-8)?;
     let r = rate(seconds, mb, || {
         let l = value_loss(&nets.value.forward(&x)?, &ret)?;

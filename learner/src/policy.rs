@@ -116,7 +116,8 @@ impl PolicySource {
             | ModelPreset::VinPathCritic
             | ModelPreset::VinPathWalls
             | ModelPreset::VinPathFar
-            | ModelPreset::Goals => true,
+            | ModelPreset::Goals
+            | ModelPreset::GoalsPrivileged => true,
         };
         if !fits {
             return Err(load(format!(
@@ -138,7 +139,8 @@ impl PolicySource {
             | ModelPreset::VinPathCritic
             | ModelPreset::VinPathWalls
             | ModelPreset::VinPathFar
-            | ModelPreset::Goals => (height, width),
+            | ModelPreset::Goals
+            | ModelPreset::GoalsPrivileged => (height, width),
             _ => (s.height, s.width),
         };
         let model =

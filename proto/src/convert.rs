@@ -174,6 +174,10 @@ pub fn segment_to_wire(s: &Segment) -> pb::Segment {
     pack_positions(&s.positions, &mut positions);
     let mut final_positions = Vec::with_capacity(2 * s.final_positions.len());
     pack_positions(&s.final_positions, &mut final_positions);
+    let mut true_cells = Vec::new();
+    if !s.true_cells.is_empty() {
+        pack_cells(&s.true_cells, &mut true_cells);
+    }
     pb::Segment {
         height: s.height as u32,
         width: s.width as u32,
@@ -192,6 +196,7 @@ pub fn segment_to_wire(s: &Segment) -> pb::Segment {
         terminated: s.terminated,
         truncated: s.truncated,
         goals: s.goals.as_ref().map(goals_to_wire),
+        true_cells,
         episode: s.episode.map(|m| pb::EpisodeSummary {
             team_steps: m.team_steps,
             success: m.success,
@@ -371,6 +376,11 @@ pub fn segment_from_wire(w: pb::Segment, cfg: &RolloutConfig) -> Result<Segment,
         );
     }
     let goals = w.goals.map(goals_from_wire).transpose()?;
+    let true_cells = if w.true_cells.is_empty() {
+        Vec::new()
+    } else {
+        unpack_cells("segment.true_cells", &w.true_cells, n, 1)?
+    };
     let seg = Segment {
         height: h,
         width: wd,
@@ -389,6 +399,7 @@ pub fn segment_from_wire(w: pb::Segment, cfg: &RolloutConfig) -> Result<Segment,
         truncated: w.truncated,
         episode,
         goals,
+        true_cells,
     };
     cfg.check_segment(&seg).or_else(|e| {
         let msg = e.to_string();
@@ -680,6 +691,48 @@ mod tests {
         // 42 cells pack into 11 bytes per map.
         assert_eq!(w.cells.len(), 5 * 11);
         assert_eq!(segment_from_wire(w, &cfg()).unwrap(), s);
+    }
+
+    /// A privileged run's segments carry the true map (packed as team
+    /// maps are) and need it; every other run's must not send one.
+    #[test]
+    fn the_true_map_travels_only_to_a_privileged_critic() {
+        let mut c = cfg();
+        c.preset = ModelPreset::GoalsPrivileged;
+        let mut s = segment(3);
+        s.logits.clear();
+        s.goals = Some(GoalTrack {
+            held: vec![None, None],
+            decisions: Vec::new(),
+        });
+        let refusal = |s: &Segment, c: &RolloutConfig| {
+            segment_from_wire(segment_to_wire(s), c)
+                .unwrap_err()
+                .to_string()
+        };
+        let e = refusal(&s, &c);
+        assert!(e.contains("true map of 0 cells"), "{e}");
+        s.true_cells = s
+            .final_cells
+            .iter()
+            .map(|&x| if x == CELL_WALL { CELL_WALL } else { CELL_FREE })
+            .collect();
+        let w = segment_to_wire(&s);
+        assert_eq!(w.true_cells.len(), 11);
+        assert_eq!(segment_from_wire(w.clone(), &c).unwrap(), s);
+        let mut bad = s.clone();
+        bad.true_cells[8] = CELL_UNKNOWN;
+        let e = refusal(&bad, &c);
+        assert!(e.contains("true map cell 8 has code 0"), "{e}");
+        let mut short = w;
+        short.true_cells.pop();
+        assert_eq!(
+            segment_from_wire(short, &c).unwrap_err().field,
+            "segment.true_cells"
+        );
+        c.preset = ModelPreset::Goals;
+        let e = refusal(&s, &c);
+        assert!(e.contains("does not read one"), "{e}");
     }
 
     #[test]

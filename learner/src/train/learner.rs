@@ -10,6 +10,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::env::Action;
 use cmappo_common::goals::{DecisionInput, replay_with_teacher};
 use cmappo_common::metrics::EpisodeMetrics;
+use cmappo_common::obs::{CELL_FREE, CELL_UNKNOWN, CHANNELS, CompactObs};
 use cmappo_common::preset::{FrontierField, ModelPreset, encode_agent_input};
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{CommonError, MapKind, Stage};
@@ -581,9 +582,26 @@ pub(super) fn encode_rows(
     for (r, out) in rows.iter().zip(buf.chunks_exact_mut(per)) {
         let (seg, t) = (r.seg as usize, r.t as usize);
         let dist = frontier.map(|f| f.of(seg, t, r.agent as usize));
-        encode_agent_input(preset, &segs[seg].obs(t), r.agent as usize, dist, out);
+        let obs = segs[seg].obs(t);
+        encode_agent_input(preset, &obs, r.agent as usize, dist, out);
+        if preset.privileged() {
+            privileged_plane(&obs, &segs[seg].true_cells, &mut out[CHANNELS * ih * iw..]);
+        }
     }
     Ok(Tensor::from_slice(buf, (rows.len(), c, ih, iw), device)?)
+}
+
+/// The privileged critic's plane ([`ModelPreset::GoalsPrivileged`]): 1 at
+/// the cells free on the true map `true_cells` that the team map of `obs`
+/// has not seen, 0 elsewhere (also everywhere when the true map is absent,
+/// which ingest rejects for such a run).
+pub(super) fn privileged_plane(obs: &CompactObs<'_>, true_cells: &[u8], out: &mut [f32]) {
+    out.fill(0.0);
+    for ((o, &team), &truth) in out.iter_mut().zip(obs.cells).zip(true_cells) {
+        if team == CELL_UNKNOWN && truth == CELL_FREE {
+            *o = 1.0;
+        }
+    }
 }
 
 /// Every state of every segment as a row (the final state included), and
@@ -847,6 +865,28 @@ mod tests {
         c
     }
 
+    /// The privileged plane marks exactly the cells free on the true map
+    /// that the team map has not seen (hand-worked on a 2 x 3 map).
+    #[test]
+    fn the_privileged_plane_is_the_unseen_free_cells() {
+        // team: unknown, free, unknown / wall, unknown, unknown
+        // truth: free, free, wall / wall, free, free
+        let cells = [0u8, 1, 0, 2, 0, 0];
+        let truth = [1u8, 1, 2, 2, 1, 1];
+        let p = [Pos::new(0, 1)];
+        let obs = CompactObs {
+            height: 2,
+            width: 3,
+            cells: &cells,
+            positions: &p,
+        };
+        let mut out = [7.0f32; 6];
+        privileged_plane(&obs, &truth, &mut out);
+        assert_eq!(out, [1.0, 0.0, 0.0, 0.0, 1.0, 1.0]);
+        privileged_plane(&obs, &[], &mut out);
+        assert_eq!(out, [0.0; 6]);
+    }
+
     /// A valid 2-step, 1-agent segment on the 10x10 smoke grid.
     fn segment() -> Segment {
         let mut s = Segment::new(10, 10, 1, MapKind::Office, 1, 0);
@@ -854,7 +894,7 @@ mod tests {
         cells[11] = 1;
         cells[12] = 1;
         let p = [Pos::new(1, 1)];
-        let obs = cmappo_common::obs::CompactObs {
+        let obs = CompactObs {
             height: 10,
             width: 10,
             cells: &cells,
@@ -877,7 +917,7 @@ mod tests {
         let mut s = Segment::new(10, 10, 1, MapKind::Office, 1, 0);
         for (col, r) in [(1, 0.199f32), (2, -0.001)] {
             let p = [Pos::new(1, col)];
-            let obs = cmappo_common::obs::CompactObs {
+            let obs = CompactObs {
                 height: 10,
                 width: 10,
                 cells: &cells,

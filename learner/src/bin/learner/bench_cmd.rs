@@ -78,11 +78,13 @@ impl Peer {
             // The paper network's input is 84x84 whatever the grid.
             ModelPreset::Paper => cmd.arg(&self.paper),
             // 16 candidates and 4 agents per decision; the critic on the grid.
-            ModelPreset::Goals => cmd.arg(&self.goals).args([
+            ModelPreset::Goals | ModelPreset::GoalsPrivileged => cmd.arg(&self.goals).args([
                 "--height",
                 &height.to_string(),
                 "--width",
                 &width.to_string(),
+                "--channels",
+                &preset.channels().to_string(),
                 "--seconds",
                 &seconds.to_string(),
             ]),
