@@ -492,8 +492,8 @@ impl TrainConfig {
     /// (its inverse model predicts moves, which the policy does not
     /// choose), curriculum from stage 1 with `table1-ego`'s thresholds;
     /// updates of 8192 agent-steps in minibatches of 256 decisions, two
-    /// policy epochs, 3 M agent-steps (docs/goals.md has the runs that
-    /// chose it on the dev split).
+    /// policy epochs, 6 M agent-steps (both seeds better on the dev split
+    /// than at 3 M; docs/goals.md has the runs that chose it).
     pub fn table1_goals() -> Self {
         let mut c = Self::table1_ego();
         c.model = ModelPreset::Goals;
@@ -517,7 +517,7 @@ impl TrainConfig {
         c.ppo.value_lr = 1e-3;
         c.ppo.entropy = 0.01;
         c.ppo.policy_epochs = 2;
-        c.max_samples = 3_000_000;
+        c.max_samples = 6_000_000;
         // Alone, `tour`'s first cluster is the target throughout (clusters
         // of 3, `tour`'s size; the candidates' route features make it
         // learnable), chosen on the dev split against the warm start alone
