@@ -249,7 +249,7 @@ pub fn goal_nets_throughput(
     let r = rate(seconds, 1, || {
         let (c, a) = &d[i % d.len()];
         i += 1;
-        let logits = plain.logits(c, a);
+        let logits = plain.logits(c, a)?;
         std::hint::black_box(sample_action(&logits, srng.random::<f32>()));
         Ok(())
     })?;

@@ -366,7 +366,7 @@ impl GoalWeights {
 
     /// The logits of one decision (candidate features, [`GOAL_FEATURES`]
     /// each, at least one; agent features, [`AGENT_FEATURES`] each).
-    pub fn logits(&self, cands: &[f32], agents: &[f32]) -> Vec<f32> {
+    pub fn logits(&self, cands: &[f32], agents: &[f32]) -> Result<Vec<f32>> {
         let c = cands.len() / GOAL_FEATURES;
         let a = agents.len() / AGENT_FEATURES;
         let (d, heads) = (self.spec.width, self.spec.heads);
@@ -384,7 +384,7 @@ impl GoalWeights {
             blk.qkv.apply(&h, false, &mut qkv);
             att.clear();
             att.resize(t * d, 0.0);
-            op.forward_slices(&qkv, &bias, &mut att);
+            op.forward_slices(&qkv, &bias, &mut att)?;
             blk.out.apply(&att, false, &mut tmp);
             x.iter_mut().zip(&tmp).for_each(|(xi, ti)| *xi += ti);
             blk.norm2.apply(&x, &mut h);
@@ -395,7 +395,7 @@ impl GoalWeights {
         self.norm.apply(&x[..c * d], &mut h);
         self.score1.apply(&h, true, &mut tmp);
         self.score2.apply(&tmp, false, &mut h);
-        h
+        Ok(h)
     }
 }
 
@@ -469,7 +469,7 @@ mod tests {
                 .unwrap()
                 .to_vec1::<f32>()
                 .unwrap();
-            let fast = plain.logits(&cf, &af);
+            let fast = plain.logits(&cf, &af).unwrap();
             assert_eq!(fast.len(), c);
             for (x, y) in graph.iter().zip(&fast) {
                 assert!((x - y).abs() < 1e-4, "{graph:?} {fast:?}");

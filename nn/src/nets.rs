@@ -1086,7 +1086,7 @@ impl PolicyModel {
             .map_err(|_| candle_core::Error::Msg("goal weights lock poisoned".into()))?
             .clone();
         match cached {
-            Some(w) => Ok(w.logits(cands, agents)),
+            Some(w) => w.logits(cands, agents),
             // Weights never loaded (a fresh model): the graph.
             None => {
                 let x = GoalInputs::new([(cands, agents)], &self.device)?;

@@ -6,18 +6,23 @@
 //! (broadcast means, a strided softmax, a batched matmul per head, the
 //! transposes between them), and at the goal network's sizes (tens of
 //! tokens of width 32) a node's fixed cost, not its arithmetic, set the
-//! speed: a policy step at minibatch 256 took 140 ms. Here each is one pass
+//! speed: a policy step at minibatch 256 took 140 ms. Here each is one node
 //! over plain slices, and each backward is one op over its inputs where
 //! they are: the norm's recomputes the row statistics, the attention's
 //! reads the probabilities its forward kept (recomputing them cost a third
-//! of its backward). Checked against the composed Candle ops, forward and
-//! gradients, in the tests below.
+//! of its backward). The attention's products (per set and head: Q K^T,
+//! P V, and in the backward dO V^T, P^T dO, dS K, dS^T Q) run on the GEMM
+//! kernels ([`crate::ops::matmul`], AVX2/AVX-512 where the CPU has them)
+//! over strided views of qkv, nothing copied out: hand-written loops in the
+//! binaries' baseline SSE2 were 20-40% slower end to end. Checked against
+//! the composed Candle ops, forward and gradients, in the tests below.
 
 use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, bail};
 
 use crate::ops::geom::f32_slice;
+use crate::ops::matmul::{View, matmul, wrap};
 
 /// Layer-norm epsilon (PyTorch's default).
 pub const NORM_EPS: f32 = 1e-5;
@@ -221,21 +226,6 @@ impl Attention {
     fn dh(&self) -> usize {
         self.d / self.heads
     }
-
-    /// Set `s`'s `part` (1: keys, 2: values) of `head`, times `scale`,
-    /// transposed into `kt` (dh rows of t): a query's scores are then dh
-    /// row updates over all the keys at once (vectorized over the keys)
-    /// instead of t dot products of dh, each ending in a horizontal sum.
-    #[inline(always)]
-    fn part_t(&self, qkv: &[f32], s: usize, part: usize, head: usize, scale: f32, kt: &mut [f32]) {
-        let (t, d, dh) = (self.t, self.d, self.dh());
-        for u in 0..t {
-            let k = &qkv[(s * t + u) * 3 * d + part * d + head * dh..][..dh];
-            for (j, &kj) in k.iter().enumerate() {
-                kt[j * t + u] = kj * scale;
-            }
-        }
-    }
 }
 
 /// Softmax of one row of scores in place (the maximum subtracted first).
@@ -282,49 +272,70 @@ impl Attention {
     /// Every query's probabilities, set by set and head by head: row `i`
     /// of set `s`'s head `head` at `((s * heads + head) * t + i) * t`.
     /// Scores are `key bias + q . (k / sqrt(dh))`.
-    pub fn probs_all(&self, qkv: &[f32], bias: &[f32]) -> Vec<f32> {
+    pub fn probs_all(&self, qkv: &[f32], bias: &[f32]) -> Result<Vec<f32>> {
         let (b, t, d, dh, heads) = (self.b, self.t, self.d, self.dh(), self.heads);
         let scale = 1.0 / (dh as f32).sqrt();
         let mut all = vec![0f32; b * heads * t * t];
-        let mut kt = vec![0f32; dh * t];
         for (sh, block) in all.chunks_exact_mut(t * t).enumerate() {
             let (s, head) = (sh / heads, sh % heads);
-            self.part_t(qkv, s, 1, head, scale, &mut kt);
+            let base = s * t * 3 * d + head * dh;
+            // S = Q K^T on the GEMM kernels (strided views of qkv).
+            matmul(
+                block,
+                t,
+                self.tokens(&qkv[base..]),
+                self.tokens(&qkv[base + d..]).t(),
+                false,
+            )
+            .map_err(|e| wrap("cmappo-attention", e))?;
             let key_bias = &bias[s * t..(s + 1) * t];
-            for (i, p) in block.chunks_exact_mut(t).enumerate() {
-                let q = &qkv[(s * t + i) * 3 * d + head * dh..][..dh];
-                p.copy_from_slice(key_bias);
-                for (&qj, ktj) in q.iter().zip(kt.chunks_exact(t)) {
-                    axpy(p, qj, ktj);
+            for p in block.chunks_exact_mut(t) {
+                for (x, &kb) in p.iter_mut().zip(key_bias) {
+                    *x = *x * scale + kb;
                 }
                 softmax_in_place(p);
             }
         }
-        all
+        Ok(all)
+    }
+
+    /// One head's q, k or v rows of one set: a (t, dh) view of `qkv` from
+    /// the first token's entry on, rows 3 d apart.
+    fn tokens<'a>(&self, from: &'a [f32]) -> View<'a> {
+        View {
+            data: from,
+            rows: self.t,
+            cols: self.dh(),
+            rs: 3 * self.d,
+            cs: 1,
+        }
     }
 
     /// The output from the probabilities of [`Self::probs_all`]: `qkv`
-    /// (b t, 3 d) into `out` (b t, d), which must start at zero. Padding
-    /// keys (probability exactly 0) are skipped.
-    pub fn forward_from(&self, qkv: &[f32], probs: &[f32], out: &mut [f32]) {
+    /// (b t, 3 d) into `out` (b t, d): per set and head O = P V on the
+    /// GEMM kernels, written into that head's columns of the set's rows.
+    pub fn forward_from(&self, qkv: &[f32], probs: &[f32], out: &mut [f32]) -> Result<()> {
         let (t, d, dh, heads) = (self.t, self.d, self.dh(), self.heads);
-        for (row, p) in probs.chunks_exact(t).enumerate() {
-            let (s, head, i) = (row / (heads * t), row / t % heads, row % t);
-            let o = &mut out[(s * t + i) * d + head * dh..][..dh];
-            let v = &qkv[s * t * 3 * d + 2 * d + head * dh..];
-            for (u, &pu) in p.iter().enumerate() {
-                if pu != 0.0 {
-                    axpy(o, pu, &v[u * 3 * d..][..dh]);
-                }
-            }
+        for (sh, p) in probs.chunks_exact(t * t).enumerate() {
+            let (s, head) = (sh / heads, sh % heads);
+            let v = self.tokens(&qkv[s * t * 3 * d + 2 * d + head * dh..]);
+            matmul(
+                &mut out[s * t * d + head * dh..],
+                d,
+                View::rows(p, t, t),
+                v,
+                false,
+            )
+            .map_err(|e| wrap("cmappo-attention", e))?;
         }
+        Ok(())
     }
 
     /// The forward pass on slices: `qkv` (b t, 3 d), `bias` (b t), into
     /// `out` (b t, d), which must start at zero.
-    pub fn forward_slices(&self, qkv: &[f32], bias: &[f32], out: &mut [f32]) {
-        let probs = self.probs_all(qkv, bias);
-        self.forward_from(qkv, &probs, out);
+    pub fn forward_slices(&self, qkv: &[f32], bias: &[f32], out: &mut [f32]) -> Result<()> {
+        let probs = self.probs_all(qkv, bias)?;
+        self.forward_from(qkv, &probs, out)
     }
 }
 
@@ -353,8 +364,8 @@ impl CustomOp2 for AttentionOp {
         let qkv = f32_slice(self.name(), qs, ql, b * t * 3 * d)?;
         let bias = f32_slice(self.name(), bs, bl, b * t)?;
         let mut out = vec![0f32; b * t * d];
-        let probs = self.shape.probs_all(qkv, bias);
-        self.shape.forward_from(qkv, &probs, &mut out);
+        let probs = self.shape.probs_all(qkv, bias)?;
+        self.shape.forward_from(qkv, &probs, &mut out)?;
         if let Ok(mut saved) = self.probs.lock() {
             *saved = probs;
         }
@@ -414,47 +425,44 @@ impl CustomOp3 for AttentionGrad {
         let probs = if saved.len() == b * heads * t * t {
             saved
         } else {
-            op.probs_all(q, bv)
+            op.probs_all(q, bv)?
         };
-        let mut dp = vec![0f32; t];
-        let mut dqi = vec![0f32; dh];
+        // Per set and head, four small products on the GEMM kernels
+        // (strided views of qkv, dO and dq: nothing copied out):
+        // dP = dO V^T; dS = P (dP - rowsum(P dP)) / sqrt(dh), in place;
+        // dV = P^T dO, dQ = dS K, dK = dS^T Q, each written into its third
+        // of dq (the sets and heads own disjoint blocks of it).
+        let name = self.name();
+        let mut dp = vec![0f32; t * t];
+        let strided = |data, rs| View {
+            data,
+            rows: t,
+            cols: dh,
+            rs,
+            cs: 1,
+        };
         for s in 0..b {
-            let at =
-                |tok: usize, part: usize, head: usize| (s * t + tok) * 3 * d + part * d + head * dh;
             for head in 0..heads {
-                for i in 0..t {
-                    let p = &probs[((s * heads + head) * t + i) * t..][..t];
-                    let go = &g[(s * t + i) * d + head * dh..][..dh];
-                    // dV_u += p_u dO_i; dP_u = dO_i . V_u (padding keys have
-                    // p_u = 0 exactly and are skipped).
-                    let mut row = 0.0f32;
-                    for u in 0..t {
-                        if p[u] == 0.0 {
-                            dp[u] = 0.0;
-                            continue;
-                        }
-                        let vu = at(u, 2, head);
-                        axpy(&mut dq[vu..vu + dh], p[u], go);
-                        dp[u] = dot(go, &q[vu..vu + dh]);
-                        row += p[u] * dp[u];
-                    }
-                    // dS_u = p_u (dP_u - sum_u' p_u' dP_u'); dQ_i += scale
-                    // dS_u K_u; dK_u += scale dS_u Q_i.
-                    let qi = at(i, 0, head);
-                    dqi.fill(0.0);
-                    for u in 0..t {
-                        let ds = p[u] * (dp[u] - row) * scale;
-                        if ds == 0.0 {
-                            continue;
-                        }
-                        let ku = at(u, 1, head);
-                        axpy(&mut dqi, ds, &q[ku..ku + dh]);
-                        axpy(&mut dq[ku..ku + dh], ds, &q[qi..qi + dh]);
-                    }
-                    for (x, &y) in dq[qi..qi + dh].iter_mut().zip(&dqi) {
-                        *x += y;
+                let p = &probs[(s * heads + head) * t * t..][..t * t];
+                let base = s * t * 3 * d + head * dh;
+                let go = strided(&g[s * t * d + head * dh..], d);
+                let (qv, kv, vv) = (
+                    strided(&q[base..], 3 * d),
+                    strided(&q[base + d..], 3 * d),
+                    strided(&q[base + 2 * d..], 3 * d),
+                );
+                matmul(&mut dp, t, go, vv.t(), false).map_err(|e| wrap(name, e))?;
+                for (pr, dr) in p.chunks_exact(t).zip(dp.chunks_exact_mut(t)) {
+                    let row = dot(pr, dr);
+                    for (x, &pu) in dr.iter_mut().zip(pr) {
+                        *x = pu * (*x - row) * scale;
                     }
                 }
+                let (pm, ds) = (View::rows(p, t, t), View::rows(&dp, t, t));
+                matmul(&mut dq[base + 2 * d..], 3 * d, pm.t(), go, false)
+                    .map_err(|e| wrap(name, e))?;
+                matmul(&mut dq[base..], 3 * d, ds, kv, false).map_err(|e| wrap(name, e))?;
+                matmul(&mut dq[base + d..], 3 * d, ds.t(), qv, false).map_err(|e| wrap(name, e))?;
             }
         }
         Ok((CpuStorage::F32(dq), (b * t, 3 * d).into()))
