@@ -308,6 +308,15 @@ impl VinSpec {
 const PAPER_CONVS: &[(usize, usize, usize, usize)] = &[(16, 8, 4, 0), (32, 4, 2, 0), (32, 4, 2, 0)];
 const GRID_CONVS: &[(usize, usize, usize, usize)] = &[(16, 3, 2, 1), (32, 3, 2, 1)];
 
+/// The goal network of `goals` and `goals-privileged` (one network: the
+/// privileged preset differs only in its critic's input).
+const GOAL_NET: GoalNetSpec = GoalNetSpec {
+    width: 32,
+    heads: 2,
+    layers: 2,
+    ffn: 64,
+};
+
 /// The presets, in the order of [`ModelPreset`]'s variants.
 pub const PRESETS: [PresetSpec; 14] = [
     PresetSpec {
@@ -520,12 +529,7 @@ pub const PRESETS: [PresetSpec; 14] = [
         hidden: &[128],
         vin: None,
         path: None,
-        goals: Some(GoalNetSpec {
-            width: 32,
-            heads: 2,
-            layers: 2,
-            ffn: 64,
-        }),
+        goals: Some(GOAL_NET),
     },
     PresetSpec {
         preset: ModelPreset::GoalsPrivileged,
@@ -537,12 +541,7 @@ pub const PRESETS: [PresetSpec; 14] = [
         hidden: &[128],
         vin: None,
         path: None,
-        goals: Some(GoalNetSpec {
-            width: 32,
-            heads: 2,
-            layers: 2,
-            ffn: 64,
-        }),
+        goals: Some(GOAL_NET),
     },
 ];
 
