@@ -171,6 +171,90 @@ fn two_actors_train_the_learner_and_the_checkpoint_evaluates() {
     .success();
 }
 
+/// A run of the `goals-privileged` preset through the service: its actor
+/// learns the preset from the join and sends the true map with every
+/// segment, the learner accepts them all (its critic reads the map as a
+/// sixth plane), and the checkpoint acts as a goal-level policy in `eval`.
+#[test]
+fn a_privileged_critic_trains_through_the_service() {
+    use cmappo_common::preset::ModelPreset;
+    let dir = scratch("service_privileged");
+    let rd = dir.join("run");
+    let mut c = cmappo_learner::config::TrainConfig::table1_goals();
+    c.model = ModelPreset::GoalsPrivileged;
+    c.env.height = 10;
+    c.env.width = 10;
+    c.env.max_steps = 60;
+    c.agents_max = 2;
+    c.envs_per_actor = 4;
+    c.ppo.batch = 600;
+    c.ppo.minibatch = 64;
+    c.goals.decide_every = 5;
+    c.validate().unwrap();
+    let cfg = dir.join("privileged.json");
+    fs::write(&cfg, serde_json::to_string_pretty(&c).unwrap()).unwrap();
+    let mut learner = Proc::spawn(
+        "learner",
+        LEARNER,
+        &[
+            "serve",
+            "--config",
+            s(&cfg),
+            "--run-dir",
+            s(&rd),
+            "--max-samples",
+            "1800",
+            "--listen",
+            "127.0.0.1:0",
+        ],
+        &dir.join("learner.log"),
+    );
+    let (url, _) = serve_info(&rd, 30.0);
+    let mut a = actor(&dir, "actor", &url, &["--actor-id", "privileged"]);
+    let status = learner.wait(240.0);
+    assert!(
+        status.success(),
+        "learner: {status}\n{}",
+        tail(&learner.logs(), 30)
+    );
+    let sum = summary(&learner);
+    assert!(sum["version"].as_u64().unwrap() >= 2, "{sum}");
+    assert!(
+        sum["wire"]["segments_accepted"].as_u64().unwrap() > 0,
+        "{sum}"
+    );
+    assert_eq!(sum["wire"]["segments_rejected"], 0, "{sum}");
+    a.terminate(20.0);
+    let out = dir.join("eval");
+    run(
+        LEARNER,
+        &[
+            "eval",
+            "--policy",
+            s(&rd),
+            "--maps",
+            "office",
+            "--agents",
+            "2",
+            "--episodes",
+            "2",
+            "--height",
+            "10",
+            "--width",
+            "10",
+            "--stage",
+            "1",
+            "--max-steps",
+            "60",
+            "--out",
+            s(&out),
+        ],
+    )
+    .success();
+    let table = fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(table.contains("goal-level"), "{table}");
+}
+
 /// `key=value` out of a tracing line.
 fn field<'a>(line: &'a str, key: &str) -> &'a str {
     let k = format!("{key}=");

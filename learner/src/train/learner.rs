@@ -10,7 +10,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::env::Action;
 use cmappo_common::goals::{DecisionInput, replay_with_teacher};
 use cmappo_common::metrics::EpisodeMetrics;
-use cmappo_common::obs::{CELL_FREE, CELL_UNKNOWN, CHANNELS, CompactObs};
+use cmappo_common::obs::{CELL_FREE, CELL_UNKNOWN, CompactObs};
 use cmappo_common::preset::{FrontierField, ModelPreset, encode_agent_input};
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{CommonError, MapKind, Stage};
@@ -583,9 +583,13 @@ pub(super) fn encode_rows(
         let (seg, t) = (r.seg as usize, r.t as usize);
         let dist = frontier.map(|f| f.of(seg, t, r.agent as usize));
         let obs = segs[seg].obs(t);
-        encode_agent_input(preset, &obs, r.agent as usize, dist, out);
+        // The agent's planes, then (a privileged critic only) the true
+        // map's plane: each writer gets exactly its planes.
+        let own = (c - preset.privileged() as usize) * ih * iw;
+        let (planes, extra) = out.split_at_mut(own);
+        encode_agent_input(preset, &obs, r.agent as usize, dist, planes);
         if preset.privileged() {
-            privileged_plane(&obs, &segs[seg].true_cells, &mut out[CHANNELS * ih * iw..]);
+            privileged_plane(&obs, &segs[seg].true_cells, extra);
         }
     }
     Ok(Tensor::from_slice(buf, (rows.len(), c, ih, iw), device)?)
