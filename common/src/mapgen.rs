@@ -13,7 +13,7 @@ use crate::error::{CommonError, Result};
 use crate::grid::{Grid, Pos, check_size};
 
 /// The kinds of map of the paper's Table I.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum MapKind {
     Maze,

@@ -6,6 +6,7 @@ use cmappo_common::policy::PolicyKind;
 use cmappo_common::preset::ModelPreset;
 use cmappo_common::{EnvConfig, MapKind, RewardConfig, Stage};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use thiserror::Error;
 
 #[derive(Debug, Error)]
@@ -111,6 +112,15 @@ pub struct PpoConfig {
     /// an agent alone while the warm start of teams falls to 0); 0 (the
     /// default): the one schedule of `imitation` for every team size.
     pub imitation_alone: f32,
+    /// Goal-level runs: `imitation_alone` on one map kind where it differs
+    /// (`{"maze": 0.2}`: the standing imitation alone is 0.2 in mazes and
+    /// `imitation_alone` on the other kinds). The kind is the episode's,
+    /// which the learner reads from each segment for the loss; no decision
+    /// reads it, so the policy can follow each kind's weight only as far as
+    /// its observations tell the kinds apart. Empty (the default):
+    /// `imitation_alone` on every kind.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub imitation_alone_maps: BTreeMap<MapKind, f32>,
     /// The `vin-path` presets only: weight c of an auxiliary reward
     /// prediction (as UNREAL's, Jaderberg et al. 2016), c x the mean
     /// binary cross-entropy of the goal logit at the cell each move enters
@@ -136,7 +146,20 @@ impl PpoConfig {
     /// `imitation_alone` above 0): then every decision's teacher is
     /// computed at ingest.
     pub fn imitates(&self) -> bool {
-        self.imitation > 0.0 || self.imitation_alone > 0.0
+        self.imitation > 0.0 || self.imitates_alone()
+    }
+
+    /// Whether a team of one keeps a standing imitation on some map kind.
+    pub fn imitates_alone(&self) -> bool {
+        self.imitation_alone > 0.0 || self.imitation_alone_maps.values().any(|&w| w > 0.0)
+    }
+
+    /// The standing imitation weight of a team of one on `kind`.
+    pub fn imitation_alone_on(&self, kind: MapKind) -> f32 {
+        self.imitation_alone_maps
+            .get(&kind)
+            .copied()
+            .unwrap_or(self.imitation_alone)
     }
 }
 
@@ -169,6 +192,7 @@ impl Default for PpoConfig {
             imitation_samples: 0,
             imitation_teacher: Teacher::Assignment,
             imitation_alone: 0.0,
+            imitation_alone_maps: BTreeMap::new(),
             reveal_loss: 0.0,
             reach_loss: 0.0,
         }
@@ -627,6 +651,23 @@ impl TrainConfig {
         if !(p.imitation_alone.is_finite() && p.imitation_alone >= 0.0) {
             return bad("ppo.imitation_alone must be a finite number >= 0");
         }
+        for (kind, &w) in &p.imitation_alone_maps {
+            if !(w.is_finite() && w >= 0.0) {
+                return bad(&format!(
+                    "ppo.imitation_alone_maps.{kind} must be a finite number >= 0"
+                ));
+            }
+            if !self.maps.contains(kind) {
+                return bad(&format!(
+                    "ppo.imitation_alone_maps names {kind}, which this run does not play (maps: {})",
+                    self.maps
+                        .iter()
+                        .map(|m| m.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ));
+            }
+        }
         if p.imitates() && !self.model.goal_level() {
             return bad(
                 "ppo.imitation is the goal-level warm start (it imitates the assignment planner's goals); a move-level model has ppo.progress_loss instead",
@@ -893,6 +934,43 @@ mod tests {
         bad.ppo.imitation_alone = -1.0;
         let e = bad.validate().unwrap_err().to_string();
         assert!(e.contains("ppo.imitation_alone"), "{e}");
+        // A standing imitation alone per map kind: the kind's weight where
+        // one is given, imitation_alone elsewhere; not written when empty.
+        assert!(
+            !serde_json::to_string(&g)
+                .unwrap()
+                .contains("imitation_alone_maps")
+        );
+        let mut kinds = g.clone();
+        kinds.ppo.imitation_alone_maps.insert(MapKind::Maze, 0.2);
+        kinds.validate().unwrap();
+        assert_eq!(kinds.ppo.imitation_alone_on(MapKind::Maze), 0.2);
+        assert_eq!(kinds.ppo.imitation_alone_on(MapKind::Office), 1.0);
+        let json = serde_json::to_string(&kinds).unwrap();
+        assert!(
+            json.contains(r#""imitation_alone_maps":{"maze":0.2}"#),
+            "{json}"
+        );
+        assert_eq!(serde_json::from_str::<TrainConfig>(&json).unwrap(), kinds);
+        let mut only = TrainConfig::table1_goals();
+        only.ppo.imitation_alone = 0.0;
+        only.ppo.imitation = 0.0;
+        assert!(!only.ppo.imitates());
+        only.ppo.imitation_alone_maps.insert(MapKind::Office, 0.5);
+        assert!(only.ppo.imitates());
+        bad = kinds.clone();
+        bad.ppo
+            .imitation_alone_maps
+            .insert(MapKind::Office, f32::NAN);
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("ppo.imitation_alone_maps.office"), "{e}");
+        bad = kinds.clone();
+        bad.maps = vec![MapKind::Office];
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("names maze, which this run does not play"),
+            "{e}"
+        );
         let mut moves = TrainConfig::table1();
         moves.ppo.imitation_alone = 1.0;
         let e = moves.validate().unwrap_err().to_string();

@@ -80,6 +80,10 @@ struct Sample<'a> {
     teacher: Option<u32>,
     old_logits: &'a [f32],
     row: Row,
+    /// The standing imitation weight if the team is one agent
+    /// ([`crate::config::PpoConfig::imitation_alone_on`] for the episode's
+    /// map kind).
+    alone: f32,
 }
 
 /// The weight of the imitation term at `samples_trained`: `ppo.imitation`
@@ -98,7 +102,8 @@ pub fn imitation_weight(cfg: &TrainConfig, samples_trained: u64) -> f32 {
 }
 
 /// The imitation weight of one decision of a team of `team` agents: the
-/// schedule's `imitation`, or `ppo.imitation_alone` when the agent is alone
+/// schedule's `imitation`, or the standing weight `alone` (`ppo.imitation_alone`,
+/// or its map kind's in `ppo.imitation_alone_maps`) when the agent is alone
 /// and that is higher.
 pub fn decision_imitation(imitation: f32, alone: f32, team: usize) -> f32 {
     if team == 1 {
@@ -228,6 +233,7 @@ impl Learner {
                     teacher: input.teacher,
                     old_logits: &d.logits,
                     row: rows[first + j],
+                    alone: cfg.ppo.imitation_alone_on(seg.map_kind),
                 });
                 advantages.push(adv[j]);
                 returns.push(ret[j]);
@@ -359,9 +365,8 @@ impl GoalBatch<'_> {
                 if terms.kl.to_scalar::<f32>()? > p.kl_stop * p.kl_target {
                     return Ok(None);
                 }
-                let alone = p.imitation_alone;
-                let (loss, ce) = if imitation > 0.0 || alone > 0.0 {
-                    let (ce, weighted) = self.imitation_loss(&logits, chunk, imitation, alone)?;
+                let (loss, ce) = if imitation > 0.0 || p.imitates_alone() {
+                    let (ce, weighted) = self.imitation_loss(&logits, chunk, imitation)?;
                     ((terms.loss + weighted)?, ce.to_scalar::<f32>()?)
                 } else {
                     (terms.loss, f32::NAN)
@@ -406,7 +411,6 @@ impl GoalBatch<'_> {
         logits: &Tensor,
         chunk: &[usize],
         imitation: f32,
-        alone: f32,
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let targets: Vec<u32> = chunk
             .iter()
@@ -417,7 +421,7 @@ impl GoalBatch<'_> {
             let s = &self.samples[i];
             let on = s.teacher.map_or(0.0, |_| 1.0);
             has.push(on);
-            weights.push(on * decision_imitation(imitation, alone, s.input.agent_count()));
+            weights.push(on * decision_imitation(imitation, s.alone, s.input.agent_count()));
         }
         let logp = candle_nn::ops::log_softmax(logits, 1)?;
         let idx = Tensor::from_vec(targets, (chunk.len(), 1), self.device)?;
@@ -475,6 +479,7 @@ impl GoalBatch<'_> {
 mod tests {
     use super::*;
     use crate::train::gae::gae;
+    use cmappo_common::MapKind;
 
     /// With a decision at every step the semi-Markov GAE is the per-step
     /// GAE (the golden values of `gae`'s own test come from CleanRL's loop).
@@ -591,7 +596,7 @@ mod tests {
         );
         assert!(l.weights_finite().unwrap());
         assert_ne!(before, l.nets.policy_bytes().unwrap());
-        let mut moves = Segment::new(10, 10, 1, cmappo_common::MapKind::Office, 1, 1);
+        let mut moves = Segment::new(10, 10, 1, MapKind::Office, 1, 1);
         moves.goals = None;
         assert!(matches!(
             l.ingest(moves),
@@ -622,6 +627,59 @@ mod tests {
             .map(|(d, r)| -r[d.teacher.unwrap() as usize])
             .sum();
         (sum / inputs.len() as f32, inputs.len())
+    }
+
+    /// `ppo.imitation_alone_maps`: the standing imitation of a team of one
+    /// follows the episode's map kind. On maze segments alone, a weight
+    /// for mazes pulls the network to the teacher; a weight for offices is
+    /// never applied, so the update is the one without any imitation.
+    #[test]
+    fn the_standing_imitation_alone_follows_the_map_kind() {
+        let mut base = small();
+        base.agents_min = 1;
+        base.agents_max = 1;
+        base.ppo.imitation = 0.0;
+        base.ppo.imitation_alone = 0.0;
+        base.ppo.kl_stop = 1e6;
+        base.ppo.policy_epochs = 4;
+        let mut mazes = base.clone();
+        mazes.maps = vec![MapKind::Maze];
+        let updated = |c: &TrainConfig| {
+            c.validate().unwrap();
+            let mut l = Learner::new(c.clone()).unwrap();
+            for s in rollout(&mazes, &l, 11) {
+                assert!(matches!(
+                    l.ingest(s),
+                    super::super::learner::Ingest::Accepted
+                ));
+            }
+            let replays = l.pending_goals.clone();
+            l.update().unwrap().unwrap();
+            (l, replays)
+        };
+        let mut on_mazes = base.clone();
+        on_mazes
+            .ppo
+            .imitation_alone_maps
+            .insert(MapKind::Maze, 10.0);
+        let (l, replays) = updated(&on_mazes);
+        let fresh = Learner::new(on_mazes.clone()).unwrap();
+        let (before, n) = teacher_ce(&fresh, &replays);
+        let (after, _) = teacher_ce(&l, &replays);
+        assert!(n > 20, "{n} decisions with a teacher");
+        assert!(after < 0.9 * before, "cross-entropy {before} -> {after}");
+
+        let mut on_offices = base.clone();
+        on_offices
+            .ppo
+            .imitation_alone_maps
+            .insert(MapKind::Office, 10.0);
+        let (l_off, _) = updated(&on_offices);
+        let (l_none, _) = updated(&base);
+        assert_eq!(
+            l_off.nets.policy_bytes().unwrap(),
+            l_none.nets.policy_bytes().unwrap()
+        );
     }
 
     /// The warm start: with a large `ppo.imitation` (it outweighs the
