@@ -448,11 +448,19 @@ mod tests {
     /// logits the actor recorded (what makes the exact KL exact).
     #[test]
     fn goal_segments_replay_to_the_recorded_logits() {
-        use cmappo_common::goals::replay;
+        for preset in [ModelPreset::Goals, ModelPreset::GoalsAlone] {
+            goal_segments_replay(preset);
+        }
+    }
+
+    /// For [`ModelPreset::GoalsAlone`] the decisions of a team of one and
+    /// of a team both occur, each scored by its own network on both sides.
+    fn goal_segments_replay(preset: ModelPreset) {
+        use cmappo_common::goals::{AGENT_FEATURES, replay};
         let mut c = cfg();
-        c.preset = ModelPreset::Goals;
+        c.preset = preset;
         c.goals.decide_every = 6;
-        let nets = Networks::new(ModelPreset::Goals, 10, 10, 1, &Device::Cpu).unwrap();
+        let nets = Networks::new(preset, 10, 10, 1, &Device::Cpu).unwrap();
         let bytes = nets.policy_bytes().unwrap();
         let mut w = RolloutWorker::new(c.clone(), &bytes, 0, Stage::FULL).unwrap();
         let (mut segs, mut ended) = (Vec::new(), Vec::new());
@@ -460,9 +468,9 @@ mod tests {
             w.step(&mut segs, &mut ended).unwrap();
         }
         w.flush(&mut segs);
-        let model = PolicyModel::new(ModelPreset::Goals, 10, 10, &Device::Cpu).unwrap();
+        let model = PolicyModel::new(preset, 10, 10, &Device::Cpu).unwrap();
         model.load_bytes(&bytes).unwrap();
-        let mut decisions = 0;
+        let (mut decisions, mut alone) = (0, 0);
         for s in &segs {
             c.check_segment(s).unwrap();
             assert!(s.logits.is_empty());
@@ -475,6 +483,7 @@ mod tests {
                     continue;
                 };
                 decisions += 1;
+                alone += usize::from(inp.agents.len() == AGENT_FEATURES);
                 assert_eq!(inp.candidate_count(), d.logits.len());
                 let again = model.goal_logits(&inp.candidates, &inp.agents).unwrap();
                 for (a, b) in again.iter().zip(&d.logits) {
@@ -483,6 +492,10 @@ mod tests {
             }
         }
         assert!(decisions > 20, "{decisions} decisions");
+        assert!(
+            alone > 0 && alone < decisions,
+            "{alone} of {decisions} alone"
+        );
         // A segment whose recorded choice is changed to a candidate that
         // does not exist is refused by the replay.
         let mut bad = segs

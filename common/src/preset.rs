@@ -116,6 +116,15 @@ pub enum ModelPreset {
     /// a decision, and acting (eval, export, Python) is the same.
     #[serde(rename = "goals-privileged")]
     GoalsPrivileged,
+    /// The `goals` policy with two pointer networks of the same sizes
+    /// ([`GoalNetSpec::alone`]): one scores the decisions of an agent
+    /// without team-mates, the other those of a team, so that what a lone
+    /// agent learns (its standing imitation, its returns) moves none of the
+    /// parameters a team decides with. One network runs per decision:
+    /// acting costs what `goals` costs. Critic, ICM, candidates and wire are
+    /// the `goals` preset's.
+    #[serde(rename = "goals-alone")]
+    GoalsAlone,
 }
 
 /// Which frontier-distance field a preset's progress plane reads (and the
@@ -249,6 +258,11 @@ pub struct GoalNetSpec {
     pub heads: usize,
     pub layers: usize,
     pub ffn: usize,
+    /// A second network of the same sizes (tensors `alone.*`) scores the
+    /// decisions of an agent without team-mates (one agent token), the
+    /// first one every other decision: the two share no parameter, so what
+    /// the loss asks of a lone agent moves nothing a team decides with.
+    pub alone: bool,
 }
 
 /// Sizes of the [`ModelPreset::Vin`] policy.
@@ -315,10 +329,18 @@ const GOAL_NET: GoalNetSpec = GoalNetSpec {
     heads: 2,
     layers: 2,
     ffn: 64,
+    alone: false,
+};
+
+/// [`GOAL_NET`] with its second network for a team of one
+/// ([`ModelPreset::GoalsAlone`]).
+const GOAL_NET_ALONE: GoalNetSpec = GoalNetSpec {
+    alone: true,
+    ..GOAL_NET
 };
 
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 14] = [
+pub const PRESETS: [PresetSpec; 15] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -543,6 +565,18 @@ pub const PRESETS: [PresetSpec; 14] = [
         path: None,
         goals: Some(GOAL_NET),
     },
+    PresetSpec {
+        preset: ModelPreset::GoalsAlone,
+        name: "goals-alone",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: None,
+        path: None,
+        goals: Some(GOAL_NET_ALONE),
+    },
 ];
 
 impl ModelPreset {
@@ -709,7 +743,8 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
         | ModelPreset::VinPathWalls
         | ModelPreset::VinPathFar
         | ModelPreset::Goals
-        | ModelPreset::GoalsPrivileged => obs.encode_team(out),
+        | ModelPreset::GoalsPrivileged
+        | ModelPreset::GoalsAlone => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
         ModelPreset::EgoVoronoi => obs.encode_team_centered_owned(out),
@@ -739,7 +774,8 @@ pub fn encode_agent_input(
         | ModelPreset::VinPathWalls
         | ModelPreset::VinPathFar
         | ModelPreset::Goals
-        | ModelPreset::GoalsPrivileged => obs.encode_agent(agent, out),
+        | ModelPreset::GoalsPrivileged
+        | ModelPreset::GoalsAlone => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
             let (h, w) = (obs.height, obs.width);

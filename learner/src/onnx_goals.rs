@@ -109,14 +109,17 @@ fn value_info(name: &str, dims: &[&str], fixed: Option<usize>) -> ValueInfoProto
     }
 }
 
-/// The ONNX model of a `goals` policy (see the module docs).
-pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, OnnxError> {
-    let spec = net.spec;
+/// The scores (N, C) of the pointer network whose tensors are `{p}.*`
+/// (`policy`, or `policy.alone` for a team of one), before the padding's.
+fn pointer_scores(
+    g: &mut Builder,
+    p: &str,
+    spec: cmappo_common::preset::GoalNetSpec,
+) -> Result<String, OnnxError> {
     let (d, heads, f) = (spec.width, spec.heads, spec.ffn);
     let dh = d / heads;
-    let mut g = Builder::new(model);
-    let ec = g.linear(CANDIDATES, "policy.cand", (d, GOAL_FEATURES), true)?;
-    let ea = g.linear(AGENTS, "policy.agent", (d, AGENT_FEATURES), true)?;
+    let ec = g.linear(CANDIDATES, &format!("{p}.cand"), (d, GOAL_FEATURES), true)?;
+    let ea = g.linear(AGENTS, &format!("{p}.agent"), (d, AGENT_FEATURES), true)?;
     let mut x = g.node("Concat", &[&ec, &ea], vec![attr_int("axis", 1)]);
     let qkv_shape = g.ints("const.qkv_shape", &[0, 0, 3, heads as i64, dh as i64]);
     let tok_shape = g.ints("const.token_shape", &[0, 0, d as i64]);
@@ -124,7 +127,7 @@ pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, Onnx
     let bias = g.node("Unsqueeze", &[KEY_BIAS, &axes12], Vec::new());
     let scale = g.floats("const.attention_scale", &[], &[1.0 / (dh as f32).sqrt()]);
     for i in 0..spec.layers {
-        let p = format!("policy.b{i}");
+        let p = format!("{p}.b{i}");
         let h = g.norm(&x, &format!("{p}.norm1"), d)?;
         let qkv = g.linear(&h, &format!("{p}.qkv"), (3 * d, d), false)?;
         let qkv = g.node("Reshape", &[&qkv, &qkv_shape], Vec::new());
@@ -140,7 +143,7 @@ pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, Onnx
             let axis0 = g.ints("const.axes_0", &[0]);
             g.node("Squeeze", &[&t, &axis0], Vec::new())
         };
-        let (q, k, v) = (part(&mut g, 0), part(&mut g, 1), part(&mut g, 2));
+        let (q, k, v) = (part(g, 0), part(g, 1), part(g, 2));
         let kt = g.node("Transpose", &[&k], vec![attr_ints("perm", &[0, 1, 3, 2])]);
         let s = g.node("MatMul", &[&q, &kt], Vec::new());
         let s = g.node("Mul", &[&s, &scale], Vec::new());
@@ -163,10 +166,46 @@ pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, Onnx
     let zero = g.ints("const.zero", &[0]);
     let c = g.node("Slice", &[&shape, &one, &two], Vec::new());
     let x = g.node("Slice", &[&x, &zero, &c, &one], Vec::new());
-    let h = g.norm(&x, "policy.norm", d)?;
-    let h = g.linear(&h, "policy.score1", (d, d), true)?;
-    let s = g.linear(&h, "policy.score2", (1, d), false)?;
-    let s = g.node("Squeeze", &[&s, &two], Vec::new());
+    let h = g.norm(&x, &format!("{p}.norm"), d)?;
+    let h = g.linear(&h, &format!("{p}.score1"), (d, d), true)?;
+    let s = g.linear(&h, &format!("{p}.score2"), (1, d), false)?;
+    Ok(g.node("Squeeze", &[&s, &two], Vec::new()))
+}
+
+/// The ONNX model of a `goals` policy (see the module docs). A
+/// `goals-alone` policy holds both of its networks: each row takes the
+/// scores of the network for a team of one where its key bias has a single
+/// real agent token, the team network's otherwise, as
+/// [`GoalNet::forward`] chooses.
+pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, OnnxError> {
+    let spec = net.spec;
+    let mut g = Builder::new(model);
+    let mut s = pointer_scores(&mut g, "policy", spec)?;
+    let shape = g.node("Shape", &[CANDIDATES], Vec::new());
+    let one = g.ints("const.index_1", &[1]);
+    let two = g.ints("const.index_2", &[2]);
+    let zero = g.ints("const.zero", &[0]);
+    let c = g.node("Slice", &[&shape, &one, &two], Vec::new());
+    if let Some(alone) = &net.alone {
+        let sa = pointer_scores(&mut g, "policy.alone", alone.spec)?;
+        let end = g.ints("const.int64_max", &[i64::MAX]);
+        let abias = g.node("Slice", &[KEY_BIAS, &c, &end, &one], Vec::new());
+        let real = g.floats("const.real_below", &[], &[-1.0]);
+        let is_real = g.node("Greater", &[&abias, &real], Vec::new());
+        let is_real = g.node(
+            "Cast",
+            &[&is_real],
+            vec![attr_int("to", DataType::Float as i64)],
+        );
+        let agents = g.node(
+            "ReduceSum",
+            &[&is_real, &one],
+            vec![attr_int("keepdims", 1)],
+        );
+        let below_two = g.floats("const.one_and_a_half", &[], &[1.5]);
+        let solo = g.node("Less", &[&agents, &below_two], Vec::new());
+        s = g.node("Where", &[&solo, &sa, &s], Vec::new());
+    }
     let cbias = g.node("Slice", &[KEY_BIAS, &zero, &c, &one], Vec::new());
     let real = g.floats("const.real_below", &[], &[-1.0]);
     let pad = g.node("Less", &[&cbias, &real], Vec::new());

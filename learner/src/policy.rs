@@ -117,7 +117,8 @@ impl PolicySource {
             | ModelPreset::VinPathWalls
             | ModelPreset::VinPathFar
             | ModelPreset::Goals
-            | ModelPreset::GoalsPrivileged => true,
+            | ModelPreset::GoalsPrivileged
+            | ModelPreset::GoalsAlone => true,
         };
         if !fits {
             return Err(load(format!(
@@ -140,7 +141,8 @@ impl PolicySource {
             | ModelPreset::VinPathWalls
             | ModelPreset::VinPathFar
             | ModelPreset::Goals
-            | ModelPreset::GoalsPrivileged => (height, width),
+            | ModelPreset::GoalsPrivileged
+            | ModelPreset::GoalsAlone => (height, width),
             _ => (s.height, s.width),
         };
         let model =

@@ -72,6 +72,8 @@ pub struct GoalInputs {
     pub agent_bias: Tensor,
     /// Real candidates per decision.
     pub counts: Vec<usize>,
+    /// Real agents per decision (1: the agent has no team-mates).
+    pub agent_counts: Vec<usize>,
 }
 
 impl GoalInputs {
@@ -101,6 +103,7 @@ impl GoalInputs {
         let mut agents = vec![0f32; b * a * AGENT_FEATURES];
         let mut agent_bias = vec![GOAL_PAD_LOGIT; b * a];
         let mut counts = Vec::with_capacity(b);
+        let mut agent_counts = Vec::with_capacity(b);
         for (i, (cf, af)) in decisions.iter().enumerate() {
             let (nc, na) = (cf.len() / GOAL_FEATURES, af.len() / AGENT_FEATURES);
             if nc == 0 || na == 0 {
@@ -113,6 +116,7 @@ impl GoalInputs {
             agents[at..at + na * AGENT_FEATURES].copy_from_slice(&af[..na * AGENT_FEATURES]);
             agent_bias[i * a..i * a + na].fill(0.0);
             counts.push(nc);
+            agent_counts.push(na);
         }
         Ok(Self {
             cands: Tensor::from_vec(cands, (b, c, GOAL_FEATURES), device)?,
@@ -120,6 +124,22 @@ impl GoalInputs {
             agents: Tensor::from_vec(agents, (b, a, AGENT_FEATURES), device)?,
             agent_bias: Tensor::from_vec(agent_bias, (b, a), device)?,
             counts,
+            agent_counts,
+        })
+    }
+
+    /// The decisions `rows` of this batch, in that order, with this batch's
+    /// padding (which changes no logit of a real candidate).
+    pub fn select(&self, rows: &[usize]) -> Result<Self> {
+        let idx: Vec<u32> = rows.iter().map(|&r| r as u32).collect();
+        let idx = Tensor::new(idx.as_slice(), self.cands.device())?;
+        Ok(Self {
+            cands: self.cands.index_select(&idx, 0)?,
+            cand_bias: self.cand_bias.index_select(&idx, 0)?,
+            agents: self.agents.index_select(&idx, 0)?,
+            agent_bias: self.agent_bias.index_select(&idx, 0)?,
+            counts: rows.iter().map(|&r| self.counts[r]).collect(),
+            agent_counts: rows.iter().map(|&r| self.agent_counts[r]).collect(),
         })
     }
 
@@ -160,6 +180,9 @@ pub struct GoalNet {
     pub norm: Norm,
     pub score1: Linear,
     pub score2: Linear,
+    /// With [`GoalNetSpec::alone`]: the network (tensors `alone.*`) that
+    /// scores the decisions of an agent without team-mates.
+    pub alone: Option<Box<GoalNet>>,
 }
 
 impl GoalNet {
@@ -167,6 +190,10 @@ impl GoalNet {
         let Some(spec) = preset.goal_net() else {
             candle_core::bail!("the {preset} preset has no goal network");
         };
+        Self::of_spec(spec, vb)
+    }
+
+    fn of_spec(spec: GoalNetSpec, vb: VarBuilder) -> Result<Self> {
         let d = spec.width;
         if spec.heads == 0 || d % spec.heads != 0 {
             candle_core::bail!(
@@ -186,6 +213,15 @@ impl GoalNet {
                 ff2: linear(spec.ffn, d, vb.pp("ff2"))?,
             });
         }
+        let alone = if spec.alone {
+            let one = GoalNetSpec {
+                alone: false,
+                ..spec
+            };
+            Some(Box::new(Self::of_spec(one, vb.pp("alone"))?))
+        } else {
+            None
+        };
         Ok(Self {
             spec,
             cand: linear(GOAL_FEATURES, d, vb.pp("cand"))?,
@@ -194,11 +230,39 @@ impl GoalNet {
             norm: Norm::new(d, vb.pp("norm"))?,
             score1: linear(d, d, vb.pp("score1"))?,
             score2: linear(d, 1, vb.pp("score2"))?,
+            alone,
         })
     }
 
-    /// Logits (B, C): padding candidates at [`GOAL_PAD_LOGIT`].
+    /// Logits (B, C): padding candidates at [`GOAL_PAD_LOGIT`]. With a
+    /// network for a team of one, the decisions with one agent token are
+    /// scored by it and the others by this one (each on its own rows, put
+    /// back in the batch's order).
     pub fn forward(&self, x: &GoalInputs) -> Result<Tensor> {
+        let Some(alone) = &self.alone else {
+            return self.forward_one(x);
+        };
+        let (solo, team): (Vec<usize>, Vec<usize>) =
+            (0..x.len()).partition(|&i| x.agent_counts[i] == 1);
+        if team.is_empty() {
+            return alone.forward_one(x);
+        }
+        if solo.is_empty() {
+            return self.forward_one(x);
+        }
+        let ls = alone.forward_one(&x.select(&solo)?)?;
+        let lt = self.forward_one(&x.select(&team)?)?;
+        // Row r of the concatenation is solo[r], then team[r - solo.len()].
+        let mut back = vec![0u32; x.len()];
+        for (r, &i) in solo.iter().chain(&team).enumerate() {
+            back[i] = r as u32;
+        }
+        let back = Tensor::new(back.as_slice(), x.cands.device())?;
+        Tensor::cat(&[ls, lt], 0)?.index_select(&back, 0)
+    }
+
+    /// The logits of this network alone, whatever the team sizes.
+    fn forward_one(&self, x: &GoalInputs) -> Result<Tensor> {
         let (b, c, _) = x.cands.dims3()?;
         let a = x.agents.dim(1)?;
         let (t, d, heads) = (c + a, self.spec.width, self.spec.heads);
@@ -335,6 +399,7 @@ pub struct GoalWeights {
     norm: NormW,
     score1: DenseW,
     score2: DenseW,
+    alone: Option<Box<GoalWeights>>,
 }
 
 impl GoalWeights {
@@ -361,14 +426,23 @@ impl GoalWeights {
             norm: NormW::of(&net.norm)?,
             score1: DenseW::of(&net.score1)?,
             score2: DenseW::of(&net.score2)?,
+            alone: match &net.alone {
+                Some(n) => Some(Box::new(Self::of(n)?)),
+                None => None,
+            },
         })
     }
 
     /// The logits of one decision (candidate features, [`GOAL_FEATURES`]
-    /// each, at least one; agent features, [`AGENT_FEATURES`] each).
+    /// each, at least one; agent features, [`AGENT_FEATURES`] each): from
+    /// the network for a team of one where there is one and the decision
+    /// has a single agent token, as [`GoalNet::forward`] chooses.
     pub fn logits(&self, cands: &[f32], agents: &[f32]) -> Result<Vec<f32>> {
         let c = cands.len() / GOAL_FEATURES;
         let a = agents.len() / AGENT_FEATURES;
+        if let (Some(alone), 1) = (&self.alone, a) {
+            return alone.logits(cands, agents);
+        }
         let (d, heads) = (self.spec.width, self.spec.heads);
         let t = c + a;
         let (mut x, mut tmp, mut h, mut qkv, mut att) =
@@ -529,6 +603,79 @@ mod tests {
                 .unwrap_or_else(|| panic!("{name} has no gradient"));
             let v = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             assert!(v.iter().all(|x| x.is_finite()), "{name}");
+        }
+    }
+
+    /// `goals-alone`: a decision with one agent token is scored by the
+    /// network for a team of one, every other by the team network, batched
+    /// or not, in the graph and in the plain weights; and a loss on the
+    /// lone decisions reaches no parameter of the team network (nor the
+    /// reverse), the separation the preset is for.
+    #[test]
+    fn a_team_of_one_has_its_own_network() {
+        let nets = Networks::new(ModelPreset::GoalsAlone, 20, 20, 5, &Device::Cpu).unwrap();
+        let crate::nets::PolicyNet::Goal(n) = &nets.policy else {
+            panic!("goals-alone preset builds a goal network");
+        };
+        let alone = n.alone.as_deref().expect("a network for a team of one");
+        let dev = Device::Cpu;
+        let ds = [
+            decision(5, 3, 0.1),
+            decision(4, 1, 0.2),
+            decision(2, 2, 0.3),
+            decision(3, 1, 0.4),
+        ];
+        let batch = GoalInputs::new(ds.iter().map(|d| (&d.0[..], &d.1[..])), &dev).unwrap();
+        let lb = n.forward(&batch).unwrap().to_vec2::<f32>().unwrap();
+        let plain = GoalWeights::of(n).unwrap();
+        for (i, d) in ds.iter().enumerate() {
+            let one = GoalInputs::new([(&d.0[..], &d.1[..])], &dev).unwrap();
+            let by = if d.1.len() == AGENT_FEATURES {
+                alone
+            } else {
+                n
+            };
+            let want = by.forward_one(&one).unwrap().to_vec2::<f32>().unwrap();
+            let other = if by.alone.is_some() { alone } else { n };
+            let not = other.forward_one(&one).unwrap().to_vec2::<f32>().unwrap();
+            let fast = plain.logits(&d.0, &d.1).unwrap();
+            for j in 0..want[0].len() {
+                assert!((lb[i][j] - want[0][j]).abs() < 1e-5, "{i}: {lb:?} {want:?}");
+                assert!(
+                    (fast[j] - want[0][j]).abs() < 1e-4,
+                    "{i}: {fast:?} {want:?}"
+                );
+            }
+            // The two networks are drawn apart: routing is visible.
+            assert!((want[0][0] - not[0][0]).abs() > 1e-4, "{i}");
+        }
+        let logp = candle_nn::ops::log_softmax(&n.forward(&batch).unwrap(), D::Minus1).unwrap();
+        for (rows, reached, spared) in [
+            ([1usize, 3], "policy.alone.", "policy.b0."),
+            ([0, 2], "policy.b0.", "policy.alone."),
+        ] {
+            let idx = Tensor::new(&[rows[0] as u32, rows[1] as u32], &dev).unwrap();
+            let loss = logp
+                .index_select(&idx, 0)
+                .unwrap()
+                .narrow(1, 0, 1)
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            let grads = loss.backward().unwrap();
+            let norm = |prefix: &str| {
+                let mut total = 0f32;
+                for (name, var) in nets.vars(prefix) {
+                    if let Some(g) = grads.get(var.as_tensor()) {
+                        let v = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                        assert!(v.iter().all(|x| x.is_finite()), "{name}");
+                        total += v.iter().map(|x| x * x).sum::<f32>();
+                    }
+                }
+                total
+            };
+            assert!(norm(reached) > 0.0, "{reached}");
+            assert_eq!(norm(spared), 0.0, "{spared}");
         }
     }
 }

@@ -183,6 +183,24 @@ def test_the_goal_network_exports(tmp_path: Path) -> None:
     assert compare_goals(onnx, batch) < TOLERANCE
 
 
+def test_the_goal_network_with_a_network_alone_exports(tmp_path: Path) -> None:
+    """`goals-alone`: both pointer networks in one graph, each row scored by
+    the one `learner` routes it to (a single real agent token: the network
+    for a team of one); the check batch holds rows of both kinds."""
+    d = tmp_path / "goals-alone"
+    check(
+        run(
+            "train", "--preset", "table1-goals", "--model", "goals-alone",
+            "--max-samples", "1", "--sync", "--run-dir", d,
+        )
+    )
+    onnx, batch = export(d, tmp_path)
+    key_bias, cands = np.load(batch / "key_bias.npy"), np.load(batch / "candidates.npy")
+    agents = (key_bias[:, cands.shape[1]:] == 0).sum(axis=1)
+    assert (agents == 1).any() and (agents > 1).any(), agents
+    assert compare_goals(onnx, batch) < TOLERANCE
+
+
 def test_the_shipped_goal_model_exports(tmp_path: Path) -> None:
     onnx, batch = export(ROOT / "models" / "table1-goals", tmp_path)
     assert compare_goals(onnx, batch) < TOLERANCE

@@ -78,16 +78,18 @@ impl Peer {
             // The paper network's input is 84x84 whatever the grid.
             ModelPreset::Paper => cmd.arg(&self.paper),
             // 16 candidates and 4 agents per decision; the critic on the grid.
-            ModelPreset::Goals | ModelPreset::GoalsPrivileged => cmd.arg(&self.goals).args([
-                "--height",
-                &height.to_string(),
-                "--width",
-                &width.to_string(),
-                "--channels",
-                &preset.channels().to_string(),
-                "--seconds",
-                &seconds.to_string(),
-            ]),
+            ModelPreset::Goals | ModelPreset::GoalsPrivileged | ModelPreset::GoalsAlone => {
+                cmd.arg(&self.goals).args([
+                    "--height",
+                    &height.to_string(),
+                    "--width",
+                    &width.to_string(),
+                    "--channels",
+                    &preset.channels().to_string(),
+                    "--seconds",
+                    &seconds.to_string(),
+                ])
+            }
             ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
                 let spec = preset.vin().context("a vin preset without its sizes")?;
                 cmd.arg(&self.vin).args([

@@ -173,7 +173,7 @@ struct RunArgs {
     /// Override the config's seed.
     #[arg(long)]
     seed: Option<u64>,
-    /// Override the model preset (grid, ego, ego-frontier, ego-voronoi, paper, vin, vin-far, vin-pure, vin-path, vin-path-critic, vin-path-walls, vin-path-far or goals).
+    /// Override the model preset (grid, ego, ego-frontier, ego-voronoi, paper, vin, vin-far, vin-pure, vin-path, vin-path-critic, vin-path-walls, vin-path-far, goals, goals-privileged or goals-alone).
     #[arg(long)]
     model: Option<String>,
     /// Override the config's checkpoint period (updates).
