@@ -195,7 +195,7 @@ impl GoalNet {
 
     fn of_spec(spec: GoalNetSpec, vb: VarBuilder) -> Result<Self> {
         let d = spec.width;
-        if spec.heads == 0 || d % spec.heads != 0 {
+        if spec.heads == 0 || !d.is_multiple_of(spec.heads) {
             candle_core::bail!(
                 "goal network width {d} is not a multiple of {} heads",
                 spec.heads
