@@ -477,7 +477,7 @@ fn goal_level_recipe_trains_through_the_service_and_evaluates() {
     .success();
     let (_, state) = util::latest_state(&run_dir);
     assert_eq!(state["kind"], "goal-level");
-    assert_eq!(state["model"], "goals");
+    assert_eq!(state["model"], "goals-alone");
     let out = dir.join("eval");
     eval(&[
         "--policy",

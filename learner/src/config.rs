@@ -548,6 +548,11 @@ impl TrainConfig {
         // (docs/goals.md).
         c.ppo.imitation_teacher = Teacher::TourAlone;
         c.ppo.imitation_alone = 1.0;
+        // A network of its own for an agent alone (`goals-alone`), whose
+        // standing imitation is 0.2 in mazes (1 in offices): chosen on the
+        // dev split against the recipe with one network (docs/goals.md).
+        c.model = ModelPreset::GoalsAlone;
+        c.ppo.imitation_alone_maps = BTreeMap::from([(MapKind::Maze, 0.2)]);
         c.goals = GoalConfig {
             wait_behind: true,
             cluster: 3,
@@ -936,12 +941,16 @@ mod tests {
         assert!(e.contains("ppo.imitation_alone"), "{e}");
         // A standing imitation alone per map kind: the kind's weight where
         // one is given, imitation_alone elsewhere; not written when empty.
+        assert_eq!(g.model, ModelPreset::GoalsAlone);
+        assert_eq!(g.ppo.imitation_alone_on(MapKind::Maze), 0.2);
+        let mut one = g.clone();
+        one.ppo.imitation_alone_maps.clear();
         assert!(
-            !serde_json::to_string(&g)
+            !serde_json::to_string(&one)
                 .unwrap()
                 .contains("imitation_alone_maps")
         );
-        let mut kinds = g.clone();
+        let mut kinds = one.clone();
         kinds.ppo.imitation_alone_maps.insert(MapKind::Maze, 0.2);
         kinds.validate().unwrap();
         assert_eq!(kinds.ppo.imitation_alone_on(MapKind::Maze), 0.2);
@@ -952,7 +961,7 @@ mod tests {
             "{json}"
         );
         assert_eq!(serde_json::from_str::<TrainConfig>(&json).unwrap(), kinds);
-        let mut only = TrainConfig::table1_goals();
+        let mut only = one.clone();
         only.ppo.imitation_alone = 0.0;
         only.ppo.imitation = 0.0;
         assert!(!only.ppo.imitates());

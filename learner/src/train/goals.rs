@@ -587,7 +587,22 @@ mod tests {
         }
         assert!(l.ready());
         let before = l.nets.policy_bytes().unwrap();
+        // The preset's two networks (`goals-alone`): the update moves both,
+        // the team network on the team decisions and the other on the
+        // decisions alone.
+        assert_eq!(c.model, cmappo_common::preset::ModelPreset::GoalsAlone);
+        let values = |l: &Learner, prefix: &str| -> Vec<f32> {
+            l.nets
+                .tensors(prefix)
+                .iter()
+                .flat_map(|(_, t)| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect()
+        };
+        let (alone, team) = (values(&l, "policy.alone."), values(&l, "policy.b0."));
+        assert!(!alone.is_empty() && !team.is_empty());
         let st = l.update().unwrap().unwrap();
+        assert_ne!(alone, values(&l, "policy.alone."));
+        assert_ne!(team, values(&l, "policy.b0."));
         assert_eq!(l.version, 1);
         assert!(st.policy_steps > 0, "{st:?}");
         assert!(
@@ -640,6 +655,7 @@ mod tests {
         base.agents_max = 1;
         base.ppo.imitation = 0.0;
         base.ppo.imitation_alone = 0.0;
+        base.ppo.imitation_alone_maps.clear();
         base.ppo.kl_stop = 1e6;
         base.ppo.policy_epochs = 4;
         let mut mazes = base.clone();
@@ -711,6 +727,7 @@ mod tests {
         let mut plain = small();
         plain.ppo.imitation = 0.0;
         plain.ppo.imitation_alone = 0.0;
+        plain.ppo.imitation_alone_maps.clear();
         let mut l = Learner::new(plain.clone()).unwrap();
         for s in rollout(&plain, &l, 9) {
             l.ingest(s);
