@@ -548,11 +548,12 @@ impl TrainConfig {
         // (docs/goals.md).
         c.ppo.imitation_teacher = Teacher::TourAlone;
         c.ppo.imitation_alone = 1.0;
-        // A network of its own for an agent alone (`goals-alone`), whose
-        // standing imitation is 0.2 in mazes (1 in offices): chosen on the
-        // dev split against the recipe with one network (docs/goals.md).
+        // A network of its own for an agent alone (`goals-alone`), with no
+        // standing imitation in mazes (1 in offices): chosen on the dev
+        // split against one network and against 0.2 in mazes
+        // (docs/goals.md).
         c.model = ModelPreset::GoalsAlone;
-        c.ppo.imitation_alone_maps = BTreeMap::from([(MapKind::Maze, 0.2)]);
+        c.ppo.imitation_alone_maps = BTreeMap::from([(MapKind::Maze, 0.0)]);
         c.goals = GoalConfig {
             wait_behind: true,
             cluster: 3,
@@ -942,7 +943,8 @@ mod tests {
         // A standing imitation alone per map kind: the kind's weight where
         // one is given, imitation_alone elsewhere; not written when empty.
         assert_eq!(g.model, ModelPreset::GoalsAlone);
-        assert_eq!(g.ppo.imitation_alone_on(MapKind::Maze), 0.2);
+        assert_eq!(g.ppo.imitation_alone_on(MapKind::Maze), 0.0);
+        assert_eq!(g.ppo.imitation_alone_on(MapKind::Office), 1.0);
         let mut one = g.clone();
         one.ppo.imitation_alone_maps.clear();
         assert!(
