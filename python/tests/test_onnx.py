@@ -175,10 +175,16 @@ def compare_goals(onnx: Path, batch: Path) -> float:
 
 
 def test_the_goal_network_exports(tmp_path: Path) -> None:
-    """The `goals` pointer network after one update of its recipe, on real
-    decisions of its own task (candidates rebuilt as the learner does)."""
+    """The one-network `goals` pointer network after one update of the goal
+    recipe, on real decisions of its own task (candidates rebuilt as the
+    learner does)."""
     d = tmp_path / "goals"
-    check(run("train", "--preset", "table1-goals", "--max-samples", "1", "--sync", "--run-dir", d))
+    check(
+        run(
+            "train", "--preset", "table1-goals", "--model", "goals",
+            "--max-samples", "1", "--sync", "--run-dir", d,
+        )
+    )
     onnx, batch = export(d, tmp_path)
     assert compare_goals(onnx, batch) < TOLERANCE
 
