@@ -943,6 +943,8 @@ mod tests {
         "Shape",
         "Less",
         "Where",
+        // `goals-alone`'s choice of network: the count of agent tokens.
+        "ReduceSum",
         // The max-plus value iteration's.
         "Neg",
         "Sigmoid",
