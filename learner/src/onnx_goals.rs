@@ -110,11 +110,14 @@ fn value_info(name: &str, dims: &[&str], fixed: Option<usize>) -> ValueInfoProto
 }
 
 /// The scores (N, C) of the pointer network whose tensors are `{p}.*`
-/// (`policy`, or `policy.alone` for a team of one), before the padding's.
+/// (`policy`, or `policy.alone` for a team of one), before the padding's;
+/// `c` is the candidate count (a 1-element int64 value) and `bias` the
+/// key bias as (N, 1, 1, T), both computed once per graph.
 fn pointer_scores(
     g: &mut Builder,
     p: &str,
     spec: cmappo_common::preset::GoalNetSpec,
+    (c, bias): (&str, &str),
 ) -> Result<String, OnnxError> {
     let (d, heads, f) = (spec.width, spec.heads, spec.ffn);
     let dh = d / heads;
@@ -123,8 +126,6 @@ fn pointer_scores(
     let mut x = g.node("Concat", &[&ec, &ea], vec![attr_int("axis", 1)]);
     let qkv_shape = g.ints("const.qkv_shape", &[0, 0, 3, heads as i64, dh as i64]);
     let tok_shape = g.ints("const.token_shape", &[0, 0, d as i64]);
-    let axes12 = g.ints("const.axes_1_2", &[1, 2]);
-    let bias = g.node("Unsqueeze", &[KEY_BIAS, &axes12], Vec::new());
     let scale = g.floats("const.attention_scale", &[], &[1.0 / (dh as f32).sqrt()]);
     for i in 0..spec.layers {
         let p = format!("{p}.b{i}");
@@ -147,7 +148,7 @@ fn pointer_scores(
         let kt = g.node("Transpose", &[&k], vec![attr_ints("perm", &[0, 1, 3, 2])]);
         let s = g.node("MatMul", &[&q, &kt], Vec::new());
         let s = g.node("Mul", &[&s, &scale], Vec::new());
-        let s = g.node("Add", &[&s, &bias], Vec::new());
+        let s = g.node("Add", &[&s, bias], Vec::new());
         let pr = g.node("Softmax", &[&s], vec![attr_int("axis", -1)]);
         let o = g.node("MatMul", &[&pr, &v], Vec::new());
         let o = g.node("Transpose", &[&o], vec![attr_ints("perm", &[0, 2, 1, 3])]);
@@ -160,12 +161,10 @@ fn pointer_scores(
         x = g.node("Add", &[&x, &h], Vec::new());
     }
     // The candidate tokens: the first C of the T.
-    let shape = g.node("Shape", &[CANDIDATES], Vec::new());
     let one = g.ints("const.index_1", &[1]);
     let two = g.ints("const.index_2", &[2]);
     let zero = g.ints("const.zero", &[0]);
-    let c = g.node("Slice", &[&shape, &one, &two], Vec::new());
-    let x = g.node("Slice", &[&x, &zero, &c, &one], Vec::new());
+    let x = g.node("Slice", &[&x, &zero, c, &one], Vec::new());
     let h = g.norm(&x, &format!("{p}.norm"), d)?;
     let h = g.linear(&h, &format!("{p}.score1"), (d, d), true)?;
     let s = g.linear(&h, &format!("{p}.score2"), (1, d), false)?;
@@ -178,16 +177,17 @@ fn pointer_scores(
 /// real agent token, the team network's otherwise, as
 /// [`GoalNet::forward`] chooses.
 pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, OnnxError> {
-    let spec = net.spec;
     let mut g = Builder::new(model);
-    let mut s = pointer_scores(&mut g, "policy", spec)?;
     let shape = g.node("Shape", &[CANDIDATES], Vec::new());
     let one = g.ints("const.index_1", &[1]);
     let two = g.ints("const.index_2", &[2]);
     let zero = g.ints("const.zero", &[0]);
     let c = g.node("Slice", &[&shape, &one, &two], Vec::new());
+    let axes12 = g.ints("const.axes_1_2", &[1, 2]);
+    let bias = g.node("Unsqueeze", &[KEY_BIAS, &axes12], Vec::new());
+    let mut s = pointer_scores(&mut g, "policy", net.spec, (&c, &bias))?;
     if let Some(alone) = &net.alone {
-        let sa = pointer_scores(&mut g, "policy.alone", alone.spec)?;
+        let sa = pointer_scores(&mut g, "policy.alone", alone.spec, (&c, &bias))?;
         let end = g.ints("const.int64_max", &[i64::MAX]);
         let abias = g.node("Slice", &[KEY_BIAS, &c, &end, &one], Vec::new());
         let real = g.floats("const.real_below", &[], &[-1.0]);

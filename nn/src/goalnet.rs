@@ -24,6 +24,14 @@ use crate::ops::dense::dense;
 /// probability, no KL and no entropy.
 pub const GOAL_PAD_LOGIT: f32 = -1e9;
 
+/// Whether a decision with `agents` agent tokens is scored by the network
+/// for a team of one ([`GoalNet::alone`]) where there is one: the agent has
+/// no team-mates. The ONNX graph (`learner/src/onnx_goals.rs`) applies the
+/// same rule to the count of real agent tokens.
+pub fn decides_alone(agents: usize) -> bool {
+    agents == 1
+}
+
 /// Layer norm over the last dimension with a learned scale and shift. Named
 /// `norm*` so that [`crate::nets::Networks`] initializes it to (1, 0).
 #[derive(Debug, Clone)]
@@ -243,7 +251,7 @@ impl GoalNet {
             return self.forward_one(x);
         };
         let (solo, team): (Vec<usize>, Vec<usize>) =
-            (0..x.len()).partition(|&i| x.agent_counts[i] == 1);
+            (0..x.len()).partition(|&i| decides_alone(x.agent_counts[i]));
         if team.is_empty() {
             return alone.forward_one(x);
         }
@@ -426,10 +434,12 @@ impl GoalWeights {
             norm: NormW::of(&net.norm)?,
             score1: DenseW::of(&net.score1)?,
             score2: DenseW::of(&net.score2)?,
-            alone: match &net.alone {
-                Some(n) => Some(Box::new(Self::of(n)?)),
-                None => None,
-            },
+            alone: net
+                .alone
+                .as_deref()
+                .map(Self::of)
+                .transpose()?
+                .map(Box::new),
         })
     }
 
@@ -440,7 +450,7 @@ impl GoalWeights {
     pub fn logits(&self, cands: &[f32], agents: &[f32]) -> Result<Vec<f32>> {
         let c = cands.len() / GOAL_FEATURES;
         let a = agents.len() / AGENT_FEATURES;
-        if let (Some(alone), 1) = (&self.alone, a) {
+        if let Some(alone) = self.alone.as_deref().filter(|_| decides_alone(a)) {
             return alone.logits(cands, agents);
         }
         let (d, heads) = (self.spec.width, self.spec.heads);

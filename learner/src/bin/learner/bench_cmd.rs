@@ -62,24 +62,22 @@ impl Peer {
     ) -> Result<serde_json::Value> {
         let mut cmd = std::process::Command::new(&self.python);
         match preset {
+            // The grid networks, and the goal network (16 candidates and 4
+            // agents per decision, the critic on the grid): the same
+            // arguments, each preset kind its own peer script.
             ModelPreset::Grid
             | ModelPreset::Ego
             | ModelPreset::EgoFrontier
-            | ModelPreset::EgoVoronoi => cmd.arg(&self.grid).args([
-                "--height",
-                &height.to_string(),
-                "--width",
-                &width.to_string(),
-                "--channels",
-                &preset.channels().to_string(),
-                "--seconds",
-                &seconds.to_string(),
-            ]),
-            // The paper network's input is 84x84 whatever the grid.
-            ModelPreset::Paper => cmd.arg(&self.paper),
-            // 16 candidates and 4 agents per decision; the critic on the grid.
-            ModelPreset::Goals | ModelPreset::GoalsPrivileged | ModelPreset::GoalsAlone => {
-                cmd.arg(&self.goals).args([
+            | ModelPreset::EgoVoronoi
+            | ModelPreset::Goals
+            | ModelPreset::GoalsPrivileged
+            | ModelPreset::GoalsAlone => cmd
+                .arg(if preset.goal_level() {
+                    &self.goals
+                } else {
+                    &self.grid
+                })
+                .args([
                     "--height",
                     &height.to_string(),
                     "--width",
@@ -88,8 +86,9 @@ impl Peer {
                     &preset.channels().to_string(),
                     "--seconds",
                     &seconds.to_string(),
-                ])
-            }
+                ]),
+            // The paper network's input is 84x84 whatever the grid.
+            ModelPreset::Paper => cmd.arg(&self.paper),
             ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
                 let spec = preset.vin().context("a vin preset without its sizes")?;
                 cmd.arg(&self.vin).args([
