@@ -146,29 +146,7 @@ fn two_actors_train_the_learner_and_the_checkpoint_evaluates() {
             p.name
         );
     }
-    run(
-        LEARNER,
-        &[
-            "eval",
-            "--policy",
-            s(&rd),
-            "--maps",
-            "office",
-            "--agents",
-            "1",
-            "--episodes",
-            "3",
-            "--height",
-            "8",
-            "--width",
-            "8",
-            "--stage",
-            "1",
-            "--max-steps",
-            "50",
-        ],
-    )
-    .success();
+    eval_small(&rd, 1, 3, 8, 50, &[]);
 }
 
 /// A run of the `goals-privileged` preset through the service: its actor
@@ -226,33 +204,45 @@ fn a_privileged_critic_trains_through_the_service() {
     assert_eq!(sum["wire"]["segments_rejected"], 0, "{sum}");
     a.terminate(20.0);
     let out = dir.join("eval");
-    run(
-        LEARNER,
-        &[
-            "eval",
-            "--policy",
-            s(&rd),
-            "--maps",
-            "office",
-            "--agents",
-            "2",
-            "--episodes",
-            "2",
-            "--height",
-            "10",
-            "--width",
-            "10",
-            "--stage",
-            "1",
-            "--max-steps",
-            "60",
-            "--out",
-            s(&out),
-        ],
-    )
-    .success();
+    eval_small(&rd, 2, 2, 10, 60, &["--out", s(&out)]);
     let table = fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(table.contains("goal-level"), "{table}");
+}
+
+/// `learner eval` of the run in `rd` on `episodes` small stage-1 offices
+/// of `agents` agents, `size` x `size`, truncated after `max_steps` (and
+/// `extra` arguments); it must succeed.
+fn eval_small(
+    rd: &Path,
+    agents: usize,
+    episodes: usize,
+    size: usize,
+    max_steps: u32,
+    extra: &[&str],
+) {
+    let [agents, episodes, size, max_steps] =
+        [agents, episodes, size, max_steps as usize].map(|n| n.to_string());
+    let mut args = vec![
+        "eval",
+        "--policy",
+        s(rd),
+        "--maps",
+        "office",
+        "--agents",
+        &agents,
+        "--episodes",
+        &episodes,
+        "--height",
+        &size,
+        "--width",
+        &size,
+        "--stage",
+        "1",
+        "--max-steps",
+        &max_steps,
+    ];
+    args.extend_from_slice(extra);
+    run(LEARNER, &args).success();
 }
 
 /// `key=value` out of a tracing line.
