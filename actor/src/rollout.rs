@@ -29,6 +29,9 @@ pub enum RolloutError {
 struct Slot {
     env: Env,
     stage: Stage,
+    /// The policy version this slot plays (the worker's, except for an
+    /// episode begun before a switch under `goals.whole_episodes`).
+    version: u64,
     segment: Segment,
     /// The goal-level executor of a `goals` preset (its network is the
     /// worker's model).
@@ -120,25 +123,31 @@ impl RolloutWorker {
             cmappo_common::policy::TeamPolicy::begin(&mut g, &env);
             g
         });
-        let segment = self.new_segment(&env, goals.as_ref());
+        let segment = self.new_segment(&env, goals.as_ref(), self.version);
         Ok(Slot {
             env,
             stage: self.stage,
+            version: self.version,
             segment,
             goals,
         })
     }
 
-    /// An empty segment from the env's current state; for a goal-level
-    /// policy with the goals its agents hold now.
-    fn new_segment(&self, env: &Env, goals: Option<&GoalLevel<NetChooser>>) -> Segment {
+    /// An empty segment of `version` from the env's current state; for a
+    /// goal-level policy with the goals its agents hold now.
+    fn new_segment(
+        &self,
+        env: &Env,
+        goals: Option<&GoalLevel<NetChooser>>,
+        version: u64,
+    ) -> Segment {
         let mut s = Segment::new(
             env.height(),
             env.width(),
             env.agents(),
             env.config().map_kind,
             env.config().stage.get(),
-            self.version,
+            version,
         );
         s.goals = goals.map(|g| {
             let a = g.anchors();
@@ -191,6 +200,11 @@ impl RolloutWorker {
     /// Switches to new weights between steps. Segments in progress are cut
     /// so that every segment carries exactly one policy version. New
     /// episodes use `stage`.
+    ///
+    /// Under `goals.whole_episodes` (goal-level presets) nothing is cut:
+    /// the episodes in progress keep the weights they began with (each
+    /// executor holds its own reference to them), and only new episodes
+    /// take the new weights, so a segment still carries one version.
     pub fn set_policy(
         &mut self,
         weights: &[u8],
@@ -198,11 +212,25 @@ impl RolloutWorker {
         stage: Stage,
         out: &mut Vec<Segment>,
     ) -> Result<(), RolloutError> {
+        if self.cfg.goals.whole_episodes && self.cfg.preset.goal_level() {
+            let model = PolicyModel::new(
+                self.cfg.preset,
+                self.cfg.env.height,
+                self.cfg.env.width,
+                &Device::Cpu,
+            )?;
+            model.load_bytes(weights)?;
+            self.model = Arc::new(model);
+            self.version = version;
+            self.stage = stage;
+            return Ok(());
+        }
         self.model.load_bytes(weights)?;
         self.flush(out);
         self.version = version;
         self.stage = stage;
         for slot in &mut self.slots {
+            slot.version = version;
             slot.segment.policy_version = version;
         }
         Ok(())
@@ -216,7 +244,8 @@ impl RolloutWorker {
         truncated: bool,
         episode: Option<EpisodeMetrics>,
     ) -> Segment {
-        let fresh = self.new_segment(&self.slots[i].env, self.slots[i].goals.as_ref());
+        let slot = &self.slots[i];
+        let fresh = self.new_segment(&slot.env, slot.goals.as_ref(), slot.version);
         let slot = &mut self.slots[i];
         let mut seg = std::mem::replace(&mut slot.segment, fresh);
         let obs = slot.env.observation();
@@ -520,6 +549,78 @@ mod tests {
             .unwrap();
         d.logits.push(0.0);
         assert!(replay(&bad, c.goals, c.env.scan_range).is_err());
+    }
+
+    /// `goals.whole_episodes`: a switch of weights cuts nothing; every
+    /// segment is a whole episode, an episode begun before the switch
+    /// carries the old version and its decisions replay to the old
+    /// weights' logits, the episodes after it to the new ones'.
+    #[test]
+    fn whole_episodes_keep_the_weights_they_began_with() {
+        use cmappo_common::goals::replay;
+        let preset = ModelPreset::GoalsAlone;
+        let mut c = cfg();
+        c.preset = preset;
+        c.goals.decide_every = 6;
+        c.goals.whole_episodes = true;
+        c.segment_steps = c.env.max_steps as usize;
+        let weights: Vec<Vec<u8>> = [1, 2]
+            .iter()
+            .map(|&seed| {
+                Networks::new(preset, 10, 10, seed, &Device::Cpu)
+                    .unwrap()
+                    .policy_bytes()
+                    .unwrap()
+            })
+            .collect();
+        assert_ne!(weights[0], weights[1]);
+        let mut w = RolloutWorker::new(c.clone(), &weights[0], 0, Stage::FULL).unwrap();
+        let (mut segs, mut ended) = (Vec::new(), Vec::new());
+        for _ in 0..5 {
+            w.step(&mut segs, &mut ended).unwrap();
+        }
+        let before = segs.len();
+        w.set_policy(&weights[1], 1, Stage::FULL, &mut segs)
+            .unwrap();
+        assert_eq!(segs.len(), before, "the switch cut a segment");
+        assert_eq!(w.version(), 1);
+        for _ in 0..90 {
+            w.step(&mut segs, &mut ended).unwrap();
+        }
+        let models: Vec<PolicyModel> = weights
+            .iter()
+            .map(|b| {
+                let m = PolicyModel::new(preset, 10, 10, &Device::Cpu).unwrap();
+                m.load_bytes(b).unwrap();
+                m
+            })
+            .collect();
+        let mut decisions = [0; 2];
+        for s in &segs {
+            c.check_segment(s).unwrap();
+            assert!(s.terminated || s.truncated, "a segment ended mid-episode");
+            let v = s.policy_version as usize;
+            assert!(v <= 1);
+            let track = s.goals.as_ref().unwrap();
+            let inputs = replay(s, c.goals, c.env.scan_range).unwrap();
+            for (d, inp) in track.decisions.iter().zip(&inputs) {
+                let Some(inp) = inp else { continue };
+                decisions[v] += 1;
+                let again = models[v].goal_logits(&inp.candidates, &inp.agents).unwrap();
+                for (a, b) in again.iter().zip(&d.logits) {
+                    assert!(
+                        (a - b).abs() < 1e-5,
+                        "version {v}: {again:?} {:?}",
+                        d.logits
+                    );
+                }
+            }
+        }
+        // The five episodes in progress at the switch finished on version
+        // 0 (each env's first episode lasts more than five steps here).
+        let old = segs.iter().filter(|s| s.policy_version == 0).count();
+        assert_eq!(old, c.envs, "{old} segments of version 0");
+        assert!(decisions[0] > 5 && decisions[1] > 5, "{decisions:?}");
     }
 
     #[test]

@@ -90,6 +90,17 @@ pub struct GoalConfig {
     /// so it decides again when the goal is reached, emptied or kept
     /// `decide_every` steps. Off: it walks there too.
     pub wait_behind: bool,
+    /// Rollout: a segment ends only with its episode (or after
+    /// `segment_steps`), never at a switch of weights: an environment keeps
+    /// the weights its episode began with, and new episodes take the new
+    /// ones. With `segment_steps` at least the step limit and `ppo.lambda`
+    /// 1, every decision's advantage is then its return to the episode's
+    /// end minus the critic's value, not a bootstrap from the critic a few
+    /// decisions later. Segments are older when they arrive (raise
+    /// `max_policy_lag`). Off (the default): every switch cuts the open
+    /// segments.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub whole_episodes: bool,
 }
 
 impl Default for GoalConfig {
@@ -99,6 +110,7 @@ impl Default for GoalConfig {
             cluster: 8,
             decide_every: 20,
             wait_behind: false,
+            whole_episodes: false,
         }
     }
 }

@@ -68,6 +68,14 @@ pub struct PpoConfig {
     pub max_grad_norm: f32,
     /// Normalize advantages per batch.
     pub normalize_advantages: bool,
+    /// Goal-level runs: with `normalize_advantages`, the decisions of an
+    /// agent alone and those of teams are normalized apart (each group to
+    /// mean 0 and standard deviation 1), so that the scale of the team
+    /// decisions' advantages does not set how much the lone decisions'
+    /// weigh against the entropy bonus and the imitation. Off (the
+    /// default): one normalization over the batch.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub normalize_advantages_apart: bool,
     /// k of the potential-based shaping term gamma Phi(s') - Phi(s) added
     /// to every agent's reward at the learner, with Phi(s) = -k d and d the
     /// agent's path length to the nearest frontier cell of its field (the
@@ -185,6 +193,7 @@ impl Default for PpoConfig {
             clip: Some(0.2),
             max_grad_norm: 0.5,
             normalize_advantages: true,
+            normalize_advantages_apart: false,
             frontier_shaping: 0.0,
             anneal_lr: false,
             progress_loss: 0.0,
@@ -679,6 +688,11 @@ impl TrainConfig {
                 "ppo.imitation is the goal-level warm start (it imitates the assignment planner's goals); a move-level model has ppo.progress_loss instead",
             );
         }
+        if self.goals.whole_episodes && !self.model.goal_level() {
+            return bad(
+                "goals.whole_episodes keeps each episode on the weights it began with, which only a goal-level model's executors can do",
+            );
+        }
         if p.minibatch == 0 || p.batch < p.minibatch {
             return bad("ppo.minibatch must be at least 1 and at most ppo.batch");
         }
@@ -913,6 +927,19 @@ mod tests {
                 .to_string()
                 .contains("ppo.imitation")
         );
+    }
+
+    /// Whole-episode segments are a goal-level switch: a move-level run
+    /// that sets it is refused by name.
+    #[test]
+    fn whole_episodes_are_for_goal_level_runs_only() {
+        let mut g = TrainConfig::table1_goals();
+        g.goals.whole_episodes = true;
+        g.validate().unwrap();
+        let mut c = TrainConfig::table1();
+        c.goals.whole_episodes = true;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("goals.whole_episodes"), "{e}");
     }
 
     /// The preset's move objective and waiting rule, and a reward that is

@@ -415,7 +415,7 @@ pub fn config_hash(cfg: &RolloutConfig) -> u64 {
     let e = &cfg.env;
     let g = &cfg.goals;
     let text = format!(
-        "{}|{}x{}|r{}|m{}|{:?}|{:?}|{:?}|a{}-{}|{:?}|t{}|g{}-{}-{}{}{}",
+        "{}|{}x{}|r{}|m{}|{:?}|{:?}|{:?}|a{}-{}|{:?}|t{}|g{}-{}-{}{}{}{}",
         cfg.preset.name(),
         e.height,
         e.width,
@@ -433,6 +433,7 @@ pub fn config_hash(cfg: &RolloutConfig) -> u64 {
         g.decide_every,
         // Appended only when on, so the hashes of earlier configs stay.
         if g.wait_behind { "-w" } else { "" },
+        if g.whole_episodes { "-e" } else { "" },
         if e.rewards.team_move != 0.0 {
             format!("|tm{}", e.rewards.team_move.to_bits())
         } else {
@@ -477,6 +478,7 @@ pub fn rollout_to_join(
             cluster: cfg.goals.cluster as u32,
             decide_every: cfg.goals.decide_every,
             wait_behind: cfg.goals.wait_behind,
+            whole_episodes: cfg.goals.whole_episodes,
         }),
         seed: cfg.seed,
         config_hash: config_hash(cfg),
@@ -529,6 +531,7 @@ pub fn rollout_from_join(r: &pb::JoinReply, envs: usize) -> Result<RolloutConfig
                 cluster: g.cluster as usize,
                 decide_every: g.decide_every,
                 wait_behind: g.wait_behind,
+                whole_episodes: g.whole_episodes,
             },
             None if preset.goal_level() => {
                 return err("join.goals", "missing for a goal-level preset");
@@ -831,16 +834,21 @@ mod tests {
         r2 = r;
         r2.maps = vec!["cave".into()];
         assert_eq!(rollout_from_join(&r2, 2).unwrap_err().field, "join.maps");
-        // A goal-level config with the waiting rule and a team move cost
-        // travels whole; each changes the hash, and with both off the hash
-        // is the one the earlier fields alone give (so it stays put).
+        // A goal-level config with the waiting rule, whole-episode segments
+        // and a team move cost travels whole; each changes the hash, and
+        // with all off the hash is the one the earlier fields alone give
+        // (so it stays put).
         let mut g = cfg();
         g.preset = ModelPreset::Goals;
         let plain = config_hash(&g);
         g.goals.wait_behind = true;
+        g.goals.whole_episodes = true;
         g.env.rewards.team_move = -0.01;
         let r = rollout_to_join(&g, 0, 1 << 20, 512, "0.1.0");
         assert_eq!(rollout_from_join(&r, g.envs).unwrap(), g);
+        let all = config_hash(&g);
+        g.goals.whole_episodes = false;
+        assert_ne!(config_hash(&g), all);
         assert_ne!(config_hash(&g), plain);
         g.goals.wait_behind = false;
         assert_ne!(config_hash(&g), plain);

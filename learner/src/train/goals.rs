@@ -101,6 +101,25 @@ pub fn imitation_weight(cfg: &TrainConfig, samples_trained: u64) -> f32 {
     (p.imitation as f64 * left.max(0.0)) as f32
 }
 
+/// Normalizes `adv` to mean 0 and standard deviation 1 (sample, n - 1)
+/// within each of the two groups `group` marks; a group of fewer than two
+/// is left as it is.
+pub fn normalize_in_groups(adv: &mut [f32], group: &[bool]) {
+    for g in [false, true] {
+        let idx: Vec<usize> = (0..adv.len()).filter(|&i| group[i] == g).collect();
+        let n = idx.len();
+        if n < 2 {
+            continue;
+        }
+        let mean = idx.iter().map(|&i| adv[i]).sum::<f32>() / n as f32;
+        let var = idx.iter().map(|&i| (adv[i] - mean).powi(2)).sum::<f32>() / (n - 1) as f32;
+        let sd = var.sqrt() + 1e-8;
+        for &i in &idx {
+            adv[i] = (adv[i] - mean) / sd;
+        }
+    }
+}
+
 /// The imitation weight of one decision of a team of `team` agents: the
 /// schedule's `imitation`, or the standing weight `alone` (`ppo.imitation_alone`,
 /// or its map kind's in `ppo.imitation_alone_maps`) when the agent is alone
@@ -249,13 +268,17 @@ impl Learner {
         stats.icm_forward_loss = f32::NAN;
         stats.progress_loss = f32::NAN;
         stats.explained_variance = super::learner::explained_variance(&v_old, &returns);
-        if cfg.ppo.normalize_advantages && n > 1 {
-            let mean = advantages.iter().sum::<f32>() / n as f32;
-            let var = advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32;
-            let sd = var.sqrt() + 1e-8;
-            for a in &mut advantages {
-                *a = (*a - mean) / sd;
-            }
+        if cfg.ppo.normalize_advantages {
+            let groups: Vec<bool> = samples
+                .iter()
+                .map(|s| {
+                    cfg.ppo.normalize_advantages_apart
+                        && cmappo_nn::goalnet::decides_alone(
+                            s.input.agents.len() / cmappo_common::goals::AGENT_FEATURES,
+                        )
+                })
+                .collect();
+            normalize_in_groups(&mut advantages, &groups);
         }
 
         // 3. The policy phase beside the value phase.
@@ -537,6 +560,25 @@ mod tests {
         assert!((a[1] + 13.5).abs() < 1e-6, "{a:?}");
     }
 
+    /// Two groups normalized apart, by hand: {1, 3} (mean 2, sd sqrt 2)
+    /// and {10, 20, 30} (mean 20, sd 10); one group is the plain
+    /// normalization; a group of one stays.
+    #[test]
+    fn advantages_normalize_within_their_group() {
+        let mut a = [1.0, 10.0, 3.0, 20.0, 30.0];
+        normalize_in_groups(&mut a, &[true, false, true, false, false]);
+        let r = 1.0 / 2f32.sqrt();
+        for (x, want) in a.iter().zip([-r, -1.0, r, 0.0, 1.0]) {
+            assert!((x - want).abs() < 1e-5, "{a:?}");
+        }
+        let mut b = [1.0, 3.0, 5.0];
+        normalize_in_groups(&mut b, &[false; 3]);
+        assert!((b[0] + 1.0).abs() < 1e-6 && b[1].abs() < 1e-6 && (b[2] - 1.0).abs() < 1e-6);
+        let mut c = [7.0, 1.0, 3.0];
+        normalize_in_groups(&mut c, &[true, false, false]);
+        assert_eq!(c[0], 7.0);
+    }
+
     /// A small goal-level config on 10 x 10 offices and mazes.
     fn small() -> TrainConfig {
         let mut c = TrainConfig::table1_goals();
@@ -571,6 +613,16 @@ mod tests {
         segs
     }
 
+    /// Ingests `segs` into `l`, each of which must be accepted.
+    fn ingest_all(l: &mut Learner, segs: Vec<Segment>) {
+        for s in segs {
+            assert!(matches!(
+                l.ingest(s),
+                super::super::learner::Ingest::Accepted
+            ));
+        }
+    }
+
     /// Real goal-level segments go through ingest (replayed) and one
     /// update: the version moves, the policy's weights change and stay
     /// finite, the KL and value loss are numbers; a segment of move logits
@@ -579,12 +631,8 @@ mod tests {
     fn an_update_on_goal_segments_trains_the_goal_network() {
         let c = small();
         let mut l = Learner::new(c.clone()).unwrap();
-        for s in rollout(&c, &l, 5) {
-            assert!(matches!(
-                l.ingest(s),
-                super::super::learner::Ingest::Accepted
-            ));
-        }
+        let segs = rollout(&c, &l, 5);
+        ingest_all(&mut l, segs);
         assert!(l.ready());
         let before = l.nets.policy_bytes().unwrap();
         // The preset's two networks (`goals-alone`): the update moves both,
@@ -663,12 +711,8 @@ mod tests {
         let updated = |c: &TrainConfig| {
             c.validate().unwrap();
             let mut l = Learner::new(c.clone()).unwrap();
-            for s in rollout(&mazes, &l, 11) {
-                assert!(matches!(
-                    l.ingest(s),
-                    super::super::learner::Ingest::Accepted
-                ));
-            }
+            let segs = rollout(&mazes, &l, 11);
+            ingest_all(&mut l, segs);
             let replays = l.pending_goals.clone();
             l.update().unwrap().unwrap();
             (l, replays)
@@ -710,12 +754,8 @@ mod tests {
         c.ppo.kl_stop = 1e6;
         c.ppo.policy_epochs = 4;
         let mut l = Learner::new(c.clone()).unwrap();
-        for s in rollout(&c, &l, 9) {
-            assert!(matches!(
-                l.ingest(s),
-                super::super::learner::Ingest::Accepted
-            ));
-        }
+        let segs = rollout(&c, &l, 9);
+        ingest_all(&mut l, segs);
         let replays = l.pending_goals.clone();
         let (before, n) = teacher_ce(&l, &replays);
         assert!(n > 20, "{n} decisions with a teacher");
