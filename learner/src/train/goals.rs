@@ -28,7 +28,9 @@ use cmappo_common::trajectory::Segment;
 use cmappo_nn::nets::{GoalInputs, GoalNet, ValueNet};
 
 use super::adam::Adam;
-use super::learner::{Learner, LearnerError, Phases, Row, UpdateStats, encode_rows, lr_fraction};
+use super::learner::{
+    Learner, LearnerError, Phases, Row, UpdateStats, encode_rows, lr_fraction, normalize_advantages,
+};
 use super::losses::{categorical_kl, policy_terms, value_loss};
 use super::phases::{PolicyOut, ValueOut, epochs_over};
 use crate::config::TrainConfig;
@@ -101,21 +103,15 @@ pub fn imitation_weight(cfg: &TrainConfig, samples_trained: u64) -> f32 {
     (p.imitation as f64 * left.max(0.0)) as f32
 }
 
-/// Normalizes `adv` to mean 0 and standard deviation 1 (sample, n - 1)
-/// within each of the two groups `group` marks; a group of fewer than two
-/// is left as it is.
+/// [`normalize_advantages`] within each of the two groups `group` marks
+/// (`ppo.normalize_advantages_apart`).
 pub fn normalize_in_groups(adv: &mut [f32], group: &[bool]) {
     for g in [false, true] {
         let idx: Vec<usize> = (0..adv.len()).filter(|&i| group[i] == g).collect();
-        let n = idx.len();
-        if n < 2 {
-            continue;
-        }
-        let mean = idx.iter().map(|&i| adv[i]).sum::<f32>() / n as f32;
-        let var = idx.iter().map(|&i| (adv[i] - mean).powi(2)).sum::<f32>() / (n - 1) as f32;
-        let sd = var.sqrt() + 1e-8;
-        for &i in &idx {
-            adv[i] = (adv[i] - mean) / sd;
+        let mut part: Vec<f32> = idx.iter().map(|&i| adv[i]).collect();
+        normalize_advantages(&mut part);
+        for (&i, a) in idx.iter().zip(part) {
+            adv[i] = a;
         }
     }
 }
@@ -268,17 +264,14 @@ impl Learner {
         stats.icm_forward_loss = f32::NAN;
         stats.progress_loss = f32::NAN;
         stats.explained_variance = super::learner::explained_variance(&v_old, &returns);
-        if cfg.ppo.normalize_advantages {
-            let groups: Vec<bool> = samples
+        if cfg.ppo.normalize_advantages && cfg.ppo.normalize_advantages_apart {
+            let alone: Vec<bool> = samples
                 .iter()
-                .map(|s| {
-                    cfg.ppo.normalize_advantages_apart
-                        && cmappo_nn::goalnet::decides_alone(
-                            s.input.agents.len() / cmappo_common::goals::AGENT_FEATURES,
-                        )
-                })
+                .map(|s| cmappo_nn::goalnet::decides_alone(s.input.agent_count()))
                 .collect();
-            normalize_in_groups(&mut advantages, &groups);
+            normalize_in_groups(&mut advantages, &alone);
+        } else if cfg.ppo.normalize_advantages {
+            normalize_advantages(&mut advantages);
         }
 
         // 3. The policy phase beside the value phase.

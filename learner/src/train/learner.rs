@@ -790,15 +790,25 @@ fn advantages_and_returns(
     stats.extrinsic_reward = (ext_sum / n as f64) as f32;
     stats.intrinsic_reward = intrinsic.iter().sum::<f32>() / n as f32;
     stats.explained_variance = explained_variance(&v_old, &returns);
-    if cfg.ppo.normalize_advantages && n > 1 {
-        let mean = advantages.iter().sum::<f32>() / n as f32;
-        let var = advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32;
-        let sd = var.sqrt() + 1e-8;
-        for a in &mut advantages {
-            *a = (*a - mean) / sd;
-        }
+    if cfg.ppo.normalize_advantages {
+        normalize_advantages(&mut advantages);
     }
     (advantages, returns)
+}
+
+/// Normalizes `adv` to mean 0 and standard deviation 1 (sample, n - 1;
+/// 1e-8 added to the deviation); fewer than two are left as they are.
+pub(super) fn normalize_advantages(adv: &mut [f32]) {
+    let n = adv.len();
+    if n < 2 {
+        return;
+    }
+    let mean = adv.iter().sum::<f32>() / n as f32;
+    let var = adv.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32;
+    let sd = var.sqrt() + 1e-8;
+    for a in adv {
+        *a = (*a - mean) / sd;
+    }
 }
 
 /// The rewards GAE sees for one segment (agent after agent per step): the
