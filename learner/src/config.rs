@@ -90,6 +90,13 @@ pub struct PpoConfig {
     /// uses lr x (1 - samples trained before it / max_samples). Off when
     /// `max_samples` is 0 (no limit).
     pub anneal_lr: bool,
+    /// With `anneal_lr`: the learning rates stay at their values for the
+    /// first this many trained samples, then follow the same line from
+    /// there (lr x (1 - samples / max_samples): at 16 M of 24 M they drop
+    /// to 1/3 and reach 0 at the end). A run at constant rates resumed into
+    /// an anneal makes the same schedule. 0 (the default): the anneal
+    /// starts at the first update.
+    pub anneal_lr_after: u64,
     /// Weight c of an auxiliary policy loss, c x the minibatch mean of
     /// -log sum of pi(a | s) over the moves a that bring the agent one step
     /// closer to the frontier of its field (the model's progress plane: the
@@ -196,6 +203,7 @@ impl Default for PpoConfig {
             normalize_advantages_apart: false,
             frontier_shaping: 0.0,
             anneal_lr: false,
+            anneal_lr_after: 0,
             progress_loss: 0.0,
             imitation: 0.0,
             imitation_samples: 0,
@@ -525,8 +533,8 @@ impl TrainConfig {
     /// (its inverse model predicts moves, which the policy does not
     /// choose), curriculum from stage 1 with `table1-ego`'s thresholds;
     /// updates of 8192 agent-steps in minibatches of 256 decisions, two
-    /// policy epochs, 6 M agent-steps (both seeds better on the dev split
-    /// than at 3 M; docs/goals.md has the runs that chose it).
+    /// policy epochs, 24 M agent-steps, the last 8 M with the learning
+    /// rates annealed (docs/goals.md has the runs that chose it).
     pub fn table1_goals() -> Self {
         let mut c = Self::table1_ego();
         c.model = ModelPreset::Goals;
@@ -550,7 +558,12 @@ impl TrainConfig {
         c.ppo.value_lr = 1e-3;
         c.ppo.entropy = 0.01;
         c.ppo.policy_epochs = 2;
-        c.max_samples = 6_000_000;
+        // 16 M samples at constant rates, then 8 M with the rates annealed
+        // from 1/3 to 0 (both seeds better on the dev split than at 16 M
+        // without the anneal, and than the 6 M recipe before; docs/goals.md).
+        c.max_samples = 24_000_000;
+        c.ppo.anneal_lr = true;
+        c.ppo.anneal_lr_after = 16_000_000;
         // Alone, `tour`'s first cluster is the target throughout (clusters
         // of 3, `tour`'s size; the candidates' route features make it
         // learnable), chosen on the dev split against the warm start alone
@@ -647,6 +660,9 @@ impl TrainConfig {
         let p = &self.ppo;
         if !(0.0..=1.0).contains(&p.gamma) || !(0.0..=1.0).contains(&p.lambda) {
             return bad("ppo.gamma and ppo.lambda must lie in [0, 1]");
+        }
+        if p.anneal_lr_after > 0 && !p.anneal_lr {
+            return bad("ppo.anneal_lr_after is set but ppo.anneal_lr is off: it delays an anneal");
         }
         if !(p.frontier_shaping.is_finite() && p.frontier_shaping >= 0.0) {
             return bad("ppo.frontier_shaping must be a finite number >= 0");
@@ -1009,6 +1025,11 @@ mod tests {
             e.contains("names maze, which this run does not play"),
             "{e}"
         );
+        bad = kinds.clone();
+        bad.ppo.anneal_lr = false;
+        bad.ppo.anneal_lr_after = 1000;
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("ppo.anneal_lr_after"), "{e}");
         let mut moves = TrainConfig::table1();
         moves.ppo.imitation_alone = 1.0;
         let e = moves.validate().unwrap_err().to_string();

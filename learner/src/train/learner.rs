@@ -837,9 +837,10 @@ fn segment_rewards(
 
 /// The factor of the configured learning rates for an update that starts
 /// after `samples` trained samples: 1 without `ppo.anneal_lr` (or without a
-/// budget), else 1 - samples / max_samples, floored at 0.
+/// budget) or before `ppo.anneal_lr_after` samples, else 1 - samples /
+/// max_samples, floored at 0.
 pub(super) fn lr_fraction(cfg: &TrainConfig, samples: u64) -> f64 {
-    if !cfg.ppo.anneal_lr || cfg.max_samples == 0 {
+    if !cfg.ppo.anneal_lr || cfg.max_samples == 0 || samples < cfg.ppo.anneal_lr_after {
         return 1.0;
     }
     (1.0 - samples as f64 / cfg.max_samples as f64).max(0.0)
@@ -1137,6 +1138,21 @@ mod tests {
         assert_eq!(lr_fraction(&c, 1500), 0.0);
         c.max_samples = 0;
         assert_eq!(lr_fraction(&c, 1500), 1.0);
+    }
+
+    /// `anneal_lr_after`: the full rate until then, then the same line
+    /// (by hand: 1 - 16/24 = 1/3 at 16 M of 24 M, 1 - 20/24 = 1/6 at 20 M).
+    #[test]
+    fn a_delayed_anneal_drops_onto_the_line() {
+        let mut c = cfg();
+        c.max_samples = 24_000_000;
+        c.ppo.anneal_lr = true;
+        c.ppo.anneal_lr_after = 16_000_000;
+        assert_eq!(lr_fraction(&c, 0), 1.0);
+        assert_eq!(lr_fraction(&c, 15_999_999), 1.0);
+        assert!((lr_fraction(&c, 16_000_000) - 1.0 / 3.0).abs() < 1e-12);
+        assert!((lr_fraction(&c, 20_000_000) - 1.0 / 6.0).abs() < 1e-12);
+        assert_eq!(lr_fraction(&c, 24_000_000), 0.0);
     }
 
     /// A 3-agent segment of 6 team steps on a generated 10 x 10 maze.
