@@ -68,13 +68,13 @@ def test_the_goal_level_model_plays_as_eval_does() -> None:
     """`models/table1-goals` (kind goal-level) plays an episode from Python;
     greedy, seeded like eval, it matches `learner eval --split test --policy
     models/table1-goals --action greedy` on that episode (office, 2 agents,
-    test seed 2,000,000,003: 122 team steps, AMD 110.5, from its
+    test seed 2,000,000,003: 122 team steps, AMD 109.0, from its
     episodes.jsonl: an agent waiting behind a team-mate moves less than
     the team steps). It scores goals, not moves: no move logits."""
     policy = cmappo.Policy.load(ROOT / "models" / "table1-goals", greedy=True)
     assert policy.kind == "goal-level"
     env = cmappo.parallel_env(map_kind="office", agents=2)
     m = cmappo.run_episode(env, policy, seed=2_000_000_003)
-    assert m["success"] and m["team_steps"] == 122 and m["amd"] == 110.5
+    assert m["success"] and m["team_steps"] == 122 and m["amd"] == 109.0
     with pytest.raises(ValueError):
         policy.logits(env)
