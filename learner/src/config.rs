@@ -558,9 +558,10 @@ impl TrainConfig {
         c.ppo.value_lr = 1e-3;
         c.ppo.entropy = 0.01;
         c.ppo.policy_epochs = 2;
-        // 16 M samples at constant rates, then 8 M with the rates annealed
-        // from 1/3 to 0 (both seeds better on the dev split than at 16 M
-        // without the anneal, and than the 6 M recipe before; docs/goals.md).
+        // 24 M samples (both seeds better on the dev split than at 16 M and
+        // than the 6 M recipe before), the last 8 M with the rates annealed
+        // from 1/3 to 0: the schedule of the shipped model; 24 M at constant
+        // rates was level with it on the dev split (docs/goals.md).
         c.max_samples = 24_000_000;
         c.ppo.anneal_lr = true;
         c.ppo.anneal_lr_after = 16_000_000;
