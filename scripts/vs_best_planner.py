@@ -5,12 +5,16 @@ the policy needs fewer moves), from the episodes.jsonl of one or more
 `learner eval --out DIR` runs on the same split.
 
     python3 scripts/vs_best_planner.py results/goals-dev [more dirs] \
-        [--policy NAME ...] [--best maze1=nearest-goal,office1=tour,...]
+        [--policy NAME ...] [--best maze1=nearest-goal,office1=tour,...] \
+        [--against NAME] [--means]
 
 --best names the planner of each cell (default: the dev split's best,
 docs/planners.md: `nearest-goal` in mazes with one agent, `tour` in offices
-with one, `assignment` with 2-4). --policy: the policies to print (default:
-every policy that is not a planner of --best). One markdown row per policy;
+with one, `assignment` with 2-4). --against NAME: one reference for every
+cell instead (any policy, e.g. an earlier checkpoint: the rows are then
+NAME minus each policy). --policy: the policies to print (default: every
+policy that is not a reference). --means: two more columns, the mean of
+the row's printed cells and of its multi-agent cells. One markdown row per policy;
 **bold** where the interval excludes 0.
 """
 import json
@@ -41,11 +45,16 @@ def paired(a, b):
 
 
 def main(argv):
-    dirs, wanted, best = [], [], {}
+    dirs, wanted, best, means = [], [], {}, False
     it = iter(argv)
     for a in it:
         if a == "--policy":
             wanted.append(next(it))
+        elif a == "--against":
+            name = next(it)
+            best = {c: name for c in CELLS}
+        elif a == "--means":
+            means = True
         elif a == "--best":
             for kv in next(it).split(","):
                 cell, planner = kv.split("=")
@@ -77,11 +86,12 @@ def main(argv):
         sys.exit(f"no episodes of {sorted(missing)} in {dirs}")
     policies = wanted or [p for p in amd if p not in planners]
     cells = [c for c in CELLS if c in amd[planner_of(c)]]
-    print("| policy | " + " | ".join(f"{k} {a}" for k, a in cells) + " |")
-    print("|:---|" + "---:|" * len(cells))
-    print("| best planner of the cell | " + " | ".join(f"`{planner_of(c)}`" for c in cells) + " |")
+    extra = ["mean", "mean of the team cells"] if means else []
+    print("| policy | " + " | ".join([f"{k} {a}" for k, a in cells] + extra) + " |")
+    print("|:---|" + "---:|" * (len(cells) + len(extra)))
+    print("| best planner of the cell | " + " | ".join([f"`{planner_of(c)}`" for c in cells] + [""] * len(extra)) + " |")
     for p in policies:
-        row = []
+        row, diffs = [], {}
         for c in cells:
             mine, ref = amd[p].get(c, {}), amd[planner_of(c)][c]
             seeds = sorted(set(mine) & set(ref))
@@ -89,8 +99,14 @@ def main(argv):
                 row.append("")
                 continue
             m, ci = paired([ref[s] for s in seeds], [mine[s] for s in seeds])
+            diffs[c] = round(m, 1)  # the printed value
             text = f"{m:+.1f} ± {ci:.1f}"
             row.append(f"**{text}**" if abs(m) > ci else text)
+        if means:
+            # Means of the row's printed cells (each cell weighs the same, and
+            # a reader can check them from the row).
+            for sel in (list(diffs), [c for c in diffs if c[1] > 1]):
+                row.append(f"{sum(diffs[c] for c in sel) / len(sel):+.2f}" if sel else "")
         print(f"| {p} | " + " | ".join(row) + " |")
 
 
