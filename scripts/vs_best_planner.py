@@ -80,12 +80,15 @@ def main(argv):
                     cell = (e["map_kind"], e["agents"])
                     amd.setdefault(name, {}).setdefault(cell, {})[e["seed"]] = e["amd"]
     planner_of = lambda c: best.get(c) or DEV_BEST.get(c) or "assignment"
-    planners = {planner_of(c) for c in CELLS}
+    # The cells some policy played (an evaluation of one team size needs
+    # only that cell's planner).
+    played = [c for c in CELLS if any(c in v for v in amd.values())]
+    planners = {planner_of(c) for c in played}
     missing = planners - amd.keys()
     if missing:
         sys.exit(f"no episodes of {sorted(missing)} in {dirs}")
     policies = wanted or [p for p in amd if p not in planners]
-    cells = [c for c in CELLS if c in amd[planner_of(c)]]
+    cells = [c for c in played if c in amd[planner_of(c)]]
     extra = ["mean", "mean of the team cells"] if means else []
     print("| policy | " + " | ".join([f"{k} {a}" for k, a in cells] + extra) + " |")
     print("|:---|" + "---:|" * (len(cells) + len(extra)))

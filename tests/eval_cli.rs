@@ -498,12 +498,13 @@ fn goal_level_recipe_trains_through_the_service_and_evaluates() {
     assert_eq!(cells.len(), 4, "maze and office, 1 and 3 agents");
     for c in cells {
         assert!(c["decisions"].as_u64().unwrap() > 0);
-        let (n, a, t) = (
+        let (n, a, t, o) = (
             c["nearest_goal"].as_f64().unwrap(),
             c["assignment"].as_f64().unwrap(),
             c["tour"].as_f64().unwrap(),
+            c["oracle_goal"].as_f64().unwrap(),
         );
-        for share in [n, a, t] {
+        for share in [n, a, t, o] {
             assert!((0.0..=1.0).contains(&share), "{c}");
         }
         // One agent: the assignment planner's goal is a nearest one (it

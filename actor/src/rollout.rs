@@ -158,8 +158,9 @@ impl RolloutWorker {
                 decisions: Vec::new(),
             }
         });
-        if self.cfg.preset.privileged() {
-            // The privileged critic's true map (training-time only).
+        if self.cfg.sends_true_map() {
+            // The true map of a privileged critic or teacher (training-time
+            // only).
             let grid = env.grid();
             s.true_cells = (0..env.height() * env.width())
                 .map(|c| {
@@ -402,6 +403,7 @@ mod tests {
             segment_steps: 16,
             seed: 3,
             goals: cmappo_common::goals::GoalConfig::default(),
+            true_map: false,
         }
     }
 
@@ -436,6 +438,56 @@ mod tests {
         );
         w.step(&mut segs, &mut ended).unwrap();
         assert_eq!(w.version(), 8);
+    }
+
+    /// A goal-level run whose imitation teacher reads the true map
+    /// (`true_map`, `ppo.imitation_teacher` oracle-alone) sends it with
+    /// every segment as a privileged critic's run does, and the learner's
+    /// replay gives the `oracle-alone` target of every lone decision from
+    /// it (one the decision's candidates hold, never the cluster the agent
+    /// stands on); a lone segment without it is refused, naming the
+    /// teacher.
+    #[test]
+    fn an_oracle_teacher_run_sends_the_true_map_the_replay_reads() {
+        use cmappo_common::goals::{Teacher, replay_with_teacher};
+        let mut c = cfg();
+        c.preset = ModelPreset::GoalsAlone;
+        c.agents_max = 1;
+        c.true_map = true;
+        let nets = Networks::new(c.preset, 10, 10, 1, &Device::Cpu).unwrap();
+        let bytes = nets.policy_bytes().unwrap();
+        let mut w = RolloutWorker::new(c.clone(), &bytes, 0, Stage::FULL).unwrap();
+        let (mut segs, mut ended) = (Vec::new(), Vec::new());
+        for _ in 0..30 {
+            w.step(&mut segs, &mut ended).unwrap();
+        }
+        w.flush(&mut segs);
+        let (mut decisions, mut taught) = (0, 0);
+        for s in &segs {
+            c.check_segment(s).unwrap();
+            assert_eq!(s.true_cells.len(), 100);
+            let inputs =
+                replay_with_teacher(s, c.goals, c.env.scan_range, Some(Teacher::OracleAlone))
+                    .unwrap();
+            for d in inputs.into_iter().flatten() {
+                decisions += 1;
+                if let Some(k) = d.teacher {
+                    assert!((k as usize) < d.candidate_count());
+                    taught += 1;
+                }
+            }
+            let mut bare = s.clone();
+            bare.true_cells.clear();
+            let e =
+                replay_with_teacher(&bare, c.goals, c.env.scan_range, Some(Teacher::OracleAlone))
+                    .unwrap_err()
+                    .to_string();
+            assert!(e.contains("oracle-alone teacher needs the true map"), "{e}");
+        }
+        assert!(decisions > 10, "{decisions} decisions");
+        // The oracle's plan names a goal in most states (none once its
+        // route is done, or with the agent's own cluster the only one).
+        assert!(taught * 2 > decisions, "{taught} of {decisions} taught");
     }
 
     /// A worker of a privileged-critic run sends the true map of its

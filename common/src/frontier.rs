@@ -37,6 +37,9 @@ pub enum Baseline {
     NearestGoal,
     Random,
     Oracle,
+    /// [`crate::goals::GoalLevel`] with [`crate::oracle::OracleGoals`]: the
+    /// oracle's plan as goal-level decisions (knows the true map).
+    OracleGoal,
 }
 
 /// Planner parameters from the command line: `None` keeps each planner's
@@ -68,7 +71,7 @@ pub struct Reads {
 }
 
 impl Baseline {
-    pub const ALL: [Baseline; 11] = [
+    pub const ALL: [Baseline; 12] = [
         Baseline::Coordinated,
         Baseline::CoordinatedGain,
         Baseline::Nearest,
@@ -80,6 +83,7 @@ impl Baseline {
         Baseline::NearestGoal,
         Baseline::Random,
         Baseline::Oracle,
+        Baseline::OracleGoal,
     ];
     pub fn name(self) -> &'static str {
         match self {
@@ -94,6 +98,7 @@ impl Baseline {
             Baseline::NearestGoal => "nearest-goal",
             Baseline::Random => "random",
             Baseline::Oracle => "oracle",
+            Baseline::OracleGoal => "oracle-goal",
         }
     }
     /// One line on what the policy does (the tables' legend).
@@ -120,6 +125,9 @@ impl Baseline {
             }
             Baseline::Random => "uniformly random moves",
             Baseline::Oracle => "knows the true map: greedy + local-search tour (not online)",
+            Baseline::OracleGoal => {
+                "goal-level with the oracle's routes as goals (table1-goals' executor; knows the true map, not online)"
+            }
         }
     }
     /// Which of the [`PlannerParams`] this policy reads.
@@ -140,7 +148,10 @@ impl Baseline {
             ),
             cluster: matches!(
                 self,
-                Baseline::Assignment | Baseline::Tour | Baseline::NearestGoal
+                Baseline::Assignment
+                    | Baseline::Tour
+                    | Baseline::NearestGoal
+                    | Baseline::OracleGoal
             ),
             tie_break,
             leftover: self == Baseline::Assignment,
@@ -188,7 +199,7 @@ impl Baseline {
     }
     pub fn kind(self) -> PolicyKind {
         match self {
-            Baseline::Oracle => PolicyKind::Oracle,
+            Baseline::Oracle | Baseline::OracleGoal => PolicyKind::Oracle,
             _ => PolicyKind::Planner,
         }
     }
@@ -266,6 +277,22 @@ impl Baseline {
             }
             Baseline::Random => Box::new(RandomPolicy::new(seed)),
             Baseline::Oracle => Box::new(Oracle::new(seed)),
+            Baseline::OracleGoal => {
+                // The executor of the `table1-goals` preset: clusters of 3
+                // cells, 32 candidates, N = 20, waiting behind a nearer
+                // team-mate.
+                let cfg = crate::goals::GoalConfig {
+                    max_candidates: 32,
+                    cluster: params.cluster.unwrap_or(3),
+                    decide_every: 20,
+                    wait_behind: true,
+                    whole_episodes: false,
+                };
+                Box::new(
+                    crate::goals::GoalLevel::new(crate::oracle::OracleGoals::new(), cfg, seed)
+                        .with_tie(tie(TieBreak::Gain)),
+                )
+            }
         }
     }
 }

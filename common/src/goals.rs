@@ -149,6 +149,21 @@ pub enum Teacher {
     /// `assignment`'s. (With one agent `tour` is the best planner of the
     /// dev split in offices, `assignment` with two to four.)
     TourAlone,
+    /// In a team of one, the candidate the oracle's plan gives the agent in
+    /// that state ([`crate::oracle::oracle_candidate`]: the oracle re-planned
+    /// on the true map from where the agent stands, the candidate its path
+    /// to the first waypoint leaves the known map by); in larger teams
+    /// `assignment`'s. A privileged teacher: the actors send the true map
+    /// with every segment of such a run ([`RolloutConfig::true_map`](crate::trajectory::RolloutConfig)),
+    /// and no decision reads it.
+    OracleAlone,
+}
+
+impl Teacher {
+    /// Whether the teacher reads the true map (the segments must carry it).
+    pub fn needs_true_map(self) -> bool {
+        self == Teacher::OracleAlone
+    }
 }
 
 /// One candidate goal: a frontier cluster and the cell of it the agent
@@ -370,6 +385,11 @@ pub struct GoalCounts {
     /// route if the `tour` planner (its defaults) re-planned the team now
     /// ([`crate::tour::Tour::first_clusters`]).
     pub tour: u64,
+    /// The candidate the `oracle-goal` rule would take in that state, with
+    /// the goal this agent held ([`crate::oracle::oracle_candidate`]; it
+    /// reads the true map, so only an evaluation counts it: the
+    /// `oracle-alone` teacher's target).
+    pub oracle: u64,
 }
 
 /// [`GoalCounts`] per cell (map kind, team size), shared by the episodes of
@@ -388,13 +408,15 @@ impl GoalAgreement {
             .unwrap_or_default()
     }
 
-    fn add(&self, cell: &(String, usize), nearest: bool, assignment: bool, tour: bool) {
+    fn add(&self, cell: &(String, usize), same: [bool; 4]) {
+        let [nearest, assignment, tour, oracle] = same;
         if let Ok(mut m) = self.cells.lock() {
             let c = m.entry(cell.clone()).or_default();
             c.decisions += 1;
             c.nearest += nearest as u64;
             c.assignment += assignment as u64;
             c.tour += tour as u64;
+            c.oracle += oracle as u64;
         }
     }
 }
@@ -402,8 +424,9 @@ impl GoalAgreement {
 /// A chooser that plays `inner` and counts, for every decision, whether it
 /// took the goal of the `nearest-goal` planner (the first candidate), of
 /// the `assignment` planner (the cluster it would assign the agent now,
-/// with clusters of `cluster` cells) and of the `tour` planner (the first
-/// candidate that overlaps the first cluster of the agent's route). Measurement only: it never changes a
+/// with clusters of `cluster` cells), of the `tour` planner (the first
+/// candidate that overlaps the first cluster of the agent's route) and of
+/// the `oracle-goal` rule (from the true map its `begin` reads). Measurement only: it never changes a
 /// choice.
 #[derive(Debug)]
 pub struct Measured<C> {
@@ -412,6 +435,11 @@ pub struct Measured<C> {
     cell: (String, usize),
     cluster: usize,
     scratch: Vec<usize>,
+    /// The episode's true map (free cells) and scan range, for the
+    /// `oracle-goal` count.
+    truth: Option<(Vec<bool>, usize)>,
+    /// Per agent: the anchor of the goal it took last.
+    held: Vec<Option<usize>>,
 }
 
 impl<C> Measured<C> {
@@ -422,6 +450,8 @@ impl<C> Measured<C> {
             cell: (String::new(), 0),
             cluster,
             scratch: Vec::new(),
+            truth: None,
+            held: Vec::new(),
         }
     }
 }
@@ -433,7 +463,15 @@ impl<C: GoalChooser> GoalChooser for Measured<C> {
         let same = teacher_candidate(v.cands, &assigned, v.agent, false) == Some(pick as u32);
         let toured = crate::tour::Tour::first_clusters(v.obs, crate::tour::TourConfig::default());
         let tour = teacher_candidate(v.cands, &toured, v.agent, true) == Some(pick as u32);
-        self.tally.add(&self.cell, pick == 0, same, tour);
+        if self.held.len() <= v.agent {
+            self.held.resize(v.agent + 1, None);
+        }
+        let oracle = self.truth.as_ref().is_some_and(|(free, r)| {
+            let held = self.held[v.agent];
+            crate::oracle::oracle_candidate(free, *r, v.obs, v.agent, held, v.cands) == Some(pick)
+        });
+        self.held[v.agent] = Some(v.cands.list[pick].anchor);
+        self.tally.add(&self.cell, [pick == 0, same, tour, oracle]);
         pick
     }
 
@@ -443,6 +481,12 @@ impl<C: GoalChooser> GoalChooser for Measured<C> {
 
     fn begin(&mut self, env: &Env) {
         self.cell = (env.config().map_kind.name().to_string(), env.agents());
+        let grid = env.grid();
+        let free = (0..env.height() * env.width())
+            .map(|c| !grid.is_wall_at(c))
+            .collect();
+        self.truth = Some((free, env.config().scan_range));
+        self.held = vec![None; env.agents()];
         self.inner.begin(env);
     }
 }
@@ -786,13 +830,30 @@ pub fn replay_with_teacher(
     let mut out = Vec::with_capacity(track.decisions.len());
     // `tour`'s first cluster is the target in a team of one.
     let touring = teacher == Some(Teacher::TourAlone) && seg.agents == 1;
+    // The oracle's candidate is, from the true map.
+    let oracle_free: Option<Vec<bool>> = (teacher == Some(Teacher::OracleAlone)
+        && seg.agents == 1)
+        .then(|| {
+            let n = seg.height * seg.width;
+            if seg.true_cells.len() == n {
+                Ok(seg.true_cells.iter().map(|&c| c == crate::obs::CELL_FREE).collect())
+            } else {
+                Err(CommonError::Segment(format!(
+                    "the oracle-alone teacher needs the true map of {n} cells, the segment holds {}",
+                    seg.true_cells.len()
+                )))
+            }
+        })
+        .transpose()?;
     for (n, d) in track.decisions.iter().enumerate() {
         let (t, i) = (d.step as usize, d.agent as usize);
         let obs = seg.obs(t);
         if at != Some(t) {
             plans.update(&obs);
             at = Some(t);
-            if touring {
+            if oracle_free.is_some() {
+                // Per decision, below.
+            } else if touring {
                 assigned =
                     crate::tour::Tour::first_clusters(&obs, crate::tour::TourConfig::default());
             } else if teacher.is_some() {
@@ -821,8 +882,14 @@ pub fn replay_with_teacher(
         }
         let mut agents = Vec::new();
         agent_features(&obs, &plans, i, &held, &mut agents);
+        let target = match &oracle_free {
+            Some(free) => {
+                crate::oracle::oracle_candidate(free, scan_range, &obs, i, held[i], &cands)
+                    .map(|k| k as u32)
+            }
+            None => teacher.and_then(|_| teacher_candidate(&cands, &assigned, i, touring)),
+        };
         held[i] = Some(cands.list[choice].anchor);
-        let target = teacher.and_then(|_| teacher_candidate(&cands, &assigned, i, touring));
         out.push(Some(DecisionInput {
             step: t,
             agent: i,

@@ -57,6 +57,31 @@ fn or_into(dst: &mut [u64], src: &[u64]) {
     }
 }
 
+/// What the plan needs of an episode's true map.
+#[derive(Debug, Clone)]
+struct Truth {
+    h: usize,
+    w: usize,
+    /// The scan range.
+    r: usize,
+    free: Vec<bool>,
+    target: Vec<bool>,
+}
+
+impl Truth {
+    fn of(env: &Env) -> Self {
+        let (h, w) = (env.height(), env.width());
+        let grid = env.grid();
+        Self {
+            h,
+            w,
+            r: env.config().scan_range,
+            free: (0..h * w).map(|c| !grid.is_wall_at(c)).collect(),
+            target: (0..h * w).map(|c| env.is_target(c)).collect(),
+        }
+    }
+}
+
 /// The true map, its targets and the path geometry the plan works on.
 #[derive(Debug)]
 struct World {
@@ -76,13 +101,15 @@ struct World {
 
 impl World {
     fn new(env: &Env) -> Self {
-        let (h, w) = (env.height(), env.width());
-        let r = env.config().scan_range;
-        let grid = env.grid();
         let team = env.team_map();
-        let target_cells: Vec<usize> = (0..h * w)
-            .filter(|&c| env.is_target(c) && team[c] == CELL_UNKNOWN)
-            .collect();
+        let truth = Truth::of(env);
+        Self::with_targets(&truth, |c| truth.target[c] && team[c] == CELL_UNKNOWN)
+    }
+
+    /// The world of the true map `truth` with the targets `target` picks.
+    fn with_targets(truth: &Truth, target: impl Fn(usize) -> bool) -> Self {
+        let (h, w, r) = (truth.h, truth.w, truth.r);
+        let target_cells: Vec<usize> = (0..h * w).filter(|&c| target(c)).collect();
         let n = target_cells.len();
         let mut index = vec![usize::MAX; h * w];
         for (t, &c) in target_cells.iter().enumerate() {
@@ -111,7 +138,7 @@ impl World {
         Self {
             h,
             w,
-            free: (0..h * w).map(|c| !grid.is_wall_at(c)).collect(),
+            free: truth.free.clone(),
             target_cells,
             cover,
             words,
@@ -552,10 +579,189 @@ impl TeamPolicy for Oracle {
     }
 }
 
+/// The candidate of `cands` the oracle's plan gives `agent` in the state
+/// `obs`, on the true map whose free cells are `free` (row-major, the
+/// grid's size) with scan range `scan_range`: the oracle's routes
+/// ([`plan`]: greedy construction and local search) for the whole team
+/// from where it stands, over the cells free on the true map and unknown
+/// on the team map (the targets left: a free cell starts unknown only if
+/// it is a target), and of the agent's first waypoint the candidate
+/// through which the true map's shortest path to it leaves the known map:
+/// the first cell of that path that belongs to a candidate (a frontier
+/// cluster), or, when the path crosses none (a waypoint seen from known
+/// cells), the candidate whose anchor is nearest the waypoint on the true
+/// map; never one the agent stands on. With `held` (the anchor of the goal
+/// the agent holds) still in a candidate, that candidate: goal commitment,
+/// so only a goal reached or emptied re-plans. `None`: no waypoint for the agent,
+/// no other candidate, or `free` does not fit the grid. The
+/// `oracle-goal` rule ([`OracleGoals`]) and the `oracle-alone` imitation
+/// teacher ([`crate::goals::Teacher::OracleAlone`]) both take it.
+pub fn oracle_candidate(
+    free: &[bool],
+    scan_range: usize,
+    obs: &CompactObs<'_>,
+    agent: usize,
+    held: Option<usize>,
+    cands: &crate::goals::Candidates,
+) -> Option<usize> {
+    let (h, w) = (obs.height, obs.width);
+    let n = h * w;
+    if free.len() != n || obs.cells.len() != n {
+        return None;
+    }
+    let at = obs.positions.get(agent).map(|p| p.row() * w + p.col())?;
+    // Goal commitment: a decision the N-step rule forces keeps the goal
+    // while a candidate still holds its anchor (the plan re-made from each
+    // cell on the way can swap two goals back and forth for ever).
+    if let Some(k) = held.and_then(|a| {
+        cands
+            .list
+            .iter()
+            .position(|k| k.cells.contains(&a) && !k.cells.contains(&at))
+    }) {
+        return Some(k);
+    }
+    let truth = Truth {
+        h,
+        w,
+        r: scan_range,
+        free: free.to_vec(),
+        target: free.to_vec(),
+    };
+    let mut world = World::with_targets(&truth, |c| free[c] && obs.cells[c] == CELL_UNKNOWN);
+    let starts: Vec<usize> = obs
+        .positions
+        .iter()
+        .map(|p| p.row() * w + p.col())
+        .collect();
+    let routes = plan(&mut world, &starts);
+    let goal = *routes.get(agent)?.first()?;
+    // A cluster the agent stands on is reached already: taking it again
+    // would only re-decide in place.
+    let open = |k: &crate::goals::Candidate| !k.cells.contains(&at);
+    let holds = |c: usize| {
+        cands
+            .list
+            .iter()
+            .position(|k| open(k) && k.cells.contains(&c))
+    };
+    let mut c = at;
+    // A shortest path has fewer steps than the map has cells.
+    for _ in 0..n {
+        if let Some(k) = holds(c) {
+            return Some(k);
+        }
+        match world.next_on_path(c, goal) {
+            Some(next) => c = next,
+            None => break,
+        }
+    }
+    cands
+        .list
+        .iter()
+        .enumerate()
+        .filter(|(_, k)| open(k))
+        .min_by_key(|(_, k)| world.dist(k.anchor, goal))
+        .map(|(k, _)| k)
+}
+
+/// The oracle's plan taken as goal-level decisions: a
+/// [`crate::goals::GoalChooser`] that knows the true map (not an online
+/// method) and re-plans at each decision ([`oracle_candidate`]); with no
+/// waypoint for the agent it takes the nearest candidate (the
+/// `nearest-goal` rule). So `oracle-goal` measures what full knowledge of
+/// the map gives the goal-level executor (frontier clusters as goals, a
+/// shortest path on the team map to each): the headroom of goal-level
+/// decisions, against the `oracle`'s free moves.
+#[derive(Debug, Default)]
+pub struct OracleGoals {
+    /// The episode's free cells and scan range.
+    truth: Option<(Vec<bool>, usize)>,
+    /// Per agent: the anchor of the goal it took last.
+    held: Vec<Option<usize>>,
+}
+
+impl OracleGoals {
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+impl crate::goals::GoalChooser for OracleGoals {
+    fn choose(&mut self, v: &crate::goals::DecisionView<'_>) -> usize {
+        if self.held.len() <= v.agent {
+            self.held.resize(v.agent + 1, None);
+        }
+        let held = self.held[v.agent];
+        let pick = self
+            .truth
+            .as_ref()
+            .and_then(|(free, r)| oracle_candidate(free, *r, v.obs, v.agent, held, v.cands))
+            .unwrap_or(0);
+        self.held[v.agent] = v.cands.list.get(pick).map(|k| k.anchor);
+        pick
+    }
+
+    fn begin(&mut self, env: &Env) {
+        let grid = env.grid();
+        let free = (0..env.height() * env.width())
+            .map(|c| !grid.is_wall_at(c))
+            .collect();
+        self.truth = Some((free, env.config().scan_range));
+        self.held = vec![None; env.agents()];
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::EnvConfig;
+
+    /// The teacher goes where the true map still hides a free cell: on the
+    /// team map `#?..0..?#` the two frontier cells (1, 2) and (1, 6) are 2
+    /// steps from the agent each, so the nearest-first order puts the left
+    /// one first (candidate 0, the lower index). If the true map has a
+    /// wall at (1, 1), the only target left is (1, 7), which the scan from
+    /// (1, 6) sees (range 1): the oracle's first waypoint is that cell,
+    /// candidate 1; with the wall at (1, 7) instead it is candidate 0.
+    /// Worked by hand; no candidate the agent stands on is ever given.
+    #[test]
+    fn the_oracle_candidate_follows_the_true_map() {
+        let text = "
+            #########
+            #?..0..?#
+            #########";
+        crate::planning::test_maps::with_obs(text, |obs| {
+            let w = obs.width;
+            let mut plans = crate::planning::Plans::default();
+            plans.update(obs);
+            let cfg = crate::goals::GoalConfig::default();
+            let cands = crate::goals::candidates(obs, &plans, 0, &[None], 1, cfg, &mut Vec::new());
+            assert_eq!(cands.len(), 2);
+            assert_eq!(cands.list[0].anchor, w + 2);
+            assert_eq!(cands.list[1].anchor, w + 6);
+            let free_but = |wall: usize| -> Vec<bool> {
+                (0..obs.cells.len())
+                    .map(|c| c / w == 1 && (1..=7).contains(&(c % w)) && c != wall)
+                    .collect()
+            };
+            assert_eq!(
+                oracle_candidate(&free_but(w + 1), 1, obs, 0, None, &cands),
+                Some(1)
+            );
+            assert_eq!(
+                oracle_candidate(&free_but(w + 7), 1, obs, 0, None, &cands),
+                Some(0)
+            );
+            // A goal held is kept while a candidate holds its anchor.
+            assert_eq!(
+                oracle_candidate(&free_but(w + 1), 1, obs, 0, Some(w + 2), &cands),
+                Some(0)
+            );
+            // A true map of the wrong size gives nothing.
+            assert_eq!(oracle_candidate(&[true; 3], 1, obs, 0, None, &cands), None);
+        });
+    }
     use crate::env::Scenario;
     use crate::episode::run_episode;
     use crate::grid::parse_ascii;

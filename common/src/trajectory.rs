@@ -69,9 +69,9 @@ pub struct Segment {
     /// executor's).
     pub goals: Option<GoalTrack>,
     /// The true map (cell codes, free or wall, `height * width`), sent only
-    /// in a run whose critic is privileged
-    /// ([`ModelPreset::privileged`](crate::preset::ModelPreset::privileged)),
-    /// empty otherwise. No policy reads it.
+    /// in a run whose critic or imitation teacher reads it
+    /// ([`RolloutConfig::sends_true_map`]), empty otherwise. No policy
+    /// reads it.
     pub true_cells: Vec<u8>,
 }
 
@@ -312,9 +312,20 @@ pub struct RolloutConfig {
     /// Candidates and decision rule of a goal-level preset (unused by the
     /// others).
     pub goals: GoalConfig,
+    /// The segments carry the true map for a teacher that reads it
+    /// ([`crate::goals::Teacher::needs_true_map`]); a privileged critic's
+    /// preset sends it anyway ([`Self::sends_true_map`]).
+    pub true_map: bool,
 }
 
 impl RolloutConfig {
+    /// Whether every segment carries the true map ([`Segment::true_cells`]):
+    /// for a privileged critic, or a teacher that reads it. No policy
+    /// reads it.
+    pub fn sends_true_map(&self) -> bool {
+        self.preset.privileged() || self.true_map
+    }
+
     /// Checks a configuration that came from elsewhere.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(CommonError::Config(m));
@@ -387,10 +398,10 @@ impl RolloutConfig {
             ));
         }
         let n = seg.height * seg.width;
-        if self.preset.privileged() {
+        if self.sends_true_map() {
             if seg.true_cells.len() != n {
                 return bad(format!(
-                    "true map of {} cells, the {} preset's critic needs the {n} of the grid",
+                    "true map of {} cells, this run (preset {}) needs the {n} of the grid",
                     seg.true_cells.len(),
                     self.preset
                 ));
@@ -407,7 +418,7 @@ impl RolloutConfig {
             }
         } else if !seg.true_cells.is_empty() {
             return bad(format!(
-                "a true map was sent, the {} preset's critic does not read one",
+                "a true map was sent, this run (preset {}) reads none",
                 self.preset
             ));
         }

@@ -393,6 +393,7 @@ mod tests {
             segment_steps: cfg.segment_steps,
             seed: 1,
             goals: cfg.goals,
+            true_map: cfg.ppo.teacher_needs_true_map(),
         };
         let mut w = RolloutWorker::new(rc, &l.nets.policy_bytes().unwrap(), 0, l.stage()).unwrap();
         let (mut segs, mut ended) = (Vec::new(), Vec::new());

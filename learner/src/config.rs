@@ -119,8 +119,11 @@ pub struct PpoConfig {
     /// at its value for the whole run).
     pub imitation_samples: u64,
     /// Goal-level runs: whose goal the warm start imitates: `assignment`
-    /// (the default) or `tour-alone` (`tour`'s first cluster in a team of
-    /// one, `assignment`'s in larger teams).
+    /// (the default), `tour-alone` (`tour`'s first cluster in a team of
+    /// one, `assignment`'s in larger teams) or `oracle-alone` (in a team of
+    /// one the candidate of the oracle's plan on the true map, re-planned
+    /// in each state: a privileged teacher; the actors then send the true
+    /// map with every segment, and no decision reads it).
     pub imitation_teacher: Teacher,
     /// Goal-level runs: the imitation weight on the decisions of teams of
     /// one never falls below this (a standing imitation of the teacher for
@@ -136,6 +139,13 @@ pub struct PpoConfig {
     /// `imitation_alone` on every kind.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub imitation_alone_maps: BTreeMap<MapKind, f32>,
+    /// Goal-level runs: `imitation_teacher` on one map kind where it
+    /// differs (`{"maze": "oracle-alone"}`: the oracle's candidate is the
+    /// target in mazes, `imitation_teacher`'s on the other kinds), read
+    /// from each segment's kind at ingest like `imitation_alone_maps`.
+    /// Empty (the default): `imitation_teacher` on every kind.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub imitation_teacher_maps: BTreeMap<MapKind, Teacher>,
     /// The `vin-path` presets only: weight c of an auxiliary reward
     /// prediction (as UNREAL's, Jaderberg et al. 2016), c x the mean
     /// binary cross-entropy of the goal logit at the cell each move enters
@@ -167,6 +177,25 @@ impl PpoConfig {
     /// Whether a team of one keeps a standing imitation on some map kind.
     pub fn imitates_alone(&self) -> bool {
         self.imitation_alone > 0.0 || self.imitation_alone_maps.values().any(|&w| w > 0.0)
+    }
+
+    /// The imitation teacher on `kind`.
+    pub fn imitation_teacher_on(&self, kind: MapKind) -> Teacher {
+        self.imitation_teacher_maps
+            .get(&kind)
+            .copied()
+            .unwrap_or(self.imitation_teacher)
+    }
+
+    /// Whether some map kind's teacher reads the true map (the actors then
+    /// send it with every segment).
+    pub fn teacher_needs_true_map(&self) -> bool {
+        self.imitates()
+            && (self.imitation_teacher.needs_true_map()
+                || self
+                    .imitation_teacher_maps
+                    .values()
+                    .any(|t| t.needs_true_map()))
     }
 
     /// The standing imitation weight of a team of one on `kind`.
@@ -210,6 +239,7 @@ impl Default for PpoConfig {
             imitation_teacher: Teacher::Assignment,
             imitation_alone: 0.0,
             imitation_alone_maps: BTreeMap::new(),
+            imitation_teacher_maps: BTreeMap::new(),
             reveal_loss: 0.0,
             reach_loss: 0.0,
         }
@@ -682,6 +712,18 @@ impl TrainConfig {
         }
         if !(p.imitation_alone.is_finite() && p.imitation_alone >= 0.0) {
             return bad("ppo.imitation_alone must be a finite number >= 0");
+        }
+        for kind in p.imitation_teacher_maps.keys() {
+            if !self.maps.contains(kind) {
+                return bad(&format!(
+                    "ppo.imitation_teacher_maps names {kind}, which this run does not play (maps: {})",
+                    self.maps
+                        .iter()
+                        .map(|m| m.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ));
+            }
         }
         for (kind, &w) in &p.imitation_alone_maps {
             if !(w.is_finite() && w >= 0.0) {

@@ -244,6 +244,7 @@ mod tests {
             segment_steps: cfg.segment_steps,
             seed: 0,
             goals: cfg.goals,
+            true_map: cfg.ppo.teacher_needs_true_map(),
         };
         let (hub, _rx) = Hub::new(HubConfig {
             rollout,

@@ -549,6 +549,7 @@ pub fn train(
         envs,
         segment_steps: cfg.segment_steps,
         goals: cfg.goals,
+        true_map: cfg.ppo.teacher_needs_true_map(),
         // Distinct per actor and per resume, fixed by the run seed.
         seed: cfg.seed
             ^ ((index as u64 + 1) << 32)

@@ -415,7 +415,7 @@ pub fn config_hash(cfg: &RolloutConfig) -> u64 {
     let e = &cfg.env;
     let g = &cfg.goals;
     let text = format!(
-        "{}|{}x{}|r{}|m{}|{:?}|{:?}|{:?}|a{}-{}|{:?}|t{}|g{}-{}-{}{}{}{}",
+        "{}|{}x{}|r{}|m{}|{:?}|{:?}|{:?}|a{}-{}|{:?}|t{}|g{}-{}-{}{}{}{}{}",
         cfg.preset.name(),
         e.height,
         e.width,
@@ -434,6 +434,7 @@ pub fn config_hash(cfg: &RolloutConfig) -> u64 {
         // Appended only when on, so the hashes of earlier configs stay.
         if g.wait_behind { "-w" } else { "" },
         if g.whole_episodes { "-e" } else { "" },
+        if cfg.true_map { "-t" } else { "" },
         if e.rewards.team_move != 0.0 {
             format!("|tm{}", e.rewards.team_move.to_bits())
         } else {
@@ -486,6 +487,7 @@ pub fn rollout_to_join(
         max_message_bytes: max_message_bytes as u64,
         learner_build: learner_build.to_string(),
         max_unacked_samples,
+        true_map: cfg.true_map,
     }
 }
 
@@ -538,6 +540,7 @@ pub fn rollout_from_join(r: &pb::JoinReply, envs: usize) -> Result<RolloutConfig
             }
             None => GoalConfig::default(),
         },
+        true_map: r.true_map,
     };
     cfg.validate().or_else(|e| err("join", e.to_string()))?;
     for (name, v) in [
@@ -655,6 +658,7 @@ mod tests {
             segment_steps: 8,
             seed: 1,
             goals: GoalConfig::default(),
+            true_map: false,
         }
     }
 
@@ -699,7 +703,7 @@ mod tests {
     /// A privileged run's segments carry the true map (packed as team
     /// maps are) and need it; every other run's must not send one.
     #[test]
-    fn the_true_map_travels_only_to_a_privileged_critic() {
+    fn the_true_map_travels_only_to_a_run_that_reads_it() {
         let mut c = cfg();
         c.preset = ModelPreset::GoalsPrivileged;
         let mut s = segment(3);
@@ -735,7 +739,10 @@ mod tests {
         );
         c.preset = ModelPreset::Goals;
         let e = refusal(&s, &c);
-        assert!(e.contains("does not read one"), "{e}");
+        assert!(e.contains("reads none"), "{e}");
+        // A run whose imitation teacher reads it takes it too.
+        c.true_map = true;
+        assert_eq!(segment_from_wire(segment_to_wire(&s), &c).unwrap(), s);
     }
 
     #[test]
@@ -834,18 +841,23 @@ mod tests {
         r2 = r;
         r2.maps = vec!["cave".into()];
         assert_eq!(rollout_from_join(&r2, 2).unwrap_err().field, "join.maps");
-        // A goal-level config with the waiting rule, whole-episode segments
-        // and a team move cost travels whole; each changes the hash, and
-        // with all off the hash is the one the earlier fields alone give
-        // (so it stays put).
+        // A goal-level config with the waiting rule, whole-episode segments,
+        // a team move cost and the true map in its segments travels whole;
+        // each changes the hash, and with all off the hash is the one the
+        // earlier fields alone give (so it stays put).
         let mut g = cfg();
         g.preset = ModelPreset::Goals;
         let plain = config_hash(&g);
         g.goals.wait_behind = true;
         g.goals.whole_episodes = true;
         g.env.rewards.team_move = -0.01;
+        g.true_map = true;
         let r = rollout_to_join(&g, 0, 1 << 20, 512, "0.1.0");
+        assert!(r.true_map);
         assert_eq!(rollout_from_join(&r, g.envs).unwrap(), g);
+        let all = config_hash(&g);
+        g.true_map = false;
+        assert_ne!(config_hash(&g), all);
         let all = config_hash(&g);
         g.goals.whole_episodes = false;
         assert_ne!(config_hash(&g), all);

@@ -596,6 +596,7 @@ mod tests {
             segment_steps: c.segment_steps,
             seed,
             goals: c.goals,
+            true_map: c.ppo.teacher_needs_true_map(),
         };
         let bytes = l.nets.policy_bytes().unwrap();
         let mut w = RolloutWorker::new(rc, &bytes, l.version, l.stage()).unwrap();
@@ -697,6 +698,8 @@ mod tests {
         base.ppo.imitation = 0.0;
         base.ppo.imitation_alone = 0.0;
         base.ppo.imitation_alone_maps.clear();
+        // `tour`'s teacher on both kinds (the weights are what is tested).
+        base.ppo.imitation_teacher_maps.clear();
         base.ppo.kl_stop = 1e6;
         base.ppo.policy_epochs = 4;
         let mut mazes = base.clone();
@@ -733,6 +736,58 @@ mod tests {
             l_off.nets.policy_bytes().unwrap(),
             l_none.nets.policy_bytes().unwrap()
         );
+    }
+
+    /// `ppo.imitation_teacher_maps`: the teacher follows the segment's map
+    /// kind. With `tour-alone` and `{"maze": "oracle-alone"}` the run's
+    /// segments carry the true map, every lone maze decision's target is
+    /// the one `replay_with_teacher` gives with the oracle's teacher (and
+    /// not all of them `tour`'s), and an office's is `tour`'s. A kind the
+    /// run does not play is refused, naming the field.
+    #[test]
+    fn the_teacher_follows_the_map_kind() {
+        use cmappo_common::goals::{Teacher, replay_with_teacher};
+        let mut c = small();
+        c.agents_min = 1;
+        c.agents_max = 1;
+        c.ppo.imitation_alone = 1.0;
+        c.ppo.imitation_teacher = Teacher::TourAlone;
+        c.ppo
+            .imitation_teacher_maps
+            .insert(MapKind::Maze, Teacher::OracleAlone);
+        c.validate().unwrap();
+        assert!(c.ppo.teacher_needs_true_map());
+        let mut l = Learner::new(c.clone()).unwrap();
+        let segs = rollout(&c, &l, 5);
+        assert!(segs.iter().any(|s| s.map_kind == MapKind::Maze));
+        assert!(segs.iter().any(|s| s.map_kind == MapKind::Office));
+        ingest_all(&mut l, segs.clone());
+        let (mut differ, mut maze) = (0, 0);
+        for (seg, got) in segs.iter().zip(&l.pending_goals) {
+            let want = |t| replay_with_teacher(seg, c.goals, c.env.scan_range, Some(t)).unwrap();
+            let teachers = |r: &[Option<DecisionInput>]| -> Vec<Option<u32>> {
+                r.iter()
+                    .map(|d| d.as_ref().and_then(|d| d.teacher))
+                    .collect()
+            };
+            let tour = teachers(&want(Teacher::TourAlone));
+            if seg.map_kind == MapKind::Maze {
+                let oracle = teachers(&want(Teacher::OracleAlone));
+                assert_eq!(teachers(got), oracle);
+                maze += oracle.len();
+                differ += oracle.iter().zip(&tour).filter(|(a, b)| a != b).count();
+            } else {
+                assert_eq!(teachers(got), tour);
+            }
+        }
+        assert!(
+            maze > 10 && differ > 0,
+            "{differ} of {maze} maze decisions differ"
+        );
+        let mut wrong = c.clone();
+        wrong.maps = vec![MapKind::Office];
+        let e = wrong.validate().unwrap_err().to_string();
+        assert!(e.contains("ppo.imitation_teacher_maps names maze"), "{e}");
     }
 
     /// The warm start: with a large `ppo.imitation` (it outweighs the

@@ -207,7 +207,7 @@ impl Learner {
                         self.cfg
                             .ppo
                             .imitates()
-                            .then_some(self.cfg.ppo.imitation_teacher),
+                            .then_some(self.cfg.ppo.imitation_teacher_on(seg.map_kind)),
                     )
                 })
                 .transpose()

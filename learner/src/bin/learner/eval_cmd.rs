@@ -301,11 +301,12 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         for ((map, agents), c) in &goal_cells {
             let share = |k: u64| 100.0 * k as f64 / c.decisions.max(1) as f64;
             eprintln!(
-                "goal agreement, {map}, {agents} agents: of {} decisions {:.1}% take the nearest-goal planner's goal, {:.1}% the assignment planner's, {:.1}% the tour planner's",
+                "goal agreement, {map}, {agents} agents: of {} decisions {:.1}% take the nearest-goal planner's goal, {:.1}% the assignment planner's, {:.1}% the tour planner's, {:.1}% the oracle-goal rule's",
                 c.decisions,
                 share(c.nearest),
                 share(c.assignment),
-                share(c.tour)
+                share(c.tour),
+                share(c.oracle)
             );
         }
         if let Some(dir) = &a.out {
@@ -323,6 +324,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
                             "nearest_goal": c.nearest as f64 / c.decisions.max(1) as f64,
                             "assignment": c.assignment as f64 / c.decisions.max(1) as f64,
                             "tour": c.tour as f64 / c.decisions.max(1) as f64,
+                            "oracle_goal": c.oracle as f64 / c.decisions.max(1) as f64,
                         })
                     })
                     .collect();

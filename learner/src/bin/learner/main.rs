@@ -452,6 +452,7 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
             segment_steps: s.config.segment_steps,
             seed: 7,
             goals: s.config.goals,
+            true_map: false,
         };
         let b = cmappo_learner::onnx_goals::goal_check_batch(&model, &loaded.model, rollout, 32)?;
         fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
