@@ -386,6 +386,20 @@ mod tests {
     use cmappo_common::preset::ModelPreset;
     use cmappo_nn::nets::Networks;
 
+    /// `steps` steps of a worker of `c` on a fresh network of its preset
+    /// (10 x 10, seed 1), flushed: its segments and the weights it played.
+    fn play(c: &RolloutConfig, steps: usize) -> (Vec<Segment>, Vec<u8>) {
+        let nets = Networks::new(c.preset, 10, 10, 1, &Device::Cpu).unwrap();
+        let bytes = nets.policy_bytes().unwrap();
+        let mut w = RolloutWorker::new(c.clone(), &bytes, 0, Stage::FULL).unwrap();
+        let (mut segs, mut ended) = (Vec::new(), Vec::new());
+        for _ in 0..steps {
+            w.step(&mut segs, &mut ended).unwrap();
+        }
+        w.flush(&mut segs);
+        (segs, bytes)
+    }
+
     fn cfg() -> RolloutConfig {
         let env = EnvConfig {
             height: 10,
@@ -454,14 +468,7 @@ mod tests {
         c.preset = ModelPreset::GoalsAlone;
         c.agents_max = 1;
         c.true_map = true;
-        let nets = Networks::new(c.preset, 10, 10, 1, &Device::Cpu).unwrap();
-        let bytes = nets.policy_bytes().unwrap();
-        let mut w = RolloutWorker::new(c.clone(), &bytes, 0, Stage::FULL).unwrap();
-        let (mut segs, mut ended) = (Vec::new(), Vec::new());
-        for _ in 0..30 {
-            w.step(&mut segs, &mut ended).unwrap();
-        }
-        w.flush(&mut segs);
+        let (segs, _) = play(&c, 30);
         let (mut decisions, mut taught) = (0, 0);
         for s in &segs {
             c.check_segment(s).unwrap();
@@ -498,14 +505,7 @@ mod tests {
         for preset in [ModelPreset::GoalsPrivileged, ModelPreset::Goals] {
             let mut c = cfg();
             c.preset = preset;
-            let nets = Networks::new(preset, 10, 10, 1, &Device::Cpu).unwrap();
-            let bytes = nets.policy_bytes().unwrap();
-            let mut w = RolloutWorker::new(c.clone(), &bytes, 0, Stage::FULL).unwrap();
-            let (mut segs, mut ended) = (Vec::new(), Vec::new());
-            for _ in 0..30 {
-                w.step(&mut segs, &mut ended).unwrap();
-            }
-            w.flush(&mut segs);
+            let (segs, _) = play(&c, 30);
             assert!(!segs.is_empty());
             for s in &segs {
                 c.check_segment(s).unwrap();
@@ -541,14 +541,7 @@ mod tests {
         let mut c = cfg();
         c.preset = preset;
         c.goals.decide_every = 6;
-        let nets = Networks::new(preset, 10, 10, 1, &Device::Cpu).unwrap();
-        let bytes = nets.policy_bytes().unwrap();
-        let mut w = RolloutWorker::new(c.clone(), &bytes, 0, Stage::FULL).unwrap();
-        let (mut segs, mut ended) = (Vec::new(), Vec::new());
-        for _ in 0..60 {
-            w.step(&mut segs, &mut ended).unwrap();
-        }
-        w.flush(&mut segs);
+        let (segs, bytes) = play(&c, 60);
         let model = PolicyModel::new(preset, 10, 10, &Device::Cpu).unwrap();
         model.load_bytes(&bytes).unwrap();
         let (mut decisions, mut alone) = (0, 0);

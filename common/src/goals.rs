@@ -481,11 +481,7 @@ impl<C: GoalChooser> GoalChooser for Measured<C> {
 
     fn begin(&mut self, env: &Env) {
         self.cell = (env.config().map_kind.name().to_string(), env.agents());
-        let grid = env.grid();
-        let free = (0..env.height() * env.width())
-            .map(|c| !grid.is_wall_at(c))
-            .collect();
-        self.truth = Some((free, env.config().scan_range));
+        self.truth = Some((crate::oracle::true_free(env), env.config().scan_range));
         self.held = vec![None; env.agents()];
         self.inner.begin(env);
     }

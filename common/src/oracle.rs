@@ -57,29 +57,13 @@ fn or_into(dst: &mut [u64], src: &[u64]) {
     }
 }
 
-/// What the plan needs of an episode's true map.
-#[derive(Debug, Clone)]
-struct Truth {
-    h: usize,
-    w: usize,
-    /// The scan range.
-    r: usize,
-    free: Vec<bool>,
-    target: Vec<bool>,
-}
-
-impl Truth {
-    fn of(env: &Env) -> Self {
-        let (h, w) = (env.height(), env.width());
-        let grid = env.grid();
-        Self {
-            h,
-            w,
-            r: env.config().scan_range,
-            free: (0..h * w).map(|c| !grid.is_wall_at(c)).collect(),
-            target: (0..h * w).map(|c| env.is_target(c)).collect(),
-        }
-    }
+/// The free cells of `env`'s true map, row-major (what [`oracle_candidate`]
+/// reads of it).
+pub fn true_free(env: &Env) -> Vec<bool> {
+    let grid = env.grid();
+    (0..env.height() * env.width())
+        .map(|c| !grid.is_wall_at(c))
+        .collect()
 }
 
 /// The true map, its targets and the path geometry the plan works on.
@@ -102,13 +86,21 @@ struct World {
 impl World {
     fn new(env: &Env) -> Self {
         let team = env.team_map();
-        let truth = Truth::of(env);
-        Self::with_targets(&truth, |c| truth.target[c] && team[c] == CELL_UNKNOWN)
+        let (h, w, r) = (env.height(), env.width(), env.config().scan_range);
+        Self::with_targets(h, w, r, true_free(env), |c| {
+            env.is_target(c) && team[c] == CELL_UNKNOWN
+        })
     }
 
-    /// The world of the true map `truth` with the targets `target` picks.
-    fn with_targets(truth: &Truth, target: impl Fn(usize) -> bool) -> Self {
-        let (h, w, r) = (truth.h, truth.w, truth.r);
+    /// The world of an `h` x `w` true map with free cells `free` and scan
+    /// range `r`, with the targets `target` picks.
+    fn with_targets(
+        h: usize,
+        w: usize,
+        r: usize,
+        free: Vec<bool>,
+        target: impl Fn(usize) -> bool,
+    ) -> Self {
         let target_cells: Vec<usize> = (0..h * w).filter(|&c| target(c)).collect();
         let n = target_cells.len();
         let mut index = vec![usize::MAX; h * w];
@@ -138,7 +130,7 @@ impl World {
         Self {
             h,
             w,
-            free: truth.free.clone(),
+            free,
             target_cells,
             cover,
             words,
@@ -621,14 +613,9 @@ pub fn oracle_candidate(
     }) {
         return Some(k);
     }
-    let truth = Truth {
-        h,
-        w,
-        r: scan_range,
-        free: free.to_vec(),
-        target: free.to_vec(),
-    };
-    let mut world = World::with_targets(&truth, |c| free[c] && obs.cells[c] == CELL_UNKNOWN);
+    let mut world = World::with_targets(h, w, scan_range, free.to_vec(), |c| {
+        free[c] && obs.cells[c] == CELL_UNKNOWN
+    });
     let starts: Vec<usize> = obs
         .positions
         .iter()
@@ -703,11 +690,7 @@ impl crate::goals::GoalChooser for OracleGoals {
     }
 
     fn begin(&mut self, env: &Env) {
-        let grid = env.grid();
-        let free = (0..env.height() * env.width())
-            .map(|c| !grid.is_wall_at(c))
-            .collect();
-        self.truth = Some((free, env.config().scan_range));
+        self.truth = Some((true_free(env), env.config().scan_range));
         self.held = vec![None; env.agents()];
     }
 }

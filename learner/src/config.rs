@@ -713,16 +713,17 @@ impl TrainConfig {
         if !(p.imitation_alone.is_finite() && p.imitation_alone >= 0.0) {
             return bad("ppo.imitation_alone must be a finite number >= 0");
         }
+        // A per-kind setting for a kind the run does not play, by name.
+        let unplayed = |field: &str, kind: &MapKind| {
+            let maps: Vec<&str> = self.maps.iter().map(|m| m.name()).collect();
+            format!(
+                "ppo.{field} names {kind}, which this run does not play (maps: {})",
+                maps.join(", ")
+            )
+        };
         for kind in p.imitation_teacher_maps.keys() {
             if !self.maps.contains(kind) {
-                return bad(&format!(
-                    "ppo.imitation_teacher_maps names {kind}, which this run does not play (maps: {})",
-                    self.maps
-                        .iter()
-                        .map(|m| m.name())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ));
+                return bad(&unplayed("imitation_teacher_maps", kind));
             }
         }
         for (kind, &w) in &p.imitation_alone_maps {
@@ -732,14 +733,7 @@ impl TrainConfig {
                 ));
             }
             if !self.maps.contains(kind) {
-                return bad(&format!(
-                    "ppo.imitation_alone_maps names {kind}, which this run does not play (maps: {})",
-                    self.maps
-                        .iter()
-                        .map(|m| m.name())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ));
+                return bad(&unplayed("imitation_alone_maps", kind));
             }
         }
         if p.imitates() && !self.model.goal_level() {
