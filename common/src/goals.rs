@@ -734,6 +734,11 @@ pub struct DecisionInput {
     /// run's cluster size); `None` when that cluster is not a candidate, or
     /// when the replay was not asked for it ([`replay_with_teacher`]).
     pub teacher: Option<u32>,
+    /// The oracle's remaining team moves in this state
+    /// ([`crate::oracle::remaining_moves`] on the segment's true map), for
+    /// a decision of a team of one when asked for ([`add_oracle_moves`]):
+    /// privileged, read by the learner's baseline only.
+    pub oracle_moves: Option<f32>,
 }
 
 impl DecisionInput {
@@ -827,19 +832,8 @@ pub fn replay_with_teacher(
     // `tour`'s first cluster is the target in a team of one.
     let touring = teacher == Some(Teacher::TourAlone) && seg.agents == 1;
     // The oracle's candidate is, from the true map.
-    let oracle_free: Option<Vec<bool>> = (teacher == Some(Teacher::OracleAlone)
-        && seg.agents == 1)
-        .then(|| {
-            let n = seg.height * seg.width;
-            if seg.true_cells.len() == n {
-                Ok(seg.true_cells.iter().map(|&c| c == crate::obs::CELL_FREE).collect())
-            } else {
-                Err(CommonError::Segment(format!(
-                    "the oracle-alone teacher needs the true map of {n} cells, the segment holds {}",
-                    seg.true_cells.len()
-                )))
-            }
-        })
+    let oracle_free: Option<Vec<bool>> = (teacher == Some(Teacher::OracleAlone) && seg.agents == 1)
+        .then(|| true_free_of(seg, "the oracle-alone teacher"))
         .transpose()?;
     for (n, d) in track.decisions.iter().enumerate() {
         let (t, i) = (d.step as usize, d.agent as usize);
@@ -892,9 +886,58 @@ pub fn replay_with_teacher(
             candidates: cands.features,
             agents,
             teacher: target,
+            oracle_moves: None,
         }));
     }
     Ok(out)
+}
+
+/// The free cells of the true map a segment carries, row-major; an error
+/// naming `reader` when it holds none of the grid's size.
+fn true_free_of(seg: &Segment, reader: &str) -> Result<Vec<bool>> {
+    let n = seg.height * seg.width;
+    if seg.true_cells.len() == n {
+        Ok(seg
+            .true_cells
+            .iter()
+            .map(|&c| c == crate::obs::CELL_FREE)
+            .collect())
+    } else {
+        Err(CommonError::Segment(format!(
+            "{reader} needs the true map of {n} cells, the segment holds {}",
+            seg.true_cells.len()
+        )))
+    }
+}
+
+/// Sets [`DecisionInput::oracle_moves`] of every replayed decision of
+/// `seg` (`replayed`, from [`replay_with_teacher`]) when its team is one
+/// agent: the oracle's remaining moves from that decision's state, planned
+/// on the segment's true map (an error when it carries none). Decisions of
+/// one step share one plan.
+pub fn add_oracle_moves(
+    seg: &Segment,
+    scan_range: usize,
+    replayed: &mut [Option<DecisionInput>],
+) -> Result<()> {
+    if seg.agents != 1 {
+        return Ok(());
+    }
+    let free = true_free_of(seg, "the oracle baseline")?;
+    let mut last: Option<(usize, Option<f32>)> = None;
+    for input in replayed.iter_mut().flatten() {
+        let moves = match last {
+            Some((t, m)) if t == input.step => m,
+            _ => {
+                let m = crate::oracle::remaining_moves(&free, scan_range, &seg.obs(input.step))
+                    .map(|m| m as f32);
+                last = Some((input.step, m));
+                m
+            }
+        };
+        input.oracle_moves = moves;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

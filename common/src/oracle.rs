@@ -652,6 +652,36 @@ pub fn oracle_candidate(
         .map(|(k, _)| k)
 }
 
+/// The oracle's remaining cost in the state `obs`: the team's total of
+/// planned moves ([`plan`]: greedy construction and local search) from
+/// where the agents stand to see every cell free on the true map `free`
+/// (row-major, the grid's size) and unknown on the team map, with scan
+/// range `scan_range`. 0 when nothing is left to see; `None` when `free`
+/// does not fit the grid. The privileged baseline of a lone agent's
+/// decisions (`ppo.oracle_baseline`) reads it; no decision does.
+pub fn remaining_moves(free: &[bool], scan_range: usize, obs: &CompactObs<'_>) -> Option<u64> {
+    let (h, w) = (obs.height, obs.width);
+    if free.len() != h * w || obs.cells.len() != h * w {
+        return None;
+    }
+    let mut world = World::with_targets(h, w, scan_range, free.to_vec(), |c| {
+        free[c] && obs.cells[c] == CELL_UNKNOWN
+    });
+    let starts: Vec<usize> = obs
+        .positions
+        .iter()
+        .map(|p| p.row() * w + p.col())
+        .collect();
+    let routes = plan(&mut world, &starts);
+    Some(
+        routes
+            .iter()
+            .zip(&starts)
+            .map(|(r, &s)| world.route_cost(s, r))
+            .sum(),
+    )
+}
+
 /// The oracle's plan taken as goal-level decisions: a
 /// [`crate::goals::GoalChooser`] that knows the true map (not an online
 /// method) and re-plans at each decision ([`oracle_candidate`]); with no
@@ -743,6 +773,30 @@ mod tests {
             );
             // A true map of the wrong size gives nothing.
             assert_eq!(oracle_candidate(&[true; 3], 1, obs, 0, None, &cands), None);
+        });
+    }
+
+    /// By hand: from column 4 with scan range 1, the two unknown ends
+    /// (columns 1 and 7) are seen from columns 2 and 6, 2 + 4 = 6 moves
+    /// either way round; with column 1 a wall only column 7 is left, 2
+    /// moves; with both ends walls nothing is left.
+    #[test]
+    fn the_remaining_moves_are_the_plan_on_the_true_map() {
+        let text = "
+            #########
+            #?..0..?#
+            #########";
+        crate::planning::test_maps::with_obs(text, |obs| {
+            let w = obs.width;
+            let free_but = |walls: &[usize]| -> Vec<bool> {
+                (0..obs.cells.len())
+                    .map(|c| c / w == 1 && (1..=7).contains(&(c % w)) && !walls.contains(&c))
+                    .collect()
+            };
+            assert_eq!(remaining_moves(&free_but(&[]), 1, obs), Some(6));
+            assert_eq!(remaining_moves(&free_but(&[w + 1]), 1, obs), Some(2));
+            assert_eq!(remaining_moves(&free_but(&[w + 1, w + 7]), 1, obs), Some(0));
+            assert_eq!(remaining_moves(&[true; 3], 1, obs), None);
         });
     }
     use crate::env::Scenario;

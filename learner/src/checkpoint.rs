@@ -375,6 +375,35 @@ pub fn restore(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointError
     Ok(learner)
 }
 
+/// A new learner for `cfg` whose weights start as those of the checkpoint,
+/// run directory or exported policy at `path` (`init_from`): the same
+/// preset and grid size, every tensor the file holds checked and loaded
+/// (the policy's required), the rest (an exported policy's critic and
+/// ICM) as [`Learner::new`] made them; optimizer, counters, beta and stage
+/// are a new run's.
+pub fn warm_start(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointError> {
+    let loaded = read(path)?;
+    let invalid = |msg: String| CheckpointError::Invalid {
+        path: loaded.path.clone(),
+        msg,
+    };
+    let s = &loaded.state;
+    if s.model != cfg.model || s.height != cfg.env.height || s.width != cfg.env.width {
+        return Err(invalid(format!(
+            "a warm start needs the same preset and grid: it holds the {} preset on {}x{}, this run uses {} on {}x{}",
+            s.model, s.height, s.width, cfg.model, cfg.env.height, cfg.env.width
+        )));
+    }
+    let learner = Learner::new(cfg).map_err(|e| invalid(e.to_string()))?;
+    let model = from_safetensors(&loaded.model, &Device::Cpu)
+        .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
+    learner
+        .nets
+        .load(&model, &["policy."])
+        .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
+    Ok(learner)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -393,7 +422,7 @@ mod tests {
             segment_steps: cfg.segment_steps,
             seed: 1,
             goals: cfg.goals,
-            true_map: cfg.ppo.teacher_needs_true_map(),
+            true_map: cfg.ppo.reads_true_map(),
         };
         let mut w = RolloutWorker::new(rc, &l.nets.policy_bytes().unwrap(), 0, l.stage()).unwrap();
         let (mut segs, mut ended) = (Vec::new(), Vec::new());
@@ -525,6 +554,34 @@ mod tests {
         m.load_bytes(&e.model).unwrap();
         let err = restore(&out, cfg.clone()).unwrap_err().to_string();
         assert!(err.contains("exported policy"), "{err}");
+        // A warm start from it: the policy's weights, a new run's counters.
+        let w = warm_start(&out, cfg.clone()).unwrap();
+        assert_eq!(
+            w.nets.policy_bytes().unwrap(),
+            l.nets.policy_bytes().unwrap()
+        );
+        assert_eq!((w.version, w.counters.samples_trained), (0, 0));
+        // From the run directory it takes the critic too.
+        let full = warm_start(&dir, cfg.clone()).unwrap();
+        for ((na, a), (_, b)) in l
+            .nets
+            .tensors("value.")
+            .iter()
+            .zip(full.nets.tensors("value."))
+        {
+            assert_eq!(
+                a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                "{na}"
+            );
+        }
+        let mut other = cfg.clone();
+        other.env.height += 2;
+        let err = warm_start(&out, other).unwrap_err().to_string();
+        assert!(
+            err.contains("a warm start needs the same preset and grid"),
+            "{err}"
+        );
         // The export is checked like a checkpoint.
         let f = out.join("model.safetensors");
         let mut bad = fs::read(&f).unwrap();

@@ -164,6 +164,19 @@ pub struct PpoConfig {
     /// it goes. The target is the environment's reward and nothing else,
     /// so a run stays `learned`. 0 (the default): off.
     pub reach_loss: f32,
+    /// Goal-level runs: the baseline of a lone agent's decisions is
+    /// privileged (the issue's "a critic that also sees privileged
+    /// training-time information ... the oracle's remaining cost"). Such a
+    /// decision's advantage is its return to the segment's end (lambda 1,
+    /// the critic's bootstrap after the last step) minus b = c0 + c1 V + c2
+    /// O, with V the critic's value and O the oracle's remaining moves in
+    /// that state on the true map ([`cmappo_common::oracle::remaining_moves`]),
+    /// c fitted by least squares over the update's lone decisions. Any
+    /// function of the state is an unbiased baseline; O explains what the
+    /// critic cannot see (the unknown part of the map). The actors send the
+    /// true map; no decision reads it, acting is unchanged, and team
+    /// decisions keep the critic's GAE. Off (the default).
+    pub oracle_baseline: bool,
 }
 
 impl PpoConfig {
@@ -196,6 +209,12 @@ impl PpoConfig {
                     .imitation_teacher_maps
                     .values()
                     .any(|t| t.needs_true_map()))
+    }
+
+    /// Whether the actors send the true map with every segment (a
+    /// teacher or the oracle baseline reads it at ingest).
+    pub fn reads_true_map(&self) -> bool {
+        self.teacher_needs_true_map() || self.oracle_baseline
     }
 
     /// The standing imitation weight of a team of one on `kind`.
@@ -242,6 +261,7 @@ impl Default for PpoConfig {
             imitation_teacher_maps: BTreeMap::new(),
             reveal_loss: 0.0,
             reach_loss: 0.0,
+            oracle_baseline: false,
         }
     }
 }
@@ -341,6 +361,14 @@ pub struct TrainConfig {
     /// Candidates and the decision rule of a goal-level model (`goals`);
     /// the other models ignore it.
     pub goals: GoalConfig,
+    /// A warm start: the run begins with the weights of this checkpoint,
+    /// run directory or exported policy (`learner export`; same preset and
+    /// grid size), with a fresh optimizer and counters; the tensors it
+    /// lacks (an exported policy has no critic) start as a new run's.
+    /// `--resume` continues from the run's own checkpoints instead.
+    /// `null` (the default): new weights.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<std::path::PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -363,6 +391,7 @@ impl Default for TrainConfig {
             seed: 0,
             declared_kind: None,
             goals: GoalConfig::default(),
+            init_from: None,
         }
     }
 }
@@ -739,6 +768,11 @@ impl TrainConfig {
         if p.imitates() && !self.model.goal_level() {
             return bad(
                 "ppo.imitation is the goal-level warm start (it imitates the assignment planner's goals); a move-level model has ppo.progress_loss instead",
+            );
+        }
+        if p.oracle_baseline && !self.model.goal_level() {
+            return bad(
+                "ppo.oracle_baseline is the baseline of a goal-level run's lone decisions; a move-level model has none",
             );
         }
         if self.goals.whole_episodes && !self.model.goal_level() {

@@ -20,6 +20,10 @@ pub const KL: &str = "losses/kl";
 pub const BETA: &str = "losses/beta";
 pub const ENTROPY: &str = "losses/entropy";
 pub const EXPLAINED_VARIANCE: &str = "losses/explained_variance";
+/// `ppo.oracle_baseline`: the lone decisions' returns explained by the
+/// critic alone and by the fitted oracle baseline.
+pub const ALONE_EXPLAINED_VARIANCE: &str = "losses/alone_explained_variance";
+pub const BASELINE_EXPLAINED_VARIANCE: &str = "losses/baseline_explained_variance";
 pub const ICM_INVERSE: &str = "losses/icm_inverse";
 pub const ICM_FORWARD: &str = "losses/icm_forward";
 /// The auxiliary imitation term, unweighted: `ppo.progress_loss`'s for a
@@ -54,7 +58,7 @@ pub const LEARNING_RATE: &str = "charts/learning_rate";
 
 /// The columns of `metrics.csv`, in order (a resumed run's file keeps the
 /// order it was started with).
-pub const COLUMNS: [&str; 37] = [
+pub const COLUMNS: [&str; 39] = [
     SAMPLES,
     UPDATES,
     VERSION,
@@ -92,6 +96,8 @@ pub const COLUMNS: [&str; 37] = [
     SERVICE_BYTES_PER_AGENT_STEP,
     LEARNING_RATE,
     REACH,
+    ALONE_EXPLAINED_VARIANCE,
+    BASELINE_EXPLAINED_VARIANCE,
 ];
 
 /// Mean AMD of the episodes of `k` agents.
@@ -198,6 +204,14 @@ pub(crate) fn update_values(
         (BETA.into(), s.beta as f64),
         (ENTROPY.into(), s.entropy as f64),
         (EXPLAINED_VARIANCE.into(), s.explained_variance as f64),
+        (
+            ALONE_EXPLAINED_VARIANCE.into(),
+            s.alone_explained_variance as f64,
+        ),
+        (
+            BASELINE_EXPLAINED_VARIANCE.into(),
+            s.baseline_explained_variance as f64,
+        ),
         (ICM_INVERSE.into(), s.icm_inverse_loss as f64),
         (ICM_FORWARD.into(), s.icm_forward_loss as f64),
         (PROGRESS.into(), s.progress_loss as f64),
@@ -244,7 +258,7 @@ mod tests {
             segment_steps: cfg.segment_steps,
             seed: 0,
             goals: cfg.goals,
-            true_map: cfg.ppo.teacher_needs_true_map(),
+            true_map: cfg.ppo.reads_true_map(),
         };
         let (hub, _rx) = Hub::new(HubConfig {
             rollout,

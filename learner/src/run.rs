@@ -530,6 +530,10 @@ pub fn train(
         l
     } else if has_ckpt {
         return Err(TrainError::RunDirInUse(run_dir.clone()));
+    } else if let Some(from) = &cfg.init_from {
+        let l = checkpoint::warm_start(from, cfg.clone())?;
+        info!(from = %from.display(), "warm start");
+        l
     } else {
         Learner::new(cfg.clone())?
     };
@@ -549,7 +553,7 @@ pub fn train(
         envs,
         segment_steps: cfg.segment_steps,
         goals: cfg.goals,
-        true_map: cfg.ppo.teacher_needs_true_map(),
+        true_map: cfg.ppo.reads_true_map(),
         // Distinct per actor and per resume, fixed by the run seed.
         seed: cfg.seed
             ^ ((index as u64 + 1) << 32)

@@ -103,6 +103,41 @@ pub fn imitation_weight(cfg: &TrainConfig, samples_trained: u64) -> f32 {
     (p.imitation as f64 * left.max(0.0)) as f32
 }
 
+/// The oracle baseline (`ppo.oracle_baseline`) of decisions with returns
+/// `g`, critic values `v` and oracle remaining moves `o`: b = c0 + c1 v +
+/// c2 o with c the least-squares fit of g (normal equations, a ridge of
+/// 1e-6 of each diagonal term so that a constant column does not make
+/// them singular). Fewer than 3 decisions: the critic's values.
+pub fn oracle_baseline(g: &[f32], v: &[f32], o: &[f32]) -> Vec<f32> {
+    let n = g.len();
+    if n < 3 || v.len() != n || o.len() != n {
+        return v.to_vec();
+    }
+    // Centred columns: the intercept is then the means' difference.
+    let mean = |x: &[f32]| x.iter().map(|&a| a as f64).sum::<f64>() / n as f64;
+    let (mg, mv, mo) = (mean(g), mean(v), mean(o));
+    let (mut svv, mut svo, mut soo, mut svg, mut sog) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..n {
+        let (dv, dd, dg) = (v[i] as f64 - mv, o[i] as f64 - mo, g[i] as f64 - mg);
+        svv += dv * dv;
+        svo += dv * dd;
+        soo += dd * dd;
+        svg += dv * dg;
+        sog += dd * dg;
+    }
+    let (a, d) = (svv * (1.0 + 1e-6) + 1e-12, soo * (1.0 + 1e-6) + 1e-12);
+    let det = a * d - svo * svo;
+    let (c1, c2) = if det.abs() > 0.0 && det.is_finite() {
+        ((d * svg - svo * sog) / det, (a * sog - svo * svg) / det)
+    } else {
+        (0.0, 0.0)
+    };
+    let c0 = mg - c1 * mv - c2 * mo;
+    (0..n)
+        .map(|i| (c0 + c1 * v[i] as f64 + c2 * o[i] as f64) as f32)
+        .collect()
+}
+
 /// [`normalize_advantages`] within each of the two groups `group` marks
 /// (`ppo.normalize_advantages_apart`).
 pub fn normalize_in_groups(adv: &mut [f32], group: &[bool]) {
@@ -207,6 +242,9 @@ impl Learner {
         //    candidates are the samples.
         let mut samples = Vec::new();
         let (mut advantages, mut returns, mut v_old) = (Vec::new(), Vec::new(), Vec::new());
+        // The lone decisions with an oracle cost: (sample, return to the
+        // segment's end, value, oracle's remaining moves).
+        let mut privileged: Vec<(usize, f32, f32, f32)> = Vec::new();
         let mut ext_sum = 0.0f64;
         for s in &segs {
             ext_sum += s.rewards.iter().map(|&r| r as f64).sum::<f64>();
@@ -236,6 +274,22 @@ impl Learner {
                 &mut adv,
                 &mut ret,
             );
+            // The returns to the segment's end (lambda 1) of a lone agent's
+            // decisions, for the oracle baseline.
+            let mut full = vec![f32::NAN; events.len()];
+            if cfg.ppo.oracle_baseline && seg.agents == 1 {
+                let mut a1 = vec![0.0; events.len()];
+                smdp_gae(
+                    &rewards,
+                    &steps,
+                    vals,
+                    boot,
+                    cfg.ppo.gamma,
+                    1.0,
+                    &mut a1,
+                    &mut full,
+                );
+            }
             // The replayed decision n of segment si is `replays[si][n]`.
             for (j, &n) in events.iter().enumerate() {
                 let Some(input) = replays[*si][n].as_ref() else {
@@ -250,9 +304,25 @@ impl Learner {
                     row: rows[first + j],
                     alone: cfg.ppo.imitation_alone_on(seg.map_kind),
                 });
+                if let (Some(o), true) = (input.oracle_moves, full[j].is_finite()) {
+                    privileged.push((advantages.len(), full[j], vals[j], o));
+                }
                 advantages.push(adv[j]);
                 returns.push(ret[j]);
                 v_old.push(vals[j]);
+            }
+        }
+        stats.alone_explained_variance = f32::NAN;
+        stats.baseline_explained_variance = f32::NAN;
+        if !privileged.is_empty() {
+            let g: Vec<f32> = privileged.iter().map(|p| p.1).collect();
+            let v: Vec<f32> = privileged.iter().map(|p| p.2).collect();
+            let o: Vec<f32> = privileged.iter().map(|p| p.3).collect();
+            let b = oracle_baseline(&g, &v, &o);
+            stats.alone_explained_variance = super::learner::explained_variance(&v, &g);
+            stats.baseline_explained_variance = super::learner::explained_variance(&b, &g);
+            for (p, b) in privileged.iter().zip(b) {
+                advantages[p.0] = p.1 - b;
             }
         }
         let agent_steps: usize = segs.iter().map(Segment::samples).sum();
@@ -572,6 +642,93 @@ mod tests {
         assert_eq!(c[0], 7.0);
     }
 
+    /// By hand: g = 1 + 2 v + 3 o exactly is fitted exactly (so the
+    /// advantages g - b vanish); with fewer than 3 decisions the baseline
+    /// is the critic's values; a constant oracle column leaves the fit of
+    /// g on v alone (g = 2 v here: b = g).
+    #[test]
+    fn the_oracle_baseline_is_the_least_squares_fit() {
+        let v = [0.0f32, 1.0, 2.0, 0.5, -1.0];
+        let o = [3.0f32, 1.0, 0.0, 2.0, 5.0];
+        let g: Vec<f32> = v
+            .iter()
+            .zip(&o)
+            .map(|(v, o)| 1.0 + 2.0 * v + 3.0 * o)
+            .collect();
+        for (b, g) in oracle_baseline(&g, &v, &o).iter().zip(&g) {
+            assert!((b - g).abs() < 1e-3, "{b} against {g}");
+        }
+        assert_eq!(
+            oracle_baseline(&[1.0, 2.0], &[0.5, 0.25], &[1.0, 1.0]),
+            vec![0.5, 0.25]
+        );
+        let g2: Vec<f32> = v.iter().map(|v| 2.0 * v).collect();
+        for (b, g) in oracle_baseline(&g2, &v, &[4.0; 5]).iter().zip(&g2) {
+            assert!((b - g).abs() < 1e-3, "{b} against {g}");
+        }
+    }
+
+    /// `ppo.oracle_baseline` on real lone segments: the actors send the
+    /// true map, ingest gives every lone decision the oracle's remaining
+    /// moves (what [`cmappo_common::oracle::remaining_moves`] plans in
+    /// that state), the update logs both explained variances, and the
+    /// baseline's fit explains at least what the critic alone does (it
+    /// holds the critic's values as a column). A lone segment without the
+    /// true map is refused, naming the baseline.
+    #[test]
+    fn the_oracle_baseline_reads_the_oracle_at_ingest() {
+        let mut c = small();
+        c.agents_min = 1;
+        c.agents_max = 1;
+        c.ppo.oracle_baseline = true;
+        c.validate().unwrap();
+        assert!(c.ppo.reads_true_map() && !c.ppo.teacher_needs_true_map());
+        let mut l = Learner::new(c.clone()).unwrap();
+        let segs = rollout(&c, &l, 3);
+        let mut stripped = segs[0].clone();
+        ingest_all(&mut l, segs.clone());
+        let mut decisions = 0;
+        for (seg, got) in segs.iter().zip(&l.pending_goals) {
+            let free: Vec<bool> = seg
+                .true_cells
+                .iter()
+                .map(|&x| x == cmappo_common::obs::CELL_FREE)
+                .collect();
+            for d in got.iter().flatten() {
+                let want = cmappo_common::oracle::remaining_moves(
+                    &free,
+                    c.env.scan_range,
+                    &seg.obs(d.step),
+                );
+                assert_eq!(d.oracle_moves, want.map(|m| m as f32));
+                decisions += 1;
+            }
+        }
+        assert!(decisions > 20, "{decisions} decisions");
+        let st = l.update().unwrap().unwrap();
+        assert!(st.alone_explained_variance.is_finite(), "{st:?}");
+        assert!(
+            st.baseline_explained_variance >= st.alone_explained_variance - 1e-4,
+            "{st:?}"
+        );
+        stripped.true_cells.clear();
+        let mut open = c.clone();
+        open.ppo.oracle_baseline = false;
+        let mut r = replay_with_teacher_of(&stripped, &open);
+        let e = cmappo_common::goals::add_oracle_moves(&stripped, c.env.scan_range, &mut r)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("the oracle baseline needs the true map"), "{e}");
+        let mut move_level = TrainConfig::table1();
+        move_level.ppo.oracle_baseline = true;
+        let e = move_level.validate().unwrap_err().to_string();
+        assert!(e.contains("ppo.oracle_baseline"), "{e}");
+    }
+
+    fn replay_with_teacher_of(seg: &Segment, c: &TrainConfig) -> Vec<Option<DecisionInput>> {
+        cmappo_common::goals::replay_with_teacher(seg, c.goals, c.env.scan_range, None).unwrap()
+    }
+
     /// A small goal-level config on 10 x 10 offices and mazes.
     fn small() -> TrainConfig {
         let mut c = TrainConfig::table1_goals();
@@ -596,7 +753,7 @@ mod tests {
             segment_steps: c.segment_steps,
             seed,
             goals: c.goals,
-            true_map: c.ppo.teacher_needs_true_map(),
+            true_map: c.ppo.reads_true_map(),
         };
         let bytes = l.nets.policy_bytes().unwrap();
         let mut w = RolloutWorker::new(rc, &bytes, l.version, l.stage()).unwrap();

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::env::Action;
-use cmappo_common::goals::{DecisionInput, replay_with_teacher};
+use cmappo_common::goals::{DecisionInput, add_oracle_moves, replay_with_teacher};
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::obs::{CELL_FREE, CELL_UNKNOWN, CompactObs};
 use cmappo_common::preset::{FrontierField, ModelPreset, encode_agent_input};
@@ -107,6 +107,11 @@ pub struct UpdateStats {
     /// Mean reach-prediction loss of the policy steps (without its weight;
     /// NaN when `ppo.reach_loss` is off).
     pub reach_loss: f32,
+    /// `ppo.oracle_baseline` on: the explained variance of the lone
+    /// decisions' returns to the segment's end by the critic alone, and by
+    /// the fitted oracle baseline (NaN otherwise).
+    pub alone_explained_variance: f32,
+    pub baseline_explained_variance: f32,
 }
 
 /// One observation row: segment, step (== steps for the final state), agent.
@@ -209,6 +214,12 @@ impl Learner {
                             .imitates()
                             .then_some(self.cfg.ppo.imitation_teacher_on(seg.map_kind)),
                     )
+                    .and_then(|mut r| {
+                        if self.cfg.ppo.oracle_baseline {
+                            add_oracle_moves(&seg, self.cfg.env.scan_range, &mut r)?;
+                        }
+                        Ok(r)
+                    })
                 })
                 .transpose()
         });
@@ -790,6 +801,8 @@ fn advantages_and_returns(
     stats.extrinsic_reward = (ext_sum / n as f64) as f32;
     stats.intrinsic_reward = intrinsic.iter().sum::<f32>() / n as f32;
     stats.explained_variance = explained_variance(&v_old, &returns);
+    stats.alone_explained_variance = f32::NAN;
+    stats.baseline_explained_variance = f32::NAN;
     if cfg.ppo.normalize_advantages {
         normalize_advantages(&mut advantages);
     }

@@ -179,6 +179,12 @@ struct RunArgs {
     /// Override the config's checkpoint period (updates).
     #[arg(long)]
     checkpoint_every: Option<u64>,
+    /// Warm start (the config's init_from): begin with the weights of this
+    /// checkpoint, run directory or exported policy (same preset and grid;
+    /// a fresh optimizer). A run continued with --resume reads its own
+    /// checkpoints instead.
+    #[arg(long, value_name = "PATH")]
+    init_from: Option<PathBuf>,
     /// Threads each convolution and fully connected layer of the learner
     /// may split its work over. 1 (the default) suits a small machine: the
     /// policy phase already runs beside the value and ICM phases, and the
@@ -539,6 +545,9 @@ fn load_config(a: &RunArgs, unlimited: bool) -> Result<TrainConfig> {
     }
     if let Some(c) = a.checkpoint_every {
         cfg.checkpoint_every = c;
+    }
+    if let Some(p) = &a.init_from {
+        cfg.init_from = Some(p.clone());
     }
     cfg.validate()?;
     Ok(cfg)
