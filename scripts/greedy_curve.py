@@ -10,7 +10,8 @@ show. This runs `learner eval --action greedy` on every `--every`-th
 checkpoint of the run (and always its newest), and writes per checkpoint
 its trained samples (from its state.json) and the mean AMD and success rate
 of every evaluated (map kind, team size) cell, e.g. `maze_1_amd`,
-`office_1_success`. Every evaluation's own directory (episodes.jsonl,
+`office_1_success`. The grid is the run's own (its config's `env.height`
+and `env.width`) unless `--height` / `--width` say otherwise. Every evaluation's own directory (episodes.jsonl,
 summary.md) is kept under `--work` for paired comparisons. Standard
 library only.
 """
@@ -50,6 +51,8 @@ def main() -> None:
     p.add_argument("--agents", default="1,2,3,4")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--split", default="dev")
+    p.add_argument("--height", type=int)
+    p.add_argument("--width", type=int)
     p.add_argument("--learner", default="learner")
     p.add_argument("--work", type=Path, default=Path("/tmp/greedy_curve"))
     a = p.parse_args()
@@ -65,8 +68,11 @@ def main() -> None:
     for c in chosen:
         state = json.loads((c / "state.json").read_text())
         out = a.work / f"{a.run_dir.name}-{c.name}"
+        env = state["config"]["env"]
+        h, w = a.height or env["height"], a.width or env["width"]
         cmd = [a.learner, "eval", "--split", a.split, "--episodes", str(a.episodes), "--maps", a.maps,
-               "--agents", a.agents, "--policy", str(c), "--action", "greedy", "--out", str(out)]
+               "--agents", a.agents, "--height", str(h), "--width", str(w), "--policy", str(c),
+               "--action", "greedy", "--out", str(out)]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0:
             sys.exit(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
