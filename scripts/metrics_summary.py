@@ -9,7 +9,11 @@ count), the curriculum stage and the policy entropy at the block's last
 update, and the mean of `losses/progress` over the block's updates (the
 move-level loss towards the planner's direction; 0 in runs without it). Then, over updates with `--from < samples <= --to`, the mean AMD per
 team size (`charts/amd_agents_<k>`, updates where that size finished an
-episode). Standard library only.
+episode), and where the run logged them (`ppo.oracle_baseline`) the mean
+explained variances of the lone returns by the critic alone and by the
+fitted baseline, with the mean share of the critic's residual variance
+the baseline leaves ((1 - baseline) / (1 - critic) per update). Standard
+library only.
 """
 import argparse
 import csv
@@ -56,6 +60,22 @@ def main() -> None:
             vals = [num(r, col) for r in rows if a.lo < num(r, "samples") <= a.hi and num(r, col) > 0]
             if vals:
                 print(f"agents {k}: {sum(vals) / len(vals):.1f} ({len(vals)} updates)")
+        pairs = [
+            (float(r["losses/alone_explained_variance"]), float(r["losses/baseline_explained_variance"]))
+            for r in rows
+            if a.lo < num(r, "samples") <= a.hi
+            and r.get("losses/alone_explained_variance") not in (None, "", "nan", "NaN")
+            and r.get("losses/baseline_explained_variance") not in (None, "", "nan", "NaN")
+        ]
+        if pairs:
+            n = len(pairs)
+            critic = sum(c for c, _ in pairs) / n
+            fitted = sum(b for _, b in pairs) / n
+            left = sum((1 - b) / (1 - c) for c, b in pairs if c < 1) / n
+            print(
+                f"lone returns explained: critic {critic:.4f}, oracle baseline {fitted:.4f}; "
+                f"residual left by the baseline {left:.3f} of the critic's ({n} updates)"
+            )
 
 
 if __name__ == "__main__":

@@ -571,6 +571,28 @@ impl TeamPolicy for Oracle {
     }
 }
 
+/// The oracle's plan from the state `obs` on the true map `free` (of the
+/// grid's size, checked by the callers): the world whose targets are the
+/// cells free there and unknown on the team map, the agents' cells, and
+/// their routes ([`plan`]).
+fn plan_from(
+    free: &[bool],
+    scan_range: usize,
+    obs: &CompactObs<'_>,
+) -> (World, Vec<usize>, Vec<Vec<usize>>) {
+    let (h, w) = (obs.height, obs.width);
+    let mut world = World::with_targets(h, w, scan_range, free.to_vec(), |c| {
+        free[c] && obs.cells[c] == CELL_UNKNOWN
+    });
+    let starts: Vec<usize> = obs
+        .positions
+        .iter()
+        .map(|p| p.row() * w + p.col())
+        .collect();
+    let routes = plan(&mut world, &starts);
+    (world, starts, routes)
+}
+
 /// The candidate of `cands` the oracle's plan gives `agent` in the state
 /// `obs`, on the true map whose free cells are `free` (row-major, the
 /// grid's size) with scan range `scan_range`: the oracle's routes
@@ -613,15 +635,7 @@ pub fn oracle_candidate(
     }) {
         return Some(k);
     }
-    let mut world = World::with_targets(h, w, scan_range, free.to_vec(), |c| {
-        free[c] && obs.cells[c] == CELL_UNKNOWN
-    });
-    let starts: Vec<usize> = obs
-        .positions
-        .iter()
-        .map(|p| p.row() * w + p.col())
-        .collect();
-    let routes = plan(&mut world, &starts);
+    let (mut world, _, routes) = plan_from(free, scan_range, obs);
     let goal = *routes.get(agent)?.first()?;
     // A cluster the agent stands on is reached already: taking it again
     // would only re-decide in place.
@@ -664,15 +678,7 @@ pub fn remaining_moves(free: &[bool], scan_range: usize, obs: &CompactObs<'_>) -
     if free.len() != h * w || obs.cells.len() != h * w {
         return None;
     }
-    let mut world = World::with_targets(h, w, scan_range, free.to_vec(), |c| {
-        free[c] && obs.cells[c] == CELL_UNKNOWN
-    });
-    let starts: Vec<usize> = obs
-        .positions
-        .iter()
-        .map(|p| p.row() * w + p.col())
-        .collect();
-    let routes = plan(&mut world, &starts);
+    let (mut world, starts, routes) = plan_from(free, scan_range, obs);
     Some(
         routes
             .iter()

@@ -338,25 +338,13 @@ pub fn restore(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointError
         msg,
     };
     let s = &loaded.state;
-    if s.model != cfg.model || s.height != cfg.env.height || s.width != cfg.env.width {
-        return Err(invalid(format!(
-            "trained with the {} preset on {}x{}, this run uses {} on {}x{}",
-            s.model, s.height, s.width, cfg.model, cfg.env.height, cfg.env.width
-        )));
-    }
     let Some(opt_bytes) = loaded.optimizer.as_deref() else {
         return Err(invalid(
             "an exported policy (no optimizer state, policy weights only): it can be evaluated, not resumed".into(),
         ));
     };
-    let mut learner = Learner::new(cfg).map_err(|e| invalid(e.to_string()))?;
+    let mut learner = loaded_learner(&loaded, cfg, "", &["policy.", "value.", "icm."])?;
     let dev = Device::Cpu;
-    let model = from_safetensors(&loaded.model, &dev)
-        .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
-    learner
-        .nets
-        .load(&model, &["policy.", "value.", "icm."])
-        .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
     let opt = from_safetensors(opt_bytes, &dev)
         .map_err(|e| invalid(format!("optimizer.safetensors: {e}")))?;
     for (prefix, o) in [
@@ -383,6 +371,23 @@ pub fn restore(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointError
 /// are a new run's.
 pub fn warm_start(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointError> {
     let loaded = read(path)?;
+    loaded_learner(
+        &loaded,
+        cfg,
+        "a warm start needs the same preset and grid: ",
+        &["policy."],
+    )
+}
+
+/// A new learner for `cfg` with the weights of `loaded` (which must have
+/// the same preset and grid size; the message starts with `why`), every
+/// tensor it holds checked and set, those under `required` present.
+fn loaded_learner(
+    loaded: &Loaded,
+    cfg: TrainConfig,
+    why: &str,
+    required: &[&str],
+) -> Result<Learner, CheckpointError> {
     let invalid = |msg: String| CheckpointError::Invalid {
         path: loaded.path.clone(),
         msg,
@@ -390,7 +395,7 @@ pub fn warm_start(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointEr
     let s = &loaded.state;
     if s.model != cfg.model || s.height != cfg.env.height || s.width != cfg.env.width {
         return Err(invalid(format!(
-            "a warm start needs the same preset and grid: it holds the {} preset on {}x{}, this run uses {} on {}x{}",
+            "{why}trained with the {} preset on {}x{}, this run uses {} on {}x{}",
             s.model, s.height, s.width, cfg.model, cfg.env.height, cfg.env.width
         )));
     }
@@ -399,7 +404,7 @@ pub fn warm_start(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointEr
         .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
     learner
         .nets
-        .load(&model, &["policy."])
+        .load(&model, required)
         .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
     Ok(learner)
 }

@@ -277,7 +277,9 @@ impl Learner {
             // The returns to the segment's end (lambda 1) of a lone agent's
             // decisions, for the oracle baseline.
             let mut full = vec![f32::NAN; events.len()];
-            if cfg.ppo.oracle_baseline && seg.agents == 1 {
+            if cfg.ppo.oracle_baseline && seg.agents == 1 && cfg.ppo.lambda == 1.0 {
+                full.copy_from_slice(&ret);
+            } else if cfg.ppo.oracle_baseline && seg.agents == 1 {
                 let mut a1 = vec![0.0; events.len()];
                 smdp_gae(
                     &rewards,
@@ -677,9 +679,7 @@ mod tests {
     /// true map is refused, naming the baseline.
     #[test]
     fn the_oracle_baseline_reads_the_oracle_at_ingest() {
-        let mut c = small();
-        c.agents_min = 1;
-        c.agents_max = 1;
+        let mut c = small_alone();
         c.ppo.oracle_baseline = true;
         c.validate().unwrap();
         assert!(c.ppo.reads_true_map() && !c.ppo.teacher_needs_true_map());
@@ -727,6 +727,14 @@ mod tests {
 
     fn replay_with_teacher_of(seg: &Segment, c: &TrainConfig) -> Vec<Option<DecisionInput>> {
         cmappo_common::goals::replay_with_teacher(seg, c.goals, c.env.scan_range, None).unwrap()
+    }
+
+    /// [`small`] with teams of one only.
+    fn small_alone() -> TrainConfig {
+        let mut c = small();
+        c.agents_min = 1;
+        c.agents_max = 1;
+        c
     }
 
     /// A small goal-level config on 10 x 10 offices and mazes.
@@ -849,9 +857,7 @@ mod tests {
     /// never applied, so the update is the one without any imitation.
     #[test]
     fn the_standing_imitation_alone_follows_the_map_kind() {
-        let mut base = small();
-        base.agents_min = 1;
-        base.agents_max = 1;
+        let mut base = small_alone();
         base.ppo.imitation = 0.0;
         base.ppo.imitation_alone = 0.0;
         base.ppo.imitation_alone_maps.clear();
@@ -904,9 +910,7 @@ mod tests {
     #[test]
     fn the_teacher_follows_the_map_kind() {
         use cmappo_common::goals::{Teacher, replay_with_teacher};
-        let mut c = small();
-        c.agents_min = 1;
-        c.agents_max = 1;
+        let mut c = small_alone();
         c.ppo.imitation_alone = 1.0;
         c.ppo.imitation_teacher = Teacher::TourAlone;
         c.ppo
