@@ -396,6 +396,50 @@ impl Env {
         Ok(env)
     }
 
+    /// An episode on `grid` that goes on from the team state `obs` (its
+    /// known cells and the agents' cells) with its counters at zero: what
+    /// a rollout from the middle of an episode starts from. Every target is
+    /// reachable from the agents (stage 4: no region); a cell `obs` knows
+    /// must agree with `grid` (a known wall is a wall), else the state is
+    /// not one of this map's and an error names the cell.
+    pub fn resumed(cfg: EnvConfig, grid: Grid, obs: &CompactObs<'_>) -> Result<Self> {
+        if obs.height != grid.height() || obs.width != grid.width() {
+            return Err(CommonError::Config(format!(
+                "a resumed episode of {} x {} on a map of {} x {}",
+                obs.height,
+                obs.width,
+                grid.height(),
+                grid.width()
+            )));
+        }
+        obs.validate()?;
+        for (c, &cell) in obs.cells.iter().enumerate() {
+            let known = match cell {
+                CELL_WALL => Some(true),
+                CELL_FREE => Some(false),
+                _ => None,
+            };
+            if known.is_some_and(|wall| wall != grid.is_wall_at(c)) {
+                return Err(CommonError::Config(format!(
+                    "the team map's cell ({}, {}) disagrees with the map it resumes on",
+                    c / obs.width,
+                    c % obs.width
+                )));
+            }
+        }
+        let scenario = Scenario::from_parts(grid, None, obs.positions.to_vec())?;
+        let mut env = Self::from_scenario(cfg, scenario)?;
+        env.team.copy_from_slice(obs.cells);
+        env.known_targets = (0..env.team.len())
+            .filter(|&c| env.target[c] && env.team[c] != CELL_UNKNOWN)
+            .count() as u32;
+        env.initial_unknown_targets = env.total_targets - env.known_targets;
+        env.done = env.known_targets == env.total_targets;
+        env.terminated = env.done;
+        env.steps_to_90 = env.reached_90().then_some(0);
+        Ok(env)
+    }
+
     /// Reveals every cell within Chebyshev distance r of agent `i`; returns
     /// whether any of them was unknown.
     #[inline]

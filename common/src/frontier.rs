@@ -40,6 +40,10 @@ pub enum Baseline {
     /// [`crate::goals::GoalLevel`] with [`crate::oracle::OracleGoals`]: the
     /// oracle's plan as goal-level decisions (knows the true map).
     OracleGoal,
+    /// [`crate::goals::GoalLevel`] with [`crate::rollout::RolloutGoals`]:
+    /// alone, one step of rollout improvement over `tour` on the true map
+    /// (knows it).
+    RolloutGoal,
 }
 
 /// Planner parameters from the command line: `None` keeps each planner's
@@ -71,7 +75,7 @@ pub struct Reads {
 }
 
 impl Baseline {
-    pub const ALL: [Baseline; 12] = [
+    pub const ALL: [Baseline; 13] = [
         Baseline::Coordinated,
         Baseline::CoordinatedGain,
         Baseline::Nearest,
@@ -84,6 +88,7 @@ impl Baseline {
         Baseline::Random,
         Baseline::Oracle,
         Baseline::OracleGoal,
+        Baseline::RolloutGoal,
     ];
     pub fn name(self) -> &'static str {
         match self {
@@ -99,6 +104,7 @@ impl Baseline {
             Baseline::Random => "random",
             Baseline::Oracle => "oracle",
             Baseline::OracleGoal => "oracle-goal",
+            Baseline::RolloutGoal => "rollout-goal",
         }
     }
     /// One line on what the policy does (the tables' legend).
@@ -128,6 +134,9 @@ impl Baseline {
             Baseline::OracleGoal => {
                 "goal-level with the oracle's routes as goals (table1-goals' executor; knows the true map, not online)"
             }
+            Baseline::RolloutGoal => {
+                "goal-level, alone: the candidate whose rollout of tour's goals on the true map is cheapest (table1-goals' executor; in teams tour's goals; knows the true map, not online)"
+            }
         }
     }
     /// Which of the [`PlannerParams`] this policy reads.
@@ -152,6 +161,7 @@ impl Baseline {
                     | Baseline::Tour
                     | Baseline::NearestGoal
                     | Baseline::OracleGoal
+                    | Baseline::RolloutGoal
             ),
             tie_break,
             leftover: self == Baseline::Assignment,
@@ -199,7 +209,7 @@ impl Baseline {
     }
     pub fn kind(self) -> PolicyKind {
         match self {
-            Baseline::Oracle | Baseline::OracleGoal => PolicyKind::Oracle,
+            Baseline::Oracle | Baseline::OracleGoal | Baseline::RolloutGoal => PolicyKind::Oracle,
             _ => PolicyKind::Planner,
         }
     }
@@ -290,6 +300,20 @@ impl Baseline {
                 };
                 Box::new(
                     crate::goals::GoalLevel::new(crate::oracle::OracleGoals::new(), cfg, seed)
+                        .with_tie(tie(TieBreak::Gain)),
+                )
+            }
+            Baseline::RolloutGoal => {
+                // The same executor as `oracle-goal`; its rollouts use it too.
+                let cfg = crate::goals::GoalConfig {
+                    max_candidates: 32,
+                    cluster: params.cluster.unwrap_or(3),
+                    decide_every: 20,
+                    wait_behind: true,
+                    whole_episodes: false,
+                };
+                Box::new(
+                    crate::goals::GoalLevel::new(crate::rollout::RolloutGoals::new(cfg), cfg, seed)
                         .with_tie(tie(TieBreak::Gain)),
                 )
             }
@@ -573,9 +597,11 @@ mod tests {
     /// nearest on average, and with one agent the two coincide.
     #[test]
     fn every_planner_finishes_every_episode_and_the_oracle_is_below_them() {
+        // `rollout-goal` rolls out several candidates per decision (minutes
+        // here); `rollout.rs` tests it.
         let planners: Vec<Baseline> = Baseline::ALL
             .into_iter()
-            .filter(|b| *b != Baseline::Random)
+            .filter(|b| !matches!(b, Baseline::Random | Baseline::RolloutGoal))
             .collect();
         let cells: Vec<(MapKind, usize)> = MapKind::ALL
             .into_iter()

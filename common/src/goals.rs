@@ -157,12 +157,19 @@ pub enum Teacher {
     /// with every segment of such a run ([`RolloutConfig::true_map`](crate::trajectory::RolloutConfig)),
     /// and no decision reads it.
     OracleAlone,
+    /// In a team of one, the candidate a rollout on the true map finds
+    /// cheapest ([`crate::rollout::rollout_choice`]: each of the nearest
+    /// candidates and `tour`'s tried from that state, `tour`'s goals after
+    /// it); in larger teams `assignment`'s. A privileged teacher, read at
+    /// ingest only, like `oracle-alone`; one step of policy improvement
+    /// over `tour-alone`.
+    RolloutAlone,
 }
 
 impl Teacher {
     /// Whether the teacher reads the true map (the segments must carry it).
     pub fn needs_true_map(self) -> bool {
-        self == Teacher::OracleAlone
+        matches!(self, Teacher::OracleAlone | Teacher::RolloutAlone)
     }
 }
 
@@ -595,6 +602,29 @@ impl<C: GoalChooser> GoalLevel<C> {
         })
     }
 
+    /// Gives agent `i` the goal `cand` without a decision, as if it had
+    /// just chosen it (a rollout that starts from a choice made elsewhere).
+    pub fn hold(&mut self, i: usize, cand: &Candidate) {
+        let k = (i + 1).max(self.goals.len());
+        self.goals.resize(k, None);
+        self.anchors.resize(k, None);
+        self.kept.resize(k, 0);
+        self.goals[i] = Some(cand.cells.clone());
+        self.anchors[i] = Some(cand.anchor);
+        self.kept[i] = 0;
+    }
+
+    /// Whether agent `i` decides at its next [`TeamPolicy::act`] on `obs`
+    /// (what a rollout that hands over to another policy after the first
+    /// goal asks).
+    pub fn decides_next(&mut self, obs: &CompactObs<'_>, i: usize) -> bool {
+        if i >= self.goals.len() {
+            return true;
+        }
+        self.plans.update(obs);
+        self.must_decide(obs, i)
+    }
+
     /// Whether agent `i` must decide: no goal, reached, no frontier cell
     /// left in it, unreachable, or kept `decide_every` steps.
     fn must_decide(&mut self, obs: &CompactObs<'_>, i: usize) -> bool {
@@ -739,6 +769,11 @@ pub struct DecisionInput {
     /// a decision of a team of one when asked for ([`add_oracle_moves`]):
     /// privileged, read by the learner's baseline only.
     pub oracle_moves: Option<f32>,
+    /// The `rollout-alone` teacher's rollouts: per candidate the moves to
+    /// the episode's end of its rollout ([`crate::rollout::rollout_choice`]),
+    /// NaN for a candidate not tried; empty without that teacher or in a
+    /// team. Privileged, read by the imitation term only.
+    pub rollout_moves: Vec<f32>,
 }
 
 impl DecisionInput {
@@ -787,7 +822,7 @@ fn assignment_at(
 /// are the candidates'), or with `overlap` the first (nearest) that shares
 /// a cell with it (`tour`'s clusters, [`crate::tour::Tour::first_clusters`],
 /// are smaller than the candidates', so they overlap rather than nest).
-fn teacher_candidate(
+pub(crate) fn teacher_candidate(
     cands: &Candidates,
     planned: &(Vec<Vec<usize>>, Vec<Option<usize>>),
     agent: usize,
@@ -835,6 +870,20 @@ pub fn replay_with_teacher(
     let oracle_free: Option<Vec<bool>> = (teacher == Some(Teacher::OracleAlone) && seg.agents == 1)
         .then(|| true_free_of(seg, "the oracle-alone teacher"))
         .transpose()?;
+    // The rollout's candidate: rollouts on the true map, the step limit a
+    // bound on the rollout (4 moves per cell), not the episode's.
+    let rollout_free: Option<Vec<bool>> = (teacher == Some(Teacher::RolloutAlone)
+        && seg.agents == 1)
+        .then(|| true_free_of(seg, "the rollout-alone teacher"))
+        .transpose()?;
+    let rollout_env = crate::env::EnvConfig {
+        height: seg.height,
+        width: seg.width,
+        agents: 1,
+        scan_range,
+        max_steps: (4 * seg.height * seg.width) as u32,
+        ..crate::env::EnvConfig::default()
+    };
     for (n, d) in track.decisions.iter().enumerate() {
         let (t, i) = (d.step as usize, d.agent as usize);
         let obs = seg.obs(t);
@@ -843,7 +892,7 @@ pub fn replay_with_teacher(
             at = Some(t);
             if oracle_free.is_some() {
                 // Per decision, below.
-            } else if touring {
+            } else if touring || rollout_free.is_some() {
                 assigned =
                     crate::tour::Tour::first_clusters(&obs, crate::tour::TourConfig::default());
             } else if teacher.is_some() {
@@ -872,12 +921,23 @@ pub fn replay_with_teacher(
         }
         let mut agents = Vec::new();
         agent_features(&obs, &plans, i, &held, &mut agents);
-        let target = match &oracle_free {
-            Some(free) => {
+        let mut rollout_moves = Vec::new();
+        let target = match (&oracle_free, &rollout_free) {
+            (Some(free), _) => {
                 crate::oracle::oracle_candidate(free, scan_range, &obs, i, held[i], &cands)
                     .map(|k| k as u32)
             }
-            None => teacher.and_then(|_| teacher_candidate(&cands, &assigned, i, touring)),
+            (None, Some(free)) => {
+                let tour = teacher_candidate(&cands, &assigned, i, true).map(|k| k as usize);
+                let (k, tried) =
+                    crate::rollout::rollout_choice(&rollout_env, free, &obs, cfg, &cands, tour)?;
+                rollout_moves = vec![f32::NAN; cands.len()];
+                for (c, m) in tried {
+                    rollout_moves[c] = m as f32;
+                }
+                Some(k as u32)
+            }
+            (None, None) => teacher.and_then(|_| teacher_candidate(&cands, &assigned, i, touring)),
         };
         held[i] = Some(cands.list[choice].anchor);
         out.push(Some(DecisionInput {
@@ -887,6 +947,7 @@ pub fn replay_with_teacher(
             agents,
             teacher: target,
             oracle_moves: None,
+            rollout_moves,
         }));
     }
     Ok(out)

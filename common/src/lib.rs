@@ -25,6 +25,7 @@ pub mod planners;
 pub mod planning;
 pub mod policy;
 pub mod preset;
+pub mod rollout;
 pub mod tour;
 pub mod trajectory;
 

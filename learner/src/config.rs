@@ -123,7 +123,11 @@ pub struct PpoConfig {
     /// one, `assignment`'s in larger teams) or `oracle-alone` (in a team of
     /// one the candidate of the oracle's plan on the true map, re-planned
     /// in each state: a privileged teacher; the actors then send the true
-    /// map with every segment, and no decision reads it).
+    /// map with every segment, and no decision reads it) or `rollout-alone`
+    /// (in a team of one the candidate whose rollout on the true map, with
+    /// `tour`'s goals after it, needs the fewest moves: one step of policy
+    /// improvement over `tour-alone`, privileged in the same way; the
+    /// rollouts run at ingest, several per lone decision).
     pub imitation_teacher: Teacher,
     /// Goal-level runs: the imitation weight on the decisions of teams of
     /// one never falls below this (a standing imitation of the teacher for
@@ -177,6 +181,16 @@ pub struct PpoConfig {
     /// true map; no decision reads it, acting is unchanged, and team
     /// decisions keep the critic's GAE. Off (the default).
     pub oracle_baseline: bool,
+    /// Goal-level runs with the `rollout-alone` teacher: the imitation term
+    /// of a lone decision is the policy's expected regret over the
+    /// candidates the rollouts tried, sum_a p(a) (m_a - min m) / 10, with
+    /// p the policy's distribution restricted to them and m_a each
+    /// rollout's moves (a cost-sensitive imitation: its optimum is the
+    /// candidate of the fewest moves on average over the maps that agree
+    /// with the team map), instead of the cross-entropy against the
+    /// cheapest one (whose optimum spreads the policy over the candidates
+    /// that are cheapest on some map). Off (the default).
+    pub rollout_regret: bool,
 }
 
 impl PpoConfig {
@@ -262,6 +276,7 @@ impl Default for PpoConfig {
             reveal_loss: 0.0,
             reach_loss: 0.0,
             oracle_baseline: false,
+            rollout_regret: false,
         }
     }
 }
@@ -768,6 +783,17 @@ impl TrainConfig {
         if p.imitates() && !self.model.goal_level() {
             return bad(
                 "ppo.imitation is the goal-level warm start (it imitates the assignment planner's goals); a move-level model has ppo.progress_loss instead",
+            );
+        }
+        if p.rollout_regret
+            && !(p.imitates()
+                && (p.imitation_teacher == Teacher::RolloutAlone
+                    || p.imitation_teacher_maps
+                        .values()
+                        .any(|&t| t == Teacher::RolloutAlone)))
+        {
+            return bad(
+                "ppo.rollout_regret weighs the rollout-alone teacher's candidates; set ppo.imitation_teacher (or a kind of ppo.imitation_teacher_maps) to rollout-alone with an imitation weight",
             );
         }
         if p.oracle_baseline && !self.model.goal_level() {

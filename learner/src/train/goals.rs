@@ -163,6 +163,36 @@ pub fn decision_imitation(imitation: f32, alone: f32, team: usize) -> f32 {
     }
 }
 
+/// Moves of regret are scaled by this in the `ppo.rollout_regret` term
+/// (10 moves of regret weigh as much as a cross-entropy of 1).
+pub const REGRET_MOVES: f32 = 10.0;
+
+/// A decision's rollouts (`moves`: per candidate, NaN where none was tried,
+/// empty when the decision has none) as `width` slots (the padded logits'):
+/// the mask of the candidates tried (1), and each one's regret, its moves
+/// minus the fewest over [`REGRET_MOVES`] (0 elsewhere). Without rollouts
+/// every slot is on and costs 0, so the softmax stays finite and the term
+/// is 0.
+pub fn rollout_regrets(moves: &[f32], width: usize) -> (Vec<u8>, Vec<f32>) {
+    let least = moves
+        .iter()
+        .copied()
+        .filter(|m| m.is_finite())
+        .fold(f32::INFINITY, f32::min);
+    if !least.is_finite() {
+        return (vec![1; width], vec![0.0; width]);
+    }
+    let mut mask = vec![0; width];
+    let mut cost = vec![0.0; width];
+    for (k, &m) in moves.iter().enumerate().take(width) {
+        if m.is_finite() {
+            mask[k] = 1;
+            cost[k] = (m - least) / REGRET_MOVES;
+        }
+    }
+    (mask, cost)
+}
+
 impl Learner {
     /// One CMAPPO update on the queued goal-level segments: values of every
     /// decision and final state, semi-Markov GAE per agent chain, then the
@@ -454,7 +484,8 @@ impl GoalBatch<'_> {
                     return Ok(None);
                 }
                 let (loss, ce) = if imitation > 0.0 || p.imitates_alone() {
-                    let (ce, weighted) = self.imitation_loss(&logits, chunk, imitation)?;
+                    let (ce, weighted) =
+                        self.imitation_loss(&logits, chunk, imitation, p.rollout_regret)?;
                     ((terms.loss + weighted)?, ce.to_scalar::<f32>()?)
                 } else {
                     (terms.loss, f32::NAN)
@@ -493,33 +524,62 @@ impl GoalBatch<'_> {
     /// a decision without a teacher counting 0 (`logits` padded as
     /// [`GoalInputs`] pads them: a padded slot's logit is far below any
     /// real one, so it takes no probability), and the loss term: the same
-    /// mean with each decision weighted by [`decision_imitation`].
+    /// mean with each decision weighted by [`decision_imitation`]. With
+    /// `regret` (`ppo.rollout_regret`) a decision that carries rollouts
+    /// ([`DecisionInput::rollout_moves`]) puts its weight on its expected
+    /// regret instead, [`rollout_regrets`]; the logged mean stays the
+    /// cross-entropy.
     fn imitation_loss(
         &self,
         logits: &Tensor,
         chunk: &[usize],
         imitation: f32,
+        regret: bool,
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let targets: Vec<u32> = chunk
             .iter()
             .map(|&i| self.samples[i].teacher.unwrap_or(0))
             .collect();
-        let (mut has, mut weights) = (Vec::new(), Vec::new());
+        let width = logits.dim(1)?;
+        let (mut has, mut weights, mut on_regret) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut mask, mut costs) = (Vec::new(), Vec::new());
         for &i in chunk {
             let s = &self.samples[i];
             let on = s.teacher.map_or(0.0, |_| 1.0);
+            let w = on * decision_imitation(imitation, s.alone, s.input.agent_count());
             has.push(on);
-            weights.push(on * decision_imitation(imitation, s.alone, s.input.agent_count()));
+            let (m, c) = rollout_regrets(&s.input.rollout_moves, width);
+            if regret && !s.input.rollout_moves.is_empty() {
+                weights.push(0.0);
+                on_regret.push(w);
+            } else {
+                weights.push(w);
+                on_regret.push(0.0);
+            }
+            mask.extend(m);
+            costs.extend(c);
         }
         let logp = candle_nn::ops::log_softmax(logits, 1)?;
         let idx = Tensor::from_vec(targets, (chunk.len(), 1), self.device)?;
         let picked = logp.gather(&idx, 1)?.squeeze(1)?;
         let n = chunk.len() as f64;
+        let b = chunk.len();
         let mean = |w: Vec<f32>| -> candle_core::Result<Tensor> {
-            let w = Tensor::from_vec(w, chunk.len(), self.device)?;
+            let w = Tensor::from_vec(w, b, self.device)?;
             (&picked * w)?.sum_all()?.neg()? / n
         };
-        Ok((mean(has)?, mean(weights)?))
+        let logged = mean(has)?;
+        let mut term = mean(weights)?;
+        if on_regret.iter().any(|&w| w > 0.0) {
+            let mask = Tensor::from_vec(mask, (b, width), self.device)?;
+            let costs = Tensor::from_vec(costs, (b, width), self.device)?;
+            let far = Tensor::full(-1e9f32, (b, width), self.device)?;
+            let p = candle_nn::ops::softmax(&mask.where_cond(logits, &far)?, 1)?;
+            let expected = (p * costs)?.sum(1)?;
+            let w = Tensor::from_vec(on_regret, b, self.device)?;
+            term = (term + ((expected * w)?.sum_all()? / n)?)?;
+        }
+        Ok((logged, term))
     }
 
     /// E_V epochs of the critic on the decisions' returns.
@@ -949,6 +1009,139 @@ mod tests {
         wrong.maps = vec![MapKind::Office];
         let e = wrong.validate().unwrap_err().to_string();
         assert!(e.contains("ppo.imitation_teacher_maps names maze"), "{e}");
+    }
+
+    /// `rollout-alone`: the segments carry the true map, and every lone
+    /// decision has a target, the one `replay_with_teacher` gives with the
+    /// rollout teacher, not always `tour`'s; without the true map the
+    /// replay is refused, naming the teacher.
+    #[test]
+    fn the_rollout_teacher_reads_the_true_map_at_ingest() {
+        use cmappo_common::goals::{Teacher, replay_with_teacher};
+        let mut c = small_alone();
+        c.ppo.imitation_alone = 1.0;
+        c.ppo.imitation_teacher = Teacher::RolloutAlone;
+        c.ppo.imitation_teacher_maps.clear();
+        c.validate().unwrap();
+        assert!(c.ppo.teacher_needs_true_map() && c.ppo.reads_true_map());
+        let mut l = Learner::new(c.clone()).unwrap();
+        let segs = rollout(&c, &l, 6);
+        assert!(
+            segs.iter()
+                .all(|s| s.true_cells.len() == s.height * s.width)
+        );
+        ingest_all(&mut l, segs.clone());
+        let (mut n, mut differ) = (0, 0);
+        for (seg, got) in segs.iter().zip(&l.pending_goals) {
+            let want = |t| replay_with_teacher(seg, c.goals, c.env.scan_range, Some(t)).unwrap();
+            let teachers = |r: &[Option<DecisionInput>]| -> Vec<Option<u32>> {
+                r.iter()
+                    .map(|d| d.as_ref().and_then(|d| d.teacher))
+                    .collect()
+            };
+            let rolled = teachers(&want(Teacher::RolloutAlone));
+            assert_eq!(teachers(got), rolled);
+            // A rollout always finds a cheapest candidate.
+            assert!(got.iter().flatten().all(|d| d.teacher.is_some()));
+            let tour = teachers(&want(Teacher::TourAlone));
+            n += rolled.iter().flatten().count();
+            differ += rolled.iter().zip(&tour).filter(|(a, b)| a != b).count();
+        }
+        assert!(n > 10 && differ > 0, "{differ} of {n} decisions differ");
+        let mut stripped = segs[0].clone();
+        stripped.true_cells.clear();
+        let e = replay_with_teacher(
+            &stripped,
+            c.goals,
+            c.env.scan_range,
+            Some(Teacher::RolloutAlone),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("the rollout-alone teacher needs the true map"),
+            "{e}"
+        );
+    }
+
+    /// Hand-worked: rollouts of 12, NaN (not tried) and 7 moves over 4
+    /// slots: candidates 0 and 2 on, regrets (12 - 7) / 10 = 0.5 and 0;
+    /// no rollouts: every slot on, no cost.
+    #[test]
+    fn the_rollout_regrets_are_the_moves_over_the_fewest() {
+        let (m, c) = rollout_regrets(&[12.0, f32::NAN, 7.0], 4);
+        assert_eq!(m, vec![1, 0, 1, 0]);
+        assert_eq!(c, vec![0.5, 0.0, 0.0, 0.0]);
+        let (m, c) = rollout_regrets(&[], 3);
+        assert_eq!(m, vec![1, 1, 1]);
+        assert_eq!(c, vec![0.0; 3]);
+    }
+
+    /// `ppo.rollout_regret`: with a large weight one update on real lone
+    /// segments lowers the policy's expected regret over the candidates
+    /// the rollouts tried (sum_a p(a) regret(a), p restricted to them,
+    /// computed here from the network's logits), and the logged progress
+    /// loss is still the cross-entropy against the cheapest. Without a
+    /// rollout teacher the setting is refused, naming it.
+    #[test]
+    fn the_rollout_regret_lowers_the_expected_regret() {
+        use cmappo_common::goals::Teacher;
+        let mut c = small_alone();
+        c.ppo.imitation_alone = 200.0;
+        c.ppo.imitation_teacher = Teacher::RolloutAlone;
+        c.ppo.imitation_teacher_maps.clear();
+        c.ppo.rollout_regret = true;
+        c.ppo.kl_stop = 1e6;
+        c.ppo.policy_epochs = 8;
+        c.ppo.policy_lr = 3e-3;
+        c.validate().unwrap();
+        let mut l = Learner::new(c.clone()).unwrap();
+        let segs = rollout(&c, &l, 7);
+        ingest_all(&mut l, segs);
+        let replays = l.pending_goals.clone();
+        let inputs: Vec<&DecisionInput> = replays
+            .iter()
+            .flatten()
+            .flatten()
+            .filter(|d| d.rollout_moves.iter().filter(|m| m.is_finite()).count() >= 2)
+            .collect();
+        let expected = |l: &Learner| -> (f32, usize) {
+            let net = l.nets.policy.goal().unwrap();
+            let x = GoalInputs::new(
+                inputs.iter().map(|d| (&d.candidates[..], &d.agents[..])),
+                &l.device,
+            )
+            .unwrap();
+            let rows: Vec<Vec<f32>> = net.forward(&x).unwrap().to_vec2().unwrap();
+            let mut sum = 0.0;
+            for (d, logits) in inputs.iter().zip(&rows) {
+                let (mask, cost) = rollout_regrets(&d.rollout_moves, logits.len());
+                let top = logits
+                    .iter()
+                    .zip(&mask)
+                    .filter(|(_, m)| **m == 1)
+                    .map(|(x, _)| *x)
+                    .fold(f32::NEG_INFINITY, f32::max);
+                let e: Vec<f32> = logits
+                    .iter()
+                    .zip(&mask)
+                    .map(|(x, m)| if *m == 1 { (x - top).exp() } else { 0.0 })
+                    .collect();
+                let z: f32 = e.iter().sum();
+                sum += e.iter().zip(&cost).map(|(p, r)| p / z * r).sum::<f32>();
+            }
+            (sum / inputs.len().max(1) as f32, inputs.len())
+        };
+        let (before, n) = expected(&l);
+        assert!(n > 10, "{n} decisions with two rollouts or more");
+        let st = l.update().unwrap().unwrap();
+        let (after, _) = expected(&l);
+        assert!(after < 0.8 * before, "expected regret {before} -> {after}");
+        assert!(st.progress_loss.is_finite(), "{st:?}");
+        let mut wrong = small_alone();
+        wrong.ppo.rollout_regret = true;
+        let e = wrong.validate().unwrap_err().to_string();
+        assert!(e.contains("ppo.rollout_regret"), "{e}");
     }
 
     /// The warm start: with a large `ppo.imitation` (it outweighs the

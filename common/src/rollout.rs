@@ -1,0 +1,315 @@
+//! One step of policy improvement over `tour` for an agent alone: at a
+//! goal decision, each of the nearest candidates (and `tour`'s own) is
+//! tried on a copy of the episode that goes on from the decision's state on
+//! the true map ([`Env::resumed`]): the agent walks to that candidate under
+//! the goal-level executor until its next decision is due, then the `tour`
+//! planner plays until the map is explored. The candidate whose rollout
+//! needs the fewest moves is the rollout's choice. The rollouts are played
+//! on the true map, so the choice is not an online method: the
+//! `rollout-goal` evaluation policy (kind `oracle`) and the `rollout-alone`
+//! imitation teacher (training time only; no decision of a trained policy
+//! reads it) use it.
+//!
+//! Rollout policy improvement (Bertsekas and Tsitsiklis, *Neuro-Dynamic
+//! Programming*, 1996, section 6.1): on the map it is rolled out on, the
+//! choice costs no more than `tour`'s own candidate, which is one of those
+//! tried. A student of it sees only the team map, so what it can learn is
+//! the choice that is best on average over the maps that agree with what
+//! the team knows.
+
+use crate::env::{Action, Env, EnvConfig};
+use crate::error::Result;
+use crate::goals::{
+    Candidate, Candidates, DecisionView, GoalChooser, GoalConfig, GoalLevel, NearestGoal,
+    teacher_candidate,
+};
+use crate::grid::{Grid, Pos};
+use crate::obs::CompactObs;
+use crate::planning::TieBreak;
+use crate::policy::TeamPolicy;
+use crate::tour::{Tour, TourConfig};
+
+/// How many of the nearest candidates a rollout decision tries, besides
+/// `tour`'s own (each is one rollout to the episode's end).
+pub const ROLLOUT_CANDIDATES: usize = 4;
+
+/// The candidate that overlaps the first cluster of the agent's route if
+/// `tour` (its defaults) re-planned the team now: `tour` as goal-level
+/// decisions (the `tour-alone` teacher's target; 0, the nearest, when no
+/// candidate overlaps it).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TourGoals;
+
+impl TourGoals {
+    /// `tour`'s candidate in the state of `view`, if one overlaps its
+    /// first cluster.
+    pub fn pick(view: &DecisionView<'_>) -> Option<usize> {
+        let planned = Tour::first_clusters(view.obs, TourConfig::default());
+        teacher_candidate(view.cands, &planned, view.agent, true).map(|k| k as usize)
+    }
+}
+
+impl GoalChooser for TourGoals {
+    fn choose(&mut self, view: &DecisionView<'_>) -> usize {
+        Self::pick(view).unwrap_or(0)
+    }
+}
+
+/// The map whose free cells are `free` (row-major, `h * w`).
+fn grid_of(free: &[bool], h: usize, w: usize) -> Result<Grid> {
+    let mut grid = Grid::open(h, w)?;
+    for (c, &f) in free.iter().enumerate() {
+        grid.set_wall(Pos::new(c / w, c % w), !f);
+    }
+    Ok(grid)
+}
+
+/// The moves a team of one needs from the state `obs` on the true map
+/// `grid` to the end of the episode when it takes the goal `first` (one of
+/// its candidates under the executor `goals`, with the scan range and step
+/// limit of `cfg`): it walks there under the executor until its next
+/// decision is due, then `tour` (its defaults, started afresh) plays to the
+/// end. The step limit counts from `obs`.
+pub fn rollout_moves(
+    cfg: &EnvConfig,
+    grid: Grid,
+    obs: &CompactObs<'_>,
+    goals: GoalConfig,
+    first: &Candidate,
+) -> Result<u32> {
+    let mut env = Env::resumed(cfg.clone(), grid, obs)?;
+    // The executor walks to `first`; its chooser is never asked.
+    let mut leg = GoalLevel::new(NearestGoal, goals, 0).with_tie(TieBreak::Gain);
+    leg.begin(&env);
+    leg.hold(0, first);
+    let mut actions = vec![Action::Up; env.agents()];
+    while !env.is_done() && !leg.decides_next(&env.observation(), 0) {
+        leg.act(env.observation(), &mut actions);
+        env.step(&actions)?;
+    }
+    let mut tour = Tour::new(0, TourConfig::default());
+    tour.begin(&env);
+    while !env.is_done() {
+        tour.act(env.observation(), &mut actions);
+        env.step(&actions)?;
+    }
+    Ok(env.moves().iter().sum())
+}
+
+/// The rollout's choice among `cands` (agent 0's candidates, alone, in
+/// the state `obs`, by the executor `goals`) on the true map `free`:
+/// each of the first [`ROLLOUT_CANDIDATES`] and `tour`'s own (`tour_pick`)
+/// is rolled out ([`rollout_moves`]), and the one with the fewest moves is
+/// taken; ties go to `tour`'s, then to the nearer. With the moves of each
+/// candidate tried, nearest first.
+pub fn rollout_choice(
+    cfg: &EnvConfig,
+    free: &[bool],
+    obs: &CompactObs<'_>,
+    goals: GoalConfig,
+    cands: &Candidates,
+    tour_pick: Option<usize>,
+) -> Result<(usize, Vec<(usize, u32)>)> {
+    let grid = grid_of(free, obs.height, obs.width)?;
+    let mut tried: Vec<usize> = (0..cands.len().min(ROLLOUT_CANDIDATES)).collect();
+    if let Some(t) = tour_pick.filter(|&t| t < cands.len() && !tried.contains(&t)) {
+        tried.push(t);
+    }
+    // The rollouts are independent: two threads share them.
+    let roll = |ks: &[usize]| -> Result<Vec<(usize, u32)>> {
+        ks.iter()
+            .map(|&k| {
+                Ok((
+                    k,
+                    rollout_moves(cfg, grid.clone(), obs, goals, &cands.list[k])?,
+                ))
+            })
+            .collect()
+    };
+    let (a, b) = tried.split_at(tried.len() / 2);
+    let (ra, rb) = std::thread::scope(|s| {
+        let other = s.spawn(|| roll(b));
+        (roll(a), other.join())
+    });
+    let mut costs = ra?;
+    match rb {
+        Ok(r) => costs.extend(r?),
+        Err(panic) => std::panic::resume_unwind(panic),
+    }
+    let best = costs
+        .iter()
+        .min_by_key(|&&(k, m)| (m, Some(k) != tour_pick, k))
+        .map_or(0, |&(k, _)| k);
+    Ok((best, costs))
+}
+
+/// The `rollout-goal` rule: a team of one takes [`rollout_choice`]'s
+/// candidate at every decision (the true map read at `begin`); a larger
+/// team takes `tour`'s goals ([`TourGoals`]), since a rollout would have to
+/// play the team-mates' later choices too.
+#[derive(Debug)]
+pub struct RolloutGoals {
+    goals: GoalConfig,
+    truth: Option<(Vec<bool>, EnvConfig)>,
+}
+
+impl RolloutGoals {
+    /// The rule for the executor `goals` (the rollouts use the same one).
+    pub fn new(goals: GoalConfig) -> Self {
+        Self { goals, truth: None }
+    }
+}
+
+impl GoalChooser for RolloutGoals {
+    fn choose(&mut self, view: &DecisionView<'_>) -> usize {
+        let tour = TourGoals::pick(view);
+        match &self.truth {
+            Some((free, cfg)) if view.obs.agents() == 1 => {
+                rollout_choice(cfg, free, view.obs, self.goals, view.cands, tour)
+                    .map_or(tour.unwrap_or(0), |(k, _)| k)
+            }
+            _ => tour.unwrap_or(0),
+        }
+    }
+
+    fn begin(&mut self, env: &Env) {
+        self.truth = Some((crate::oracle::true_free(env), env.config().clone()));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::goals::candidates;
+    use crate::planning::Plans;
+    use crate::planning::test_maps::with_obs;
+
+    /// A corridor with a dead end on each side of the agent, one unknown
+    /// cell deep on the left and three on the right (true map
+    /// `#..0....#` in a map of walls; the grid's smallest height is 6). The team map knows the
+    /// agent's 3 x 3 scan; the frontier cells are (1, 2) and (1, 4), one
+    /// move each. Worked by hand, with scans of range 1:
+    /// - left first: 1 move to (1, 2) reveals (1, 1); then right, 2 moves
+    ///   to (1, 4) and 2 more to (1, 6), whose scan reveals (1, 7), the
+    ///   last unknown cell: 5 moves;
+    /// - right first: 1 move to (1, 4), then `tour` goes on right (its
+    ///   route (1, 5) then (1, 2) costs 1 + 3 against 2 + 3), 2 moves to
+    ///   (1, 6), then 4 back to (1, 2): 7 moves.
+    ///
+    /// The rollout takes the left end first; `tour`'s candidate after the
+    /// first move right is the nearer one, (1, 5).
+    #[test]
+    fn the_rollout_takes_the_short_dead_end_first() {
+        let team = "
+            #########
+            #?.0.???#
+            #########
+            #########
+            #########
+            #########";
+        let truth = "#########\n#..0....#\n#########\n#########\n#########\n#########";
+        with_obs(team, |obs| {
+            let free: Vec<bool> = truth
+                .lines()
+                .flat_map(|l| l.bytes())
+                .map(|b| b != b'#')
+                .collect();
+            let goals = GoalConfig {
+                cluster: 1,
+                ..GoalConfig::default()
+            };
+            let mut plans = Plans::default();
+            plans.update(obs);
+            let cands = candidates(obs, &plans, 0, &[None], 1, goals, &mut Vec::new());
+            assert_eq!(cands.len(), 2);
+            let cfg = EnvConfig {
+                height: 6,
+                width: 9,
+                agents: 1,
+                ..EnvConfig::default()
+            };
+            let (best, costs) = rollout_choice(&cfg, &free, obs, goals, &cands, None).unwrap();
+            let left = cands.list.iter().position(|c| c.anchor == 9 + 2).unwrap();
+            let right = 1 - left;
+            let moves = |k: usize| costs.iter().find(|c| c.0 == k).unwrap().1;
+            assert_eq!(moves(left), 5);
+            assert_eq!(moves(right), 7);
+            assert_eq!(best, left);
+        });
+    }
+
+    /// On generated offices and mazes, alone: a resumed episode goes on as
+    /// the episode itself does (the same actions give the same team maps,
+    /// moves and end), and at every decision of `tour`'s goals the
+    /// rollout's choice costs the fewest moves of those tried, never more
+    /// than `tour`'s own candidate.
+    #[test]
+    fn a_resumed_episode_goes_on_and_the_rollout_is_never_worse_than_tour() {
+        use crate::mapgen::MapKind;
+        for (kind, seed) in [(MapKind::Office, 3), (MapKind::Maze, 4)] {
+            let cfg = EnvConfig {
+                map_kind: kind,
+                agents: 1,
+                ..EnvConfig::default()
+            };
+            let goals = GoalConfig {
+                max_candidates: 32,
+                cluster: 3,
+                ..GoalConfig::default()
+            };
+            let mut env = Env::new(cfg.clone(), seed).unwrap();
+            let free = crate::oracle::true_free(&env);
+            let mut policy = GoalLevel::new(TourGoals, goals, 0).with_tie(TieBreak::Gain);
+            policy.begin(&env);
+            let mut actions = vec![Action::Up];
+            let (mut checked, mut t) = (0, 0);
+            while !env.is_done() {
+                if t % 15 == 5 {
+                    let obs = env.observation();
+                    let mut plans = Plans::default();
+                    plans.update(&obs);
+                    let cands = candidates(&obs, &plans, 0, &[None], 1, goals, &mut Vec::new());
+                    if !cands.is_empty() {
+                        let view = DecisionView {
+                            obs: &obs,
+                            plans: &plans,
+                            agent: 0,
+                            cands: &cands,
+                            agents: &[],
+                        };
+                        let tour = TourGoals::pick(&view);
+                        let (best, costs) =
+                            rollout_choice(&cfg, &free, &obs, goals, &cands, tour).unwrap();
+                        let cost = |k: usize| costs.iter().find(|c| c.0 == k).map(|c| c.1);
+                        let least = costs.iter().map(|c| c.1).min().unwrap();
+                        assert_eq!(cost(best), Some(least));
+                        if let Some(tour) = tour {
+                            assert!(cost(best) <= cost(tour));
+                        }
+                        checked += 1;
+                    }
+                    // The resumed copy, stepped with the episode's own
+                    // actions from here, stays the same episode.
+                    let mut copy = Env::resumed(cfg.clone(), env.grid().clone(), &obs).unwrap();
+                    let mut twin = env.clone();
+                    let mut p2 = GoalLevel::new(TourGoals, goals, 0).with_tie(TieBreak::Gain);
+                    p2.begin(&twin);
+                    let before = twin.moves()[0];
+                    while !twin.is_done() {
+                        p2.act(twin.observation(), &mut actions);
+                        twin.step(&actions).unwrap();
+                        copy.step(&actions).unwrap();
+                        assert_eq!(copy.team_map(), twin.team_map());
+                        assert_eq!(copy.positions(), twin.positions());
+                        assert_eq!(copy.is_done(), twin.is_done());
+                    }
+                    assert_eq!(copy.moves()[0], twin.moves()[0] - before);
+                }
+                policy.act(env.observation(), &mut actions);
+                env.step(&actions).unwrap();
+                t += 1;
+            }
+            assert!(checked >= 5, "{kind:?}: {checked} states checked");
+        }
+    }
+}
