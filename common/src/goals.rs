@@ -159,8 +159,8 @@ pub enum Teacher {
     OracleAlone,
     /// In a team of one, the candidate a rollout on the true map finds
     /// cheapest ([`crate::rollout::rollout_choice`]: each of the nearest
-    /// candidates and `tour`'s tried from that state, `tour`'s goals after
-    /// it); in larger teams `assignment`'s. A privileged teacher, read at
+    /// candidates and `tour`'s tried from that state, walked to, then
+    /// `tour` to the episode's end); in larger teams `assignment`'s. A privileged teacher, read at
     /// ingest only, like `oracle-alone`; one step of policy improvement
     /// over `tour-alone`.
     RolloutAlone,

@@ -124,8 +124,8 @@ pub struct PpoConfig {
     /// one the candidate of the oracle's plan on the true map, re-planned
     /// in each state: a privileged teacher; the actors then send the true
     /// map with every segment, and no decision reads it) or `rollout-alone`
-    /// (in a team of one the candidate whose rollout on the true map, with
-    /// `tour`'s goals after it, needs the fewest moves: one step of policy
+    /// (in a team of one the candidate whose rollout on the true map, the
+    /// `tour` planner playing after it, needs the fewest moves: one step of policy
     /// improvement over `tour-alone`, privileged in the same way; the
     /// rollouts run at ingest, several per lone decision).
     pub imitation_teacher: Teacher,
