@@ -288,36 +288,35 @@ impl Baseline {
             Baseline::Random => Box::new(RandomPolicy::new(seed)),
             Baseline::Oracle => Box::new(Oracle::new(seed)),
             Baseline::OracleGoal => {
-                // The executor of the `table1-goals` preset: clusters of 3
-                // cells, 32 candidates, N = 20, waiting behind a nearer
-                // team-mate.
-                let cfg = crate::goals::GoalConfig {
-                    max_candidates: 32,
-                    cluster: params.cluster.unwrap_or(3),
-                    decide_every: 20,
-                    wait_behind: true,
-                    whole_episodes: false,
-                };
+                let cfg = table1_goals_executor(params);
                 Box::new(
                     crate::goals::GoalLevel::new(crate::oracle::OracleGoals::new(), cfg, seed)
                         .with_tie(tie(TieBreak::Gain)),
                 )
             }
             Baseline::RolloutGoal => {
-                // The same executor as `oracle-goal`; its rollouts use it too.
-                let cfg = crate::goals::GoalConfig {
-                    max_candidates: 32,
-                    cluster: params.cluster.unwrap_or(3),
-                    decide_every: 20,
-                    wait_behind: true,
-                    whole_episodes: false,
-                };
+                // Its rollouts use the same executor.
+                let cfg = table1_goals_executor(params);
                 Box::new(
                     crate::goals::GoalLevel::new(crate::rollout::RolloutGoals::new(cfg), cfg, seed)
                         .with_tie(tie(TieBreak::Gain)),
                 )
             }
         }
+    }
+}
+
+/// The executor of the `table1-goals` preset, for the rules that decide
+/// as its policy does (`oracle-goal`, `rollout-goal`): clusters of 3 cells
+/// (or `--planner-cluster`), 32 candidates, N = 20, waiting behind a
+/// nearer team-mate.
+fn table1_goals_executor(params: &PlannerParams) -> crate::goals::GoalConfig {
+    crate::goals::GoalConfig {
+        max_candidates: 32,
+        cluster: params.cluster.unwrap_or(3),
+        decide_every: 20,
+        wait_behind: true,
+        whole_episodes: false,
     }
 }
 

@@ -961,6 +961,13 @@ mod tests {
         );
     }
 
+    /// The imitation targets of replayed decisions, in order.
+    fn teachers(r: &[Option<DecisionInput>]) -> Vec<Option<u32>> {
+        r.iter()
+            .map(|d| d.as_ref().and_then(|d| d.teacher))
+            .collect()
+    }
+
     /// `ppo.imitation_teacher_maps`: the teacher follows the segment's map
     /// kind. With `tour-alone` and `{"maze": "oracle-alone"}` the run's
     /// segments carry the true map, every lone maze decision's target is
@@ -986,11 +993,6 @@ mod tests {
         let (mut differ, mut maze) = (0, 0);
         for (seg, got) in segs.iter().zip(&l.pending_goals) {
             let want = |t| replay_with_teacher(seg, c.goals, c.env.scan_range, Some(t)).unwrap();
-            let teachers = |r: &[Option<DecisionInput>]| -> Vec<Option<u32>> {
-                r.iter()
-                    .map(|d| d.as_ref().and_then(|d| d.teacher))
-                    .collect()
-            };
             let tour = teachers(&want(Teacher::TourAlone));
             if seg.map_kind == MapKind::Maze {
                 let oracle = teachers(&want(Teacher::OracleAlone));
@@ -1034,11 +1036,6 @@ mod tests {
         let (mut n, mut differ) = (0, 0);
         for (seg, got) in segs.iter().zip(&l.pending_goals) {
             let want = |t| replay_with_teacher(seg, c.goals, c.env.scan_range, Some(t)).unwrap();
-            let teachers = |r: &[Option<DecisionInput>]| -> Vec<Option<u32>> {
-                r.iter()
-                    .map(|d| d.as_ref().and_then(|d| d.teacher))
-                    .collect()
-            };
             let rolled = teachers(&want(Teacher::RolloutAlone));
             assert_eq!(teachers(got), rolled);
             // A rollout always finds a cheapest candidate.
