@@ -559,7 +559,9 @@ mod tests {
                 decisions += 1;
                 alone += usize::from(inp.agents.len() == AGENT_FEATURES);
                 assert_eq!(inp.candidate_count(), d.logits.len());
-                let again = model.goal_logits(&inp.candidates, &inp.agents).unwrap();
+                let again = model
+                    .goal_logits(&inp.candidates, &inp.patches, &inp.agents)
+                    .unwrap();
                 for (a, b) in again.iter().zip(&d.logits) {
                     assert!((a - b).abs() < 1e-5, "{again:?} {:?}", d.logits);
                 }
@@ -651,7 +653,9 @@ mod tests {
             for (d, inp) in track.decisions.iter().zip(&inputs) {
                 let Some(inp) = inp else { continue };
                 decisions[v] += 1;
-                let again = models[v].goal_logits(&inp.candidates, &inp.agents).unwrap();
+                let again = models[v]
+                    .goal_logits(&inp.candidates, &inp.patches, &inp.agents)
+                    .unwrap();
                 for (a, b) in again.iter().zip(&d.logits) {
                     assert!(
                         (a - b).abs() < 1e-5,

@@ -317,6 +317,7 @@ fn table1_goals_executor(params: &PlannerParams) -> crate::goals::GoalConfig {
         decide_every: 20,
         wait_behind: true,
         whole_episodes: false,
+        patch: 0,
     }
 }
 

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::bfs::UNREACHED;
 use crate::env::{Action, Env};
 use crate::error::{CommonError, Result};
-use crate::obs::CompactObs;
+use crate::obs::{CELL_FREE, CELL_WALL, CompactObs};
 use crate::planners::frontier_clusters;
 use crate::planning::{Plans, TieBreak, chebyshev, scan_gain, walk};
 use crate::policy::TeamPolicy;
@@ -72,6 +72,46 @@ pub const AGENT_FEATURES: usize = 8;
 /// logits on the wire).
 pub const MAX_CANDIDATES: usize = 64;
 
+/// Features per cell of a candidate's patch ([`GoalConfig::patch`]): 1
+/// when the team knows the cell free, 1 when it knows it a wall (a cell
+/// off the map counts as a wall); both 0 for an unknown cell.
+pub const PATCH_CHANNELS: usize = 2;
+
+/// The largest [`GoalConfig::patch`] radius.
+pub const MAX_PATCH_RADIUS: usize = 8;
+
+/// Features of one candidate's patch of radius `radius`:
+/// [`PATCH_CHANNELS`] per cell of its `(2 radius + 1)^2` window (0 when
+/// `radius` is 0: no patch).
+pub fn patch_len(radius: usize) -> usize {
+    if radius == 0 {
+        0
+    } else {
+        PATCH_CHANNELS * (2 * radius + 1) * (2 * radius + 1)
+    }
+}
+
+/// The team map around `anchor` in the window of Chebyshev radius `r`,
+/// row after row, [`PATCH_CHANNELS`] per cell (free, wall), appended to
+/// `out`: what lies beyond a candidate as far as the team has seen it.
+fn push_patch(obs: &CompactObs<'_>, anchor: usize, r: usize, out: &mut Vec<f32>) {
+    let (h, w) = (obs.height as isize, obs.width as isize);
+    let (row, col) = ((anchor / obs.width) as isize, (anchor % obs.width) as isize);
+    let r = r as isize;
+    for dr in -r..=r {
+        for dc in -r..=r {
+            let (rr, cc) = (row + dr, col + dc);
+            if rr < 0 || cc < 0 || rr >= h || cc >= w {
+                out.extend_from_slice(&[0.0, 1.0]);
+                continue;
+            }
+            let cell = obs.cells[(rr * w + cc) as usize];
+            out.push(f32::from(u8::from(cell == CELL_FREE)));
+            out.push(f32::from(u8::from(cell == CELL_WALL)));
+        }
+    }
+}
+
 /// How candidates are built and when agents decide.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -101,6 +141,17 @@ pub struct GoalConfig {
     /// segments.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub whole_episodes: bool,
+    /// Radius of each candidate's patch: the team map in the window of
+    /// Chebyshev radius `patch` around its anchor ([`patch_len`] features,
+    /// [`Candidates::patches`]), which the `goals-patch` network embeds
+    /// beside the candidate's features. 0 (the default): no patch. It must
+    /// be the network's (checked by the run's configuration).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub patch: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl Default for GoalConfig {
@@ -111,6 +162,7 @@ impl Default for GoalConfig {
             decide_every: 20,
             wait_behind: false,
             whole_episodes: false,
+            patch: 0,
         }
     }
 }
@@ -131,6 +183,12 @@ impl GoalConfig {
         }
         if self.decide_every == 0 {
             return bad("goals.decide_every = 0, expected at least 1".into());
+        }
+        if self.patch > MAX_PATCH_RADIUS {
+            return bad(format!(
+                "goals.patch = {}, expected 0 (none) to {MAX_PATCH_RADIUS}",
+                self.patch
+            ));
         }
         Ok(())
     }
@@ -184,11 +242,14 @@ pub struct Candidate {
 }
 
 /// The candidates of one decision, nearest first, with their features
-/// (`GOAL_FEATURES` per candidate, row after row).
+/// (`GOAL_FEATURES` per candidate, row after row) and, with
+/// [`GoalConfig::patch`], their patches ([`patch_len`] per candidate, row
+/// after row; empty without).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Candidates {
     pub list: Vec<Candidate>,
     pub features: Vec<f32>,
+    pub patches: Vec<f32>,
 }
 
 impl Candidates {
@@ -273,6 +334,9 @@ pub fn candidates(
             place[n],
             path(nearest_other[n]),
         ]);
+        if cfg.patch > 0 {
+            push_patch(obs, cand.anchor, cfg.patch, &mut out.patches);
+        }
         out.list.push(cand);
     }
     out
@@ -758,6 +822,9 @@ pub struct DecisionInput {
     pub candidates: Vec<f32>,
     /// [`AGENT_FEATURES`] per agent, the deciding agent first.
     pub agents: Vec<f32>,
+    /// The candidates' patches ([`Candidates::patches`]), empty without
+    /// [`GoalConfig::patch`].
+    pub patches: Vec<f32>,
     /// The candidate holding the cluster the `assignment` planner would
     /// give the deciding agent if it re-assigned the whole team in this
     /// state ([`crate::planners::assign_clusters`], path lengths alone, the
@@ -945,6 +1012,7 @@ pub fn replay_with_teacher(
             agent: i,
             candidates: cands.features,
             agents,
+            patches: cands.patches,
             teacher: target,
             oracle_moves: None,
             rollout_moves,
@@ -958,11 +1026,7 @@ pub fn replay_with_teacher(
 fn true_free_of(seg: &Segment, reader: &str) -> Result<Vec<bool>> {
     let n = seg.height * seg.width;
     if seg.true_cells.len() == n {
-        Ok(seg
-            .true_cells
-            .iter()
-            .map(|&c| c == crate::obs::CELL_FREE)
-            .collect())
+        Ok(seg.true_cells.iter().map(|&c| c == CELL_FREE).collect())
     } else {
         Err(CommonError::Segment(format!(
             "{reader} needs the true map of {n} cells, the segment holds {}",
@@ -1137,6 +1201,61 @@ mod tests {
         assert_eq!(f1[2], 1.0);
         assert_eq!(f1[8], 1.0, "second and last of the route");
         assert!((f1[9] - 7.0 / scale).abs() < 1e-6);
+    }
+
+    /// Patches read off MAP by hand: the 3 x 3 window around each anchor,
+    /// row after row, (free, wall) per cell, unknown (0, 0); with radius
+    /// 2 the row above the map is off it and reads as walls. Without a
+    /// patch radius there are none.
+    #[test]
+    fn patches_are_the_team_map_around_each_anchor() {
+        let cfg = GoalConfig {
+            patch: 1,
+            ..GoalConfig::default()
+        };
+        let c = build(MAP, 0, &[None, None], cfg);
+        let n = patch_len(1);
+        assert_eq!(n, 18);
+        assert_eq!(c.patches.len(), 2 * n);
+        let (wall, free, unknown) = ([0.0, 1.0], [1.0, 0.0], [0.0, 0.0]);
+        // Left anchor (1, 2): walls above; (1, 1) unknown, (1, 2) free,
+        // (1, 3) agent 0 (free); (2, 1) unknown, (2, 2) and (2, 3) free.
+        let left = [wall, wall, wall, unknown, free, free, unknown, free, free].concat();
+        assert_eq!(&c.patches[..n], &left[..]);
+        // Right anchor (1, 9): walls above; (1, 8), (1, 9) free, (1, 10)
+        // unknown; (2, 8) agent 1 (free), (2, 9) free, (2, 10) unknown.
+        let right = [wall, wall, wall, free, free, unknown, free, free, unknown].concat();
+        assert_eq!(&c.patches[n..], &right[..]);
+        let wide = build(
+            MAP,
+            0,
+            &[None, None],
+            GoalConfig {
+                patch: 2,
+                ..GoalConfig::default()
+            },
+        );
+        let m = patch_len(2);
+        assert_eq!(wide.patches.len(), 2 * m);
+        // The window's first row, (-1, 0) to (-1, 4), is off the map.
+        assert!(wide.patches[..10].chunks(2).all(|p| p == wall));
+        // Its centre, 12 cells in, is the anchor (free).
+        assert_eq!(&wide.patches[24..26], &free);
+        assert!(
+            build(MAP, 0, &[None, None], GoalConfig::default())
+                .patches
+                .is_empty()
+        );
+        let bad = GoalConfig {
+            patch: MAX_PATCH_RADIUS + 1,
+            ..GoalConfig::default()
+        };
+        assert!(
+            bad.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("goals.patch = 9")
+        );
     }
 
     #[test]

@@ -125,6 +125,16 @@ pub enum ModelPreset {
     /// the `goals` preset's.
     #[serde(rename = "goals-alone")]
     GoalsAlone,
+    /// `goals-alone` whose candidate tokens also embed each candidate's
+    /// patch: the team map in the 9 x 9 window around its anchor
+    /// ([`crate::goals::GoalConfig::patch`] 4, two 0/1 channels per cell),
+    /// through a dense layer added to the candidate embedding
+    /// ([`GoalNetSpec::patch`]), so that a candidate's token shows what the
+    /// team has seen beyond it. The patch layers start at zero: a warm
+    /// start from a `goals-alone` model scores every decision as that model
+    /// did. Critic, ICM and wire are the `goals` preset's.
+    #[serde(rename = "goals-patch")]
+    GoalsPatch,
 }
 
 /// Which frontier-distance field a preset's progress plane reads (and the
@@ -263,6 +273,9 @@ pub struct GoalNetSpec {
     /// first one every other decision: the two share no parameter, so what
     /// the loss asks of a lone agent moves nothing a team decides with.
     pub alone: bool,
+    /// Radius of the candidates' patches the candidate embedding takes
+    /// ([`crate::goals::GoalConfig::patch`], which must equal it); 0: none.
+    pub patch: usize,
 }
 
 /// Sizes of the [`ModelPreset::Vin`] policy.
@@ -297,7 +310,8 @@ impl GoalNetSpec {
         let embed = 2 * t * 8 * d;
         let block = 2 * t * 4 * d * d + 2 * 2 * t * t * d + 2 * 2 * t * d * f;
         let score = 2 * cands as u64 * (d * d + d);
-        embed + self.layers as u64 * block + score
+        let patch = 2 * cands as u64 * crate::goals::patch_len(self.patch) as u64 * d;
+        embed + patch + self.layers as u64 * block + score
     }
 }
 
@@ -330,6 +344,7 @@ const GOAL_NET: GoalNetSpec = GoalNetSpec {
     layers: 2,
     ffn: 64,
     alone: false,
+    patch: 0,
 };
 
 /// [`GOAL_NET`] with its second network for a team of one
@@ -339,8 +354,14 @@ const GOAL_NET_ALONE: GoalNetSpec = GoalNetSpec {
     ..GOAL_NET
 };
 
+/// [`GOAL_NET_ALONE`] with patches of radius 4 ([`ModelPreset::GoalsPatch`]).
+const GOAL_NET_PATCH: GoalNetSpec = GoalNetSpec {
+    patch: 4,
+    ..GOAL_NET_ALONE
+};
+
 /// The presets, in the order of [`ModelPreset`]'s variants.
-pub const PRESETS: [PresetSpec; 15] = [
+pub const PRESETS: [PresetSpec; 16] = [
     PresetSpec {
         preset: ModelPreset::Paper,
         name: "paper",
@@ -577,6 +598,18 @@ pub const PRESETS: [PresetSpec; 15] = [
         path: None,
         goals: Some(GOAL_NET_ALONE),
     },
+    PresetSpec {
+        preset: ModelPreset::GoalsPatch,
+        name: "goals-patch",
+        side: None,
+        centred: false,
+        field: None,
+        convs: GRID_CONVS,
+        hidden: &[128],
+        vin: None,
+        path: None,
+        goals: Some(GOAL_NET_PATCH),
+    },
 ];
 
 impl ModelPreset {
@@ -744,7 +777,8 @@ pub fn encode_input(preset: ModelPreset, obs: &CompactObs<'_>, out: &mut [f32]) 
         | ModelPreset::VinPathFar
         | ModelPreset::Goals
         | ModelPreset::GoalsPrivileged
-        | ModelPreset::GoalsAlone => obs.encode_team(out),
+        | ModelPreset::GoalsAlone
+        | ModelPreset::GoalsPatch => obs.encode_team(out),
         ModelPreset::Ego => obs.encode_team_centered(out),
         ModelPreset::EgoFrontier => obs.encode_team_centered_field(out),
         ModelPreset::EgoVoronoi => obs.encode_team_centered_owned(out),
@@ -775,7 +809,8 @@ pub fn encode_agent_input(
         | ModelPreset::VinPathFar
         | ModelPreset::Goals
         | ModelPreset::GoalsPrivileged
-        | ModelPreset::GoalsAlone => obs.encode_agent(agent, out),
+        | ModelPreset::GoalsAlone
+        | ModelPreset::GoalsPatch => obs.encode_agent(agent, out),
         ModelPreset::Ego => obs.encode_agent_centered(agent, out),
         ModelPreset::EgoFrontier | ModelPreset::EgoVoronoi => {
             let (h, w) = (obs.height, obs.width);

@@ -207,18 +207,30 @@ pub fn goal_nets_throughput(
         candle_core::bail!("the {preset} preset has no goal network");
     };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let mut decisions = |b: usize| -> Vec<(Vec<f32>, Vec<f32>)> {
+    // `goals-patch`: each candidate's patch, cells free or wall at random.
+    let plen = net.patch_len();
+    let mut decisions = |b: usize| -> Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> {
         (0..b)
             .map(|_| {
                 let c = (0..CANDS * GOAL_FEATURES)
                     .map(|_| rng.random::<f32>())
                     .collect();
+                let p = (0..CANDS * plen)
+                    .map(|_| f32::from(u8::from(rng.random::<bool>())))
+                    .collect();
                 let a = (0..AGENTS * AGENT_FEATURES)
                     .map(|_| rng.random::<f32>())
                     .collect();
-                (c, a)
+                (c, p, a)
             })
             .collect()
+    };
+    let inputs = |d: &[(Vec<f32>, Vec<f32>, Vec<f32>)]| {
+        GoalInputs::with_patches(
+            d.iter().map(|(c, p, a)| (&c[..], &a[..], &p[..])),
+            plen,
+            &dev,
+        )
     };
     let mut out = Vec::new();
     let mut push = |name: &str, v: f64| {
@@ -232,7 +244,7 @@ pub fn goal_nets_throughput(
     for b in [1usize, 64] {
         let d = decisions(b);
         let r = rate(seconds, b, || {
-            let x = GoalInputs::new(d.iter().map(|(c, a)| (&c[..], &a[..])), &dev)?;
+            let x = inputs(&d)?;
             let logits = net.forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
             for row in logits.chunks(CANDS) {
                 std::hint::black_box(sample_action(row, srng.random::<f32>()));
@@ -247,9 +259,9 @@ pub fn goal_nets_throughput(
     let d = decisions(64);
     let mut i = 0;
     let r = rate(seconds, 1, || {
-        let (c, a) = &d[i % d.len()];
+        let (c, p, a) = &d[i % d.len()];
         i += 1;
-        let logits = plain.logits(c, a)?;
+        let logits = plain.logits(c, p, a)?;
         std::hint::black_box(sample_action(&logits, srng.random::<f32>()));
         Ok(())
     })?;
@@ -263,7 +275,7 @@ pub fn goal_nets_throughput(
     let ret = Tensor::randn(0f32, 1.0, mb, &dev)?;
     let mut popt = Adam::new(nets.vars("policy."), 3e-4, 1e-8)?;
     let r = rate(seconds, mb, || {
-        let x = GoalInputs::new(d.iter().map(|(c, a)| (&c[..], &a[..])), &dev)?;
+        let x = inputs(&d)?;
         let t = policy_terms(&net.forward(&x)?, &old, &acts, &adv, 1.0, 0.001, None)?;
         popt.step(&t.loss.backward()?, 0.5)?;
         Ok(())

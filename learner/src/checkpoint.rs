@@ -379,6 +379,20 @@ pub fn warm_start(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointEr
     )
 }
 
+/// Whether a warm start may take the weights of a `from` policy into a
+/// `to` network that differs from it by layers that start at zero: a
+/// `goals-alone` policy into `goals-patch`, whose patch layers
+/// (`*.cand_patch.*`) keep their zero start, so the warm-started network
+/// scores as the loaded one did.
+fn grows_into(from: ModelPreset, to: ModelPreset) -> bool {
+    from == ModelPreset::GoalsAlone && to == ModelPreset::GoalsPatch
+}
+
+/// The variables a warm start by [`grows_into`] leaves at their start.
+fn grown(name: &str) -> bool {
+    name.contains(".cand_patch.")
+}
+
 /// A new learner for `cfg` with the weights of `loaded` (which must have
 /// the same preset and grid size; the message starts with `why`), every
 /// tensor it holds checked and set, those under `required` present.
@@ -393,7 +407,9 @@ fn loaded_learner(
         msg,
     };
     let s = &loaded.state;
-    if s.model != cfg.model || s.height != cfg.env.height || s.width != cfg.env.width {
+    // Only a warm start (which requires the policy alone) may grow a model.
+    let grows = required == ["policy."] && grows_into(s.model, cfg.model);
+    if (s.model != cfg.model && !grows) || s.height != cfg.env.height || s.width != cfg.env.width {
         return Err(invalid(format!(
             "{why}trained with the {} preset on {}x{}, this run uses {} on {}x{}",
             s.model, s.height, s.width, cfg.model, cfg.env.height, cfg.env.width
@@ -402,6 +418,22 @@ fn loaded_learner(
     let learner = Learner::new(cfg).map_err(|e| invalid(e.to_string()))?;
     let model = from_safetensors(&loaded.model, &Device::Cpu)
         .map_err(|e| invalid(format!("model.safetensors: {e}")))?;
+    let required = if grows {
+        // Every policy tensor but the grown layers must be in the file.
+        if let Some((name, _)) = learner
+            .nets
+            .vars("policy.")
+            .into_iter()
+            .find(|(n, _)| !grown(n) && !model.contains_key(n))
+        {
+            return Err(invalid(format!(
+                "model.safetensors: tensor {name:?} is missing"
+            )));
+        }
+        &[][..]
+    } else {
+        required
+    };
     learner
         .nets
         .load(&model, required)
@@ -530,6 +562,43 @@ mod tests {
         assert_eq!(r.policy_opt.steps(), l.policy_opt.steps());
         // A run directory resolves to its newest checkpoint.
         assert_eq!(resolve(&dir).unwrap(), *kept.last().unwrap());
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    /// A `goals-alone` policy (the shipped one) warm-starts `goals-patch`:
+    /// every tensor it holds is taken, the patch layers stay at zero; the
+    /// other way round, and a resume across the two, are refused.
+    #[test]
+    fn a_goals_alone_policy_grows_into_goals_patch() {
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/table1-goals");
+        let alone = TrainConfig::table1_goals();
+        let mut cfg = alone.clone();
+        cfg.model = ModelPreset::GoalsPatch;
+        cfg.goals.patch = 4;
+        cfg.validate().unwrap();
+        let w = warm_start(&shipped, cfg.clone()).unwrap();
+        let file = from_safetensors(&read(&shipped).unwrap().model, &Device::Cpu).unwrap();
+        let mut grown_seen = 0;
+        for (name, t) in w.nets.tensors("policy.") {
+            let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            if grown(&name) {
+                assert!(v.iter().all(|&x| x == 0.0), "{name}");
+                grown_seen += 1;
+            } else {
+                let f = file[&name].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                assert_eq!(v, f, "{name}");
+            }
+        }
+        assert_eq!(grown_seen, 2, "team and alone networks");
+        let dir = scratch("grow");
+        save(&dir, &w).unwrap();
+        let err = warm_start(&dir, alone).unwrap_err().to_string();
+        assert!(err.contains("same preset"), "{err}");
+        let mut resumed = cfg;
+        resumed.model = ModelPreset::GoalsAlone;
+        resumed.goals.patch = 0;
+        let err = restore(&dir, resumed).unwrap_err().to_string();
+        assert!(err.contains("goals-patch"), "{err}");
         let _ = fs::remove_dir_all(&dir);
     }
 

@@ -836,6 +836,13 @@ impl TrainConfig {
             self.goals
                 .validate()
                 .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+            let net_patch = self.model.goal_net().map_or(0, |n| n.patch);
+            if self.goals.patch != net_patch {
+                return bad(&format!(
+                    "goals.patch = {} but the {} network embeds patches of radius {net_patch}; set goals.patch to {net_patch}",
+                    self.goals.patch, self.model
+                ));
+            }
             if self.icm.enabled {
                 return bad(
                     "icm.enabled: the ICM's inverse model predicts moves, which a goal-level model does not choose; set it to false",
@@ -887,6 +894,30 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The patch radius the candidates are built with is the network's:
+    /// `goals-patch` without `goals.patch`, or a patch for a network that
+    /// takes none, is refused with both named.
+    #[test]
+    fn the_patch_radius_is_the_networks() {
+        let mut c = TrainConfig::table1_goals();
+        c.model = ModelPreset::GoalsPatch;
+        let err = c.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("goals.patch = 0")
+                && err.contains("goals-patch")
+                && err.contains("radius 4"),
+            "{err}"
+        );
+        c.goals.patch = 4;
+        c.validate().unwrap();
+        c.model = ModelPreset::GoalsAlone;
+        let err = c.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("goals.patch = 4") && err.contains("radius 0"),
+            "{err}"
+        );
+    }
 
     #[test]
     fn kinds_follow_what_reaches_the_policy() {

@@ -177,6 +177,12 @@ fn pointer_scores(
 /// real agent token, the team network's otherwise, as
 /// [`GoalNet::forward`] chooses.
 pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, OnnxError> {
+    if net.patch_len() > 0 {
+        return Err(OnnxError::Invalid(format!(
+            "the {} preset embeds candidate patches (goals.patch = {}), which the ONNX graph does not take yet; export a goals or goals-alone policy",
+            model.preset, net.spec.patch
+        )));
+    }
     let mut g = Builder::new(model);
     let shape = g.node("Shape", &[CANDIDATES], Vec::new());
     let one = g.ints("const.index_1", &[1]);

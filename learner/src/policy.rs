@@ -118,7 +118,8 @@ impl PolicySource {
             | ModelPreset::VinPathFar
             | ModelPreset::Goals
             | ModelPreset::GoalsPrivileged
-            | ModelPreset::GoalsAlone => true,
+            | ModelPreset::GoalsAlone
+            | ModelPreset::GoalsPatch => true,
         };
         if !fits {
             return Err(load(format!(
@@ -142,7 +143,8 @@ impl PolicySource {
             | ModelPreset::VinPathFar
             | ModelPreset::Goals
             | ModelPreset::GoalsPrivileged
-            | ModelPreset::GoalsAlone => (height, width),
+            | ModelPreset::GoalsAlone
+            | ModelPreset::GoalsPatch => (height, width),
             _ => (s.height, s.width),
         };
         let model =

@@ -11,10 +11,17 @@
 //! its largest decision, padding is masked out of the attention's keys and
 //! its logits are [`GOAL_PAD_LOGIT`]. Dense layers, the norms and the
 //! attention are the crate's fused ops ([`dense`], [`crate::ops::attn`]).
+//!
+//! `goals-patch` ([`GoalNetSpec::patch`]): a candidate's embedding also
+//! takes its patch (the team map around its anchor,
+//! [`cmappo_common::goals::Candidates::patches`]) through a dense layer
+//! without bias, added before the ReLU. That layer starts at zero, so a
+//! fresh or warm-started (`goals-alone`) network scores as it would
+//! without the patch until training moves it.
 
 use candle_core::{Device, Result, Tensor};
-use candle_nn::{Linear, VarBuilder, linear};
-use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES};
+use candle_nn::{Init, Linear, VarBuilder, linear};
+use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES, patch_len};
 use cmappo_common::preset::{GoalNetSpec, ModelPreset};
 
 use crate::ops::attn::{Attention, attention, axpy, layer_norm, layer_norm_rows};
@@ -43,8 +50,8 @@ pub struct Norm {
 impl Norm {
     fn new(d: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            weight: vb.get_with_hints(d, "weight", candle_nn::Init::Const(1.0))?,
-            bias: vb.get_with_hints(d, "bias", candle_nn::Init::Const(0.0))?,
+            weight: vb.get_with_hints(d, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(d, "bias", Init::Const(0.0))?,
         })
     }
 
@@ -71,10 +78,14 @@ fn lin(x: &Tensor, l: &Linear, relu: bool) -> Result<Tensor> {
 
 /// A batch of decisions as network input: candidates (B, C, GOAL_FEATURES)
 /// and agents (B, A, AGENT_FEATURES), padded, with their masks as additive
-/// biases (0 for a real token, [`GOAL_PAD_LOGIT`] for padding).
+/// biases (0 for a real token, [`GOAL_PAD_LOGIT`] for padding), and the
+/// candidates' patches (B, C, P) where the network takes them.
 #[derive(Debug, Clone)]
 pub struct GoalInputs {
     pub cands: Tensor,
+    /// (B, C, P), P = [`patch_len`] of the network's patch radius; `None`
+    /// for a network without patches.
+    pub patches: Option<Tensor>,
     pub cand_bias: Tensor,
     pub agents: Tensor,
     pub agent_bias: Tensor,
@@ -92,7 +103,22 @@ impl GoalInputs {
         decisions: impl IntoIterator<Item = (&'a [f32], &'a [f32])>,
         device: &Device,
     ) -> Result<Self> {
-        let decisions: Vec<(&[f32], &[f32])> = decisions.into_iter().collect();
+        Self::with_patches(
+            decisions.into_iter().map(|(c, a)| (c, a, &[][..])),
+            0,
+            device,
+        )
+    }
+
+    /// As [`GoalInputs::new`], each decision with its candidates' patches
+    /// (`plen` features per candidate, [`patch_len`]); `plen` 0: none, and
+    /// the patches given are ignored.
+    pub fn with_patches<'a>(
+        decisions: impl IntoIterator<Item = (&'a [f32], &'a [f32], &'a [f32])>,
+        plen: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        let decisions: Vec<(&[f32], &[f32], &[f32])> = decisions.into_iter().collect();
         let b = decisions.len();
         let c = decisions
             .iter()
@@ -110,12 +136,22 @@ impl GoalInputs {
         let mut cand_bias = vec![GOAL_PAD_LOGIT; b * c];
         let mut agents = vec![0f32; b * a * AGENT_FEATURES];
         let mut agent_bias = vec![GOAL_PAD_LOGIT; b * a];
+        let mut patches = vec![0f32; b * c * plen];
         let mut counts = Vec::with_capacity(b);
         let mut agent_counts = Vec::with_capacity(b);
-        for (i, (cf, af)) in decisions.iter().enumerate() {
+        for (i, (cf, af, pf)) in decisions.iter().enumerate() {
             let (nc, na) = (cf.len() / GOAL_FEATURES, af.len() / AGENT_FEATURES);
             if nc == 0 || na == 0 {
                 candle_core::bail!("goal decision {i} has {nc} candidates and {na} agents");
+            }
+            if plen > 0 {
+                if pf.len() != nc * plen {
+                    candle_core::bail!(
+                        "goal decision {i} has {} patch features for {nc} candidates, expected {plen} each",
+                        pf.len()
+                    );
+                }
+                patches[i * c * plen..(i * c + nc) * plen].copy_from_slice(pf);
             }
             let at = i * c * GOAL_FEATURES;
             cands[at..at + nc * GOAL_FEATURES].copy_from_slice(&cf[..nc * GOAL_FEATURES]);
@@ -126,8 +162,14 @@ impl GoalInputs {
             counts.push(nc);
             agent_counts.push(na);
         }
+        let patches = if plen > 0 {
+            Some(Tensor::from_vec(patches, (b, c, plen), device)?)
+        } else {
+            None
+        };
         Ok(Self {
             cands: Tensor::from_vec(cands, (b, c, GOAL_FEATURES), device)?,
+            patches,
             cand_bias: Tensor::from_vec(cand_bias, (b, c), device)?,
             agents: Tensor::from_vec(agents, (b, a, AGENT_FEATURES), device)?,
             agent_bias: Tensor::from_vec(agent_bias, (b, a), device)?,
@@ -143,6 +185,11 @@ impl GoalInputs {
         let idx = Tensor::new(idx.as_slice(), self.cands.device())?;
         Ok(Self {
             cands: self.cands.index_select(&idx, 0)?,
+            patches: self
+                .patches
+                .as_ref()
+                .map(|p| p.index_select(&idx, 0))
+                .transpose()?,
             cand_bias: self.cand_bias.index_select(&idx, 0)?,
             agents: self.agents.index_select(&idx, 0)?,
             agent_bias: self.agent_bias.index_select(&idx, 0)?,
@@ -183,6 +230,9 @@ impl GoalInputs {
 pub struct GoalNet {
     pub spec: GoalNetSpec,
     pub cand: Linear,
+    /// With [`GoalNetSpec::patch`]: the candidates' patches into their
+    /// embedding (no bias, zero at the start).
+    pub cand_patch: Option<Linear>,
     pub agent: Linear,
     pub blocks: Vec<Block>,
     pub norm: Norm,
@@ -230,9 +280,19 @@ impl GoalNet {
         } else {
             None
         };
+        let plen = patch_len(spec.patch);
+        let cand_patch = if plen > 0 {
+            let w = vb
+                .pp("cand_patch")
+                .get_with_hints((d, plen), "weight", Init::Const(0.0))?;
+            Some(Linear::new(w, None))
+        } else {
+            None
+        };
         Ok(Self {
             spec,
             cand: linear(GOAL_FEATURES, d, vb.pp("cand"))?,
+            cand_patch,
             agent: linear(AGENT_FEATURES, d, vb.pp("agent"))?,
             blocks,
             norm: Norm::new(d, vb.pp("norm"))?,
@@ -240,6 +300,11 @@ impl GoalNet {
             score2: linear(d, 1, vb.pp("score2"))?,
             alone,
         })
+    }
+
+    /// Patch features per candidate that this network takes (0: none).
+    pub fn patch_len(&self) -> usize {
+        patch_len(self.spec.patch)
     }
 
     /// Logits (B, C): padding candidates at [`GOAL_PAD_LOGIT`]. With a
@@ -274,7 +339,22 @@ impl GoalNet {
         let (b, c, _) = x.cands.dims3()?;
         let a = x.agents.dim(1)?;
         let (t, d, heads) = (c + a, self.spec.width, self.spec.heads);
-        let ec = lin(&x.cands.reshape((b * c, GOAL_FEATURES))?, &self.cand, true)?;
+        let cands = x.cands.reshape((b * c, GOAL_FEATURES))?;
+        let ec = match &self.cand_patch {
+            None => lin(&cands, &self.cand, true)?,
+            Some(wp) => {
+                let plen = self.patch_len();
+                let Some(p) = x.patches.as_ref().filter(|p| p.dim(2).ok() == Some(plen)) else {
+                    candle_core::bail!(
+                        "the goal network embeds candidate patches of {plen} features (goals.patch = {}); the decisions carry none of that size",
+                        self.spec.patch
+                    );
+                };
+                let own = lin(&cands, &self.cand, false)?;
+                let seen = dense(&p.reshape((b * c, plen))?, wp.weight(), None, false)?;
+                (own + seen)?.relu()?
+            }
+        };
         let ea = lin(
             &x.agents.reshape((b * a, AGENT_FEATURES))?,
             &self.agent,
@@ -402,6 +482,7 @@ struct BlockW {
 pub struct GoalWeights {
     spec: GoalNetSpec,
     cand: DenseW,
+    cand_patch: Option<DenseW>,
     agent: DenseW,
     blocks: Vec<BlockW>,
     norm: NormW,
@@ -429,6 +510,7 @@ impl GoalWeights {
         Ok(Self {
             spec: net.spec,
             cand: DenseW::of(&net.cand)?,
+            cand_patch: net.cand_patch.as_ref().map(DenseW::of).transpose()?,
             agent: DenseW::of(&net.agent)?,
             blocks,
             norm: NormW::of(&net.norm)?,
@@ -444,20 +526,38 @@ impl GoalWeights {
     }
 
     /// The logits of one decision (candidate features, [`GOAL_FEATURES`]
-    /// each, at least one; agent features, [`AGENT_FEATURES`] each): from
-    /// the network for a team of one where there is one and the decision
-    /// has a single agent token, as [`GoalNet::forward`] chooses.
-    pub fn logits(&self, cands: &[f32], agents: &[f32]) -> Result<Vec<f32>> {
+    /// each, at least one; their patches, [`patch_len`] each, ignored by a
+    /// network without patches; agent features, [`AGENT_FEATURES`] each):
+    /// from the network for a team of one where there is one and the
+    /// decision has a single agent token, as [`GoalNet::forward`] chooses.
+    pub fn logits(&self, cands: &[f32], patches: &[f32], agents: &[f32]) -> Result<Vec<f32>> {
         let c = cands.len() / GOAL_FEATURES;
         let a = agents.len() / AGENT_FEATURES;
         if let Some(alone) = self.alone.as_deref().filter(|_| decides_alone(a)) {
-            return alone.logits(cands, agents);
+            return alone.logits(cands, patches, agents);
         }
         let (d, heads) = (self.spec.width, self.spec.heads);
         let t = c + a;
         let (mut x, mut tmp, mut h, mut qkv, mut att) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        self.cand.apply(&cands[..c * GOAL_FEATURES], true, &mut x);
+        match &self.cand_patch {
+            None => self.cand.apply(&cands[..c * GOAL_FEATURES], true, &mut x),
+            Some(wp) => {
+                let plen = patch_len(self.spec.patch);
+                if patches.len() != c * plen {
+                    candle_core::bail!(
+                        "{} patch features for {c} candidates, the goal network takes {plen} each (goals.patch = {})",
+                        patches.len(),
+                        self.spec.patch
+                    );
+                }
+                self.cand.apply(&cands[..c * GOAL_FEATURES], false, &mut x);
+                wp.apply(patches, false, &mut tmp);
+                x.iter_mut()
+                    .zip(&tmp)
+                    .for_each(|(xi, ti)| *xi = (*xi + ti).max(0.0));
+            }
+        }
         self.agent
             .apply(&agents[..a * AGENT_FEATURES], true, &mut tmp);
         x.extend_from_slice(&tmp);
@@ -553,7 +653,7 @@ mod tests {
                 .unwrap()
                 .to_vec1::<f32>()
                 .unwrap();
-            let fast = plain.logits(&cf, &af).unwrap();
+            let fast = plain.logits(&cf, &[], &af).unwrap();
             assert_eq!(fast.len(), c);
             for (x, y) in graph.iter().zip(&fast) {
                 assert!((x - y).abs() < 1e-4, "{graph:?} {fast:?}");
@@ -648,7 +748,7 @@ mod tests {
             let want = by.forward_one(&one).unwrap().to_vec2::<f32>().unwrap();
             let other = if by.alone.is_some() { alone } else { n };
             let not = other.forward_one(&one).unwrap().to_vec2::<f32>().unwrap();
-            let fast = plain.logits(&d.0, &d.1).unwrap();
+            let fast = plain.logits(&d.0, &[], &d.1).unwrap();
             for j in 0..want[0].len() {
                 assert!((lb[i][j] - want[0][j]).abs() < 1e-5, "{i}: {lb:?} {want:?}");
                 assert!(
@@ -687,5 +787,106 @@ mod tests {
             assert!(norm(reached) > 0.0, "{reached}");
             assert_eq!(norm(spared), 0.0, "{spared}");
         }
+    }
+
+    /// Patches in {0, 1}, as many as `c` candidates of radius `r` take.
+    fn patches(c: usize, r: usize, seed: u64) -> Vec<f32> {
+        (0..c * patch_len(r))
+            .map(|i| f32::from(u8::from((i as u64 * 7 + seed) % 3 == 0)))
+            .collect()
+    }
+
+    /// `goals-patch` with the same seed as `goals-alone`: the patch layers
+    /// start at zero and draw nothing, so every other weight and every
+    /// logit is the same whatever the patches; once the patch layers move,
+    /// the plain weights still give the graph's logits, padding changes no
+    /// real logit, and a decision without its patches is refused.
+    #[test]
+    fn patches_start_without_effect_and_the_plain_path_takes_them() {
+        let dev = Device::Cpu;
+        let patch = Networks::new(ModelPreset::GoalsPatch, 20, 20, 9, &dev).unwrap();
+        let alone = Networks::new(ModelPreset::GoalsAlone, 20, 20, 9, &dev).unwrap();
+        let (crate::nets::PolicyNet::Goal(np), crate::nets::PolicyNet::Goal(na)) =
+            (&patch.policy, &alone.policy)
+        else {
+            panic!("goal presets build goal networks");
+        };
+        let r = np.spec.patch;
+        assert!(r > 0 && np.patch_len() == patch_len(r));
+        let ds = [(decision(5, 1, 0.1), 5), (decision(3, 3, 0.5), 3)];
+        for ((cf, af), c) in &ds {
+            let p = patches(*c, r, 1);
+            let with = np
+                .forward(
+                    &GoalInputs::with_patches([(&cf[..], &af[..], &p[..])], np.patch_len(), &dev)
+                        .unwrap(),
+                )
+                .unwrap()
+                .to_vec2::<f32>()
+                .unwrap();
+            let without = na
+                .forward(&GoalInputs::new([(&cf[..], &af[..])], &dev).unwrap())
+                .unwrap()
+                .to_vec2::<f32>()
+                .unwrap();
+            assert_eq!(with, without);
+        }
+        // Move the patch layers (both networks: team and alone).
+        let mut moved = 0;
+        for (name, var) in patch.vars("policy.") {
+            if name.contains(".cand_patch.") {
+                let w = Tensor::randn(0f32, 0.3, var.dims(), &dev).unwrap();
+                var.set(&w).unwrap();
+                moved += 1;
+            }
+        }
+        assert_eq!(moved, 2);
+        let plain = GoalWeights::of(np).unwrap();
+        let plen = np.patch_len();
+        let (big, small) = (decision(7, 3, 0.9), decision(4, 1, 0.2));
+        let (pb, ps) = (patches(7, r, 2), patches(4, r, 3));
+        let both = GoalInputs::with_patches(
+            [
+                (&big.0[..], &big.1[..], &pb[..]),
+                (&small.0[..], &small.1[..], &ps[..]),
+            ],
+            plen,
+            &dev,
+        )
+        .unwrap();
+        let lb = np.forward(&both).unwrap().to_vec2::<f32>().unwrap();
+        let one =
+            GoalInputs::with_patches([(&small.0[..], &small.1[..], &ps[..])], plen, &dev).unwrap();
+        let l1 = np.forward(&one).unwrap().to_vec2::<f32>().unwrap();
+        let fast_small = plain.logits(&small.0, &ps, &small.1).unwrap();
+        let fast_big = plain.logits(&big.0, &pb, &big.1).unwrap();
+        for j in 0..4 {
+            assert!((lb[1][j] - l1[0][j]).abs() < 1e-5, "{lb:?} {l1:?}");
+            assert!(
+                (fast_small[j] - l1[0][j]).abs() < 1e-4,
+                "{fast_small:?} {l1:?}"
+            );
+        }
+        assert!(lb[1][4..].iter().all(|&l| l == GOAL_PAD_LOGIT));
+        for j in 0..7 {
+            assert!((fast_big[j] - lb[0][j]).abs() < 1e-4, "{fast_big:?} {lb:?}");
+        }
+        // The patches now matter: other patches, other logits.
+        let other = plain.logits(&small.0, &patches(4, r, 0), &small.1).unwrap();
+        assert!(
+            other
+                .iter()
+                .zip(&fast_small)
+                .any(|(a, b)| (a - b).abs() > 1e-4)
+        );
+        // Missing or short patches are an error, not a silent zero.
+        assert!(
+            np.forward(&GoalInputs::new([(&small.0[..], &small.1[..])], &dev).unwrap())
+                .is_err()
+        );
+        assert!(plain.logits(&small.0, &ps[1..], &small.1).is_err());
+        assert!(
+            GoalInputs::with_patches([(&small.0[..], &small.1[..], &ps[1..])], plen, &dev).is_err()
+        );
     }
 }

@@ -617,6 +617,9 @@ impl Module for ValueNet {
 fn constant_init(preset: ModelPreset, name: &str) -> Option<f32> {
     if name.ends_with(".vi.discount") {
         Some(DISCOUNT_INIT as f32)
+    } else if name.contains(".cand_patch.") {
+        // `goals-patch`: the patches start without effect on the scores.
+        Some(0.0)
     } else if preset.path().is_none() {
         None
     } else if name == "policy.alpha" {
@@ -1067,9 +1070,10 @@ impl PolicyModel {
     }
 
     /// Logits over the candidates of one decision (candidate features,
-    /// `GOAL_FEATURES` each; agent features, `AGENT_FEATURES` each), for the
-    /// `goals` preset.
-    pub fn goal_logits(&self, cands: &[f32], agents: &[f32]) -> Result<Vec<f32>> {
+    /// `GOAL_FEATURES` each; their patches, `patch_len` each where the
+    /// preset takes them, else ignored; agent features, `AGENT_FEATURES`
+    /// each), for the goal presets.
+    pub fn goal_logits(&self, cands: &[f32], patches: &[f32], agents: &[f32]) -> Result<Vec<f32>> {
         let Some(net) = self.net.goal() else {
             candle_core::bail!("the {} preset does not choose goals", self.preset);
         };
@@ -1086,10 +1090,14 @@ impl PolicyModel {
             .map_err(|_| candle_core::Error::Msg("goal weights lock poisoned".into()))?
             .clone();
         match cached {
-            Some(w) => w.logits(cands, agents),
+            Some(w) => w.logits(cands, patches, agents),
             // Weights never loaded (a fresh model): the graph.
             None => {
-                let x = GoalInputs::new([(cands, agents)], &self.device)?;
+                let x = GoalInputs::with_patches(
+                    [(cands, agents, patches)],
+                    net.patch_len(),
+                    &self.device,
+                )?;
                 net.forward(&x)?.flatten_all()?.to_vec1::<f32>()
             }
         }
@@ -1186,7 +1194,7 @@ impl GoalChooser for NetChooser {
         // does, the decision is uniform rather than an aborted episode.
         self.logits = self
             .model
-            .goal_logits(&v.cands.features, v.agents)
+            .goal_logits(&v.cands.features, &v.cands.patches, v.agents)
             .ok()
             .filter(|l| l.len() == n && l.iter().all(|x| x.is_finite()))
             .unwrap_or_else(|| vec![0.0; n]);

@@ -415,7 +415,7 @@ pub fn config_hash(cfg: &RolloutConfig) -> u64 {
     let e = &cfg.env;
     let g = &cfg.goals;
     let text = format!(
-        "{}|{}x{}|r{}|m{}|{:?}|{:?}|{:?}|a{}-{}|{:?}|t{}|g{}-{}-{}{}{}{}{}",
+        "{}|{}x{}|r{}|m{}|{:?}|{:?}|{:?}|a{}-{}|{:?}|t{}|g{}-{}-{}{}{}{}{}{}",
         cfg.preset.name(),
         e.height,
         e.width,
@@ -434,6 +434,11 @@ pub fn config_hash(cfg: &RolloutConfig) -> u64 {
         // Appended only when on, so the hashes of earlier configs stay.
         if g.wait_behind { "-w" } else { "" },
         if g.whole_episodes { "-e" } else { "" },
+        if g.patch > 0 {
+            format!("-p{}", g.patch)
+        } else {
+            String::new()
+        },
         if cfg.true_map { "-t" } else { "" },
         if e.rewards.team_move != 0.0 {
             format!("|tm{}", e.rewards.team_move.to_bits())
@@ -480,6 +485,7 @@ pub fn rollout_to_join(
             decide_every: cfg.goals.decide_every,
             wait_behind: cfg.goals.wait_behind,
             whole_episodes: cfg.goals.whole_episodes,
+            patch: cfg.goals.patch as u32,
         }),
         seed: cfg.seed,
         config_hash: config_hash(cfg),
@@ -534,6 +540,7 @@ pub fn rollout_from_join(r: &pb::JoinReply, envs: usize) -> Result<RolloutConfig
                 decide_every: g.decide_every,
                 wait_behind: g.wait_behind,
                 whole_episodes: g.whole_episodes,
+                patch: g.patch as usize,
             },
             None if preset.goal_level() => {
                 return err("join.goals", "missing for a goal-level preset");
@@ -850,6 +857,7 @@ mod tests {
         let plain = config_hash(&g);
         g.goals.wait_behind = true;
         g.goals.whole_episodes = true;
+        g.goals.patch = 4;
         g.env.rewards.team_move = -0.01;
         g.true_map = true;
         let r = rollout_to_join(&g, 0, 1 << 20, 512, "0.1.0");
@@ -857,6 +865,9 @@ mod tests {
         assert_eq!(rollout_from_join(&r, g.envs).unwrap(), g);
         let all = config_hash(&g);
         g.true_map = false;
+        assert_ne!(config_hash(&g), all);
+        let all = config_hash(&g);
+        g.goals.patch = 0;
         assert_ne!(config_hash(&g), all);
         let all = config_hash(&g);
         g.goals.whole_episodes = false;

@@ -394,6 +394,7 @@ impl Learner {
                 returns: &returns,
                 segs: &segs,
                 device: &self.device,
+                plen: net.patch_len(),
             };
             let value_net = &self.nets.value;
             let (popt, vopt) = (&mut self.policy_opt, &mut self.value_opt);
@@ -431,15 +432,22 @@ struct GoalBatch<'a> {
     returns: &'a [f32],
     segs: &'a [Segment],
     device: &'a candle_core::Device,
+    /// Patch features per candidate the network takes (0: none).
+    plen: usize,
 }
 
 impl GoalBatch<'_> {
     fn inputs(&self, chunk: &[usize]) -> candle_core::Result<GoalInputs> {
-        GoalInputs::new(
+        GoalInputs::with_patches(
             chunk.iter().map(|&i| {
                 let s = &self.samples[i];
-                (&s.input.candidates[..], &s.input.agents[..])
+                (
+                    &s.input.candidates[..],
+                    &s.input.agents[..],
+                    &s.input.patches[..],
+                )
             }),
+            self.plen,
             self.device,
         )
     }
@@ -896,8 +904,11 @@ mod tests {
             .filter(|d| d.teacher.is_some())
             .collect();
         let net = l.nets.policy.goal().unwrap();
-        let x = GoalInputs::new(
-            inputs.iter().map(|d| (&d.candidates[..], &d.agents[..])),
+        let x = GoalInputs::with_patches(
+            inputs
+                .iter()
+                .map(|d| (&d.candidates[..], &d.agents[..], &d.patches[..])),
+            net.patch_len(),
             &l.device,
         )
         .unwrap();

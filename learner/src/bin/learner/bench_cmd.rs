@@ -71,7 +71,8 @@ impl Peer {
             | ModelPreset::EgoVoronoi
             | ModelPreset::Goals
             | ModelPreset::GoalsPrivileged
-            | ModelPreset::GoalsAlone => cmd
+            | ModelPreset::GoalsAlone
+            | ModelPreset::GoalsPatch => cmd
                 .arg(if preset.goal_level() {
                     &self.goals
                 } else {
