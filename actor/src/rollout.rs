@@ -390,6 +390,14 @@ mod tests {
     /// (10 x 10, seed 1), flushed: its segments and the weights it played.
     fn play(c: &RolloutConfig, steps: usize) -> (Vec<Segment>, Vec<u8>) {
         let nets = Networks::new(c.preset, 10, 10, 1, &Device::Cpu).unwrap();
+        // `goals-patch`'s patch layers start at zero: drawn here, so that
+        // the logits depend on the patches.
+        for (name, var) in nets.vars("policy.") {
+            if name.contains(".cand_patch.") {
+                let w = candle_core::Tensor::randn(0f32, 0.5, var.dims(), &Device::Cpu).unwrap();
+                var.set(&w).unwrap();
+            }
+        }
         let bytes = nets.policy_bytes().unwrap();
         let mut w = RolloutWorker::new(c.clone(), &bytes, 0, Stage::FULL).unwrap();
         let (mut segs, mut ended) = (Vec::new(), Vec::new());
@@ -526,10 +534,15 @@ mod tests {
     /// A goal-level worker's segments carry its decisions and no move
     /// logits; the learner's replay of each from the team maps finds the
     /// same candidates, and the network on the replayed inputs gives the
-    /// logits the actor recorded (what makes the exact KL exact).
+    /// logits the actor recorded (what makes the exact KL exact); with
+    /// `goals-patch` the patches are rebuilt too.
     #[test]
     fn goal_segments_replay_to_the_recorded_logits() {
-        for preset in [ModelPreset::Goals, ModelPreset::GoalsAlone] {
+        for preset in [
+            ModelPreset::Goals,
+            ModelPreset::GoalsAlone,
+            ModelPreset::GoalsPatch,
+        ] {
             goal_segments_replay(preset);
         }
     }
@@ -541,6 +554,7 @@ mod tests {
         let mut c = cfg();
         c.preset = preset;
         c.goals.decide_every = 6;
+        c.goals.patch = preset.goal_net().map_or(0, |n| n.patch);
         let (segs, bytes) = play(&c, 60);
         let model = PolicyModel::new(preset, 10, 10, &Device::Cpu).unwrap();
         model.load_bytes(&bytes).unwrap();

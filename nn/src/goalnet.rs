@@ -792,7 +792,7 @@ mod tests {
     /// Patches in {0, 1}, as many as `c` candidates of radius `r` take.
     fn patches(c: usize, r: usize, seed: u64) -> Vec<f32> {
         (0..c * patch_len(r))
-            .map(|i| f32::from(u8::from((i as u64 * 7 + seed) % 3 == 0)))
+            .map(|i| f32::from(u8::from((i as u64 * 7 + seed).is_multiple_of(3))))
             .collect()
     }
 
@@ -872,7 +872,7 @@ mod tests {
             assert!((fast_big[j] - lb[0][j]).abs() < 1e-4, "{fast_big:?} {lb:?}");
         }
         // The patches now matter: other patches, other logits.
-        let other = plain.logits(&small.0, &patches(4, r, 0), &small.1).unwrap();
+        let other = plain.logits(&small.0, &patches(4, r, 1), &small.1).unwrap();
         assert!(
             other
                 .iter()
