@@ -990,7 +990,21 @@ mod tests {
                 // Three inputs and the per-candidate logits, every size
                 // symbolic but the feature widths.
                 let names: Vec<_> = g.input.iter().map(|i| i.name.clone().unwrap()).collect();
-                assert_eq!(names, ["candidates", "agents", "key_bias"]);
+                let plen = m.net().goal().unwrap().patch_len();
+                if plen == 0 {
+                    assert_eq!(names, ["candidates", "agents", "key_bias"]);
+                } else {
+                    // `goals-patch`: the candidates' patches as a fourth.
+                    assert_eq!(names, ["candidates", "agents", "key_bias", "patches"]);
+                    assert_eq!(
+                        dims(&g.input[3]),
+                        vec![
+                            DimParam("batch".into()),
+                            DimParam("candidates".into()),
+                            DimValue(plen as i64)
+                        ]
+                    );
+                }
                 assert_eq!(
                     dims(&g.input[0]),
                     vec![

@@ -6,14 +6,18 @@
 //! ([`cmappo_common::goals::GOAL_FEATURES`]), [`AGENTS`] (N, A, 8), the agent
 //! tokens ([`cmappo_common::goals::AGENT_FEATURES`], the deciding agent
 //! first), and [`KEY_BIAS`] (N, C + A), 0 for a real token and -1e9 for
-//! padding (candidates first, then agents). Output [`OUTPUT`] (N, C): one
-//! logit per candidate, exactly the key bias where it is padding. N, C and A
-//! are symbolic. The candidates and their features are computed outside
-//! the graph from the team map (`cmappo_common::goals::candidates`,
-//! `agent_features`), as actors and `learner eval` compute them.
+//! padding (candidates first, then agents); a `goals-patch` policy also
+//! takes [`PATCHES`] (N, C, P), each candidate's team-map patch
+//! (`cmappo_common::goals::Candidates::patches`, P =
+//! `cmappo_common::goals::patch_len` of its `goals.patch`). Output
+//! [`OUTPUT`] (N, C): one logit per candidate, exactly the key bias where it
+//! is padding. N, C and A are symbolic. The candidates and their features
+//! are computed outside the graph from the team map
+//! (`cmappo_common::goals::candidates`, `agent_features`), as actors and
+//! `learner eval` compute them.
 
 use candle_core::Tensor;
-use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES, replay};
+use cmappo_common::goals::{AGENT_FEATURES, GOAL_FEATURES, patch_len, replay};
 use cmappo_nn::nets::{GoalInputs, GoalNet, PolicyModel};
 use cmappo_proto::onnx::tensor_proto::DataType;
 use cmappo_proto::onnx::tensor_shape_proto::{Dimension, dimension};
@@ -26,6 +30,8 @@ use crate::onnx::{Builder, OUTPUT, OnnxError, attr_float, attr_int, attr_ints, m
 pub const CANDIDATES: &str = "candidates";
 pub const AGENTS: &str = "agents";
 pub const KEY_BIAS: &str = "key_bias";
+/// The fourth input of a network that embeds candidate patches.
+pub const PATCHES: &str = "patches";
 
 /// The goal network's layers on the shared graph builder.
 trait GoalLayers {
@@ -37,6 +43,8 @@ trait GoalLayers {
         relu: bool,
     ) -> Result<String, OnnxError>;
     fn norm(&mut self, x: &str, layer: &str, d: usize) -> Result<String, OnnxError>;
+    /// `x W^T` for a layer without a bias.
+    fn matmul_t(&mut self, x: &str, layer: &str, oi: (usize, usize)) -> Result<String, OnnxError>;
 }
 
 impl GoalLayers for Builder {
@@ -50,6 +58,24 @@ impl GoalLayers for Builder {
         (o, i): (usize, usize),
         relu: bool,
     ) -> Result<String, OnnxError> {
+        let y = self.matmul_t(x, layer, (o, i))?;
+        let b = self.weight(&format!("{layer}.bias"), &[o])?;
+        let y = self.node("Add", &[&y, &b], Vec::new());
+        Ok(if relu {
+            self.node("Relu", &[&y], Vec::new())
+        } else {
+            y
+        })
+    }
+
+    /// `x W^T` for the checkpoint's `{layer}.weight` (o, i), stored
+    /// transposed as `{layer}.weight_t`.
+    fn matmul_t(
+        &mut self,
+        x: &str,
+        layer: &str,
+        (o, i): (usize, usize),
+    ) -> Result<String, OnnxError> {
         let w = self.tensor(&format!("{layer}.weight"), &[o, i])?;
         let mut wt = vec![0f32; o * i];
         for r in 0..o {
@@ -58,14 +84,7 @@ impl GoalLayers for Builder {
             }
         }
         let wt = self.floats(&format!("{layer}.weight_t"), &[i, o], &wt);
-        let b = self.weight(&format!("{layer}.bias"), &[o])?;
-        let y = self.node("MatMul", &[x, &wt], Vec::new());
-        let y = self.node("Add", &[&y, &b], Vec::new());
-        Ok(if relu {
-            self.node("Relu", &[&y], Vec::new())
-        } else {
-            y
-        })
+        Ok(self.node("MatMul", &[x, &wt], Vec::new()))
     }
 
     fn norm(&mut self, x: &str, layer: &str, d: usize) -> Result<String, OnnxError> {
@@ -121,7 +140,17 @@ fn pointer_scores(
 ) -> Result<String, OnnxError> {
     let (d, heads, f) = (spec.width, spec.heads, spec.ffn);
     let dh = d / heads;
-    let ec = g.linear(CANDIDATES, &format!("{p}.cand"), (d, GOAL_FEATURES), true)?;
+    let plen = patch_len(spec.patch);
+    let ec = if plen == 0 {
+        g.linear(CANDIDATES, &format!("{p}.cand"), (d, GOAL_FEATURES), true)?
+    } else {
+        // As `GoalNet::forward`: the features' layer and the patches' (no
+        // bias) summed before the ReLU.
+        let own = g.linear(CANDIDATES, &format!("{p}.cand"), (d, GOAL_FEATURES), false)?;
+        let seen = g.matmul_t(PATCHES, &format!("{p}.cand_patch"), (d, plen))?;
+        let sum = g.node("Add", &[&own, &seen], Vec::new());
+        g.node("Relu", &[&sum], Vec::new())
+    };
     let ea = g.linear(AGENTS, &format!("{p}.agent"), (d, AGENT_FEATURES), true)?;
     let mut x = g.node("Concat", &[&ec, &ea], vec![attr_int("axis", 1)]);
     let qkv_shape = g.ints("const.qkv_shape", &[0, 0, 3, heads as i64, dh as i64]);
@@ -177,12 +206,7 @@ fn pointer_scores(
 /// real agent token, the team network's otherwise, as
 /// [`GoalNet::forward`] chooses.
 pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, OnnxError> {
-    if net.patch_len() > 0 {
-        return Err(OnnxError::Invalid(format!(
-            "the {} preset embeds candidate patches (goals.patch = {}), which the ONNX graph does not take yet; export a goals or goals-alone policy",
-            model.preset, net.spec.patch
-        )));
-    }
+    let plen = net.patch_len();
     let mut g = Builder::new(model);
     let shape = g.node("Shape", &[CANDIDATES], Vec::new());
     let one = g.ints("const.index_1", &[1]);
@@ -216,22 +240,34 @@ pub fn goal_graph(model: &PolicyModel, net: &GoalNet) -> Result<ModelProto, Onnx
     let real = g.floats("const.real_below", &[], &[-1.0]);
     let pad = g.node("Less", &[&cbias, &real], Vec::new());
     g.node_to("Where", &[&pad, &cbias, &s], Vec::new(), OUTPUT);
+    let patches = if plen > 0 {
+        format!(
+            ", {PATCHES} float32 (batch, candidates, {plen}) (goals.patch = {})",
+            net.spec.patch
+        )
+    } else {
+        String::new()
+    };
     let doc = format!(
         "cmappo goals policy (a pointer over candidate goals): inputs {CANDIDATES} float32 \
          (batch, candidates, {GOAL_FEATURES}), {AGENTS} float32 (batch, agents, {AGENT_FEATURES}), \
-         {KEY_BIAS} float32 (batch, candidates + agents), 0 or -1e9 for padding; output {OUTPUT} \
-         float32 (batch, candidates). See docs/export.md."
+         {KEY_BIAS} float32 (batch, candidates + agents), 0 or -1e9 for padding{patches}; output \
+         {OUTPUT} float32 (batch, candidates). See docs/export.md."
     );
+    let mut input = vec![
+        value_info(CANDIDATES, &["batch", "candidates"], Some(GOAL_FEATURES)),
+        value_info(AGENTS, &["batch", "agents"], Some(AGENT_FEATURES)),
+        value_info(KEY_BIAS, &["batch", "tokens"], None),
+    ];
+    if plen > 0 {
+        input.push(value_info(PATCHES, &["batch", "candidates"], Some(plen)));
+    }
     let graph = GraphProto {
         node: g.nodes,
         name: Some("cmappo_goals_policy".into()),
         initializer: g.inits,
         doc_string: Some(doc.clone()),
-        input: vec![
-            value_info(CANDIDATES, &["batch", "candidates"], Some(GOAL_FEATURES)),
-            value_info(AGENTS, &["batch", "agents"], Some(AGENT_FEATURES)),
-            value_info(KEY_BIAS, &["batch", "tokens"], None),
-        ],
+        input,
         output: vec![value_info(OUTPUT, &["batch", "candidates"], None)],
         value_info: Vec::new(),
     };
@@ -251,6 +287,8 @@ pub struct GoalCheckBatch {
     pub agents: (Vec<usize>, Vec<f32>),
     pub key_bias: (Vec<usize>, Vec<f32>),
     pub logits: (Vec<usize>, Vec<f32>),
+    /// (N, C, P) for a network that embeds candidate patches.
+    pub patches: Option<(Vec<usize>, Vec<f32>)>,
 }
 
 /// `rows` decisions (at least 1) from the model playing its own run
@@ -292,14 +330,17 @@ pub fn goal_check_batch(
     // Every fourth, for variety, then the first ones to fill the batch.
     let mut picked: Vec<_> = inputs.iter().step_by(4).take(rows).collect();
     picked.extend(inputs.iter().take(rows - picked.len()));
-    let x = GoalInputs::new(
-        picked.iter().map(|d| (&d.candidates[..], &d.agents[..])),
-        &candle_core::Device::Cpu,
-    )?;
     let net = model
         .net()
         .goal()
         .ok_or_else(|| err("not a goal network".into()))?;
+    let x = GoalInputs::with_patches(
+        picked
+            .iter()
+            .map(|d| (&d.candidates[..], &d.agents[..], &d.patches[..])),
+        net.patch_len(),
+        &candle_core::Device::Cpu,
+    )?;
     let logits = net.forward(&x)?;
     let dims = |t: &Tensor| t.dims().to_vec();
     let flat = |t: &Tensor| t.flatten_all().and_then(|x| x.to_vec1::<f32>());
@@ -309,5 +350,9 @@ pub fn goal_check_batch(
         agents: (dims(&x.agents), flat(&x.agents)?),
         key_bias: (dims(&key_bias), flat(&key_bias)?),
         logits: (dims(&logits), flat(&logits)?),
+        patches: match &x.patches {
+            Some(p) => Some((dims(p), flat(p)?)),
+            None => None,
+        },
     })
 }

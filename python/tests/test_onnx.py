@@ -11,6 +11,7 @@ offices)."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 from pathlib import Path
@@ -163,7 +164,8 @@ def compare_goals(onnx: Path, batch: Path) -> float:
     check batch; padded candidates must be the key bias exactly."""
     sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
     names = [i.name for i in sess.get_inputs()]
-    assert names == ["candidates", "agents", "key_bias"], names
+    assert names[:3] == ["candidates", "agents", "key_bias"], names
+    assert names[3:] in ([], ["patches"]), names
     feeds = {n: np.load(batch / f"{n}.npy") for n in names}
     want = np.load(batch / "logits.npy")
     (got,) = sess.run(None, feeds)
@@ -205,6 +207,79 @@ def test_the_goal_network_with_a_network_alone_exports(tmp_path: Path) -> None:
     agents = (key_bias[:, cands.shape[1]:] == 0).sum(axis=1)
     assert (agents == 1).any() and (agents > 1).any(), agents
     assert compare_goals(onnx, batch) < TOLERANCE
+
+
+def crc32c(data: bytes) -> int:
+    """CRC-32C (Castagnoli, reflected polynomial 0x82F63B78), the checksum a
+    checkpoint's state.json holds for each of its files."""
+    table = []
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1
+        table.append(c)
+    crc = 0xFFFFFFFF
+    for b in data:
+        crc = table[(crc ^ b) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
+def test_crc32c_check_value() -> None:
+    # The catalogued check value of CRC-32C (the CRC RevEng catalogue).
+    assert crc32c(b"123456789") == 0xE3069283
+
+
+def randomize_patch_layers(ckpt: Path, seed: int) -> int:
+    """Overwrites, in place, every `.cand_patch.` tensor of a checkpoint's
+    model.safetensors with N(0, 0.1) draws and re-signs the file in
+    state.json; returns how many tensors."""
+    path = ckpt / "model.safetensors"
+    raw = path.read_bytes()
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8 : 8 + n])
+    body = bytearray(raw[8 + n :])
+    rng = np.random.default_rng(seed)
+    hit = 0
+    for name, t in header.items():
+        if name == "__metadata__" or ".cand_patch." not in name:
+            continue
+        assert t["dtype"] == "F32", (name, t["dtype"])
+        lo, hi = t["data_offsets"]
+        body[lo:hi] = rng.normal(0.0, 0.1, size=(hi - lo) // 4).astype("<f4").tobytes()
+        hit += 1
+    data = raw[: 8 + n] + bytes(body)
+    path.write_bytes(data)
+    state_path = ckpt / "state.json"
+    state = json.loads(state_path.read_text())
+    state["files"]["model.safetensors"] = {"bytes": len(data), "crc32c": crc32c(data)}
+    state_path.write_text(json.dumps(state))
+    return hit
+
+
+def test_the_goal_network_with_patches_exports(tmp_path: Path) -> None:
+    """`goals-patch`: the patches' layer (zero at the start) drawn at random
+    in both networks, so the logits depend on the `patches` input; the graph
+    must agree with Candle and must not ignore that input."""
+    d = tmp_path / "goals-patch"
+    check(
+        run(
+            "train", "--preset", "table1-goals", "--model", "goals-patch",
+            "--max-samples", "1", "--sync", "--run-dir", d,
+        )
+    )
+    ckpts = sorted((d / "checkpoints").glob("ckpt-*"))
+    assert ckpts, f"no checkpoint in {d}"
+    assert randomize_patch_layers(ckpts[-1], 3) == 2
+    onnx, batch = export(d, tmp_path)
+    assert compare_goals(onnx, batch) < TOLERANCE
+    sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
+    feeds = {i.name: np.load(batch / f"{i.name}.npy") for i in sess.get_inputs()}
+    assert feeds["patches"].shape[:2] == feeds["candidates"].shape[:2]
+    assert feeds["patches"].shape[2] == 162
+    (got,) = sess.run(None, {**feeds, "patches": np.zeros_like(feeds["patches"])})
+    want = np.load(batch / "logits.npy")
+    real = feeds["key_bias"][:, : want.shape[1]] == 0
+    assert np.abs(got - want)[real].max() > 1e-3, "the graph ignores the patches"
 
 
 def test_the_shipped_goal_model_exports(tmp_path: Path) -> None:

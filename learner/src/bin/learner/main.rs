@@ -173,7 +173,7 @@ struct RunArgs {
     /// Override the config's seed.
     #[arg(long)]
     seed: Option<u64>,
-    /// Override the model preset (grid, ego, ego-frontier, ego-voronoi, paper, vin, vin-far, vin-pure, vin-path, vin-path-critic, vin-path-walls, vin-path-far, goals, goals-privileged or goals-alone).
+    /// Override the model preset (grid, ego, ego-frontier, ego-voronoi, paper, vin, vin-far, vin-pure, vin-path, vin-path-critic, vin-path-walls, vin-path-far, goals, goals-privileged, goals-alone or goals-patch; a goal network's patch radius sets goals.patch).
     #[arg(long)]
     model: Option<String>,
     /// Override the config's checkpoint period (updates).
@@ -467,7 +467,10 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
             ("agents", &b.agents),
             ("key_bias", &b.key_bias),
             ("logits", &b.logits),
-        ] {
+        ]
+        .into_iter()
+        .chain(b.patches.as_ref().map(|p| ("patches", p)))
+        {
             write_replacing(
                 &dir.join(format!("{name}.npy")),
                 &onnx::npy_f32(shape, data),
@@ -542,6 +545,9 @@ fn load_config(a: &RunArgs, unlimited: bool) -> Result<TrainConfig> {
     }
     if let Some(m) = &a.model {
         cfg.model = m.parse::<ModelPreset>()?;
+        // The candidates are built with the patch radius the network
+        // embeds (`goals-patch`: 4; every other network: none).
+        cfg.goals.patch = cfg.model.goal_net().map_or(0, |n| n.patch);
     }
     if let Some(c) = a.checkpoint_every {
         cfg.checkpoint_every = c;
