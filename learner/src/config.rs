@@ -206,6 +206,14 @@ impl PpoConfig {
         self.imitation_alone > 0.0 || self.imitation_alone_maps.values().any(|&w| w > 0.0)
     }
 
+    /// Whether a segment of map kind `kind` carries an imitation weight
+    /// anywhere (the team schedule's `imitation`, or a standing weight of a
+    /// team of one on `kind`): only then is its teacher computed at ingest,
+    /// so a kind weighted 0 (`imitation_alone_maps`) costs no teacher.
+    pub fn imitates_on(&self, kind: MapKind) -> bool {
+        self.imitation > 0.0 || self.imitation_alone_on(kind) > 0.0
+    }
+
     /// The imitation teacher on `kind`.
     pub fn imitation_teacher_on(&self, kind: MapKind) -> Teacher {
         self.imitation_teacher_maps

@@ -925,7 +925,8 @@ mod tests {
     /// `ppo.imitation_alone_maps`: the standing imitation of a team of one
     /// follows the episode's map kind. On maze segments alone, a weight
     /// for mazes pulls the network to the teacher; a weight for offices is
-    /// never applied, so the update is the one without any imitation.
+    /// never applied, so the update is the one without any imitation, and
+    /// the maze decisions are replayed without a teacher (none computed).
     #[test]
     fn the_standing_imitation_alone_follows_the_map_kind() {
         let mut base = small_alone();
@@ -964,7 +965,13 @@ mod tests {
             .ppo
             .imitation_alone_maps
             .insert(MapKind::Office, 10.0);
-        let (l_off, _) = updated(&on_offices);
+        let (l_off, off_replays) = updated(&on_offices);
+        // No weight on mazes: their decisions get no teacher at all.
+        assert!(
+            off_replays
+                .iter()
+                .all(|r| teachers(r).iter().all(Option::is_none))
+        );
         let (l_none, _) = updated(&base);
         assert_eq!(
             l_off.nets.policy_bytes().unwrap(),

@@ -211,7 +211,7 @@ impl Learner {
                         self.cfg.env.scan_range,
                         self.cfg
                             .ppo
-                            .imitates()
+                            .imitates_on(seg.map_kind)
                             .then_some(self.cfg.ppo.imitation_teacher_on(seg.map_kind)),
                     )
                     .and_then(|mut r| {
