@@ -191,6 +191,13 @@ pub struct PpoConfig {
     /// cheapest one (whose optimum spreads the policy over the candidates
     /// that are cheapest on some map). Off (the default).
     pub rollout_regret: bool,
+    /// `goals-patch` runs: the policy rate of the patch layers
+    /// (`*.cand_patch.*`, both networks) where it differs from
+    /// `policy_lr`, annealed with it (the same fraction of each), so the
+    /// patches can be learned fast while the rest of the warm-started
+    /// network moves at `policy_lr`. None (the default): `policy_lr`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub patch_lr: Option<f64>,
 }
 
 impl PpoConfig {
@@ -285,6 +292,7 @@ impl Default for PpoConfig {
             reach_loss: 0.0,
             oracle_baseline: false,
             rollout_regret: false,
+            patch_lr: None,
         }
     }
 }
@@ -829,6 +837,17 @@ impl TrainConfig {
         }
         if !(p.policy_lr > 0.0 && p.value_lr > 0.0 && self.icm.lr > 0.0 && p.max_grad_norm > 0.0) {
             return bad("learning rates and ppo.max_grad_norm must be positive");
+        }
+        if let Some(r) = p.patch_lr {
+            if !(r.is_finite() && r > 0.0) {
+                return bad(&format!("ppo.patch_lr = {r}, expected a positive rate"));
+            }
+            if self.model.goal_net().is_none_or(|n| n.patch == 0) {
+                return bad(&format!(
+                    "ppo.patch_lr sets the rate of the patch layers, which the {} network does not have (goals-patch does)",
+                    self.model
+                ));
+            }
         }
         if !(0.0..=1.0).contains(&self.icm.beta_icm) {
             return bad("icm.beta_icm must lie in [0, 1]");

@@ -24,6 +24,9 @@ pub struct Adam {
     v: Vec<Vec<f32>>,
     step: u64,
     pub lr: f64,
+    /// Each variable's rate as a multiple of `lr` (1 unless
+    /// [`Adam::scale_rate`] set it), so an anneal of `lr` moves all of them.
+    scales: Vec<f32>,
     beta1: f64,
     beta2: f64,
     eps: f64,
@@ -43,6 +46,7 @@ impl Adam {
             vs.push(var);
         }
         Ok(Self {
+            scales: vec![1.0; names.len()],
             names,
             vars: vs,
             m,
@@ -57,6 +61,19 @@ impl Adam {
 
     pub fn steps(&self) -> u64 {
         self.step
+    }
+
+    /// Sets the rate of every variable whose name `matches` to `scale` x
+    /// `lr` (a per-layer rate); returns how many matched.
+    pub fn scale_rate(&mut self, matches: impl Fn(&str) -> bool, scale: f32) -> usize {
+        let mut n = 0;
+        for (name, s) in self.names.iter().zip(&mut self.scales) {
+            if matches(name) {
+                *s = scale;
+                n += 1;
+            }
+        }
+        n
     }
 
     /// One step on `grads`, clipping the global gradient norm to `max_norm`.
@@ -108,7 +125,7 @@ impl Adam {
                 v,
                 scale,
                 (b1, b2),
-                step_size,
+                step_size * self.scales[i],
                 inv_sqrt_bc2,
                 eps,
             );
@@ -186,6 +203,42 @@ impl Adam {
 mod tests {
     use super::*;
     use candle_core::{DType, Device};
+
+    /// A variable whose rate is scaled steps as an optimizer of that rate
+    /// would: with lr 0.01 and x's rate scaled by 10, x follows
+    /// `two_steps_match_torch`'s golden values (lr 0.1), and y, unscaled,
+    /// moves a tenth as far on its first step (Adam's first step is lr x
+    /// sign(g): 2 - 0.01).
+    #[test]
+    fn a_scaled_rate_steps_as_that_rate() {
+        let x = Var::from_tensor(&Tensor::new(&[1.0f32, -2.0], &Device::Cpu).unwrap()).unwrap();
+        let y = Var::from_tensor(&Tensor::new(&[2.0f32], &Device::Cpu).unwrap()).unwrap();
+        let mut opt = Adam::new(
+            vec![("a.x".into(), x.clone()), ("b.y".into(), y.clone())],
+            0.01,
+            1e-8,
+        )
+        .unwrap();
+        assert_eq!(opt.scale_rate(|n| n.starts_with("a."), 10.0), 1);
+        for (i, expected) in [[0.9f32, -1.9], [0.800412, -1.800166]]
+            .into_iter()
+            .enumerate()
+        {
+            let loss = (x.as_tensor().sqr().unwrap().sum_all().unwrap()
+                + y.as_tensor().sqr().unwrap().sum_all().unwrap())
+            .unwrap();
+            let grads = loss.backward().unwrap();
+            opt.step(&grads, 1e9).unwrap();
+            let got = x.as_tensor().to_vec1::<f32>().unwrap();
+            for (g, e) in got.iter().zip(expected) {
+                assert!((g - e).abs() < 1e-5, "{got:?} vs {expected:?}");
+            }
+            if i == 0 {
+                let y1 = y.as_tensor().to_vec1::<f32>().unwrap()[0];
+                assert!((y1 - 1.99).abs() < 1e-6, "y {y1}");
+            }
+        }
+    }
 
     /// Two Adam steps on f(x) = sum(x^2) from x = [1, -2], lr 0.1, eps 1e-8.
     /// Golden values from a plain-Python loop of torch.optim.Adam's update

@@ -979,6 +979,71 @@ mod tests {
         );
     }
 
+    /// `ppo.patch_lr`: the patch layers of `goals-patch` step at their own
+    /// rate. With it equal to `policy_lr` the update is the one without it
+    /// (byte for byte); at 100 x `policy_lr` the patch layers (zero at the
+    /// start) move more than 10 x as far in one update, the rest of the
+    /// network less than 3 x as far. A network without patch layers
+    /// refuses it, naming the field.
+    #[test]
+    fn the_patch_rate_moves_the_patch_layers_alone() {
+        use cmappo_common::preset::ModelPreset;
+        let mut base = small_alone();
+        base.model = ModelPreset::GoalsPatch;
+        base.goals.patch = ModelPreset::GoalsPatch.goal_net().unwrap().patch;
+        base.ppo.policy_lr = 1e-4;
+        base.ppo.kl_stop = 1e6;
+        base.ppo.imitation = 0.0;
+        base.ppo.imitation_alone = 0.0;
+        base.ppo.imitation_alone_maps.clear();
+        let segs = {
+            let l = Learner::new(base.clone()).unwrap();
+            rollout(&base, &l, 7)
+        };
+        // The L2 norm of the change of the patch layers and of the rest.
+        let moved = |c: &TrainConfig| {
+            c.validate().unwrap();
+            let mut l = Learner::new(c.clone()).unwrap();
+            let before: Vec<(String, Vec<f32>)> = l
+                .nets
+                .vars("policy.")
+                .into_iter()
+                .map(|(n, v)| (n, v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()))
+                .collect();
+            ingest_all(&mut l, segs.clone());
+            l.update().unwrap().unwrap();
+            let (mut patch, mut rest) = (0f64, 0f64);
+            for ((n, v), (_, b)) in l.nets.vars("policy.").into_iter().zip(&before) {
+                let a: Vec<f32> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+                let d: f64 = a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum();
+                if n.contains(".cand_patch.") {
+                    patch += d;
+                } else {
+                    rest += d;
+                }
+            }
+            (l.nets.policy_bytes().unwrap(), patch.sqrt(), rest.sqrt())
+        };
+        let (bytes, patch, rest) = moved(&base);
+        let mut same = base.clone();
+        same.ppo.patch_lr = Some(base.ppo.policy_lr);
+        assert_eq!(moved(&same).0, bytes);
+        let mut fast = base.clone();
+        fast.ppo.patch_lr = Some(100.0 * base.ppo.policy_lr);
+        let (_, fast_patch, fast_rest) = moved(&fast);
+        assert!(patch > 0.0 && rest > 0.0, "{patch} {rest}");
+        assert!(
+            fast_patch > 10.0 * patch,
+            "patch layers {patch} -> {fast_patch}"
+        );
+        assert!(fast_rest < 3.0 * rest, "the rest {rest} -> {fast_rest}");
+
+        let mut plain = small_alone();
+        plain.ppo.patch_lr = Some(1e-3);
+        let e = plain.validate().unwrap_err().to_string();
+        assert!(e.contains("ppo.patch_lr"), "{e}");
+    }
+
     /// The imitation targets of replayed decisions, in order.
     fn teachers(r: &[Option<DecisionInput>]) -> Vec<Option<u32>> {
         r.iter()

@@ -159,7 +159,14 @@ impl Learner {
         cfg.validate()?;
         let device = Device::Cpu;
         let nets = Networks::new(cfg.model, cfg.env.height, cfg.env.width, cfg.seed, &device)?;
-        let policy_opt = Adam::new(nets.vars("policy."), cfg.ppo.policy_lr, cfg.ppo.adam_eps)?;
+        let mut policy_opt = Adam::new(nets.vars("policy."), cfg.ppo.policy_lr, cfg.ppo.adam_eps)?;
+        if let Some(r) = cfg.ppo.patch_lr {
+            // `validate` saw that the network has patch layers.
+            policy_opt.scale_rate(
+                |n| n.contains(".cand_patch."),
+                (r / cfg.ppo.policy_lr) as f32,
+            );
+        }
         let value_opt = Adam::new(nets.vars("value."), cfg.ppo.value_lr, cfg.ppo.adam_eps)?;
         let icm_opt = Adam::new(nets.vars("icm."), cfg.icm.lr, cfg.ppo.adam_eps)?;
         let stage = cfg.start_stage()?;
