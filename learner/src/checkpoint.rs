@@ -565,13 +565,15 @@ mod tests {
         let _ = fs::remove_dir_all(&dir);
     }
 
-    /// A `goals-alone` policy (the shipped one) warm-starts `goals-patch`:
+    /// A `goals-alone` policy (a checkpoint of the preset's network, as the
+    /// model shipped before the patches was) warm-starts `goals-patch`:
     /// every tensor it holds is taken, the patch layers stay at zero; the
     /// other way round, and a resume across the two, are refused.
     #[test]
     fn a_goals_alone_policy_grows_into_goals_patch() {
-        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/table1-goals");
         let alone = TrainConfig::table1_goals();
+        let src = scratch("grow-src");
+        let shipped = save(&src, &Learner::new(alone.clone()).unwrap()).unwrap();
         let mut cfg = alone.clone();
         cfg.model = ModelPreset::GoalsPatch;
         cfg.goals.patch = 4;
@@ -600,6 +602,7 @@ mod tests {
         let err = restore(&dir, resumed).unwrap_err().to_string();
         assert!(err.contains("goals-patch"), "{err}");
         let _ = fs::remove_dir_all(&dir);
+        let _ = fs::remove_dir_all(&src);
     }
 
     #[test]
