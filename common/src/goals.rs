@@ -222,6 +222,13 @@ pub enum Teacher {
     /// ingest only, like `oracle-alone`; one step of policy improvement
     /// over `tour-alone`.
     RolloutAlone,
+    /// In a team of one, the greedy choice of the policy the run started
+    /// from (`init_from`, its weights frozen at the start): an anchor that
+    /// holds the lone decisions of a map kind where they were while other
+    /// layers learn (e.g. `imitation_teacher_maps {"maze": "start"}`).
+    /// Computed by the learner, which holds that network; in larger teams
+    /// `assignment`'s.
+    Start,
 }
 
 impl Teacher {
@@ -931,6 +938,8 @@ pub fn replay_with_teacher(
     // depend on the deciding agent or the held goals).
     let mut assigned: (Vec<Vec<usize>>, Vec<Option<usize>>) = (Vec::new(), Vec::new());
     let mut out = Vec::with_capacity(track.decisions.len());
+    // The start policy's choice is the learner's to fill in, alone.
+    let teacher = teacher.filter(|&t| !(t == Teacher::Start && seg.agents == 1));
     // `tour`'s first cluster is the target in a team of one.
     let touring = teacher == Some(Teacher::TourAlone) && seg.agents == 1;
     // The oracle's candidate is, from the true map.

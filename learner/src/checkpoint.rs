@@ -17,7 +17,7 @@ use candle_core::Device;
 use cmappo_common::Stage;
 use cmappo_common::policy::PolicyKind;
 use cmappo_common::preset::ModelPreset;
-use cmappo_nn::nets::{from_safetensors, to_safetensors};
+use cmappo_nn::nets::{GoalWeights, from_safetensors, to_safetensors};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -379,6 +379,24 @@ pub fn warm_start(path: &Path, cfg: TrainConfig) -> Result<Learner, CheckpointEr
     )
 }
 
+/// The frozen network of the `start` imitation teacher: the goal policy at
+/// `path` (the run's `init_from`) as a warm start of `cfg` would load it
+/// (grown layers at zero), on the plain weights an actor runs.
+pub fn start_policy(path: &Path, cfg: &TrainConfig) -> Result<GoalWeights, CheckpointError> {
+    let learner = warm_start(path, cfg.clone())?;
+    let invalid = |msg: String| CheckpointError::Invalid {
+        path: path.to_path_buf(),
+        msg,
+    };
+    let net = learner.nets.policy.goal().ok_or_else(|| {
+        invalid(format!(
+            "the start teacher imitates a goal policy; the {} preset has none",
+            cfg.model
+        ))
+    })?;
+    GoalWeights::of(net).map_err(|e| invalid(format!("the start teacher's network: {e}")))
+}
+
 /// Whether a warm start may take the weights of a `from` policy into a
 /// `to` network that differs from it by layers that start at zero: a
 /// `goals-alone` policy into `goals-patch`, whose patch layers
@@ -390,7 +408,7 @@ fn grows_into(from: ModelPreset, to: ModelPreset) -> bool {
 
 /// The variables a warm start by [`grows_into`] leaves at their start.
 fn grown(name: &str) -> bool {
-    name.contains(".cand_patch.")
+    cmappo_nn::goalnet::is_patch_var(name)
 }
 
 /// A new learner for `cfg` with the weights of `loaded` (which must have

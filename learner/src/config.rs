@@ -229,6 +229,14 @@ impl PpoConfig {
             .unwrap_or(self.imitation_teacher)
     }
 
+    /// Whether a run that imitates names `teacher`, as `imitation_teacher`
+    /// or as a kind's teacher in `imitation_teacher_maps`.
+    pub fn uses_teacher(&self, teacher: Teacher) -> bool {
+        self.imitates()
+            && (self.imitation_teacher == teacher
+                || self.imitation_teacher_maps.values().any(|&t| t == teacher))
+    }
+
     /// Whether some map kind's teacher reads the true map (the actors then
     /// send it with every segment).
     pub fn teacher_needs_true_map(&self) -> bool {
@@ -801,15 +809,14 @@ impl TrainConfig {
                 "ppo.imitation is the goal-level warm start (it imitates the assignment planner's goals); a move-level model has ppo.progress_loss instead",
             );
         }
-        if p.rollout_regret
-            && !(p.imitates()
-                && (p.imitation_teacher == Teacher::RolloutAlone
-                    || p.imitation_teacher_maps
-                        .values()
-                        .any(|&t| t == Teacher::RolloutAlone)))
-        {
+        if p.rollout_regret && !p.uses_teacher(Teacher::RolloutAlone) {
             return bad(
                 "ppo.rollout_regret weighs the rollout-alone teacher's candidates; set ppo.imitation_teacher (or a kind of ppo.imitation_teacher_maps) to rollout-alone with an imitation weight",
+            );
+        }
+        if p.uses_teacher(Teacher::Start) && self.init_from.is_none() {
+            return bad(
+                "ppo.imitation_teacher start imitates the policy the run starts from; set init_from (or --init-from) to that policy",
             );
         }
         if p.oracle_baseline && !self.model.goal_level() {

@@ -147,7 +147,11 @@ fn pointer_scores(
         // As `GoalNet::forward`: the features' layer and the patches' (no
         // bias) summed before the ReLU.
         let own = g.linear(CANDIDATES, &format!("{p}.cand"), (d, GOAL_FEATURES), false)?;
-        let seen = g.matmul_t(PATCHES, &format!("{p}.cand_patch"), (d, plen))?;
+        let seen = g.matmul_t(
+            PATCHES,
+            &format!("{p}.{}", cmappo_nn::goalnet::PATCH_LAYER),
+            (d, plen),
+        )?;
         let sum = g.node("Add", &[&own, &seen], Vec::new());
         g.node("Relu", &[&sum], Vec::new())
     };

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use cmappo_actor::client::{ClientError, ClientOptions, ClientReport};
 use cmappo_actor::rollout::{RolloutConfig, RolloutWorker};
+use cmappo_common::goals::Teacher as ImitationTeacher;
 use cmappo_common::trajectory::Segment;
 use serde::Serialize;
 use thiserror::Error;
@@ -537,6 +538,13 @@ pub fn train(
     } else {
         Learner::new(cfg.clone())?
     };
+    if cfg.ppo.uses_teacher(ImitationTeacher::Start)
+        && let Some(from) = &cfg.init_from
+    {
+        // Resumed or not, the anchor is the policy the run started from.
+        learner.set_start_policy(checkpoint::start_policy(from, &cfg)?);
+        info!(from = %from.display(), "start teacher");
+    }
     let cfg_path = run_dir.join("config.json");
     let cfg_text = serde_json::to_string_pretty(&cfg).unwrap_or_default();
     std::fs::write(&cfg_path, cfg_text).map_err(io(&cfg_path))?;

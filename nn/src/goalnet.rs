@@ -225,6 +225,19 @@ impl GoalInputs {
     }
 }
 
+/// The name of the patch layer under a goal network's prefix
+/// (`GoalNet::cand_patch`).
+pub const PATCH_LAYER: &str = "cand_patch";
+
+/// Whether the variable `name` (a full path such as
+/// `policy.alone.cand_patch.weight`) belongs to a patch layer: the layers
+/// that start at zero, that a `goals-alone` -> `goals-patch` warm start
+/// leaves at their start and that `ppo.patch_lr` scales. Every caller
+/// asks here, so a rename of the layer cannot leave one behind.
+pub fn is_patch_var(name: &str) -> bool {
+    name.split('.').any(|part| part == PATCH_LAYER)
+}
+
 /// The pointer network of the `goals` preset.
 #[derive(Debug, Clone)]
 pub struct GoalNet {
@@ -283,7 +296,7 @@ impl GoalNet {
         let plen = patch_len(spec.patch);
         let cand_patch = if plen > 0 {
             let w = vb
-                .pp("cand_patch")
+                .pp(PATCH_LAYER)
                 .get_with_hints((d, plen), "weight", Init::Const(0.0))?;
             Some(Linear::new(w, None))
         } else {
@@ -613,6 +626,15 @@ mod tests {
     /// or batched with a larger decision (more candidates and agents), the
     /// real logits agree and the padded ones are the pad logit.
     #[test]
+    fn the_patch_predicate_names_the_patch_layers_alone() {
+        assert!(is_patch_var("policy.cand_patch.weight"));
+        assert!(is_patch_var("policy.alone.cand_patch.weight"));
+        assert!(!is_patch_var("policy.cand.weight"));
+        assert!(!is_patch_var("policy.cand_patches.weight"));
+        assert!(!is_patch_var("policy.alone.b0.qkv.weight"));
+    }
+
+    #[test]
     fn padding_does_not_change_a_decision() {
         let (_vm, n) = net();
         let small = decision(3, 2, 0.1);
@@ -834,7 +856,7 @@ mod tests {
         // Move the patch layers (both networks: team and alone).
         let mut moved = 0;
         for (name, var) in patch.vars("policy.") {
-            if name.contains(".cand_patch.") {
+            if is_patch_var(&name) {
                 let w = Tensor::randn(0f32, 0.3, var.dims(), &dev).unwrap();
                 var.set(&w).unwrap();
                 moved += 1;

@@ -617,7 +617,7 @@ impl Module for ValueNet {
 fn constant_init(preset: ModelPreset, name: &str) -> Option<f32> {
     if name.ends_with(".vi.discount") {
         Some(DISCOUNT_INIT as f32)
-    } else if name.contains(".cand_patch.") {
+    } else if crate::goalnet::is_patch_var(name) {
         // `goals-patch`: the patches start without effect on the scores.
         Some(0.0)
     } else if preset.path().is_none() {

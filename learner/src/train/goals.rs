@@ -1016,7 +1016,7 @@ mod tests {
             for ((n, v), (_, b)) in l.nets.vars("policy.").into_iter().zip(&before) {
                 let a: Vec<f32> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
                 let d: f64 = a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum();
-                if n.contains(".cand_patch.") {
+                if cmappo_nn::goalnet::is_patch_var(&n) {
                     patch += d;
                 } else {
                     rest += d;
@@ -1094,6 +1094,68 @@ mod tests {
         wrong.maps = vec![MapKind::Office];
         let e = wrong.validate().unwrap_err().to_string();
         assert!(e.contains("ppo.imitation_teacher_maps names maze"), "{e}");
+    }
+
+    /// `start`: a lone maze decision's target is the greedy choice of the
+    /// network given by `set_start_policy` (here one of another seed, so
+    /// not the learner's own), an office's `tour`'s; without that network
+    /// a maze segment is refused, naming the teacher, and the config
+    /// refuses the teacher without `init_from`.
+    #[test]
+    fn the_start_teacher_is_the_start_policys_greedy_choice() {
+        use cmappo_common::goals::{Teacher, replay_with_teacher};
+        use cmappo_nn::nets::GoalWeights;
+        let mut c = small_alone();
+        c.ppo.imitation_alone = 1.0;
+        c.ppo.imitation_teacher = Teacher::TourAlone;
+        c.ppo.imitation_teacher_maps = [(MapKind::Maze, Teacher::Start)].into();
+        c.init_from = None;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("start") && e.contains("init_from"), "{e}");
+        c.init_from = Some("unused-by-this-test".into());
+        c.validate().unwrap();
+        assert!(!c.ppo.reads_true_map());
+        let mut l = Learner::new(c.clone()).unwrap();
+        let segs = rollout(&c, &l, 7);
+        let maze = segs.iter().find(|s| s.map_kind == MapKind::Maze).unwrap();
+        match l.ingest(maze.clone()) {
+            super::super::learner::Ingest::Rejected(e) => {
+                assert!(e.to_string().contains("the start teacher"), "{e}")
+            }
+            other => panic!("{other:?}"),
+        }
+        let mut other = c.clone();
+        other.seed = c.seed + 1;
+        let start = Learner::new(other).unwrap();
+        let start = GoalWeights::of(start.nets.policy.goal().unwrap()).unwrap();
+        let own = GoalWeights::of(l.nets.policy.goal().unwrap()).unwrap();
+        l.set_start_policy(start.clone());
+        let before = l.pending_goals.len();
+        ingest_all(&mut l, segs.clone());
+        let greedy = |w: &GoalWeights, d: &DecisionInput| {
+            let z = w.logits(&d.candidates, &d.patches, &d.agents).unwrap();
+            let m = z.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            z.iter().position(|&x| x == m).unwrap() as u32
+        };
+        let (mut mazes, mut not_own) = (0, 0);
+        for (seg, got) in segs.iter().zip(&l.pending_goals[before..]) {
+            if seg.map_kind == MapKind::Maze {
+                for d in got.iter().flatten() {
+                    assert_eq!(d.teacher, Some(greedy(&start, d)));
+                    mazes += 1;
+                    not_own += usize::from(d.teacher != Some(greedy(&own, d)));
+                }
+            } else {
+                let tour =
+                    replay_with_teacher(seg, c.goals, c.env.scan_range, Some(Teacher::TourAlone))
+                        .unwrap();
+                assert_eq!(teachers(got), teachers(&tour));
+            }
+        }
+        assert!(
+            mazes > 10 && not_own > 0,
+            "{not_own} of {mazes} maze decisions"
+        );
     }
 
     /// `rollout-alone`: the segments carry the true map, and every lone

@@ -8,13 +8,14 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
 use cmappo_common::env::Action;
+use cmappo_common::goals::Teacher as Imitated;
 use cmappo_common::goals::{DecisionInput, add_oracle_moves, replay_with_teacher};
 use cmappo_common::metrics::EpisodeMetrics;
 use cmappo_common::obs::{CELL_FREE, CELL_UNKNOWN, CompactObs};
 use cmappo_common::preset::{FrontierField, ModelPreset, encode_agent_input};
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{CommonError, MapKind, Stage};
-use cmappo_nn::nets::Networks;
+use cmappo_nn::nets::{GoalWeights, Networks};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -141,6 +142,9 @@ pub struct Learner {
     /// Episodes and promotions since the last drain (for logging).
     pub episodes: Vec<EpisodeNote>,
     pub promotions: Vec<(u64, Promotion)>,
+    /// The `start` teacher's network: the policy the run started from,
+    /// frozen ([`Learner::set_start_policy`]).
+    start: Option<GoalWeights>,
 }
 
 impl std::fmt::Debug for Learner {
@@ -163,7 +167,7 @@ impl Learner {
         if let Some(r) = cfg.ppo.patch_lr {
             // `validate` saw that the network has patch layers.
             policy_opt.scale_rate(
-                |n| n.contains(".cand_patch."),
+                cmappo_nn::goalnet::is_patch_var,
                 (r / cfg.ppo.policy_lr) as f32,
             );
         }
@@ -186,11 +190,50 @@ impl Learner {
             pending_samples: 0,
             episodes: Vec::new(),
             promotions: Vec::new(),
+            start: None,
         })
     }
 
     pub fn stage(&self) -> Stage {
         self.teacher.stage()
+    }
+
+    /// Gives the `start` teacher (`ppo.imitation_teacher` or a kind of
+    /// `ppo.imitation_teacher_maps`) its network: the policy the run
+    /// started from, whose weights it keeps as they are now.
+    pub fn set_start_policy(&mut self, policy: GoalWeights) {
+        self.start = Some(policy);
+    }
+
+    /// The `start` teacher's targets of a lone segment's decisions: the
+    /// greedy choice (the first of the highest logits) of the start policy.
+    fn start_choices(
+        &self,
+        seg: &Segment,
+        replayed: &mut [Option<DecisionInput>],
+    ) -> Result<(), CommonError> {
+        if seg.agents != 1 {
+            return Ok(());
+        }
+        let Some(start) = &self.start else {
+            return Err(CommonError::Segment(
+                "the start teacher has no policy to imitate (the learner was not given its init_from policy)".into(),
+            ));
+        };
+        for d in replayed.iter_mut().flatten() {
+            let logits = start
+                .logits(&d.candidates, &d.patches, &d.agents)
+                .map_err(|e| CommonError::Segment(format!("the start teacher's network: {e}")))?;
+            let best = logits
+                .iter()
+                .enumerate()
+                .fold(None, |b: Option<(usize, f32)>, (k, &l)| match b {
+                    Some((_, m)) if m >= l => b,
+                    _ => Some((k, l)),
+                });
+            d.teacher = best.map(|(k, _)| k as u32);
+        }
+        Ok(())
     }
 
     /// Agent-steps waiting for the next update.
@@ -222,6 +265,11 @@ impl Learner {
                             .then_some(self.cfg.ppo.imitation_teacher_on(seg.map_kind)),
                     )
                     .and_then(|mut r| {
+                        if self.cfg.ppo.imitates_on(seg.map_kind)
+                            && self.cfg.ppo.imitation_teacher_on(seg.map_kind) == Imitated::Start
+                        {
+                            self.start_choices(&seg, &mut r)?;
+                        }
                         if self.cfg.ppo.oracle_baseline {
                             add_oracle_moves(&seg, self.cfg.env.scan_range, &mut r)?;
                         }
