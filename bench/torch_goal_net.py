@@ -13,7 +13,10 @@ value network is the `grid` preset's on the five 20 x 20 planes
 Rust benchmark: policy inference at batch 1 and 64 decisions (with
 sampling), one policy minibatch step at minibatch 256 decisions (PPO-KL
 surrogate with entropy bonus, gradient clipping, Adam) and one value
-minibatch step at minibatch 256.
+minibatch step at minibatch 256. With --patch-len P (`goals-patch`: 162,
+the 9 x 9 window's free and unknown cells) each candidate's embedding is
+ReLU(Linear(10, 32)(features) + Linear(P, 32, no bias)(patch)), the
+patches random 0/1 cells.
 
   python3 -m venv target/venv-torch && target/venv-torch/bin/pip install torch numpy
   target/venv-torch/bin/python bench/torch_goal_net.py --threads 1 --json
@@ -53,18 +56,23 @@ class Block(nn.Module):
 
 
 class GoalNet(nn.Module):
-    def __init__(self, width: int = 32, heads: int = 2, layers: int = 2, ffn: int = 64):
+    def __init__(self, width: int = 32, heads: int = 2, layers: int = 2, ffn: int = 64,
+                 patch_len: int = 0):
         super().__init__()
         self.cand = nn.Linear(GOAL_FEATURES, width)
+        self.cand_patch = nn.Linear(patch_len, width, bias=False) if patch_len else None
         self.agent = nn.Linear(AGENT_FEATURES, width)
         self.blocks = nn.ModuleList(Block(width, heads, ffn) for _ in range(layers))
         self.norm = nn.LayerNorm(width)
         self.score1 = nn.Linear(width, width)
         self.score2 = nn.Linear(width, 1)
 
-    def forward(self, cands, agents, mask):
+    def forward(self, cands, agents, mask, patches=None):
         c = cands.shape[1]
-        x = torch.cat([F.relu(self.cand(cands)), F.relu(self.agent(agents))], 1)
+        ec = self.cand(cands)
+        if self.cand_patch is not None:
+            ec = ec + self.cand_patch(patches)
+        x = torch.cat([F.relu(ec), F.relu(self.agent(agents))], 1)
         for blk in self.blocks:
             x = blk(x, mask)
         h = self.norm(x[:, :c])
@@ -72,10 +80,14 @@ class GoalNet(nn.Module):
         return logits.masked_fill(~mask[:, :c], -1e9)
 
 
-def decisions(n: int):
-    """A batch of n decisions of uniform random features, every token real."""
-    return (torch.rand(n, CANDS, GOAL_FEATURES), torch.rand(n, AGENTS, AGENT_FEATURES),
-            torch.ones(n, CANDS + AGENTS, dtype=torch.bool))
+def decisions(n: int, patch_len: int = 0):
+    """A batch of n decisions of uniform random features, every token real
+    (and, with patch_len, random 0/1 patches)."""
+    x = (torch.rand(n, CANDS, GOAL_FEATURES), torch.rand(n, AGENTS, AGENT_FEATURES),
+         torch.ones(n, CANDS + AGENTS, dtype=torch.bool))
+    if patch_len:
+        x = x + (torch.randint(0, 2, (n, CANDS, patch_len)).float(),)
+    return x
 
 
 def main() -> None:
@@ -86,17 +98,19 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--channels", type=int, default=5,
                    help="critic input planes (6 for goals-privileged)")
+    p.add_argument("--patch-len", type=int, default=0,
+                   help="features of each candidate's patch (goals-patch: 162)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(1)
-    policy = GoalNet()
+    policy = GoalNet(patch_len=a.patch_len)
     value = grid_net(a.height, a.width, 1, a.channels)
     p_opt = torch.optim.Adam(policy.parameters(), lr=3e-4)
     v_opt = torch.optim.Adam(value.parameters(), lr=1e-3)
     out = {}
     for b in (1, 64):
-        x = decisions(b)
+        x = decisions(b, a.patch_len)
 
         def infer(x=x):
             with torch.no_grad():
@@ -105,7 +119,7 @@ def main() -> None:
         out[f"policy_inference_b{b}"] = samples_per_s(infer, b, a.seconds)
 
     mb = 256
-    x = decisions(mb)
+    x = decisions(mb, a.patch_len)
     actions = torch.randint(0, CANDS, (mb, 1))
     behaviour = F.log_softmax(torch.randn(mb, CANDS), dim=-1)
     adv, ret = torch.randn(mb), torch.randn(mb)

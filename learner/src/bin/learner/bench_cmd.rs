@@ -87,7 +87,21 @@ impl Peer {
                     &preset.channels().to_string(),
                     "--seconds",
                     &seconds.to_string(),
-                ]),
+                ])
+                // `goals-patch`: the candidates' team-map patches too.
+                .args(
+                    preset
+                        .goal_net()
+                        .filter(|g| g.patch > 0)
+                        .map(|g| {
+                            [
+                                "--patch-len".to_string(),
+                                cmappo_common::goals::patch_len(g.patch).to_string(),
+                            ]
+                        })
+                        .into_iter()
+                        .flatten(),
+                ),
             // The paper network's input is 84x84 whatever the grid.
             ModelPreset::Paper => cmd.arg(&self.paper),
             ModelPreset::Vin | ModelPreset::VinFar | ModelPreset::VinPure => {
