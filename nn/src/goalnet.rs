@@ -622,9 +622,7 @@ mod tests {
         )
     }
 
-    /// A decision's logits do not depend on the padding around it: alone,
-    /// or batched with a larger decision (more candidates and agents), the
-    /// real logits agree and the padded ones are the pad logit.
+    /// The patch predicate takes the layer's name as a whole path part.
     #[test]
     fn the_patch_predicate_names_the_patch_layers_alone() {
         assert!(is_patch_var("policy.cand_patch.weight"));
@@ -634,6 +632,9 @@ mod tests {
         assert!(!is_patch_var("policy.alone.b0.qkv.weight"));
     }
 
+    /// A decision's logits do not depend on the padding around it: alone,
+    /// or batched with a larger decision (more candidates and agents), the
+    /// real logits agree and the padded ones are the pad logit.
     #[test]
     fn padding_does_not_change_a_decision() {
         let (_vm, n) = net();

@@ -15,7 +15,7 @@ use cmappo_common::obs::{CELL_FREE, CELL_UNKNOWN, CompactObs};
 use cmappo_common::preset::{FrontierField, ModelPreset, encode_agent_input};
 use cmappo_common::trajectory::Segment;
 use cmappo_common::{CommonError, MapKind, Stage};
-use cmappo_nn::nets::{GoalWeights, Networks};
+use cmappo_nn::nets::{GoalWeights, Networks, greedy_action};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -224,14 +224,9 @@ impl Learner {
             let logits = start
                 .logits(&d.candidates, &d.patches, &d.agents)
                 .map_err(|e| CommonError::Segment(format!("the start teacher's network: {e}")))?;
-            let best = logits
-                .iter()
-                .enumerate()
-                .fold(None, |b: Option<(usize, f32)>, (k, &l)| match b {
-                    Some((_, m)) if m >= l => b,
-                    _ => Some((k, l)),
-                });
-            d.teacher = best.map(|(k, _)| k as u32);
+            // As `learner eval --action greedy` chooses (a replayed decision
+            // has at least one candidate).
+            d.teacher = Some(greedy_action(&logits) as u32);
         }
         Ok(())
     }
