@@ -79,6 +79,8 @@ def main(argv):
                         name = name.split("/checkpoints/")[0].rstrip("/").split("/")[-1]
                     cell = (e["map_kind"], e["agents"])
                     amd.setdefault(name, {}).setdefault(cell, {})[e["seed"]] = e["amd"]
+    if not amd:
+        sys.exit(f"no episodes.jsonl under {dirs}")
     planner_of = lambda c: best.get(c) or DEV_BEST.get(c) or "assignment"
     # The cells some policy played (an evaluation of one team size needs
     # only that cell's planner).
@@ -87,6 +89,9 @@ def main(argv):
     missing = planners - amd.keys()
     if missing:
         sys.exit(f"no episodes of {sorted(missing)} in {dirs}")
+    unknown = [p for p in wanted if p not in amd]
+    if unknown:
+        sys.exit(f"--policy {unknown}: no episodes by that name in {dirs}; the names there: {sorted(amd)}")
     policies = wanted or [p for p in amd if p not in planners]
     cells = [c for c in played if c in amd[planner_of(c)]]
     extra = ["mean", "mean of the team cells"] if means else []
