@@ -41,8 +41,8 @@ pub enum Baseline {
     /// oracle's plan as goal-level decisions (knows the true map).
     OracleGoal,
     /// [`crate::goals::GoalLevel`] with [`crate::rollout::RolloutGoals`]:
-    /// alone, one step of rollout improvement over `tour` on the true map
-    /// (knows it).
+    /// one step of rollout improvement on the true map (knows it) over
+    /// `tour` alone and over `assignment`'s goals in teams.
     RolloutGoal,
 }
 
@@ -135,7 +135,7 @@ impl Baseline {
                 "goal-level with the oracle's routes as goals (table1-goals' executor; knows the true map, not online)"
             }
             Baseline::RolloutGoal => {
-                "goal-level, alone: the candidate whose rollout of tour's goals on the true map is cheapest (table1-goals' executor; in teams tour's goals; knows the true map, not online)"
+                "goal-level: the candidate whose rollout on the true map is cheapest, alone of tour's goals, in teams of assignment's with team-mates on their goals (table1-goals' executor; knows the true map, not online)"
             }
         }
     }

@@ -229,12 +229,34 @@ pub enum Teacher {
     /// Computed by the learner, which holds that network; in larger teams
     /// `assignment`'s.
     Start,
+    /// In a team of one `rollout-alone`'s candidate; in larger teams the
+    /// candidate a team rollout on the true map finds cheapest
+    /// ([`crate::rollout::team_rollout_choice`]: each of the deciding
+    /// agent's nearest candidates and `assignment`'s tried from that state,
+    /// the team-mates on their held goals, every later decision
+    /// `assignment`'s goal, to the episode's end): one step of policy
+    /// improvement over `assignment` as goal-level decisions. Privileged
+    /// like `rollout-alone`: read at ingest only.
+    Rollout,
 }
 
 impl Teacher {
     /// Whether the teacher reads the true map (the segments must carry it).
     pub fn needs_true_map(self) -> bool {
-        matches!(self, Teacher::OracleAlone | Teacher::RolloutAlone)
+        matches!(
+            self,
+            Teacher::OracleAlone | Teacher::RolloutAlone | Teacher::Rollout
+        )
+    }
+
+    /// Whether the decisions of a team of `agents` carry this teacher's
+    /// rollouts ([`DecisionInput::rollout_moves`]).
+    pub fn rolls_out(self, agents: usize) -> bool {
+        match self {
+            Teacher::RolloutAlone => agents == 1,
+            Teacher::Rollout => true,
+            _ => false,
+        }
     }
 }
 
@@ -432,6 +454,10 @@ pub struct DecisionView<'a> {
     pub cands: &'a Candidates,
     /// [`AGENT_FEATURES`] per agent, the deciding agent first.
     pub agents: &'a [f32],
+    /// The anchor cell of every agent's goal before this decision (the
+    /// deciding agent's included; `None` where an agent holds none, or the
+    /// caller does not know).
+    pub held: &'a [Option<usize>],
 }
 
 /// What picks one of an agent's candidates: a learned network, or a rule.
@@ -769,6 +795,7 @@ impl<C: GoalChooser> TeamPolicy for GoalLevel<C> {
                 agent: i,
                 cands: &cands,
                 agents: &self.agent_buf,
+                held: &self.anchors,
             };
             let pick = self.chooser.choose(&view).min(cands.len() - 1);
             if self.recording {
@@ -843,10 +870,12 @@ pub struct DecisionInput {
     /// a decision of a team of one when asked for ([`add_oracle_moves`]):
     /// privileged, read by the learner's baseline only.
     pub oracle_moves: Option<f32>,
-    /// The `rollout-alone` teacher's rollouts: per candidate the moves to
-    /// the episode's end of its rollout ([`crate::rollout::rollout_choice`]),
-    /// NaN for a candidate not tried; empty without that teacher or in a
-    /// team. Privileged, read by the imitation term only.
+    /// The `rollout-alone` and `rollout` teachers' rollouts: per candidate
+    /// the team's AMD to the episode's end of its rollout (alone its moves,
+    /// [`crate::rollout::rollout_choice`]; in a team its moves over the team
+    /// size, [`crate::rollout::team_rollout_choice`]), NaN for a candidate
+    /// not tried; empty without such a teacher (and in a team with
+    /// `rollout-alone`). Privileged, read by the imitation term only.
     pub rollout_moves: Vec<f32>,
 }
 
@@ -878,7 +907,7 @@ pub fn replay(
 /// The `assignment` planner's clusters (of `cluster` cells) in the state
 /// `obs` and the cluster it gives each agent when it re-assigns the whole
 /// team ([`crate::planners::assign_clusters`], path lengths alone).
-fn assignment_at(
+pub(crate) fn assignment_at(
     obs: &CompactObs<'_>,
     plans: &Plans,
     cluster: usize,
@@ -948,14 +977,21 @@ pub fn replay_with_teacher(
         .transpose()?;
     // The rollout's candidate: rollouts on the true map, the step limit a
     // bound on the rollout (4 moves per cell), not the episode's.
-    let rollout_free: Option<Vec<bool>> = (teacher == Some(Teacher::RolloutAlone)
-        && seg.agents == 1)
-        .then(|| true_free_of(seg, "the rollout-alone teacher"))
+    let rollout_free: Option<Vec<bool>> = teacher
+        .filter(|t| t.rolls_out(seg.agents))
+        .map(|t| {
+            let name = if t == Teacher::Rollout {
+                "the rollout teacher"
+            } else {
+                "the rollout-alone teacher"
+            };
+            true_free_of(seg, name)
+        })
         .transpose()?;
     let rollout_env = crate::env::EnvConfig {
         height: seg.height,
         width: seg.width,
-        agents: 1,
+        agents: seg.agents,
         scan_range,
         max_steps: (4 * seg.height * seg.width) as u32,
         ..crate::env::EnvConfig::default()
@@ -968,7 +1004,7 @@ pub fn replay_with_teacher(
             at = Some(t);
             if oracle_free.is_some() {
                 // Per decision, below.
-            } else if touring || rollout_free.is_some() {
+            } else if touring || (rollout_free.is_some() && seg.agents == 1) {
                 assigned =
                     crate::tour::Tour::first_clusters(&obs, crate::tour::TourConfig::default());
             } else if teacher.is_some() {
@@ -1004,12 +1040,25 @@ pub fn replay_with_teacher(
                     .map(|k| k as u32)
             }
             (None, Some(free)) => {
-                let tour = teacher_candidate(&cands, &assigned, i, true).map(|k| k as usize);
-                let (k, tried) =
-                    crate::rollout::rollout_choice(&rollout_env, free, &obs, cfg, &cands, tour)?;
+                let (k, tried) = if seg.agents == 1 {
+                    let tour = teacher_candidate(&cands, &assigned, i, true).map(|k| k as usize);
+                    crate::rollout::rollout_choice(&rollout_env, free, &obs, cfg, &cands, tour)?
+                } else {
+                    let base = teacher_candidate(&cands, &assigned, i, false).map(|k| k as usize);
+                    crate::rollout::team_rollout_choice(
+                        &rollout_env,
+                        free,
+                        &obs,
+                        cfg,
+                        &cands,
+                        i,
+                        &held,
+                        base,
+                    )?
+                };
                 rollout_moves = vec![f32::NAN; cands.len()];
                 for (c, m) in tried {
-                    rollout_moves[c] = m as f32;
+                    rollout_moves[c] = m as f32 / seg.agents as f32;
                 }
                 Some(k as u32)
             }

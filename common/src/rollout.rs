@@ -21,7 +21,7 @@ use crate::env::{Action, Env, EnvConfig};
 use crate::error::Result;
 use crate::goals::{
     Candidate, Candidates, DecisionView, GoalChooser, GoalConfig, GoalLevel, NearestGoal,
-    teacher_candidate,
+    assignment_at, teacher_candidate,
 };
 use crate::grid::{Grid, Pos};
 use crate::obs::CompactObs;
@@ -52,6 +52,30 @@ impl TourGoals {
 impl GoalChooser for TourGoals {
     fn choose(&mut self, view: &DecisionView<'_>) -> usize {
         Self::pick(view).unwrap_or(0)
+    }
+}
+
+/// The candidate holding the cluster the `assignment` planner gives the
+/// deciding agent when it re-assigns the whole team in the state of the
+/// view (path lengths alone, clusters of `cluster` cells: the `assignment`
+/// teacher's target), as goal-level decisions; 0, the nearest, when that
+/// cluster is not a candidate. The base of the team rollouts.
+#[derive(Debug, Clone, Copy)]
+pub struct AssignmentGoals {
+    pub cluster: usize,
+}
+
+impl AssignmentGoals {
+    /// `assignment`'s candidate in the state of `view`, if it is one.
+    pub fn pick(&self, view: &DecisionView<'_>) -> Option<usize> {
+        let planned = assignment_at(view.obs, view.plans, self.cluster, &mut Vec::new());
+        teacher_candidate(view.cands, &planned, view.agent, false).map(|k| k as usize)
+    }
+}
+
+impl GoalChooser for AssignmentGoals {
+    fn choose(&mut self, view: &DecisionView<'_>) -> usize {
+        self.pick(view).unwrap_or(0)
     }
 }
 
@@ -96,6 +120,106 @@ pub fn rollout_moves(
     Ok(env.moves().iter().sum())
 }
 
+/// The moves of the whole team (summed over its agents) from the state
+/// `obs` on the true map `grid` to the end of the episode when agent
+/// `agent` takes the goal `first` (one of its candidates under the
+/// executor `goals`): the team plays the executor from there, `agent` on
+/// `first` and each team-mate on the anchor of the goal it holds (`held`,
+/// while that cell is a frontier cell), and every later decision of any
+/// agent takes [`AssignmentGoals`]' goal (the executor's cluster size), to
+/// the episode's end. The step limit (`cfg`, with the team's size) counts
+/// from `obs`.
+pub fn team_rollout_moves(
+    cfg: &EnvConfig,
+    grid: Grid,
+    obs: &CompactObs<'_>,
+    goals: GoalConfig,
+    agent: usize,
+    held: &[Option<usize>],
+    first: &Candidate,
+) -> Result<u32> {
+    let mut env = Env::resumed(cfg.clone(), grid, obs)?;
+    let base = AssignmentGoals {
+        cluster: goals.cluster,
+    };
+    let mut team = GoalLevel::new(base, goals, 0).with_tie(TieBreak::Gain);
+    team.begin(&env);
+    for (j, h) in held.iter().enumerate().take(env.agents()) {
+        if let Some(a) = h.filter(|&a| j != agent && obs.is_frontier(a)) {
+            let goal = Candidate {
+                cells: vec![a],
+                anchor: a,
+            };
+            team.hold(j, &goal);
+        }
+    }
+    team.hold(agent, first);
+    let mut actions = vec![Action::Up; env.agents()];
+    while !env.is_done() {
+        team.act(env.observation(), &mut actions);
+        env.step(&actions)?;
+    }
+    Ok(env.moves().iter().sum())
+}
+
+/// The candidate of `cands` whose cost (`cost`, one rollout each) is the
+/// least among the first [`ROLLOUT_CANDIDATES`] and the base policy's own
+/// (`base`): ties go to the base's, then to the nearer. With the cost of
+/// each candidate tried. The rollouts are independent: two threads share
+/// them.
+fn cheapest_by_rollouts(
+    cands: &Candidates,
+    base: Option<usize>,
+    cost: impl Fn(&Candidate) -> Result<u32> + Sync,
+) -> Result<(usize, Vec<(usize, u32)>)> {
+    let mut tried: Vec<usize> = (0..cands.len().min(ROLLOUT_CANDIDATES)).collect();
+    if let Some(t) = base.filter(|&t| t < cands.len() && !tried.contains(&t)) {
+        tried.push(t);
+    }
+    let roll = |ks: &[usize]| -> Result<Vec<(usize, u32)>> {
+        ks.iter().map(|&k| Ok((k, cost(&cands.list[k])?))).collect()
+    };
+    let (a, b) = tried.split_at(tried.len() / 2);
+    let (ra, rb) = std::thread::scope(|s| {
+        let other = s.spawn(|| roll(b));
+        (roll(a), other.join())
+    });
+    let mut costs = ra?;
+    match rb {
+        Ok(r) => costs.extend(r?),
+        Err(panic) => std::panic::resume_unwind(panic),
+    }
+    let best = costs
+        .iter()
+        .min_by_key(|&&(k, m)| (m, Some(k) != base, k))
+        .map_or(0, |&(k, _)| k);
+    Ok((best, costs))
+}
+
+/// The team rollout's choice among `cands` (agent `agent`'s candidates in
+/// the state `obs` of a team, by the executor `goals`) on the true map
+/// `free`: each of the first [`ROLLOUT_CANDIDATES`] and `assignment`'s own
+/// (`base`, [`AssignmentGoals`]) is rolled out ([`team_rollout_moves`],
+/// the team-mates on their `held` goals), and the one whose rollout needs
+/// the fewest team moves is taken; ties go to `assignment`'s, then to the
+/// nearer. With the team moves of each candidate tried, nearest first.
+#[allow(clippy::too_many_arguments)]
+pub fn team_rollout_choice(
+    cfg: &EnvConfig,
+    free: &[bool],
+    obs: &CompactObs<'_>,
+    goals: GoalConfig,
+    cands: &Candidates,
+    agent: usize,
+    held: &[Option<usize>],
+    base: Option<usize>,
+) -> Result<(usize, Vec<(usize, u32)>)> {
+    let grid = grid_of(free, obs.height, obs.width)?;
+    cheapest_by_rollouts(cands, base, |c| {
+        team_rollout_moves(cfg, grid.clone(), obs, goals, agent, held, c)
+    })
+}
+
 /// The rollout's choice among `cands` (agent 0's candidates, alone, in
 /// the state `obs`, by the executor `goals`) on the true map `free`:
 /// each of the first [`ROLLOUT_CANDIDATES`] and `tour`'s own (`tour_pick`)
@@ -111,42 +235,14 @@ pub fn rollout_choice(
     tour_pick: Option<usize>,
 ) -> Result<(usize, Vec<(usize, u32)>)> {
     let grid = grid_of(free, obs.height, obs.width)?;
-    let mut tried: Vec<usize> = (0..cands.len().min(ROLLOUT_CANDIDATES)).collect();
-    if let Some(t) = tour_pick.filter(|&t| t < cands.len() && !tried.contains(&t)) {
-        tried.push(t);
-    }
-    // The rollouts are independent: two threads share them.
-    let roll = |ks: &[usize]| -> Result<Vec<(usize, u32)>> {
-        ks.iter()
-            .map(|&k| {
-                Ok((
-                    k,
-                    rollout_moves(cfg, grid.clone(), obs, goals, &cands.list[k])?,
-                ))
-            })
-            .collect()
-    };
-    let (a, b) = tried.split_at(tried.len() / 2);
-    let (ra, rb) = std::thread::scope(|s| {
-        let other = s.spawn(|| roll(b));
-        (roll(a), other.join())
-    });
-    let mut costs = ra?;
-    match rb {
-        Ok(r) => costs.extend(r?),
-        Err(panic) => std::panic::resume_unwind(panic),
-    }
-    let best = costs
-        .iter()
-        .min_by_key(|&&(k, m)| (m, Some(k) != tour_pick, k))
-        .map_or(0, |&(k, _)| k);
-    Ok((best, costs))
+    cheapest_by_rollouts(cands, tour_pick, |c| {
+        rollout_moves(cfg, grid.clone(), obs, goals, c)
+    })
 }
 
 /// The `rollout-goal` rule: a team of one takes [`rollout_choice`]'s
-/// candidate at every decision (the true map read at `begin`); a larger
-/// team takes `tour`'s goals ([`TourGoals`]), since a rollout would have to
-/// play the team-mates' later choices too.
+/// candidate at every decision, a larger team [`team_rollout_choice`]'s
+/// (the true map read at `begin`).
 #[derive(Debug)]
 pub struct RolloutGoals {
     goals: GoalConfig,
@@ -162,13 +258,22 @@ impl RolloutGoals {
 
 impl GoalChooser for RolloutGoals {
     fn choose(&mut self, view: &DecisionView<'_>) -> usize {
-        let tour = TourGoals::pick(view);
-        match &self.truth {
-            Some((free, cfg)) if view.obs.agents() == 1 => {
-                rollout_choice(cfg, free, view.obs, self.goals, view.cands, tour)
-                    .map_or(tour.unwrap_or(0), |(k, _)| k)
+        let Some((free, cfg)) = &self.truth else {
+            return TourGoals::pick(view).unwrap_or(0);
+        };
+        if view.obs.agents() == 1 {
+            let tour = TourGoals::pick(view);
+            rollout_choice(cfg, free, view.obs, self.goals, view.cands, tour)
+                .map_or(tour.unwrap_or(0), |(k, _)| k)
+        } else {
+            let base = AssignmentGoals {
+                cluster: self.goals.cluster,
             }
-            _ => tour.unwrap_or(0),
+            .pick(view);
+            team_rollout_choice(
+                cfg, free, view.obs, self.goals, view.cands, view.agent, view.held, base,
+            )
+            .map_or(base.unwrap_or(0), |(k, _)| k)
         }
     }
 
@@ -276,6 +381,7 @@ mod tests {
                             agent: 0,
                             cands: &cands,
                             agents: &[],
+                            held: &[None],
                         };
                         let tour = TourGoals::pick(&view);
                         let (best, costs) =
@@ -310,6 +416,98 @@ mod tests {
                 t += 1;
             }
             assert!(checked >= 5, "{kind:?}: {checked} states checked");
+        }
+    }
+
+    /// On generated teams (3 agents in an office, 2 in a maze), played by
+    /// `assignment`'s goals: at a decision of each agent in turn, (a) the
+    /// team rollout of a candidate on an episode resumed from the team map
+    /// costs what the same team play costs on a copy of the episode itself
+    /// (its true state, not a resumed one: the resumed team goes on as the
+    /// episode would), and (b) the team rollout's choice costs the fewest
+    /// team moves of those tried, never more than `assignment`'s own.
+    #[test]
+    fn a_resumed_team_goes_on_and_the_team_rollout_is_never_worse_than_assignment() {
+        use crate::mapgen::MapKind;
+        for (kind, agents, seed) in [(MapKind::Office, 3, 5), (MapKind::Maze, 2, 6)] {
+            let cfg = EnvConfig {
+                map_kind: kind,
+                agents,
+                ..EnvConfig::default()
+            };
+            let goals = GoalConfig {
+                max_candidates: 32,
+                cluster: 3,
+                wait_behind: true,
+                decide_every: 20,
+                ..GoalConfig::default()
+            };
+            let base = AssignmentGoals { cluster: 3 };
+            let mut env = Env::new(cfg.clone(), seed).unwrap();
+            let free = crate::oracle::true_free(&env);
+            let mut policy = GoalLevel::new(base, goals, 0).with_tie(TieBreak::Gain);
+            policy.begin(&env);
+            let mut actions = vec![Action::Up; agents];
+            let (mut checked, mut differ, mut t) = (0, 0, 0);
+            while !env.is_done() {
+                let i = t % agents;
+                if t % 7 == 3 {
+                    let obs = env.observation();
+                    let held = policy.anchors().to_vec();
+                    let mut plans = Plans::default();
+                    plans.update(&obs);
+                    let cands = candidates(&obs, &plans, i, &held, 1, goals, &mut Vec::new());
+                    if !cands.is_empty() {
+                        let view = DecisionView {
+                            obs: &obs,
+                            plans: &plans,
+                            agent: i,
+                            cands: &cands,
+                            agents: &[],
+                            held: &held,
+                        };
+                        let pick = base.pick(&view);
+                        let (best, costs) =
+                            team_rollout_choice(&cfg, &free, &obs, goals, &cands, i, &held, pick)
+                                .unwrap();
+                        let cost = |k: usize| costs.iter().find(|c| c.0 == k).map(|c| c.1);
+                        let least = costs.iter().map(|c| c.1).min().unwrap();
+                        assert_eq!(cost(best), Some(least));
+                        if let Some(p) = pick {
+                            assert!(cost(best) <= cost(p));
+                        }
+                        differ += usize::from(Some(best) != pick);
+                        // (a): the same play on a copy of the episode.
+                        let k = best;
+                        let mut twin = env.clone();
+                        let before: u32 = twin.moves().iter().sum();
+                        let mut team = GoalLevel::new(base, goals, 0).with_tie(TieBreak::Gain);
+                        team.begin(&twin);
+                        for (j, h) in held.iter().enumerate() {
+                            if let Some(a) = h.filter(|&a| j != i && obs.is_frontier(a)) {
+                                let g = Candidate {
+                                    cells: vec![a],
+                                    anchor: a,
+                                };
+                                team.hold(j, &g);
+                            }
+                        }
+                        team.hold(i, &cands.list[k]);
+                        while !twin.is_done() {
+                            team.act(twin.observation(), &mut actions);
+                            twin.step(&actions).unwrap();
+                        }
+                        let after: u32 = twin.moves().iter().sum();
+                        assert_eq!(cost(k), Some(after - before), "{kind:?} step {t}");
+                        checked += 1;
+                    }
+                }
+                policy.act(env.observation(), &mut actions);
+                env.step(&actions).unwrap();
+                t += 1;
+            }
+            assert!(checked >= 5, "{kind:?}: {checked} states checked");
+            eprintln!("{kind:?}: {differ} of {checked} team rollouts leave assignment's goal");
         }
     }
 }

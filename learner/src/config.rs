@@ -127,7 +127,12 @@ pub struct PpoConfig {
     /// (in a team of one the candidate whose rollout on the true map, the
     /// `tour` planner playing after it, needs the fewest moves: one step of policy
     /// improvement over `tour-alone`, privileged in the same way; the
-    /// rollouts run at ingest, several per lone decision).
+    /// rollouts run at ingest, several per lone decision) or `rollout`
+    /// (`rollout-alone`'s in a team of one; in larger teams the candidate
+    /// whose team rollout on the true map, the team-mates on their held
+    /// goals and every later decision `assignment`'s, needs the fewest team
+    /// moves: one step of policy improvement over `assignment`, several
+    /// rollouts per decision of every team).
     pub imitation_teacher: Teacher,
     /// Goal-level runs: the imitation weight on the decisions of teams of
     /// one never falls below this (a standing imitation of the teacher for
@@ -181,8 +186,9 @@ pub struct PpoConfig {
     /// true map; no decision reads it, acting is unchanged, and team
     /// decisions keep the critic's GAE. Off (the default).
     pub oracle_baseline: bool,
-    /// Goal-level runs with the `rollout-alone` teacher: the imitation term
-    /// of a lone decision is the policy's expected regret over the
+    /// Goal-level runs with the `rollout-alone` or `rollout` teacher: the
+    /// imitation term of a decision with rollouts is the policy's expected
+    /// regret (in the team's AMD) over the
     /// candidates the rollouts tried, sum_a p(a) (m_a - min m) / 10, with
     /// p the policy's distribution restricted to them and m_a each
     /// rollout's moves (a cost-sensitive imitation: its optimum is the
@@ -809,9 +815,11 @@ impl TrainConfig {
                 "ppo.imitation is the goal-level warm start (it imitates the assignment planner's goals); a move-level model has ppo.progress_loss instead",
             );
         }
-        if p.rollout_regret && !p.uses_teacher(Teacher::RolloutAlone) {
+        if p.rollout_regret
+            && !(p.uses_teacher(Teacher::RolloutAlone) || p.uses_teacher(Teacher::Rollout))
+        {
             return bad(
-                "ppo.rollout_regret weighs the rollout-alone teacher's candidates; set ppo.imitation_teacher (or a kind of ppo.imitation_teacher_maps) to rollout-alone with an imitation weight",
+                "ppo.rollout_regret weighs the rollout teachers' candidates; set ppo.imitation_teacher (or a kind of ppo.imitation_teacher_maps) to rollout-alone or rollout with an imitation weight",
             );
         }
         if p.uses_teacher(Teacher::Start) && self.init_from.is_none() {

@@ -1206,6 +1206,70 @@ mod tests {
         );
     }
 
+    /// `rollout`: in teams of 2-3 the segments carry the true map and
+    /// every team decision with two candidates or more carries its team
+    /// rollouts (the team's AMD, so whole moves over the team size), its
+    /// target the cheapest of them, and not always `assignment`'s; with
+    /// `ppo.rollout_regret` the config is valid (it was refused for any
+    /// teacher but `rollout-alone`).
+    #[test]
+    fn the_team_rollout_teacher_reads_the_true_map_at_ingest() {
+        use cmappo_common::goals::{Teacher, replay_with_teacher};
+        let mut c = small();
+        c.agents_min = 2;
+        c.agents_max = 3;
+        c.ppo.imitation = 1.0;
+        c.ppo.imitation_samples = 0;
+        c.ppo.imitation_teacher = Teacher::Rollout;
+        c.ppo.imitation_teacher_maps.clear();
+        c.ppo.rollout_regret = true;
+        c.validate().unwrap();
+        assert!(c.ppo.teacher_needs_true_map());
+        let mut l = Learner::new(c.clone()).unwrap();
+        let segs = rollout(&c, &l, 7);
+        assert!(segs.iter().all(|s| s.agents >= 2));
+        ingest_all(&mut l, segs.clone());
+        let (mut n, mut differ) = (0, 0);
+        for (seg, got) in segs.iter().zip(&l.pending_goals) {
+            let plain =
+                replay_with_teacher(seg, c.goals, c.env.scan_range, Some(Teacher::Assignment))
+                    .unwrap();
+            for (d, a) in got.iter().zip(&plain) {
+                let (Some(d), Some(a)) = (d, a) else {
+                    continue;
+                };
+                let tried: Vec<(usize, f32)> = d
+                    .rollout_moves
+                    .iter()
+                    .copied()
+                    .enumerate()
+                    .filter(|m| m.1.is_finite())
+                    .collect();
+                assert_eq!(d.rollout_moves.len(), d.candidate_count());
+                assert!(!tried.is_empty());
+                let least = tried.iter().map(|m| m.1).fold(f32::INFINITY, f32::min);
+                let target = d.teacher.unwrap() as usize;
+                assert_eq!(d.rollout_moves[target], least);
+                for &(_, m) in &tried {
+                    let whole = m * seg.agents as f32;
+                    assert!(
+                        (whole - whole.round()).abs() < 1e-3,
+                        "{m} over {}",
+                        seg.agents
+                    );
+                }
+                if tried.len() >= 2 {
+                    n += 1;
+                    differ += usize::from(d.teacher != a.teacher);
+                }
+            }
+        }
+        assert!(
+            n > 10 && differ > 0,
+            "{differ} of {n} team decisions differ"
+        );
+    }
+
     /// Hand-worked: rollouts of 12, NaN (not tried) and 7 moves over 4
     /// slots: candidates 0 and 2 on, regrets (12 - 7) / 10 = 0.5 and 0;
     /// no rollouts: every slot on, no cost.
