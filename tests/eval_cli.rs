@@ -282,6 +282,55 @@ fn the_shipped_model_evaluates_beside_the_frontier() {
     .failure_mentioning("training seed range");
 }
 
+/// `rollout-over:MODEL` (one rolled-out step over a goal-level model's
+/// greedy choice, on the true map) evaluates beside the model under its
+/// own label, as a privileged (oracle) kind; a model that is not
+/// goal-level is refused by name.
+#[test]
+fn a_rollout_over_the_goal_model_is_a_privileged_rule() {
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/table1-goals");
+    let over = format!("rollout-over:{model}");
+    let dir = scratch("eval_rollout_over");
+    let out = dir.to_str().unwrap();
+    eval(&[
+        "--policy",
+        &over,
+        "--compare",
+        model,
+        "--reference",
+        model,
+        "--episodes",
+        "1",
+        "--maps",
+        "office",
+        "--agents",
+        "2",
+        "--split",
+        "dev",
+        "--action",
+        "greedy",
+        "--out",
+        out,
+    ])
+    .success();
+    let table = fs::read_to_string(dir.join("table1.md")).unwrap();
+    assert!(
+        table.contains("| office | rollout-over-table1-goals | oracle |"),
+        "{table}"
+    );
+    assert!(dir.join("table1-goals").join("episodes.jsonl").exists());
+    let lines = fs::read_to_string(dir.join("episodes.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 1);
+    let lone = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/table1");
+    eval(&[
+        "--policy",
+        &format!("rollout-over:{lone}"),
+        "--episodes",
+        "1",
+    ])
+    .failure_mentioning("needs a goal-level model");
+}
+
 /// Every planner and the oracle on the dev split against a reference: the
 /// paired rows, the kinds and the split are in the table, compare.csv and
 /// compare.json, and the paired mean equals the one recomputed from the

@@ -138,11 +138,26 @@ pub fn team_rollout_moves(
     held: &[Option<usize>],
     first: &Candidate,
 ) -> Result<u32> {
-    let mut env = Env::resumed(cfg.clone(), grid, obs)?;
     let base = AssignmentGoals {
         cluster: goals.cluster,
     };
-    let mut team = GoalLevel::new(base, goals, 0).with_tie(TieBreak::Gain);
+    let team = GoalLevel::new(base, goals, 0).with_tie(TieBreak::Gain);
+    team_rollout_moves_by(cfg, grid, obs, agent, held, first, team)
+}
+
+/// [`team_rollout_moves`] with the later decisions taken by `team` (a
+/// fresh executor over any chooser, e.g. a learned policy's, whose
+/// settings the rollout plays) in place of `assignment`'s goals.
+pub fn team_rollout_moves_by<C: GoalChooser>(
+    cfg: &EnvConfig,
+    grid: Grid,
+    obs: &CompactObs<'_>,
+    agent: usize,
+    held: &[Option<usize>],
+    first: &Candidate,
+    mut team: GoalLevel<C>,
+) -> Result<u32> {
+    let mut env = Env::resumed(cfg.clone(), grid, obs)?;
     team.begin(&env);
     for (j, h) in held.iter().enumerate().take(env.agents()) {
         if let Some(a) = h.filter(|&a| j != agent && obs.is_frontier(a)) {
@@ -218,6 +233,81 @@ pub fn team_rollout_choice(
     cheapest_by_rollouts(cands, base, |c| {
         team_rollout_moves(cfg, grid.clone(), obs, goals, agent, held, c)
     })
+}
+
+/// [`team_rollout_choice`] with the later decisions of every rollout taken
+/// by a fresh executor from `make` (one per rollout, e.g. a learned
+/// policy's greedy choice) and `base` that chooser's own candidate here;
+/// ties go to `base`, then to the nearer.
+#[allow(clippy::too_many_arguments)]
+pub fn team_rollout_choice_by<C: GoalChooser>(
+    cfg: &EnvConfig,
+    free: &[bool],
+    obs: &CompactObs<'_>,
+    cands: &Candidates,
+    agent: usize,
+    held: &[Option<usize>],
+    base: Option<usize>,
+    make: impl Fn() -> GoalLevel<C> + Sync,
+) -> Result<(usize, Vec<(usize, u32)>)> {
+    let grid = grid_of(free, obs.height, obs.width)?;
+    cheapest_by_rollouts(cands, base, |c| {
+        team_rollout_moves_by(cfg, grid.clone(), obs, agent, held, c, make())
+    })
+}
+
+/// The rule "one rolled-out step over a chooser": at every decision (any
+/// team size) the candidate whose team rollout on the true map
+/// ([`team_rollout_choice_by`], the team-mates on their held goals) is
+/// cheapest when every later decision is the chooser's own (`make`: a
+/// fresh executor per rollout) and the chooser's own candidate here is
+/// the base. With a learned policy's greedy choice as the chooser, this
+/// is one step of policy improvement over that policy, privileged (the
+/// true map is read at `begin`).
+pub struct RolloutOver<C, F> {
+    make: F,
+    truth: Option<(Vec<bool>, EnvConfig)>,
+    _chooser: std::marker::PhantomData<fn() -> C>,
+}
+
+impl<C, F> std::fmt::Debug for RolloutOver<C, F> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RolloutOver").finish_non_exhaustive()
+    }
+}
+
+impl<C: GoalChooser, F: Fn() -> GoalLevel<C> + Sync + Send> RolloutOver<C, F> {
+    pub fn new(make: F) -> Self {
+        Self {
+            make,
+            truth: None,
+            _chooser: std::marker::PhantomData,
+        }
+    }
+}
+
+impl<C: GoalChooser, F: Fn() -> GoalLevel<C> + Sync + Send> GoalChooser for RolloutOver<C, F> {
+    fn choose(&mut self, view: &DecisionView<'_>) -> usize {
+        let base = (self.make)().chooser.choose(view).min(view.cands.len() - 1);
+        let Some((free, cfg)) = &self.truth else {
+            return base;
+        };
+        team_rollout_choice_by(
+            cfg,
+            free,
+            view.obs,
+            view.cands,
+            view.agent,
+            view.held,
+            Some(base),
+            &self.make,
+        )
+        .map_or(base, |(k, _)| k)
+    }
+
+    fn begin(&mut self, env: &Env) {
+        self.truth = Some((crate::oracle::true_free(env), env.config().clone()));
+    }
 }
 
 /// The rollout's choice among `cands` (agent 0's candidates, alone, in
@@ -424,8 +514,10 @@ mod tests {
     /// team rollout of a candidate on an episode resumed from the team map
     /// costs what the same team play costs on a copy of the episode itself
     /// (its true state, not a resumed one: the resumed team goes on as the
-    /// episode would), and (b) the team rollout's choice costs the fewest
-    /// team moves of those tried, never more than `assignment`'s own.
+    /// episode would), (b) the team rollout's choice costs the fewest
+    /// team moves of those tried, never more than `assignment`'s own, and
+    /// (c) the rollout over a chooser ([`team_rollout_choice_by`]) with
+    /// `assignment`'s goals as the chooser gives the same choice and costs.
     #[test]
     fn a_resumed_team_goes_on_and_the_team_rollout_is_never_worse_than_assignment() {
         use crate::mapgen::MapKind;
@@ -476,6 +568,13 @@ mod tests {
                         if let Some(p) = pick {
                             assert!(cost(best) <= cost(p));
                         }
+                        // The generic rollout over a chooser, with
+                        // `assignment`'s goals as the chooser, is the same.
+                        let make = || GoalLevel::new(base, goals, 0).with_tie(TieBreak::Gain);
+                        let by =
+                            team_rollout_choice_by(&cfg, &free, &obs, &cands, i, &held, pick, make)
+                                .unwrap();
+                        assert_eq!(by, (best, costs.clone()), "{kind:?} step {t}");
                         differ += usize::from(Some(best) != pick);
                         // (a): the same play on a copy of the episode.
                         let k = best;

@@ -10,6 +10,7 @@ use cmappo_common::frontier::{Baseline, PlannerParams};
 use cmappo_common::goals::{GoalAgreement, GoalConfig, GoalLevel, Measured};
 use cmappo_common::policy::{PolicyKind, TeamPolicy};
 use cmappo_common::preset::ModelPreset;
+use cmappo_common::rollout::RolloutOver;
 use cmappo_nn::nets::{NetPolicy, PolicyModel, goal_chooser, goal_policy};
 use thiserror::Error;
 
@@ -45,6 +46,10 @@ pub fn open_trained(path: &Path) -> Result<(checkpoint::Loaded, PolicyModel), Po
     Ok((loaded, model))
 }
 
+/// The prefix of a `--policy` that names the rule of one rolled-out step
+/// over a goal-level model (`rollout-over:models/table1-goals`).
+pub const ROLLOUT_OVER: &str = "rollout-over:";
+
 /// How a learned policy picks actions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ActionMode {
@@ -67,6 +72,11 @@ pub enum PolicySource {
         kind: PolicyKind,
         /// The candidates and decision rule of a goal-level model.
         goals: GoalConfig,
+        /// `rollout-over:PATH`: not the model's own choice but one rolled-out
+        /// step over its greedy choice on the true map
+        /// ([`cmappo_common::rollout::RolloutOver`]; privileged, kind
+        /// `oracle`).
+        rollout: bool,
     },
 }
 
@@ -79,7 +89,9 @@ impl std::fmt::Debug for PolicySource {
 impl PolicySource {
     /// `name` is a baseline or a path; a learned policy is loaded for a
     /// `height` x `width` grid (the `grid` preset needs the size it was
-    /// trained on; the `paper` preset takes any size).
+    /// trained on; the `paper` preset takes any size). `rollout-over:PATH`
+    /// is the rule of one rolled-out step over a goal-level model's greedy
+    /// choice, on the true map.
     pub fn open(
         name: &str,
         mode: ActionMode,
@@ -89,6 +101,10 @@ impl PolicySource {
         if let Ok(b) = name.parse::<Baseline>() {
             return Ok(Self::Baseline(b, PlannerParams::default()));
         }
+        let (name, rollout) = match name.strip_prefix(ROLLOUT_OVER) {
+            Some(rest) => (rest, true),
+            None => (name, false),
+        };
         let p = Path::new(name);
         if !p.exists() {
             return Err(PolicyError::Unknown(name.to_string()));
@@ -147,6 +163,12 @@ impl PolicySource {
             | ModelPreset::GoalsPatch => (height, width),
             _ => (s.height, s.width),
         };
+        if rollout && !s.model.goal_level() {
+            return Err(load(format!(
+                "{ROLLOUT_OVER} needs a goal-level model; the {} preset is not one",
+                s.model
+            )));
+        }
         let model =
             PolicyModel::new(s.model, mh, mw, &Device::Cpu).map_err(|e| load(e.to_string()))?;
         model
@@ -158,8 +180,13 @@ impl PolicySource {
             mode,
             temperature: 1.0,
             version: s.version,
-            kind: s.kind(),
+            kind: if rollout {
+                PolicyKind::Oracle
+            } else {
+                s.kind()
+            },
             goals: s.config.goals,
+            rollout,
         })
     }
 
@@ -206,8 +233,12 @@ impl PolicySource {
                 version,
                 mode,
                 temperature,
+                rollout,
                 ..
             } => {
+                if *rollout {
+                    return format!("{ROLLOUT_OVER}{} (v{version}, greedy)", path.display());
+                }
                 let how = match mode {
                     ActionMode::Greedy => "greedy".to_string(),
                     ActionMode::Sample if *temperature == 1.0 => "sampled".to_string(),
@@ -233,6 +264,7 @@ impl PolicySource {
                 mode,
                 temperature,
                 goals,
+                rollout: false,
                 ..
             } if model.preset.goal_level() => {
                 let chooser = goal_chooser(model, *mode == ActionMode::Greedy, *temperature, seed);
@@ -247,6 +279,16 @@ impl PolicySource {
     pub fn build(&self, seed: u64) -> Box<dyn TeamPolicy> {
         match self {
             Self::Baseline(b, p) => b.build_with(seed, p),
+            Self::Learned {
+                model,
+                goals,
+                rollout: true,
+                ..
+            } => {
+                let (model, goals) = (model.clone(), *goals);
+                let make = move || GoalLevel::new(goal_chooser(&model, true, 1.0, 0), goals, 0);
+                Box::new(GoalLevel::new(RolloutOver::new(make), goals, seed))
+            }
             Self::Learned {
                 model,
                 mode,

@@ -417,6 +417,9 @@ fn warn_unread_params(params: &PlannerParams, sources: &[PolicySource]) {
 /// A short name for a policy argument: a baseline's name, or a path's last
 /// component (what labels a column and names its output directory).
 fn policy_label(name: &str) -> String {
+    if let Some(rest) = name.strip_prefix(cmappo_learner::policy::ROLLOUT_OVER) {
+        return format!("rollout-over-{}", policy_label(rest));
+    }
     let p = Path::new(name);
     let base = p
         .file_name()
