@@ -284,7 +284,8 @@ fn the_shipped_model_evaluates_beside_the_frontier() {
 
 /// `rollout-over:MODEL` (one rolled-out step over a goal-level model's
 /// greedy choice, on the true map) evaluates beside the model under its
-/// own label, as a privileged (oracle) kind; a model that is not
+/// own label, as a privileged (oracle) kind, its goal decisions counted
+/// against the planners' goals; a model that is not
 /// goal-level is refused by name.
 #[test]
 fn a_rollout_over_the_goal_model_is_a_privileged_rule() {
@@ -309,10 +310,15 @@ fn a_rollout_over_the_goal_model_is_a_privileged_rule() {
         "dev",
         "--action",
         "greedy",
+        "--agreement",
+        "assignment",
         "--out",
         out,
     ])
     .success();
+    // Its goal decisions are counted against the planners' goals.
+    let agreement = fs::read_to_string(dir.join("agreement.json")).unwrap();
+    assert!(agreement.contains("\"goal_decisions\""), "{agreement}");
     let table = fs::read_to_string(dir.join("table1.md")).unwrap();
     assert!(
         table.contains("| office | rollout-over-table1-goals | oracle |"),

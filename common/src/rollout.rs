@@ -266,8 +266,9 @@ pub fn team_rollout_choice_by<C: GoalChooser>(
 /// true map is read at `begin`).
 pub struct RolloutOver<C, F> {
     make: F,
+    /// The chooser's own pick at a decision (from one `make`).
+    base: C,
     truth: Option<(Vec<bool>, EnvConfig)>,
-    _chooser: std::marker::PhantomData<fn() -> C>,
 }
 
 impl<C, F> std::fmt::Debug for RolloutOver<C, F> {
@@ -278,17 +279,18 @@ impl<C, F> std::fmt::Debug for RolloutOver<C, F> {
 
 impl<C: GoalChooser, F: Fn() -> GoalLevel<C> + Sync + Send> RolloutOver<C, F> {
     pub fn new(make: F) -> Self {
+        let base = make().chooser;
         Self {
             make,
+            base,
             truth: None,
-            _chooser: std::marker::PhantomData,
         }
     }
 }
 
 impl<C: GoalChooser, F: Fn() -> GoalLevel<C> + Sync + Send> GoalChooser for RolloutOver<C, F> {
     fn choose(&mut self, view: &DecisionView<'_>) -> usize {
-        let base = (self.make)().chooser.choose(view).min(view.cands.len() - 1);
+        let base = self.base.choose(view).min(view.cands.len() - 1);
         let Some((free, cfg)) = &self.truth else {
             return base;
         };
@@ -307,6 +309,7 @@ impl<C: GoalChooser, F: Fn() -> GoalLevel<C> + Sync + Send> GoalChooser for Roll
 
     fn begin(&mut self, env: &Env) {
         self.truth = Some((crate::oracle::true_free(env), env.config().clone()));
+        self.base.begin(env);
     }
 }
 

@@ -11,7 +11,7 @@ use cmappo_common::goals::{GoalAgreement, GoalConfig, GoalLevel, Measured};
 use cmappo_common::policy::{PolicyKind, TeamPolicy};
 use cmappo_common::preset::ModelPreset;
 use cmappo_common::rollout::RolloutOver;
-use cmappo_nn::nets::{NetPolicy, PolicyModel, goal_chooser, goal_policy};
+use cmappo_nn::nets::{NetChooser, NetPolicy, PolicyModel, goal_chooser, goal_policy};
 use thiserror::Error;
 
 use crate::checkpoint::{self, CheckpointError};
@@ -49,6 +49,16 @@ pub fn open_trained(path: &Path) -> Result<(checkpoint::Loaded, PolicyModel), Po
 /// The prefix of a `--policy` that names the rule of one rolled-out step
 /// over a goal-level model (`rollout-over:models/table1-goals`).
 pub const ROLLOUT_OVER: &str = "rollout-over:";
+
+/// The `rollout-over:` rule of a goal model: every rollout's later
+/// decisions are the model's greedy choices under its own executor.
+fn rollout_over(
+    model: &Arc<PolicyModel>,
+    goals: GoalConfig,
+) -> RolloutOver<NetChooser, impl Fn() -> GoalLevel<NetChooser> + Sync + Send + use<>> {
+    let model = model.clone();
+    RolloutOver::new(move || GoalLevel::new(goal_chooser(&model, true, 1.0, 0), goals, 0))
+}
 
 /// How a learned policy picks actions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -249,10 +259,17 @@ impl PolicySource {
         }
     }
 
+    /// Whether [`Self::build_measured`] counts this policy's goal
+    /// decisions: a goal-level model, or the `rollout-over:` rule of one.
+    pub fn decides_goals(&self) -> bool {
+        matches!(self, Self::Learned { model, .. } if model.preset.goal_level())
+    }
+
     /// For a goal-level policy: the team policy [`Self::build`] gives, with
     /// every decision counted in `tally` against the goals of the
     /// `nearest-goal` and `assignment` planners (the same decisions: the
-    /// count draws nothing); `None` for other policies.
+    /// count draws nothing; for `rollout-over:` the rule's decisions);
+    /// `None` for other policies.
     pub fn build_measured(
         &self,
         seed: u64,
@@ -261,10 +278,19 @@ impl PolicySource {
         match self {
             Self::Learned {
                 model,
+                goals,
+                rollout: true,
+                ..
+            } => {
+                let measured =
+                    Measured::new(rollout_over(model, *goals), tally.clone(), goals.cluster);
+                Some(Box::new(GoalLevel::new(measured, *goals, seed)))
+            }
+            Self::Learned {
+                model,
                 mode,
                 temperature,
                 goals,
-                rollout: false,
                 ..
             } if model.preset.goal_level() => {
                 let chooser = goal_chooser(model, *mode == ActionMode::Greedy, *temperature, seed);
@@ -284,11 +310,7 @@ impl PolicySource {
                 goals,
                 rollout: true,
                 ..
-            } => {
-                let (model, goals) = (model.clone(), *goals);
-                let make = move || GoalLevel::new(goal_chooser(&model, true, 1.0, 0), goals, 0);
-                Box::new(GoalLevel::new(RolloutOver::new(make), goals, seed))
-            }
+            } => Box::new(GoalLevel::new(rollout_over(model, *goals), *goals, seed)),
             Self::Learned {
                 model,
                 mode,

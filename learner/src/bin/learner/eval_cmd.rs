@@ -12,7 +12,7 @@ use cmappo_common::frontier::{Baseline, PlannerParams};
 use cmappo_common::goals::GoalAgreement;
 use cmappo_common::planners::Leftover;
 use cmappo_common::planning::TieBreak;
-use cmappo_common::policy::{PolicyKind, TeamPolicy};
+use cmappo_common::policy::TeamPolicy;
 use cmappo_learner::agreement::{Agreement, Tally};
 use cmappo_learner::eval::{EvalSpec, Split, evaluate};
 use cmappo_learner::policy::{ActionMode, PolicySource};
@@ -258,7 +258,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     let tally = (!references.is_empty()).then(|| Tally::new(a.agreement.clone()));
     // A goal-level policy's decisions are also counted against the
     // planners' goals.
-    let goal_tally = (tally.is_some() && sources[0].kind() == PolicyKind::GoalLevel)
+    let goal_tally = (tally.is_some() && sources[0].decides_goals())
         .then(|| std::sync::Arc::new(GoalAgreement::default()));
     let mut reports = Vec::new();
     for (i, source) in sources.iter().enumerate() {
