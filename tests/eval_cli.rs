@@ -426,6 +426,8 @@ fn planners_are_compared_paired_on_a_named_split() {
     eval(&["--planner-tie-break", "gain+x"]).failure_mentioning("unknown tie-break \"gain+x\"");
     eval(&["--policy", "assignment", "--planner-leftover", "stay"])
         .failure_mentioning("expected share or wait");
+    eval(&["--policy", "rollout-sampled", "--planner-samples", "0"])
+        .failure_mentioning("--planner-samples 0");
     eval(&["--policy", "utility", "--planner-range", "65"])
         .failure_mentioning("--planner-range 65");
     eval(&["--reference", "nearest"]).failure_mentioning("--reference needs --compare");
@@ -475,6 +477,36 @@ fn planners_are_compared_paired_on_a_named_split() {
         "{}",
         r.stderr()
     );
+    // The sampled rollout is an online planner, its samples in its name.
+    let dir = scratch("eval_rollout_sampled");
+    let out = dir.to_str().unwrap();
+    let r = eval(&[
+        "--policy",
+        "rollout-sampled",
+        "--planner-samples",
+        "1",
+        "--episodes",
+        "1",
+        "--agents",
+        "2",
+        "--maps",
+        "office",
+        "--height",
+        "12",
+        "--width",
+        "12",
+        "--out",
+        out,
+    ])
+    .success();
+    assert!(
+        r.stderr().contains("rollout-sampled (samples 1)"),
+        "{}",
+        r.stderr()
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    assert!(summary.to_string().contains("\"planner\""), "{summary}");
 }
 
 /// `--agreement`: a planner asked on its own trajectory agrees with itself

@@ -29,7 +29,7 @@ pub enum CommonError {
     #[error("no map kinds given (expected at least one of maze, office)")]
     NoMapKinds,
     #[error(
-        "unknown policy {0:?} (expected coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, tour, nearest-goal, random, oracle, oracle-goal or rollout-goal)"
+        "unknown policy {0:?} (expected coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, tour, nearest-goal, random, oracle, oracle-goal, rollout-goal or rollout-sampled)"
     )]
     PolicyName(String),
     #[error("unknown tie-break {0:?} (expected order, gain or gain+M, M a whole number of cells)")]

@@ -44,6 +44,10 @@ pub enum Baseline {
     /// one step of rollout improvement on the true map (knows it) over
     /// `tour` alone and over `assignment`'s goals in teams.
     RolloutGoal,
+    /// [`crate::goals::GoalLevel`] with [`crate::sampled::SampledRollout`]:
+    /// `rollout-goal`'s step on maps sampled to agree with the team map in
+    /// place of the true map (online).
+    RolloutSampled,
 }
 
 /// Planner parameters from the command line: `None` keeps each planner's
@@ -62,6 +66,8 @@ pub struct PlannerParams {
     pub tie_break: Option<TieBreak>,
     /// `assignment`: what the agents it leaves over do.
     pub leftover: Option<Leftover>,
+    /// `rollout-sampled`: the sampled maps per decision.
+    pub samples: Option<usize>,
 }
 
 /// Which of the [`PlannerParams`] a policy reads.
@@ -72,10 +78,11 @@ pub struct Reads {
     pub cluster: bool,
     pub tie_break: bool,
     pub leftover: bool,
+    pub samples: bool,
 }
 
 impl Baseline {
-    pub const ALL: [Baseline; 13] = [
+    pub const ALL: [Baseline; 14] = [
         Baseline::Coordinated,
         Baseline::CoordinatedGain,
         Baseline::Nearest,
@@ -89,6 +96,7 @@ impl Baseline {
         Baseline::Oracle,
         Baseline::OracleGoal,
         Baseline::RolloutGoal,
+        Baseline::RolloutSampled,
     ];
     pub fn name(self) -> &'static str {
         match self {
@@ -105,6 +113,7 @@ impl Baseline {
             Baseline::Oracle => "oracle",
             Baseline::OracleGoal => "oracle-goal",
             Baseline::RolloutGoal => "rollout-goal",
+            Baseline::RolloutSampled => "rollout-sampled",
         }
     }
     /// One line on what the policy does (the tables' legend).
@@ -137,6 +146,9 @@ impl Baseline {
             Baseline::RolloutGoal => {
                 "goal-level: the candidate whose rollout on the true map is cheapest, alone of tour's goals, in teams of assignment's with team-mates on their goals (table1-goals' executor; knows the true map, not online)"
             }
+            Baseline::RolloutSampled => {
+                "goal-level: rollout-goal's step on maps sampled from a bank of generated maps to agree with the team map (4 per decision, or --planner-samples), not on the true map (table1-goals' executor; online)"
+            }
         }
     }
     /// Which of the [`PlannerParams`] this policy reads.
@@ -162,9 +174,11 @@ impl Baseline {
                     | Baseline::NearestGoal
                     | Baseline::OracleGoal
                     | Baseline::RolloutGoal
+                    | Baseline::RolloutSampled
             ),
             tie_break,
             leftover: self == Baseline::Assignment,
+            samples: self == Baseline::RolloutSampled,
         }
     }
     /// The name, with every parameter of `params` that this policy reads
@@ -204,6 +218,9 @@ impl Baseline {
         }
         if let (true, Some(v)) = (reads.leftover, params.leftover) {
             set.push(format!("leftover {v}"));
+        }
+        if let (true, Some(v)) = (reads.samples, params.samples) {
+            set.push(format!("samples {v}"));
         }
         set
     }
@@ -300,6 +317,18 @@ impl Baseline {
                 Box::new(
                     crate::goals::GoalLevel::new(crate::rollout::RolloutGoals::new(cfg), cfg, seed)
                         .with_tie(tie(TieBreak::Gain)),
+                )
+            }
+            Baseline::RolloutSampled => {
+                let cfg = table1_goals_executor(params);
+                let samples = params.samples.unwrap_or(crate::sampled::DEFAULT_SAMPLES);
+                Box::new(
+                    crate::goals::GoalLevel::new(
+                        crate::sampled::SampledRollout::new(cfg, samples),
+                        cfg,
+                        seed,
+                    )
+                    .with_tie(tie(TieBreak::Gain)),
                 )
             }
         }
@@ -601,7 +630,12 @@ mod tests {
         // here); `rollout.rs` tests it.
         let planners: Vec<Baseline> = Baseline::ALL
             .into_iter()
-            .filter(|b| !matches!(b, Baseline::Random | Baseline::RolloutGoal))
+            .filter(|b| {
+                !matches!(
+                    b,
+                    Baseline::Random | Baseline::RolloutGoal | Baseline::RolloutSampled
+                )
+            })
             .collect();
         let cells: Vec<(MapKind, usize)> = MapKind::ALL
             .into_iter()

@@ -26,6 +26,7 @@ pub mod planning;
 pub mod policy;
 pub mod preset;
 pub mod rollout;
+pub mod sampled;
 pub mod tour;
 pub mod trajectory;
 

@@ -80,7 +80,7 @@ impl GoalChooser for AssignmentGoals {
 }
 
 /// The map whose free cells are `free` (row-major, `h * w`).
-fn grid_of(free: &[bool], h: usize, w: usize) -> Result<Grid> {
+pub(crate) fn grid_of(free: &[bool], h: usize, w: usize) -> Result<Grid> {
     let mut grid = Grid::open(h, w)?;
     for (c, &f) in free.iter().enumerate() {
         grid.set_wall(Pos::new(c / w, c % w), !f);
@@ -182,7 +182,7 @@ pub fn team_rollout_moves_by<C: GoalChooser>(
 /// (`base`): ties go to the base's, then to the nearer. With the cost of
 /// each candidate tried. The rollouts are independent: two threads share
 /// them.
-fn cheapest_by_rollouts(
+pub(crate) fn cheapest_by_rollouts(
     cands: &Candidates,
     base: Option<usize>,
     cost: impl Fn(&Candidate) -> Result<u32> + Sync,

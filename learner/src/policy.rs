@@ -19,7 +19,7 @@ use crate::checkpoint::{self, CheckpointError};
 #[derive(Debug, Error)]
 pub enum PolicyError {
     #[error(
-        "--policy {0}: neither a built-in policy (coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, nearest-goal, random, oracle) nor a checkpoint or run directory"
+        "--policy {0}: neither a built-in policy (coordinated, coordinated-gain, nearest, nearest-gain, minpos, utility, assignment, tour, nearest-goal, random, oracle, oracle-goal, rollout-goal, rollout-sampled) nor a checkpoint or run directory"
     )]
     Unknown(String),
     #[error(transparent)]

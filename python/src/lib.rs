@@ -722,6 +722,7 @@ impl Policy {
                 .map(str::parse)
                 .transpose()
                 .map_err(|e| PyValueError::new_err(format!("leftover: {e}")))?,
+            samples: None,
         };
         let source = PolicySource::Baseline(b, params);
         Ok(Self {

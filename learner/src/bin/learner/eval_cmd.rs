@@ -54,6 +54,9 @@ pub(crate) struct PlannerArgs {
     /// cheapest cluster it can reach, held by a team-mate).
     #[arg(long)]
     planner_leftover: Option<Leftover>,
+    /// rollout-sampled: the maps sampled per decision, 1 to 64 (default 4).
+    #[arg(long)]
+    planner_samples: Option<usize>,
 }
 
 impl PlannerArgs {
@@ -62,6 +65,14 @@ impl PlannerArgs {
             && !(b.is_finite() && b >= 0.0)
         {
             bail!("--planner-beta must be a finite number >= 0, got {b}");
+        }
+        if let Some(s) = self.planner_samples
+            && !(1..=cmappo_common::sampled::MAX_SAMPLES).contains(&s)
+        {
+            bail!(
+                "--planner-samples {s}: from 1 to {} maps",
+                cmappo_common::sampled::MAX_SAMPLES
+            );
         }
         if self.planner_cluster == Some(0) {
             bail!("--planner-cluster must be at least 1 cell");
@@ -80,6 +91,7 @@ impl PlannerArgs {
             cluster: self.planner_cluster,
             tie_break: self.planner_tie_break,
             leftover: self.planner_leftover,
+            samples: self.planner_samples,
         })
     }
 }
@@ -406,6 +418,11 @@ fn warn_unread_params(params: &PlannerParams, sources: &[PolicySource]) {
             params.leftover.is_some(),
             reads.iter().any(|r| r.leftover),
             "--planner-leftover",
+        ),
+        (
+            params.samples.is_some(),
+            reads.iter().any(|r| r.samples),
+            "--planner-samples",
         ),
     ] {
         if set && !read {
