@@ -147,7 +147,7 @@ impl Baseline {
                 "goal-level: the candidate whose rollout on the true map is cheapest, alone of tour's goals, in teams of assignment's with team-mates on their goals (table1-goals' executor; knows the true map, not online)"
             }
             Baseline::RolloutSampled => {
-                "goal-level: rollout-goal's step on maps sampled from a bank of generated maps to agree with the team map (4 per decision, or --planner-samples), not on the true map (table1-goals' executor; online)"
+                "goal-level: rollout-goal's step on maps sampled from a bank of generated maps to agree with the team map (16 per decision, or --planner-samples), not on the true map (table1-goals' executor; online)"
             }
         }
     }

@@ -53,8 +53,10 @@ pub type Choice = (usize, Vec<(usize, u32)>);
 
 /// Maps in a bank.
 pub const BANK_SIZE: usize = 512;
-/// Sampled maps per decision (`--planner-samples`).
-pub const DEFAULT_SAMPLES: usize = 4;
+/// Sampled maps per decision (`--planner-samples`): with 4 the choice
+/// follows the samples' noise and loses to its own base (docs/goals.md,
+/// dev split); with 16 it does not.
+pub const DEFAULT_SAMPLES: usize = 16;
 /// The most sampled maps per decision.
 pub const MAX_SAMPLES: usize = 64;
 

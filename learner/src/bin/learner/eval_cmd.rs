@@ -54,7 +54,7 @@ pub(crate) struct PlannerArgs {
     /// cheapest cluster it can reach, held by a team-mate).
     #[arg(long)]
     planner_leftover: Option<Leftover>,
-    /// rollout-sampled: the maps sampled per decision, 1 to 64 (default 4).
+    /// rollout-sampled: the maps sampled per decision, 1 to 64 (default 16).
     #[arg(long)]
     planner_samples: Option<usize>,
 }
